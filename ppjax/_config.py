@@ -1,0 +1,80 @@
+"""Filter settings: noise levels (array leaves, so calibration can fit them) and static options."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+SPIN_MODES = ("rls", "state", "fixed")
+
+
+def _leaf(default):
+    return eqx.field(converter=jnp.asarray, default=default)
+
+
+class FilterConfig(eqx.Module):
+    """Settings of the tracker (Part A, spin, Part B).
+
+    **Noise levels** (array leaves: differentiable, fitted by `calibration --loss nll`):
+
+    - `meas_std`: camera position noise, std per axis [m]. Default 2 mm (stereo at 100-200 Hz: 1-5 mm).
+    - `accel_std`: model error as white acceleration noise, spectral density sqrt [m/s^2/sqrt(Hz)]; the per-step
+      noise `c_c` of eq. 13 is the discretisation of it over the step length, so irregular steps get the
+      noise they should.
+    - `spin_std`: random-walk density of the spin in the 9-D state [rad/s/sqrt(s)].
+    - `spin_prior_std`: prior std of each spin component [rad/s]; it regularises the RLS (rank-deficient early
+      solves stay bounded) and is the spin's initial std in the 9-D state.
+    - `rebound_vel_std`, `rebound_spin_std`: model error of the rebound, added at each bounce [m/s], [rad/s].
+    - `gate`: chi-square gate on the innovation's squared Mahalanobis distance (3 dof); 16.27 keeps 99.9% of good
+      captures. `inf` turns gating off.
+    - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion).
+
+    **Static options:**
+
+    - `spin_mode`: `"rls"` (the paper: spin by recursive least squares on filtered velocities), `"state"` (spin
+      in a 9-D EKF state), `"fixed"` (spin held at the given value: zero, a measured spin, or the truth).
+    - `n_init`: captures used by the least-squares initialisation (>= 2).
+    - `max_step`, `n_substeps`: the integration step [s] and the steps per capture interval (Part A).
+    - `hit_step`, `horizon`: the integration step of the hitting-point prediction [s] and how far ahead it looks.
+    - `max_rejects`: this many gated captures in a row restart the track.
+    """
+
+    meas_std: Float[Array, ""] = _leaf(0.002)
+    accel_std: Float[Array, ""] = _leaf(0.5)
+    spin_std: Float[Array, ""] = _leaf(5.0)
+    spin_prior_std: Float[Array, ""] = _leaf(300.0)
+    rebound_vel_std: Float[Array, ""] = _leaf(0.05)
+    rebound_spin_std: Float[Array, ""] = _leaf(30.0)
+    gate: Float[Array, ""] = _leaf(16.27)
+    reset_gap: Float[Array, ""] = _leaf(0.25)
+    spin_mode: str = eqx.field(static=True, default="rls")
+    n_init: int = eqx.field(static=True, default=3)
+    max_step: float = eqx.field(static=True, default=0.005)
+    n_substeps: int = eqx.field(static=True, default=3)
+    hit_step: float = eqx.field(static=True, default=0.02)
+    horizon: float = eqx.field(static=True, default=1.2)
+    max_rejects: int = eqx.field(static=True, default=5)
+
+    def __check_init__(self):
+        if self.spin_mode not in SPIN_MODES:
+            raise ValueError(f"spin_mode must be one of {SPIN_MODES}, got {self.spin_mode!r}")
+        if self.n_init < 2:
+            raise ValueError(f"n_init must be at least 2, got {self.n_init}")
+        if not (self.max_step > 0 and self.hit_step > 0 and self.horizon > 0):
+            raise ValueError("max_step, hit_step and horizon must be positive")
+        if self.n_substeps < 1 or self.max_rejects < 1:
+            raise ValueError("n_substeps and max_rejects must be at least 1")
+
+    @property
+    def state_dim(self) -> int:
+        return 9 if self.spin_mode == "state" else 6
+
+    @property
+    def hit_steps(self) -> int:
+        return int(-(-self.horizon // self.hit_step))
+
+    def astype(self, dtype) -> FilterConfig:
+        """A copy with every array leaf cast to `dtype`."""
+        return jax.tree.map(lambda x: jnp.asarray(x, dtype), self)

@@ -1,0 +1,145 @@
+"""Physical coefficients of the ball, the table and the rebound, and their JSON form."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+
+def _scalar(default):
+    return eqx.field(converter=jnp.asarray, default=default)
+
+
+class BallParams(eqx.Module):
+    """Coefficients of the flight (eq. 1-2) and rebound (eq. 5-6) models, and the table geometry.
+
+    Every field is an array leaf, so a `BallParams` can be differentiated (calibration) and vmapped. Frame: z up,
+    the table surface at `table_height`; spin in rad/s. The defaults describe a standard ball on a standard table
+    centred at the origin with its long side along x.
+
+    **Arguments:**
+
+    - `k_d`: drag, `rho S C_D / (2 m)` [1/m]. Default 0.13: C_D ~0.45, rho 1.2 kg/m^3, r 20 mm, m 2.7 g gives
+      0.126; robot codes fit 0.129 (MPI) to 0.1414 (Koc) (NOTES.md).
+    - `k_m`: Magnus, `C_M rho S r / (2 m)` [-] for spin in rad/s. Default 1e-3 (Koc et al.).
+    - `g`: gravity [m/s^2], 9.81.
+    - `a1`, `a2`: tangential velocity retention at the bounce [-]; `a3` [m] couples w_y into v_x, `a4` [m] couples
+      w_x into v_y. `b1`, `b2`: spin retention [-]; `b3` [1/m] couples v_y into w_x, `b4` [1/m] couples v_x into w_y.
+      `e_z`: normal restitution [-]; `e_w`: retention of the spin about z [-]. Defaults: the rolling case of the
+      friction model of Nakashima et al. 2010 (alpha = 2/5): a1 = a2 = 0.6, a3 = -a4 = alpha r = 0.008 m,
+      b1 = b2 = 0.4, b4 = -b3 = 3 alpha / (2 r) = 30 1/m, e_w = 1; e_z = 0.9 (measured 0.88-0.93).
+    - `ball_radius`: [m], 0.02. The rebound happens when the ball centre reaches `table_height + ball_radius`.
+    - `table_height`: z of the table surface [m], 0.
+    - `table_x`, `table_y`: the table's extent [min, max] along x and y [m]: 2.74 m x 1.525 m centred at the
+      origin. The ball bounces only inside; outside it falls through.
+    - `net_height`: height of the net above the table surface [m], 0.1525. The net stands across the middle of the
+      table's longer side.
+    """
+
+    k_d: Float[Array, ""] = _scalar(default=0.13)
+    k_m: Float[Array, ""] = _scalar(default=1e-3)
+    g: Float[Array, ""] = _scalar(default=9.81)
+    a1: Float[Array, ""] = _scalar(default=0.6)
+    a2: Float[Array, ""] = _scalar(default=0.6)
+    a3: Float[Array, ""] = _scalar(default=0.008)
+    a4: Float[Array, ""] = _scalar(default=-0.008)
+    b1: Float[Array, ""] = _scalar(default=0.4)
+    b2: Float[Array, ""] = _scalar(default=0.4)
+    b3: Float[Array, ""] = _scalar(default=-30.0)
+    b4: Float[Array, ""] = _scalar(default=30.0)
+    e_z: Float[Array, ""] = _scalar(default=0.9)
+    e_w: Float[Array, ""] = _scalar(default=1.0)
+    ball_radius: Float[Array, ""] = _scalar(default=0.02)
+    table_height: Float[Array, ""] = _scalar(default=0.0)
+    table_x: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-1.37, 1.37))
+    table_y: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-0.7625, 0.7625))
+    net_height: Float[Array, ""] = _scalar(default=0.1525)
+
+    def astype(self, dtype) -> BallParams:
+        """Return a copy with every leaf cast to `dtype` (the library follows the dtype of its inputs)."""
+        return jax.tree.map(lambda x: jnp.asarray(x, dtype), self)
+
+
+PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in BallParams.__dataclass_fields__.values())
+_VECTOR_NAMES = ("table_x", "table_y")
+
+
+def _check_value(name: str, value, source: str):
+    where = f"{source}: " if source else ""
+    if name in _VECTOR_NAMES:
+        ok = isinstance(value, (list, tuple)) and len(value) == 2
+        ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+        if not ok:
+            raise ValueError(f"{where}parameter {name!r} must be a list of two numbers [min, max], got {value!r}")
+        if not all(math.isfinite(v) for v in value) or value[0] >= value[1]:
+            raise ValueError(f"{where}parameter {name!r} must be finite with min < max, got {value!r}")
+        return [float(v) for v in value]
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"{where}parameter {name!r} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def params_from_dict(values: dict, source: str = "") -> BallParams:
+    """Build `BallParams` from a flat mapping of field names to numbers; missing names take their defaults.
+
+    **Raises:** `ValueError` naming an unknown key or a non-numeric value.
+    """
+    unknown = sorted(set(values) - set(PARAM_NAMES))
+    if unknown:
+        where = f"{source}: " if source else ""
+        raise ValueError(f"{where}unknown parameter(s) {unknown}; known: {list(PARAM_NAMES)}")
+    return BallParams(**{k: _check_value(k, v, source) for k, v in values.items()})
+
+
+def params_to_dict(params: BallParams) -> dict:
+    """The flat JSON-ready mapping of every field (floats, or [min, max] for the table extent)."""
+    out = {}
+    for name in PARAM_NAMES:
+        value = jax.device_get(getattr(params, name))
+        out[name] = [float(v) for v in value] if name in _VECTOR_NAMES else float(value)
+    return out
+
+
+def load_params(path: str | os.PathLike) -> BallParams:
+    """Read `BallParams` from a flat JSON object; the file may hold any subset of the names.
+
+    **Arguments:**
+
+    - `path`: a JSON file such as `{"k_d": 0.129, "e_z": 0.91}`.
+
+    **Returns:** the parameters, defaults for the names the file does not hold.
+    """
+    path = Path(path)
+    try:
+        values = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON (line {err.lineno}): {err.msg}") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: expected a JSON object of parameter names to numbers")
+    return params_from_dict(values, source=str(path))
+
+
+def save_params(params: BallParams, path: str | os.PathLike) -> None:
+    """Write every field of `params` to `path` as a flat JSON object, atomically."""
+    write_text_atomic(Path(path), json.dumps(params_to_dict(params), indent=2) + "\n")
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write `text` to a temporary file beside `path`, then rename it into place."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,42 @@
+"""Spin from the filtered velocities by recursive least squares (eq. 7-8, NOTES.md item 6)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._config import FilterConfig
+from ._ekf import cross_matrix, symmetrize
+from ._params import BallParams
+from ._physics import safe_norm
+
+
+def rls_update(params: BallParams, w, w_cov, v0, v1, dv_cov, dt, use):
+    """One RLS refresh of the spin from two successive filtered velocities `v0` -> `v1`, `dt` apart.
+
+    Eq. 8 with the errata (drag and gravity removed from the velocity change): `Delta = M_w(v) w`, with `v` the
+    midpoint velocity (the paper takes `v(n)`; the midpoint is second-order accurate over the step). The filtered
+    velocity changes by the model's prediction (with the current spin) plus the update's correction `K_v nu`, so
+    the noise of `Delta` is that correction's covariance, `dv_cov / (k_m dt)^2` (`dv_cov = K_v S K_v^T`). The
+    prior `N(w, w_cov)` is the regulariser that keeps the rank-deficient first solves bounded.
+    """
+    dtype = w.dtype
+    vm = 0.5 * (v0 + v1)
+    gravity = jnp.zeros(3, dtype).at[2].set(params.g)
+    scale = params.k_m * jnp.where(dt > 0, dt, 1.0)
+    delta = (v1 - v0 + (params.k_d * safe_norm(vm) * vm + gravity) * dt) / scale
+    m = cross_matrix(vm)
+    r = dv_cov / scale**2 + 1e-6 * jnp.eye(3, dtype=dtype)  # floor: [rad/s]^2, keeps s invertible
+    s = symmetrize(m @ w_cov @ m.T + r)
+    k = jnp.linalg.solve(s, m @ w_cov).T  # w_cov m^T s^-1
+    w_new = w + k @ (delta - m @ w)
+    i_km = jnp.eye(3, dtype=dtype) - k @ m
+    cov_new = symmetrize(i_km @ w_cov @ i_km.T + k @ r @ k.T)
+    use = use & (dt > 0)
+    return jnp.where(use, w_new, w), jnp.where(use, cov_new, w_cov)
+
+
+def rebound_spin_cov(config: FilterConfig, params: BallParams, w_cov):
+    """The spin covariance mapped through a bounce: `B C B^T` with `B = diag(b1, b2, e_w)`, plus model error."""
+    b = jnp.stack([params.b1, params.b2, params.e_w])
+    return b[:, None] * w_cov * b[None, :] + config.rebound_spin_std**2 * jnp.eye(3, dtype=w_cov.dtype)

@@ -1,0 +1,482 @@
+"""The whole algorithm (the paper's Fig. 2), one capture at a time: batched `track`/`ekf` and streaming `Tracker`.
+
+Both run the same jitted per-capture step, `_capture_step`; the batched entry points `vmap` a `lax.scan` of it
+over trajectories, the `Tracker` calls it once per capture. So their numbers agree by construction.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jaxtyping import Array, Bool, Float, Int
+
+from ._config import FilterConfig
+from ._ekf import initial_state, inv3_spd, predict, update
+from ._hitting import fuse, predict_hit
+from ._params import BallParams
+from ._spin import rebound_spin_cov, rls_update
+
+STATUS_NAMES = ("ok", "too_short", "no_crossing", "diverged")
+OK, TOO_SHORT, NO_CROSSING, DIVERGED = range(4)
+
+
+class _Carry(NamedTuple):
+    t: Array  # time of the last capture the filter has reached
+    x: Array  # (D,) filter state
+    cov: Array  # (D, D)
+    w: Array  # (3,) spin beside the 6-D state (RLS estimate or fixed value)
+    w_cov: Array  # (3, 3) its covariance (RLS)
+    buf_t: Array  # (n_init,) captures waiting for the initialisation
+    buf_p: Array  # (n_init, 3)
+    count: Array  # captures in the current track, saturating at n_init
+    rejects: Array  # gated captures in a row
+    h_bar: Array  # (4,) fused hitting point
+    c_bar: Array  # (4, 4)
+    fused: Array  # a fused prediction exists
+    counts: Array  # (5,) used, rejected, missing, out of order, restarts
+    ever_valid: Array
+    diverged: Array
+
+
+class Step(NamedTuple):
+    """What the tracker says after one capture (leading axes (N, T) from `track`, none from `Tracker`)."""
+
+    state: Float[Array, "... 6"]  # filtered (or predicted, for a missing capture) x, y, z, vx, vy, vz
+    state_cov: Float[Array, "... 6 6"]
+    spin: Float[Array, "... 3"]  # spin estimate [rad/s]
+    spin_cov: Float[Array, "... 3 3"]
+    filtered: Bool[Array, "..."]  # the filter is initialised (state is an estimate)
+    accepted: Bool[Array, "..."]  # this capture updated the filter
+    nis: Float[Array, "..."]  # innovation's squared Mahalanobis distance (0 where none)
+    loglik: Float[Array, "..."]  # innovation log-likelihood (0 where not accepted)
+    hit_raw: Float[Array, "... 4"]  # H_k: x, y, z [m], t [s] predicted from this state
+    hit_raw_cov: Float[Array, "... 4 4"]  # c_h
+    hit_raw_valid: Bool[Array, "..."]
+    hit: Float[Array, "... 4"]  # fused prediction H_bar
+    hit_cov: Float[Array, "... 4 4"]  # C_h
+    hit_valid: Bool[Array, "..."]
+
+
+class TrackResult(NamedTuple):
+    """`track`'s output: per capture (`Step` fields, (N, T, ...)), and per trajectory `status` and counts."""
+
+    steps: Step
+    status: Int[Array, " N"]  # index into `STATUS_NAMES`
+    n_used: Int[Array, " N"]
+    n_rejected: Int[Array, " N"]  # by the chi-square gate
+    n_missing: Int[Array, " N"]  # masked or non-finite captures
+    n_out_of_order: Int[Array, " N"]  # captures older than the last one, dropped
+    n_restarts: Int[Array, " N"]
+
+
+def _spin_prior_cov(config: FilterConfig, dtype) -> Array:
+    """The spin's prior covariance; a fixed spin is taken as known."""
+    std = 0.0 if config.spin_mode == "fixed" else config.spin_prior_std
+    return std**2 * jnp.eye(3, dtype=dtype)
+
+
+def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
+    dim = config.state_dim
+    zero_i = jnp.zeros((), jnp.int32)
+    false = jnp.zeros((), bool)
+    return _Carry(
+        t=jnp.asarray(t0, dtype),
+        x=jnp.zeros(dim, dtype),
+        cov=jnp.eye(dim, dtype=dtype),
+        w=jnp.asarray(w0, dtype),
+        w_cov=_spin_prior_cov(config, dtype),
+        buf_t=jnp.zeros(config.n_init, dtype),
+        buf_p=jnp.zeros((config.n_init, 3), dtype),
+        count=zero_i,
+        rejects=zero_i,
+        h_bar=jnp.zeros(4, dtype),
+        c_bar=jnp.zeros((4, 4), dtype),
+        fused=false,
+        counts=jnp.zeros(5, jnp.int32),
+        ever_valid=false,
+        diverged=false,
+    )
+
+
+def _select(pred, a, b):
+    return jax.tree.map(lambda u, v: jnp.where(pred, u, v), a, b)
+
+
+def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
+    """Process one capture `(t, z, present)`: predict, gate, update, spin, hitting point, fusion."""
+    t, z, present = capture
+    dtype = z.dtype
+    dim = config.state_dim
+    n_init = config.n_init
+    measured = present & jnp.all(jnp.isfinite(z)) & jnp.isfinite(t)
+    tracking = carry.count >= n_init
+    dt = jnp.where(jnp.isfinite(t), t - carry.t, 0.0)
+    in_order = (dt >= 0) | (carry.count == 0)
+
+    # Part A: predict to t (missing captures too), then update.
+    advance = tracking & in_order & jnp.isfinite(t)
+    dt_go = jnp.where(advance, dt, 0.0)
+    x, cov, w, bounced = predict(config, params, carry.x, carry.cov, carry.w, dt_go, carry.w_cov)
+    use = advance & measured
+    x, cov, accepted, nis, loglik, dv_cov = update(config, x, cov, z, use)
+    rejected = use & ~accepted
+
+    # Spin: RLS on the filtered velocities, mapped through a bounce (the RLS regression skips that interval).
+    w_cov = jnp.where(bounced, rebound_spin_cov(config, params, carry.w_cov), carry.w_cov)
+    if config.spin_mode == "rls":
+        w, w_cov = rls_update(params, w, w_cov, carry.x[3:6], x[3:6], dv_cov, dt_go, accepted & ~bounced)
+
+    # Restarts: a long gap, too many rejections in a row, or a non-finite filter.
+    rejects = jnp.where(accepted, 0, carry.rejects + rejected.astype(jnp.int32))
+    broken = ~(jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(cov)))
+    restart = measured & tracking & (((dt > config.reset_gap) & in_order) | (rejects >= config.max_rejects) | broken)
+
+    # Buffer captures until the least-squares initialisation, then start the filter.
+    fresh = restart | (carry.count == 0)
+    count = jnp.where(fresh, 0, carry.count)
+    last_t = jnp.where(count > 0, carry.buf_t[jnp.maximum(count - 1, 0)], -jnp.inf)
+    buffer = measured & (fresh | (~tracking & (t > last_t)))
+    slot = jnp.minimum(count, n_init - 1)
+    buf_t = jnp.where(buffer, carry.buf_t.at[slot].set(t), carry.buf_t)
+    buf_p = jnp.where(buffer, carry.buf_p.at[slot].set(z), carry.buf_p)
+    count = count + buffer.astype(jnp.int32)
+    start = buffer & (count == n_init)
+    prior_cov = _spin_prior_cov(config, dtype)
+    x0, cov0 = initial_state(config, params, buf_t, buf_p, w0, config.spin_prior_std**2 * jnp.eye(3, dtype=dtype))
+    x = jnp.where(start, x0, x)
+    cov = jnp.where(start, cov0, cov)
+    w = jnp.where(start | fresh, w0, w)  # a new track starts from the prior (or fixed) spin
+    w_cov = jnp.where(start | fresh, prior_cov, w_cov)
+    rejects = jnp.where(fresh, 0, rejects)
+    tracking_now = count >= n_init
+    t_new = jnp.where(advance | buffer, t, carry.t)
+
+    # Part B: predict the hitting point from the filtered state, then fuse.
+    spin_est = x[6:9] if dim == 9 else w
+    spin_cov = cov[6:9, 6:9] if dim == 9 else w_cov
+    if with_hit:
+        hit_raw, c_h, valid = predict_hit(config, params, plane, x, cov, w, w_cov, t_new)
+        valid = valid & tracking_now & (accepted | start)
+        h_bar, c_bar, fused = fuse(
+            plane,
+            jnp.where(fresh, 0.0, carry.h_bar),
+            jnp.where(fresh, 0.0, carry.c_bar),
+            carry.fused & ~fresh,
+            hit_raw,
+            c_h,
+            valid,
+        )
+    else:
+        hit_raw, c_h, valid = jnp.zeros(4, dtype), jnp.zeros((4, 4), dtype), jnp.zeros((), bool)
+        h_bar, c_bar, fused = carry.h_bar, carry.c_bar, carry.fused
+
+    counts = carry.counts + jnp.stack(
+        [accepted | start, rejected, present & ~measured, measured & ~in_order, restart]
+    ).astype(jnp.int32)
+    new = _Carry(
+        t=t_new,
+        x=x,
+        cov=cov,
+        w=w,
+        w_cov=w_cov,
+        buf_t=buf_t,
+        buf_p=buf_p,
+        count=count,
+        rejects=rejects,
+        h_bar=h_bar,
+        c_bar=c_bar,
+        fused=fused,
+        counts=counts,
+        ever_valid=carry.ever_valid | valid,
+        diverged=carry.diverged | (broken & tracking),
+    )
+    state = jnp.where(tracking_now, x[:6], jnp.zeros(6, dtype))
+    out = Step(
+        state=state,
+        state_cov=jnp.where(tracking_now, cov[:6, :6], jnp.eye(6, dtype=dtype)),
+        spin=spin_est,
+        spin_cov=spin_cov,
+        filtered=tracking_now,
+        accepted=accepted | start,
+        nis=jnp.where(use, nis, 0.0),
+        loglik=loglik,
+        hit_raw=hit_raw,
+        hit_raw_cov=c_h,
+        hit_raw_valid=valid,
+        hit=h_bar,
+        hit_cov=c_bar,
+        hit_valid=fused,
+    )
+    return new, out
+
+
+def _status(carry: _Carry) -> Int[Array, ""]:
+    started = carry.counts[0] > 0
+    status = jnp.where(carry.ever_valid, OK, NO_CROSSING)
+    status = jnp.where(carry.diverged & ~carry.ever_valid, DIVERGED, status)
+    return jnp.where(started, status, TOO_SHORT).astype(jnp.int32)
+
+
+@eqx.filter_jit
+def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit):
+    def one(plane, w0, t, pos, mask):
+        carry = _init_carry(config, 0.0, w0, pos.dtype)
+        step = lambda c, cap: _capture_step(config, params, plane, w0, with_hit, c, cap)
+        carry, out = lax.scan(step, carry, (t, pos, mask))
+        return out, _status(carry), carry.counts
+
+    return jax.vmap(one)(plane, spin0, t, pos, mask)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The public boundary: validation (before anything is traced) and the relative clock.
+
+
+def _is_traced(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(xs))
+
+
+def _dtype_of(pos) -> np.dtype:
+    return jax.dtypes.canonicalize_dtype(jnp.result_type(pos))
+
+
+def validate_plane(plane, n: int | None = None) -> np.ndarray:
+    """A plane `nx, ny, nz, d` (or (N, 4) of them) as float64 with a unit normal; a clear error otherwise."""
+    arr = np.asarray(plane, dtype=np.float64)
+    if arr.shape != (4,) and not (arr.ndim == 2 and arr.shape[1] == 4 and (n is None or arr.shape[0] == n)):
+        want = "(4,)" if n is None else f"(4,) or ({n}, 4)"
+        raise ValueError(f"plane must have shape {want} (nx, ny, nz, d), got {arr.shape}")
+    rows = arr.reshape(-1, 4)
+    for i, row in enumerate(rows):
+        where = f"plane of trajectory {i}" if arr.ndim == 2 else "plane"
+        if not np.all(np.isfinite(row)):
+            raise ValueError(f"{where} has non-finite values: {row.tolist()}")
+        if np.linalg.norm(row[:3]) == 0:
+            raise ValueError(f"{where} has a zero normal: {row.tolist()}")
+    return arr / np.linalg.norm(arr[..., :3], axis=-1, keepdims=True)
+
+
+def validate_batch(t, pos, mask=None):
+    """Check shapes, dtypes and timestamps of a batch; returns `(t, pos, mask)` as NumPy arrays.
+
+    **Raises:** `ValueError` naming the trajectory and sample of a non-finite timestamp where a capture is
+    present, or the array with a wrong shape. Non-finite positions are allowed: they count as missing captures.
+    """
+    t = np.asarray(t)
+    pos = np.asarray(pos)
+    if t.ndim != 2:
+        raise ValueError(f"t must have shape (N, T), got {t.shape}")
+    n, length = t.shape
+    if pos.shape != (n, length, 3):
+        raise ValueError(f"pos must have shape ({n}, {length}, 3) to match t, got {pos.shape}")
+    for name, arr in (("t", t), ("pos", pos)):
+        if not np.issubdtype(arr.dtype, np.floating) and not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
+    if mask is None:
+        mask = np.ones((n, length), bool)
+    mask = np.asarray(mask)
+    if mask.shape != (n, length):
+        raise ValueError(f"mask must have shape ({n}, {length}), got {mask.shape}")
+    if mask.dtype != bool:
+        raise ValueError(f"mask must be boolean, got dtype {mask.dtype}")
+    bad = mask & ~np.isfinite(t)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise ValueError(f"trajectory {i}, sample {j}: timestamp {t[i, j]!r} is not finite ({bad.sum()} such)")
+    return t, pos, mask
+
+
+def _prepare(params, config, t, pos, mask, plane, spin):
+    """Validate (when concrete), cast to the dtype of `pos` and move each trajectory to its own clock."""
+    n = np.shape(t)[0] if np.ndim(t) == 2 else None
+    if not _is_traced(t, pos, mask):
+        t, pos, mask = validate_batch(t, pos, mask)
+        n = t.shape[0]
+        for name, value in vars(params).items():
+            if not np.all(np.isfinite(np.asarray(value))):
+                raise ValueError(f"params.{name} is not finite: {value}")
+    elif mask is None:
+        mask = jnp.ones(jnp.shape(t), bool)
+    dtype = _dtype_of(pos)
+    if plane is None:
+        plane = np.array([1.0, 0.0, 0.0, 1e9])  # never crossed; for Part A alone
+    if not _is_traced(plane):
+        plane = validate_plane(plane, n)
+    plane = jnp.broadcast_to(jnp.asarray(plane, dtype), (n, 4))
+    if spin is None:
+        spin = np.zeros(3)
+    if not _is_traced(spin):
+        spin = np.asarray(spin, np.float64)
+        if spin.shape not in ((3,), (n, 3)) or not np.all(np.isfinite(spin)):
+            raise ValueError(f"spin must be finite with shape (3,) or ({n}, 3), got shape {spin.shape}")
+    spin = jnp.broadcast_to(jnp.asarray(spin, dtype), (n, 3))
+    # Each trajectory runs on its own clock, starting at its first present capture: float32 keeps 0.1 us there.
+    if _is_traced(t):
+        t0 = jnp.where(jnp.any(mask, axis=1), t[jnp.arange(n), jnp.argmax(mask, axis=1)], 0.0)
+    else:
+        first = np.argmax(mask, axis=1)
+        t0 = np.where(mask.any(axis=1), t[np.arange(n), first], 0.0).astype(np.float64)
+        t = np.where(np.isfinite(t), t - t0[:, None], 0.0)
+    t_rel = jnp.asarray(t - t0[:, None] if _is_traced(t) else t, dtype)
+    return params.astype(dtype), config.astype(dtype), t_rel, jnp.asarray(pos, dtype), jnp.asarray(mask), plane, spin, t0
+
+
+def _result(out: Step, status, counts, t0, dtype) -> TrackResult:
+    t0 = jnp.asarray(t0, dtype)[:, None]
+    hit_t = lambda h, valid: jnp.where(valid[..., None], h.at[..., 3].add(t0), h)
+    out = out._replace(hit_raw=hit_t(out.hit_raw, out.hit_raw_valid), hit=hit_t(out.hit, out.hit_valid))
+    return TrackResult(
+        steps=out,
+        status=status,
+        n_used=counts[:, 0],
+        n_rejected=counts[:, 1],
+        n_missing=counts[:, 2],
+        n_out_of_order=counts[:, 3],
+        n_restarts=counts[:, 4],
+    )
+
+
+def track(
+    params: BallParams,
+    t: Float[Array, "N T"],
+    pos: Float[Array, "N T 3"],
+    mask: Bool[Array, "N T"] | None = None,
+    plane: Float[Array, "4"] | Float[Array, "N 4"] | None = None,
+    *,
+    config: FilterConfig = FilterConfig(),
+    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
+) -> TrackResult:
+    """Run the whole algorithm over a batch of trajectories: EKF, spin, hitting point and its fusion.
+
+    **Arguments:**
+
+    - `params`: the ball model.
+    - `t`: (N, T) capture times [s], ascending within a trajectory (any clock; each trajectory is processed on its
+      own clock from its first capture, and hitting times come back in the input's clock).
+    - `pos`: (N, T, 3) captured positions [m]; NaN/inf entries count as missing captures. Its dtype sets the
+      computation's dtype.
+    - `mask`: (N, T) bool, True where a capture exists (padding False). Default: all True.
+    - `plane`: (4,) or (N, 4) hitting plane `nx, ny, nz, d` (n.p = d, crossed along +n).
+    - `config`: a `FilterConfig`.
+    - `spin`: (3,) or (N, 3) spin [rad/s]: the prior mean (`"rls"`, `"state"`) or the value used (`"fixed"`).
+
+    **Returns:** a `TrackResult`: every input row gets an output row, with its `status` (see `STATUS_NAMES`).
+    One compile per batch shape, dtype and config.
+    """
+    if plane is None:
+        raise ValueError("track needs a hitting plane (nx, ny, nz, d)")
+    params, config, t_rel, pos, mask, plane, spin, t0 = _prepare(params, config, t, pos, mask, plane, spin)
+    out, status, counts = _run_batch(config, params, plane, spin, t_rel, pos, mask, True)
+    return _result(out, status, counts, t0, pos.dtype)
+
+
+class EKFResult(NamedTuple):
+    """`ekf`'s output."""
+
+    state: Float[Array, "N T 6"]
+    cov: Float[Array, "N T 6 6"]
+    spin: Float[Array, "N T 3"]
+    filtered: Bool[Array, "N T"]
+    accepted: Bool[Array, "N T"]
+    loglik: Float[Array, " N"]  # sum of the innovations' log-likelihoods
+    status: Int[Array, " N"]
+
+
+def ekf(
+    params: BallParams,
+    t: Float[Array, "N T"],
+    pos: Float[Array, "N T 3"],
+    mask: Bool[Array, "N T"] | None = None,
+    *,
+    config: FilterConfig = FilterConfig(),
+    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
+) -> EKFResult:
+    """Part A alone over a batch: filtered states and covariances at every capture (spin as in `config`).
+
+    Arguments as for `track`, without the plane. Differentiable with respect to `params`, `config`'s noise levels
+    and `pos` (under `jax.grad`/`jit`, validation is skipped: validate first, or call it concretely once).
+    `status` is `"ok"` once the filter started, `"too_short"` otherwise.
+    """
+    params, config, t_rel, pos, mask, plane, spin, _ = _prepare(params, config, t, pos, mask, None, spin)
+    out, status, _ = _run_batch(config, params, plane, spin, t_rel, pos, mask, False)
+    status = jnp.where(status == TOO_SHORT, TOO_SHORT, OK)
+    return EKFResult(
+        state=out.state,
+        cov=out.state_cov,
+        spin=out.spin,
+        filtered=out.filtered,
+        accepted=out.accepted,
+        loglik=out.loglik.sum(axis=1),
+        status=status,
+    )
+
+
+class Prediction(NamedTuple):
+    """What `Tracker.update` returns: the fused hitting point and the filter's view of the ball."""
+
+    hit: Float[Array, "4"]  # fused x, y, z [m], t [s] (the input's clock)
+    hit_cov: Float[Array, "4 4"]
+    valid: Bool[Array, ""]
+    step: Step  # everything else about this capture (hit times in the tracker's own clock)
+
+
+class Tracker:
+    """Streaming tracker for robot code: one capture in, the updated fused prediction out.
+
+    The step is the one `track` runs, jitted once per (params dtype, config): no retrace per call. Times are
+    kept relative to the first capture after `reset` (as `track` does), so float32 keeps its precision.
+
+    **Arguments:**
+
+    - `params`, `plane`, `config`, `spin`: as for `track` (one trajectory).
+    - `dtype`: computation dtype (default: float64 when x64 is enabled, else float32).
+    """
+
+    def __init__(self, params: BallParams, plane, *, config: FilterConfig = FilterConfig(), spin=None, dtype=None):
+        self.dtype = jax.dtypes.canonicalize_dtype(dtype or jnp.float64)
+        self.params = params.astype(self.dtype)
+        self.config = config.astype(self.dtype)
+        self.plane = jnp.asarray(validate_plane(plane), self.dtype)
+        spin = np.zeros(3) if spin is None else np.asarray(spin, np.float64)
+        if spin.shape != (3,) or not np.all(np.isfinite(spin)):
+            raise ValueError(f"spin must be 3 finite numbers, got {spin!r}")
+        self.spin = jnp.asarray(spin, self.dtype)
+        self._step = jax.jit(
+            lambda params, config, plane, w0, carry, cap: _capture_step(config, params, plane, w0, True, carry, cap),
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the current ball; the next capture starts a new track."""
+        self._t0: float | None = None
+        self._carry = _init_carry(self.config, 0.0, self.spin, self.dtype)
+
+    def update(self, t: float, pos, present: bool = True) -> Prediction:
+        """Process one capture at time `t` [s] (any clock) at position `pos` (3,) [m].
+
+        A NaN position or `present=False` is a missing capture (pure predict); a capture older than the last
+        one is dropped. **Returns:** the current `Prediction`.
+        """
+        t = float(t)
+        if not np.isfinite(t):
+            raise ValueError(f"timestamp {t!r} is not finite")
+        pos = np.asarray(pos, dtype=np.float64)
+        if pos.shape != (3,):
+            raise ValueError(f"pos must have shape (3,), got {pos.shape}")
+        if self._t0 is None and present:
+            self._t0 = t
+        rel = t - (self._t0 if self._t0 is not None else t)
+        cap = (jnp.asarray(rel, self.dtype), jnp.asarray(pos, self.dtype), jnp.asarray(bool(present)))
+        self._carry, out = self._step(self.params, self.config, self.plane, self.spin, self._carry, cap)
+        hit = out.hit.at[3].add(jnp.asarray(self._t0 or 0.0, self.dtype))
+        return Prediction(hit=jnp.where(out.hit_valid, hit, out.hit), hit_cov=out.hit_cov, valid=out.hit_valid, step=out)
+
+    @property
+    def status(self) -> str:
+        """The current track's status name (as in `STATUS_NAMES`)."""
+        return STATUS_NAMES[int(_status(self._carry))]
