@@ -173,8 +173,11 @@ def _draw_shots(n, params, plane, spin_max, rng, spacing, n_steps):
     rows = np.arange(BATCH)
     dts = jnp.full(BATCH, spacing)
     kept = []
-    total = 0
-    for _ in range(MAX_ROUNDS):
+    total = tried = 0
+    for round_ in range(MAX_ROUNDS):
+        if round_ == 5 and total == 0:
+            break  # nothing in 5 rounds: the conditions cannot be met
+        tried += BATCH
         state0, spin0 = _sample_launches(rng, BATCH, params, spin_max)
         states, spins = _simulate_many_jit(
             params, *map(jnp.asarray, (state0, spin0, grid)), max_step=TRUTH_STEP, n_steps=n_steps
@@ -208,10 +211,10 @@ def _draw_shots(n, params, plane, spin_max, rng, spacing, n_steps):
         total += idx.size
         if total == n:
             break
-    else:
+    if total < n:
         raise ValueError(
-            f"generate: only {total} of {n} launches met the conditions in {MAX_ROUNDS * BATCH} "
-            "candidates; check the plane and the table geometry"
+            f"generate: only {total} of {n} launches met the conditions in {tried} candidates; "
+            "check the plane and the table geometry"
         )
     return tuple(np.concatenate(parts) for parts in zip(*kept))
 
@@ -300,27 +303,40 @@ def _capture(params, shots, plane, rng, *, noise_m, jitter_s, drop_prob, outlier
     n = len(state0)
     t_hit = hit[:, 3]
     n_base = np.searchsorted(base, t_hit, side="right")  # capture slots k with base[k] <= t_hit
-    width = int(n_base.max())
-    # Every random array has a shape fixed by the shots and is drawn in a fixed order, whatever the options.
-    jitter = rng.normal(size=(n, width))
-    noise = rng.normal(size=(n, width, 3))
-    outlier_u = rng.uniform(size=(n, width))
-    outlier_r = rng.uniform(*OUTLIER_RANGE, size=(n, width))
-    outlier_dir = _unit_vectors(rng, (n, width))
-    drop_u = rng.uniform(size=(n, width))
-
-    if jitter_s > 0:
-        times = [np.sort(base[:k] + jitter_s * jitter[i, :k]) for i, k in enumerate(n_base)]
-        times = [t_i[(t_i >= 0) & (t_i <= t_hit[i])] for i, t_i in enumerate(times)]
-    else:
-        times = [base[:k] for k in n_base]
+    # One random stream per shot (so a set is a prefix of a larger one with the same seed), each drawing the
+    # same numbers in the same order whatever the options.
+    draws = []
+    for k, shot_rng in zip(n_base, rng.spawn(n)):
+        draws.append(
+            {
+                "jitter": shot_rng.normal(size=k),
+                "noise": shot_rng.normal(size=(k, 3)),
+                "outlier_u": shot_rng.uniform(size=k),
+                "outlier_r": shot_rng.uniform(*OUTLIER_RANGE, size=k),
+                "outlier_dir": _unit_vectors(shot_rng, (k,)),
+                "drop_u": shot_rng.uniform(size=k),
+            }
+        )
+    times = []
+    for i, k in enumerate(n_base):
+        t_i = base[:k]
+        if jitter_s > 0:
+            t_i = np.sort(t_i + jitter_s * draws[i]["jitter"])
+            t_i = t_i[(t_i >= 0) & (t_i <= t_hit[i])]
+        times.append(t_i)
     counts = np.array([t_i.size for t_i in times])
     length = int(counts.max())
     valid = np.arange(length)[None, :] < counts[:, None]
     t = np.zeros((n, length))
+    noise, outlier_dir = np.zeros((n, length, 3)), np.zeros((n, length, 3))
+    outlier_u, outlier_r, drop_u = np.ones((n, length)), np.zeros((n, length)), np.ones((n, length))
     for i, t_i in enumerate(times):
-        t[i, : t_i.size] = t_i
-        t[i, t_i.size :] = t_i[-1] if t_i.size else 0.0
+        c = t_i.size
+        t[i, :c] = t_i
+        t[i, c:] = t_i[-1] if c else 0.0
+        noise[i, :c], outlier_dir[i, :c] = draws[i]["noise"][:c], draws[i]["outlier_dir"][:c]
+        outlier_u[i, :c], outlier_r[i, :c] = draws[i]["outlier_u"][:c], draws[i]["outlier_r"][:c]
+        drop_u[i, :c] = draws[i]["drop_u"][:c]
 
     if jitter_s > 0:
         # Off the grid: simulate from the launch (t = 0) through the jittered capture times.
@@ -339,10 +355,10 @@ def _capture(params, shots, plane, rng, *, noise_m, jitter_s, drop_prob, outlier
         truth = grid_states[:, :length]
     true_state = np.where(valid[..., None], truth, 0.0)
 
-    pos = true_state[..., :3] + noise_m * noise[:, :length]
-    outlier = outlier_u[:, :length] < outlier_prob
-    pos = np.where(outlier[..., None], pos + outlier_r[:, :length, None] * outlier_dir[:, :length], pos)
-    mask = valid & ~(drop_u[:, :length] < drop_prob)
+    pos = true_state[..., :3] + noise_m * noise
+    outlier = valid & (outlier_u < outlier_prob)
+    pos = np.where(outlier[..., None], pos + outlier_r[..., None] * outlier_dir, pos)
+    mask = valid & ~(drop_u < drop_prob)
     pos = np.where(mask[..., None], pos, 0.0)
 
     digits = max(3, len(str(n - 1)))

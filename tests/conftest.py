@@ -1,0 +1,34 @@
+"""Shared test set-up: float64 available, a `dtype` fixture over float64 and float32, `tree_allclose`."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+# Float64 must exist for the float64 half of the `dtype` fixture. The library follows the dtype of its inputs,
+# so float32 tests pass float32 arrays explicitly.
+jax.config.update("jax_enable_x64", True)
+
+if importlib.util.find_spec("ppjax") is None:  # a checkout that is not pip-installed
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+@pytest.fixture(params=[np.float64, np.float32], ids=["float64", "float32"])
+def dtype(request):
+    """The floating dtype a test runs in; build every input array with it."""
+    return request.param
+
+
+def tree_allclose(a, b, rtol=1e-5, atol=1e-8) -> bool:
+    """Whether two pytrees have the same structure and all their leaves are close (`numpy.allclose`)."""
+    leaves_a, tree_a = jax.tree.flatten(a)
+    leaves_b, tree_b = jax.tree.flatten(b)
+    if tree_a != tree_b:
+        return False
+    return all(
+        np.shape(x) == np.shape(y) and np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+        for x, y in zip(leaves_a, leaves_b)
+    )
