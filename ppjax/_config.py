@@ -38,6 +38,7 @@ class FilterConfig(eqx.Module):
     - `n_init`: captures used by the least-squares initialisation (>= 2).
     - `max_step`, `n_substeps`: the integration step [s] and the steps per capture interval (Part A).
     - `hit_step`, `horizon`: the integration step of the hitting-point prediction [s] and how far ahead it looks.
+    - `hit_cov_steps`: steps of the covariance propagation to the crossing (Part B, eq. 13).
     - `max_rejects`: this many gated captures in a row restart the track.
     """
 
@@ -52,9 +53,10 @@ class FilterConfig(eqx.Module):
     spin_mode: str = eqx.field(static=True, default="rls")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)
-    n_substeps: int = eqx.field(static=True, default=3)
-    hit_step: float = eqx.field(static=True, default=0.02)
+    n_substeps: int = eqx.field(static=True, default=2)
+    hit_step: float = eqx.field(static=True, default=0.05)
     horizon: float = eqx.field(static=True, default=1.2)
+    hit_cov_steps: int = eqx.field(static=True, default=4)
     max_rejects: int = eqx.field(static=True, default=5)
 
     def __check_init__(self):
@@ -64,12 +66,8 @@ class FilterConfig(eqx.Module):
             raise ValueError(f"n_init must be at least 2, got {self.n_init}")
         if not (self.max_step > 0 and self.hit_step > 0 and self.horizon > 0):
             raise ValueError("max_step, hit_step and horizon must be positive")
-        if self.n_substeps < 1 or self.max_rejects < 1:
-            raise ValueError("n_substeps and max_rejects must be at least 1")
-
-    @property
-    def state_dim(self) -> int:
-        return 9 if self.spin_mode == "state" else 6
+        if self.n_substeps < 1 or self.max_rejects < 1 or self.hit_cov_steps < 1:
+            raise ValueError("n_substeps, hit_cov_steps and max_rejects must be at least 1")
 
     @property
     def hit_steps(self) -> int:

@@ -444,6 +444,12 @@ def save_trajectories(traj: Trajectories, path: str | os.PathLike) -> Path:
         value = getattr(traj, key)
         if value is not None:
             arrays[key] = value
+    return write_npz_atomic(path, arrays)
+
+
+def write_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:
+    """Write `arrays` to a compressed NPZ at `path` through a temporary file and `os.replace` (all or nothing)."""
+    path = Path(path)
     mode = _default_mode(path)
     folder = path.parent if str(path.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")

@@ -1,8 +1,16 @@
 """Part A: the EKF's pieces — propagation with covariance (eq. 9-13), the measurement update, initialisation.
 
-The filter state is `x = [x, y, z, vx, vy, vz]` (6-D) or `[..., wx, wy, wz]` (9-D, spin in the state). In the
-6-D modes the spin `w` travels beside the state: it is used by the dynamics and mapped through a bounce, but the
-EKF treats it as known (the paper's design).
+The filter carries one joint state `x = [x, y, z, vx, vy, vz, wx, wy, wz]` (m, m/s, rad/s) and its 9x9
+covariance in every spin mode; the modes differ only in who updates the spin:
+
+- `"state"`: the Kalman update, through the position-spin cross-covariance (spin in the EKF state, beyond the
+  paper);
+- `"rls"`: the paper's recursive least squares (`_spin.py`); the EKF treats the spin as known in its update (the
+  cross-covariance is cleared before it), but the spin's uncertainty still propagates into the position and
+  velocity covariance, coherently over the interval, so the filter is not over-confident while the spin is poor;
+- `"fixed"`: nobody (zero spin covariance): the spin is known, or ignored.
+
+Spin is constant in flight and maps through the rebound (eq. 6) at a bounce, covariance included (jacfwd).
 """
 
 from __future__ import annotations
@@ -28,87 +36,65 @@ def symmetrize(m: Array) -> Array:
     return 0.5 * (m + jnp.swapaxes(m, -1, -2))
 
 
-def transition(params: BallParams, x: Array, w: Float[Array, "3"], h: Array):
-    """One step of length `h` of the filter state; returns `(x', w', bounced)` (`w` is read from `x` in 9-D)."""
-    if x.shape[-1] == 9:
-        s, w, bounced = step(params, x[:6], x[6:], h)
-        return jnp.concatenate([s, w]), w, bounced
-    s, w, bounced = step(params, x, w, h)
-    return s, w, bounced
+def transition(params: BallParams, x: Float[Array, "9"], h: Array) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
+    """One step of length `h` of the joint state; returns `(x', bounced)`."""
+    s, w, bounced = step(params, x[:6], x[6:], h)
+    return jnp.concatenate([s, w]), bounced
 
 
-def transition_jacobian(params: BallParams, x: Array, w: Array, h: Array):
-    """`(x', w', bounced, A)` with `A = d x' / d x` by `jax.jacfwd` (exact, bounce included)."""
+def transition_jacobian(params: BallParams, x: Array, h: Array):
+    """`(x', bounced, A)` with `A = d x' / d x` (9x9) by `jax.jacfwd`: exact, bounce included."""
 
     def f(x):
-        x2, w2, bounced = transition(params, x, w, h)
-        return x2, (x2, w2, bounced)
+        x2, bounced = transition(params, x, h)
+        return x2, (x2, bounced)
 
-    a, (x2, w2, bounced) = jax.jacfwd(f, has_aux=True)(x)
-    return x2, w2, bounced, a
+    a, (x2, bounced) = jax.jacfwd(f, has_aux=True)(x)
+    return x2, bounced, a
 
 
-def process_noise(config: FilterConfig, h: Array, dim: int) -> Array:
-    """The per-step noise `c_c` of eq. 13: white acceleration noise (and a spin random walk in 9-D) over `h`."""
+def process_noise(config: FilterConfig, h: Array) -> Array:
+    """The per-step noise `c_c` of eq. 13: white acceleration noise over `h` (plus a spin random walk in
+    `"state"` mode), so that steps of any length get the noise they should."""
     q = config.accel_std**2
     blk = jnp.stack([jnp.stack([h**3 / 3, h**2 / 2]), jnp.stack([h**2 / 2, h])]) * q
     eye3 = jnp.eye(3, dtype=h.dtype)
-    noise = jnp.kron(blk, eye3)
-    if dim == 9:
-        noise = jax.scipy.linalg.block_diag(noise, config.spin_std**2 * h * eye3)
-    return noise
+    walk = config.spin_std**2 * h if config.spin_mode == "state" else jnp.zeros_like(h)
+    return jax.scipy.linalg.block_diag(jnp.kron(blk, eye3), walk * eye3)
 
 
-def rebound_noise(config: FilterConfig, dim: int, dtype) -> Array:
-    """Covariance added at a bounce: the rebound model's error in velocity (and spin in 9-D)."""
-    diag = [0.0, 0.0, 0.0] + [config.rebound_vel_std**2] * 3
-    if dim == 9:
-        diag += [config.rebound_spin_std**2] * 3
-    return jnp.diag(jnp.stack([jnp.asarray(d, dtype) for d in diag]))
+def rebound_noise(config: FilterConfig, dtype) -> Array:
+    """Covariance added at a bounce: the rebound model's error in velocity and (unless fixed) spin."""
+    vel = config.rebound_vel_std**2 * jnp.ones(3, dtype)
+    spin = jnp.zeros(3, dtype) if config.spin_mode == "fixed" else config.rebound_spin_std**2 * jnp.ones(3, dtype)
+    return jnp.diag(jnp.concatenate([jnp.zeros(3, dtype), vel, spin]))
 
 
-def spin_noise(params: BallParams, x, w_cov, h):
-    """Covariance a spin error `N(0, w_cov)` adds over a step `h` in 6-D modes: `G w_cov G^T`, `G = dx'/dw`.
-
-    The EKF treats the RLS spin as known; without this term it would be over-confident while the spin estimate is
-    still poor. `G = k_m [h^2/2 M; h M]` with `M = d(w x v)/dw`, the leading order of the step's spin Jacobian.
-    """
-    m = params.k_m * cross_matrix(x[3:6])
-    g = jnp.concatenate([0.5 * h**2 * m, h * m])
-    return g @ w_cov @ g.T
-
-
-def covariance_step(config, params, x, cov, w, h, w_cov=None):
+def covariance_step(config: FilterConfig, params: BallParams, x, cov, h):
     """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise).
 
-    In 6-D modes, `w_cov` (the spin estimate's covariance) adds `spin_noise`.
+    **Returns:** `(x', cov', bounced)`.
     """
-    dim = x.shape[-1]
-    x2, w2, bounced, a = transition_jacobian(params, x, w, h)
-    cov2 = a @ cov @ a.T + process_noise(config, h, dim)
-    if w_cov is not None and dim == 6:
-        cov2 = cov2 + spin_noise(params, x, w_cov, h)
-        # At a bounce the spin enters the velocity through a3, a4 (eq. 5): its error does too.
-        g = jnp.zeros((6, 3), x.dtype).at[3, 1].set(params.a3).at[4, 0].set(params.a4)
-        cov2 = cov2 + jnp.where(bounced, 1.0, 0.0) * (g @ w_cov @ g.T)
-    cov2 = cov2 + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, dim, x.dtype)
-    return x2, symmetrize(cov2), w2, bounced, a
+    x2, bounced, a = transition_jacobian(params, x, h)
+    cov2 = a @ cov @ a.T + process_noise(config, h)
+    cov2 = cov2 + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x.dtype)
+    return x2, symmetrize(cov2), bounced
 
 
-def predict(config: FilterConfig, params: BallParams, x, cov, w, dt, w_cov=None):
-    """Propagate state, covariance and spin over `dt`: whole steps of `max_step`, then a partial step.
+def predict(config: FilterConfig, params: BallParams, x, cov, dt):
+    """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step.
 
-    **Returns:** `(x, cov, w, bounced)`: `w` has passed through the rebound if the ball bounced on the way.
+    **Returns:** `(x, cov, bounced)`: whether the ball bounced on the way.
     """
 
     def body(carry, h):
-        x, cov, w, bounced = carry
-        x, cov, w, b, _ = covariance_step(config, params, x, cov, w, h, w_cov)
-        return (x, cov, w, bounced | b), None
+        x, cov, bounced = carry
+        x, cov, b = covariance_step(config, params, x, cov, h)
+        return (x, cov, bounced | b), None
 
     lengths = step_lengths(dt, config.max_step, config.n_substeps)
-    (x, cov, w, bounced), _ = lax.scan(body, (x, cov, w, jnp.zeros((), bool)), lengths)
-    return x, cov, w, bounced
+    (x, cov, bounced), _ = lax.scan(body, (x, cov, jnp.zeros((), bool)), lengths)
+    return x, cov, bounced
 
 
 def inv3_spd(m: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
@@ -126,6 +112,28 @@ def inv3_spd(m: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     return adj / det, det
 
 
+def spd_solve(m: Array, b: Array) -> Array:
+    """`m^-1 b` for a small symmetric positive definite `m`, by an unrolled Cholesky factorisation.
+
+    Plain arithmetic on the entries instead of a LAPACK call: under `vmap` over thousands of trajectories the
+    library call per 3x3 or 4x4 matrix costs far more than the few flops it does.
+    """
+    n = m.shape[-1]
+    low = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = m[j, j] - sum(low[j][k] ** 2 for k in range(j))
+        low[j][j] = jnp.sqrt(jnp.maximum(d, jnp.finfo(m.dtype).tiny))
+        for i in range(j + 1, n):
+            low[i][j] = (m[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
+    y = []
+    for i in range(n):  # forward: L y = b
+        y.append((b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):  # backward: L^T x = y
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
+    return jnp.stack(x)
+
+
 def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, ""]):
     """Measurement update with a position capture `z`, gated by chi-square; Joseph form.
 
@@ -134,6 +142,8 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
     covariance of the velocity correction `K_v S K_v^T` (the noise of a filtered velocity change, for the RLS).
     """
     dim = x.shape[-1]
+    if config.spin_mode != "state":  # the spin is not the Kalman update's to change
+        cov = cov.at[:6, 6:].set(0.0).at[6:, :6].set(0.0)
     r = config.meas_std**2 * jnp.eye(3, dtype=x.dtype)
     z = jnp.where(use, z, x[:3])  # masked or non-finite captures never enter the arithmetic (double-where rule)
     nu = z - x[:3]
@@ -157,7 +167,7 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
 
 
 def initial_state(config: FilterConfig, params: BallParams, times, points, spin, spin_cov):
-    """State and covariance at the last of `n_init` captures, by least squares on them.
+    """Joint state and covariance at the last of `n_init` captures, by least squares on them (spin: the prior).
 
     Each axis is fitted as `p(tau) = p + v tau + a tau^2 / 2` (tau relative to the last capture), with `a` the
     model's acceleration at a first-pass velocity (gravity, drag and Magnus with the prior spin), so the fit is
@@ -167,7 +177,9 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
     dtype = points.dtype
     tau = times - times[-1]
     design = jnp.stack([jnp.ones_like(tau), tau], axis=1)  # (n, 2)
-    info_inv = jnp.linalg.inv(design.T @ design)
+    info = design.T @ design
+    det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
+    info_inv = jnp.stack([jnp.stack([info[1, 1], -info[0, 1]]), jnp.stack([-info[0, 1], info[0, 0]])]) / det
 
     def fit(accel):
         target = points - 0.5 * tau[:, None] ** 2 * accel[None, :]
@@ -178,8 +190,5 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
     c = config.meas_std**2 * info_inv
     eye3 = jnp.eye(3, dtype=dtype)
     cov6 = jnp.kron(c, eye3)
-    x = jnp.concatenate([coef[0], coef[1]])
-    if config.state_dim == 9:
-        x = jnp.concatenate([x, spin])
-        cov6 = jax.scipy.linalg.block_diag(cov6, spin_cov)
-    return x, cov6
+    x = jnp.concatenate([coef[0], coef[1], spin])
+    return x, jax.scipy.linalg.block_diag(cov6, spin_cov)

@@ -8,9 +8,9 @@ from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from ._config import FilterConfig
-from ._ekf import covariance_step, symmetrize
+from ._ekf import covariance_step, spd_solve, symmetrize, transition
 from ._params import BallParams
-from ._physics import solve_event_time
+from ._physics import _derivative, solve_event_time
 
 
 def _net_blocks(params: BallParams, s0: Array, s1: Array) -> Bool[Array, ""]:
@@ -35,58 +35,75 @@ def predict_hit(
     config: FilterConfig,
     params: BallParams,
     plane: Float[Array, "4"],
-    x: Array,
-    cov: Array,
-    w: Float[Array, "3"],
-    w_cov: Float[Array, "3 3"],
+    x: Float[Array, "9"],
+    cov: Float[Array, "9 9"],
     t: Float[Array, ""],
 ):
     """Predict where and when the ball crosses the plane `n.p = d` along +n, from state `x` (covariance `cov`).
 
-    The state and its covariance are propagated by steps of `hit_step` (eq. 13, bounces included) up to
-    `horizon`; the crossing is located inside its step by Newton on the flight map. With `p` the crossing point
-    and `v` the velocity there, a state error moves the crossing by `dt = -n.dp / n.v` and `dp_hit = dp + v dt`,
-    which gives the (4, 4) covariance `c_h` of `(x, y, z, t)` (rank 3: the point stays on the plane).
+    Two passes. The first propagates the state alone by steps of `hit_step` (bounces included) up to `horizon`
+    and locates the crossing inside its step by Newton on the flight map: that gives the hitting point and time.
+    The second propagates the covariance by eq. 13 (Jacobians by `jax.jacfwd`, process noise step by step) in
+    `hit_cov_steps` equal steps to exactly the crossing time: the covariance needs far less integration accuracy
+    than the point, and this halves the cost. With `v` the velocity at the crossing, a state error moves the
+    crossing by `dt = -n.dp / n.v` and `dp_hit = dp + v dt`, which gives the (4, 4) covariance `c_h` of
+    `(x, y, z, t)` (rank 3: the point stays on the plane).
 
-    **Returns:** `(hit, c_h, valid)`: `hit` = x, y, z [m], t [s]; invalid (and zeroed) when the ball does not
-    reach the plane within the horizon, hits the net, or drops below the table surface on the way.
+    **Returns:** `(hit, c_h, valid)`: `hit` = x, y, z [m], t [s] (`t` plus the time to the plane); invalid (and
+    zeroed) when the ball does not reach the plane within the horizon, hits the net, or drops below the table
+    surface on the way.
     """
     n, d = plane[:3], plane[3]
-    dim = x.shape[-1]
     h = jnp.asarray(config.hit_step, x.dtype)
 
     def gap(s):
         return s[:3] @ n - d
 
     def body(carry, i):
-        xc, cc, wc, done, bad, start = carry
-        x2, c2, w2, _, _ = covariance_step(config, params, xc, cc, wc, h, w_cov)
+        xc, done, bad, start = carry
+        x2, _ = transition(params, xc, h)
         crossing = ~done & (gap(xc) < 0) & (gap(x2) >= 0)
         blocked = (x2[2] < params.table_height) | _net_blocks(params, xc, x2)
         bad = bad | (~done & ~crossing & blocked)
-        here = (xc, cc, wc, gap(x2), i * h)  # the crossing step: its start, and the gap at its end
+        here = (xc, gap(x2), i * h)  # the crossing step: its start, the gap at its end, its start time
         start = jax.tree.map(lambda a, b: jnp.where(crossing, a, b), here, start)
-        return (x2, c2, w2, done | crossing, bad, start), None
+        return (x2, done | crossing, bad, start), None
 
     false = jnp.zeros((), bool)
     zero = jnp.zeros((), x.dtype)
-    init = (x, cov, w, false, false, (x, cov, w, zero, zero))
     steps = jnp.arange(config.hit_steps, dtype=x.dtype)
-    (_, _, _, crossed, bad, (xs, cs, ws, g_end, t_start)), _ = lax.scan(body, init, steps)
+    (_, crossed, bad, (xs, g_end, t_start)), _ = lax.scan(body, (x, false, false, (x, zero, zero)), steps)
 
-    # Locate the crossing inside its step; the state and covariance there come from one partial step.
-    spin = xs[6:] if dim == 9 else ws
-    tau = solve_event_time(gap, xs[:6], spin, h, gap(xs), g_end, crossed, params)
-    xc, cc, _, _, _ = covariance_step(config, params, xs, cs, ws, tau, w_cov)
+    # Locate the crossing inside its step: secant guess, then Newton on the step map (a bounce may lie inside).
+    g0 = gap(xs)
+    tau0 = jnp.where(crossed, h * g0 / jnp.where(crossed, g0 - g_end, 1.0), 0.0)
+    tau, xc = solve_event_time(
+        gap,
+        lambda tau: transition(params, xs, tau)[0],
+        lambda s: jnp.concatenate([_derivative(params, s[:6], s[6:]), jnp.zeros(3, s.dtype)]),
+        tau0,
+        h,
+        crossed,
+        iters=2,
+    )
+    t_cross = t_start + tau
+
+    # The covariance at the crossing: eq. 13 in equal steps from the filtered state.
+    def cov_body(carry, _):
+        xk, ck = carry
+        xk, ck, _ = covariance_step(config, params, xk, ck, t_cross / config.hit_cov_steps)
+        return (xk, ck), None
+
+    (_, cc), _ = lax.scan(cov_body, (x, cov), None, length=config.hit_cov_steps)
+
     p, v = xc[:3], xc[3:6]
     nv = v @ n
     ok = crossed & ~bad & (nv > 0)
-    nv_safe = jnp.where(ok, nv, 1.0)
-    dt_dp = -n / nv_safe  # (3,)
-    jac = jnp.zeros((4, dim), x.dtype)
+    dt_dp = -n / jnp.where(ok, nv, 1.0)  # (3,)
+    jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
     c_h = symmetrize(jac @ cc @ jac.T)
-    hit = jnp.concatenate([p, (t + t_start + tau)[None]])
+    hit = jnp.concatenate([p, (t + t_cross)[None]])
     ok = ok & jnp.all(jnp.isfinite(hit)) & jnp.all(jnp.isfinite(c_h))
     return jnp.where(ok, hit, 0.0), jnp.where(ok, c_h, 0.0), ok
 
@@ -109,7 +126,7 @@ def fuse(
     """
     normal = jnp.concatenate([plane[:3], jnp.zeros((1,), plane.dtype)])
     c_s = c_bar + c_h + jnp.outer(normal, normal)
-    gain = jnp.linalg.solve(c_s, c_bar).T  # c_bar c_s^-1 (both symmetric)
+    gain = spd_solve(c_s, c_bar).T  # c_bar c_s^-1 (both symmetric)
     h_new = h_bar + gain @ (hit - h_bar)
     c_new = symmetrize((jnp.eye(4, dtype=hit.dtype) - gain) @ c_bar)
     h_new = jnp.where(fused, h_new, hit)

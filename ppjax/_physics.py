@@ -4,10 +4,13 @@ A state is `[x, y, z, vx, vy, vz]` (m, m/s); a spin is `[wx, wy, wz]` (rad/s). S
 changes only at a bounce. Everything here is a pure function of arrays, so it can be jitted, vmapped and
 differentiated (`jax.jacfwd` gives the exact Jacobian of a step, bounce included).
 
-Integrator: one classical RK4 step per sample interval of at most `max_step`. Against a 0.1 ms reference (see
-tests/test_physics.py) the position error after 1 s of flight with a bounce and 600 rad/s of spin is ~1e-6 m at a
-5 ms step and ~2e-5 m at 20 ms; the paper's Euler step (`euler_step`) is ~1e-2 m at 5 ms, which is why it is kept
-only as the printed reference of eq. 3-4.
+Integrator: classical RK4, with each interval split into steps of at most `max_step` (`step_lengths`). Against a
+NumPy RK4 reference at 0.1 ms with a bisected impact (tests/test_physics.py), the largest position error after 1 s
+of flight with a bounce and spins up to 600 rad/s is 2e-10 m at 5 ms steps, 4e-9 m at 10 ms, 6e-8 m at 20 ms and
+2e-6 m at 50 ms (float64; float32 rounding adds ~2e-6 m). The paper's Euler step (`euler_step`) is 5e-2 m off at
+5 ms: it is kept only as the printed reference of eq. 3-4. A step costs three RK4 evaluations (free flight, the
+impact point, the flight after it), so 50 ms steps (the hitting-point prediction) are 10x cheaper than 5 ms steps
+for the same time ahead at still negligible error.
 """
 
 from __future__ import annotations
@@ -19,9 +22,6 @@ from jaxtyping import Array, Bool, Float
 
 from ._params import BallParams
 
-# Newton iterations that locate an impact or a plane crossing inside a step; started from the secant, the error
-# after three is far below float32 resolution for steps up to 50 ms.
-NEWTON_ITERS = 3
 
 
 def safe_norm(v: Float[Array, "3"]) -> Float[Array, ""]:
@@ -94,34 +94,48 @@ def rebound(
     return vel2, spin2
 
 
-def solve_event_time(event, state, spin, dt, g0, g1, active, params):
-    """The time `tau` in [0, dt] where `event(flight_step(state, tau))` crosses zero, `g0 >= 0 > g1` or alike.
+def _hermite_root(g0, r0, g1, r1, dt, active):
+    """Root in [0, dt] of the cubic Hermite interpolant of `g` with values g0, g1 and rates r0, r1 at the ends.
 
-    Newton on the flight map, started from the secant. The iterations run on stopped values and one last Newton
-    step is taken with gradients, so that `d tau` is the implicit-function derivative `-d event / event'`: exact at
-    convergence, and continuous as the event moves across the step.
+    Scalar arithmetic only: this is the cheap first guess of an event time, from the two states a step already
+    has. Over a step of 50 ms of flight its error is ~1e-7 s, which one Newton step on the flight map removes.
+    """
+    ok = active & (g0 != g1)
+    s = jnp.clip(jnp.where(ok, g0 / jnp.where(ok, g0 - g1, 1.0), 0.0), 0.0, 1.0)  # the secant
+    a0, a1 = r0 * dt, r1 * dt
+    for _ in range(3):  # Newton on the cubic
+        p = (2 * s**3 - 3 * s**2 + 1) * g0 + (s**3 - 2 * s**2 + s) * a0 + (3 * s**2 - 2 * s**3) * g1 + (s**3 - s**2) * a1
+        dp = (6 * s**2 - 6 * s) * (g0 - g1) + (3 * s**2 - 4 * s + 1) * a0 + (3 * s**2 - 2 * s) * a1
+        dp = jnp.where(ok & (dp != 0), dp, 1.0)
+        s = jnp.clip(s - jnp.where(ok, p / dp, 0.0), 0.0, 1.0)
+    return s * dt
+
+
+def solve_event_time(event, flow, rate, tau0, dt, active, iters=0):
+    """The time `tau` in [0, dt] where `event(flow(tau))` is zero, and the state `flow(tau)` there.
+
+    **Arguments:** `event(state) -> scalar`; `flow(tau) -> state`; `rate(state)` the state's time derivative;
+    `tau0` a first guess; `iters` Newton iterations on stopped values before the last one.
+
+    The last Newton step is taken with gradients, from a stopped time: `d tau = -d event / event'`, the
+    implicit-function derivative, exact at convergence and continuous as the event moves across a step boundary.
+    The state at `tau` is the first-order expansion from that last Newton point, so it costs no further flow.
     """
 
     def value_and_rate(tau):
-        s = flight_step(params, state, spin, tau)
-        value, rate = jax.jvp(event, (s,), (_derivative(params, s, spin),))
-        # Guard the division: where the event is not active (or the rate vanishes) the step is unused anyway.
-        ok = active & (jnp.abs(rate) > 0)
-        return value, jnp.where(ok, rate, 1.0)
+        s = flow(tau)
+        s_dot = rate(s)
+        value, value_dot = jax.jvp(event, (s,), (s_dot,))
+        # Guard the division: where the event is not active (or the rate vanishes) the result is unused.
+        return s, s_dot, value, jnp.where(active & (jnp.abs(value_dot) > 0), value_dot, 1.0)
 
-    denom = jnp.where(active & (g0 != g1), g0 - g1, 1.0)
-    tau = lax.stop_gradient(jnp.clip(jnp.where(active, dt * g0 / denom, 0.0), 0.0, dt))
-    sg_state, sg_spin, sg_params = lax.stop_gradient((state, spin, params))
-
-    def newton(tau, _):
-        s = flight_step(sg_params, sg_state, sg_spin, tau)
-        value, rate = jax.jvp(event, (s,), (_derivative(sg_params, s, sg_spin),))
-        rate = jnp.where(active & (jnp.abs(rate) > 0), rate, 1.0)
-        return jnp.clip(tau - value / rate, 0.0, lax.stop_gradient(dt)), None
-
-    tau, _ = lax.scan(newton, tau, None, length=NEWTON_ITERS)
-    value, rate = value_and_rate(tau)
-    return jnp.clip(tau - value / rate, 0.0, dt)
+    tau = lax.stop_gradient(tau0)
+    for _ in range(iters):
+        _, _, value, value_dot = lax.stop_gradient(value_and_rate(tau))
+        tau = jnp.clip(tau - value / value_dot, 0.0, lax.stop_gradient(dt))
+    s, s_dot, value, value_dot = value_and_rate(tau)
+    new_tau = jnp.clip(tau - value / value_dot, 0.0, dt)
+    return new_tau, s + s_dot * (new_tau - tau)
 
 
 def step(
@@ -130,7 +144,8 @@ def step(
     """One sample step over `dt`: flight, and the rebound at the impact instant located inside the step.
 
     The ball bounces when its centre comes down through `table_height + ball_radius` inside the table's extent;
-    outside the extent it falls through.
+    outside the extent it falls through. The impact time comes from a cubic Hermite guess on the step's two end
+    states refined by one Newton step on the flight map: three RK4 evaluations per step in all.
 
     **Returns:** the state and spin after `dt`, and whether it bounced.
     """
@@ -139,8 +154,15 @@ def step(
     z0 = state[2] - contact
     z1 = free[2] - contact
     crossing = (z0 >= 0) & (z1 < 0)
-    tau = solve_event_time(lambda s: s[2] - contact, state, spin, dt, z0, z1, crossing, params)
-    impact = flight_step(params, state, spin, tau)
+    tau0 = _hermite_root(z0, state[5], z1, free[5], dt, crossing)
+    tau, impact = solve_event_time(
+        lambda s: s[2] - contact,
+        lambda tau: flight_step(params, state, spin, tau),
+        lambda s: _derivative(params, s, spin),
+        tau0,
+        dt,
+        crossing,
+    )
     x, y = impact[0], impact[1]
     inside = (x >= params.table_x[0]) & (x <= params.table_x[1]) & (y >= params.table_y[0]) & (y <= params.table_y[1])
     bounced = crossing & inside

@@ -5,8 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._config import FilterConfig
-from ._ekf import cross_matrix, symmetrize
+from ._ekf import cross_matrix, spd_solve, symmetrize
 from ._params import BallParams
 from ._physics import safe_norm
 
@@ -28,15 +27,9 @@ def rls_update(params: BallParams, w, w_cov, v0, v1, dv_cov, dt, use):
     m = cross_matrix(vm)
     r = dv_cov / scale**2 + 1e-6 * jnp.eye(3, dtype=dtype)  # floor: [rad/s]^2, keeps s invertible
     s = symmetrize(m @ w_cov @ m.T + r)
-    k = jnp.linalg.solve(s, m @ w_cov).T  # w_cov m^T s^-1
+    k = spd_solve(s, m @ w_cov).T  # w_cov m^T s^-1
     w_new = w + k @ (delta - m @ w)
     i_km = jnp.eye(3, dtype=dtype) - k @ m
     cov_new = symmetrize(i_km @ w_cov @ i_km.T + k @ r @ k.T)
     use = use & (dt > 0)
     return jnp.where(use, w_new, w), jnp.where(use, cov_new, w_cov)
-
-
-def rebound_spin_cov(config: FilterConfig, params: BallParams, w_cov):
-    """The spin covariance mapped through a bounce: `B C B^T` with `B = diag(b1, b2, e_w)`, plus model error."""
-    b = jnp.stack([params.b1, params.b2, params.e_w])
-    return b[:, None] * w_cov * b[None, :] + config.rebound_spin_std**2 * jnp.eye(3, dtype=w_cov.dtype)

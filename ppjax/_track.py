@@ -19,7 +19,7 @@ from ._config import FilterConfig
 from ._ekf import initial_state, inv3_spd, predict, update
 from ._hitting import fuse, predict_hit
 from ._params import BallParams
-from ._spin import rebound_spin_cov, rls_update
+from ._spin import rls_update
 
 STATUS_NAMES = ("ok", "too_short", "no_crossing", "diverged")
 OK, TOO_SHORT, NO_CROSSING, DIVERGED = range(4)
@@ -27,10 +27,8 @@ OK, TOO_SHORT, NO_CROSSING, DIVERGED = range(4)
 
 class _Carry(NamedTuple):
     t: Array  # time of the last capture the filter has reached
-    x: Array  # (D,) filter state
-    cov: Array  # (D, D)
-    w: Array  # (3,) spin beside the 6-D state (RLS estimate or fixed value)
-    w_cov: Array  # (3, 3) its covariance (RLS)
+    x: Array  # (9,) joint state: position, velocity, spin
+    cov: Array  # (9, 9)
     buf_t: Array  # (n_init,) captures waiting for the initialisation
     buf_p: Array  # (n_init, 3)
     count: Array  # captures in the current track, saturating at n_init
@@ -81,15 +79,12 @@ def _spin_prior_cov(config: FilterConfig, dtype) -> Array:
 
 
 def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
-    dim = config.state_dim
     zero_i = jnp.zeros((), jnp.int32)
     false = jnp.zeros((), bool)
     return _Carry(
         t=jnp.asarray(t0, dtype),
-        x=jnp.zeros(dim, dtype),
-        cov=jnp.eye(dim, dtype=dtype),
-        w=jnp.asarray(w0, dtype),
-        w_cov=_spin_prior_cov(config, dtype),
+        x=jnp.zeros(9, dtype).at[6:].set(w0),
+        cov=jax.scipy.linalg.block_diag(jnp.eye(6, dtype=dtype), _spin_prior_cov(config, dtype)),
         buf_t=jnp.zeros(config.n_init, dtype),
         buf_p=jnp.zeros((config.n_init, 3), dtype),
         count=zero_i,
@@ -103,15 +98,10 @@ def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
     )
 
 
-def _select(pred, a, b):
-    return jax.tree.map(lambda u, v: jnp.where(pred, u, v), a, b)
-
-
 def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
     """Process one capture `(t, z, present)`: predict, gate, update, spin, hitting point, fusion."""
     t, z, present = capture
     dtype = z.dtype
-    dim = config.state_dim
     n_init = config.n_init
     measured = present & jnp.all(jnp.isfinite(z)) & jnp.isfinite(t)
     tracking = carry.count >= n_init
@@ -121,15 +111,19 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
     # Part A: predict to t (missing captures too), then update.
     advance = tracking & in_order & jnp.isfinite(t)
     dt_go = jnp.where(advance, dt, 0.0)
-    x, cov, w, bounced = predict(config, params, carry.x, carry.cov, carry.w, dt_go, carry.w_cov)
+    x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go)
     use = advance & measured
     x, cov, accepted, nis, loglik, dv_cov = update(config, x, cov, z, use)
     rejected = use & ~accepted
 
-    # Spin: RLS on the filtered velocities, mapped through a bounce (the RLS regression skips that interval).
-    w_cov = jnp.where(bounced, rebound_spin_cov(config, params, carry.w_cov), carry.w_cov)
+    # Spin by RLS on the filtered velocities; across a bounce the prediction has already mapped the spin and its
+    # covariance through the rebound (eq. 6), and the regression skips that interval.
     if config.spin_mode == "rls":
-        w, w_cov = rls_update(params, w, w_cov, carry.x[3:6], x[3:6], dv_cov, dt_go, accepted & ~bounced)
+        w, w_cov = rls_update(
+            params, x[6:], cov[6:, 6:], carry.x[3:6], x[3:6], dv_cov, dt_go, accepted & ~bounced
+        )
+        x = x.at[6:].set(w)
+        cov = cov.at[6:, 6:].set(w_cov)
 
     # Restarts: a long gap, too many rejections in a row, or a non-finite filter.
     rejects = jnp.where(accepted, 0, carry.rejects + rejected.astype(jnp.int32))
@@ -146,21 +140,16 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
     buf_p = jnp.where(buffer, carry.buf_p.at[slot].set(z), carry.buf_p)
     count = count + buffer.astype(jnp.int32)
     start = buffer & (count == n_init)
-    prior_cov = _spin_prior_cov(config, dtype)
-    x0, cov0 = initial_state(config, params, buf_t, buf_p, w0, config.spin_prior_std**2 * jnp.eye(3, dtype=dtype))
-    x = jnp.where(start, x0, x)
+    x0, cov0 = initial_state(config, params, buf_t, buf_p, w0, _spin_prior_cov(config, dtype))
+    x = jnp.where(start, x0, x)  # a new track starts from the prior (or fixed) spin
     cov = jnp.where(start, cov0, cov)
-    w = jnp.where(start | fresh, w0, w)  # a new track starts from the prior (or fixed) spin
-    w_cov = jnp.where(start | fresh, prior_cov, w_cov)
     rejects = jnp.where(fresh, 0, rejects)
     tracking_now = count >= n_init
     t_new = jnp.where(advance | buffer, t, carry.t)
 
     # Part B: predict the hitting point from the filtered state, then fuse.
-    spin_est = x[6:9] if dim == 9 else w
-    spin_cov = cov[6:9, 6:9] if dim == 9 else w_cov
     if with_hit:
-        hit_raw, c_h, valid = predict_hit(config, params, plane, x, cov, w, w_cov, t_new)
+        hit_raw, c_h, valid = predict_hit(config, params, plane, x, cov, t_new)
         valid = valid & tracking_now & (accepted | start)
         h_bar, c_bar, fused = fuse(
             plane,
@@ -182,8 +171,6 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
         t=t_new,
         x=x,
         cov=cov,
-        w=w,
-        w_cov=w_cov,
         buf_t=buf_t,
         buf_p=buf_p,
         count=count,
@@ -199,8 +186,8 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
     out = Step(
         state=state,
         state_cov=jnp.where(tracking_now, cov[:6, :6], jnp.eye(6, dtype=dtype)),
-        spin=spin_est,
-        spin_cov=spin_cov,
+        spin=x[6:],
+        spin_cov=cov[6:, 6:],
         filtered=tracking_now,
         accepted=accepted | start,
         nis=jnp.where(use, nis, 0.0),

@@ -1,0 +1,268 @@
+"""The estimator (issue 3) against known truth, a plain NumPy Kalman filter, and the streaming tracker."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import ppjax
+from ppjax._synth import generate
+from ppjax._track import validate_plane
+
+N = 24
+PLANE = np.array([1.0, 0.0, 0.0, 1.67])
+
+
+@pytest.fixture(scope="module")
+def shots():
+    return generate(N, seed=11, rate_hz=200.0, noise_m=0.002, spin_max=600.0)
+
+
+def _run(shots, mode, dtype):
+    cfg = ppjax.FilterConfig(spin_mode=mode)
+    f = lambda a: np.asarray(a, dtype)
+    return ppjax.track(ppjax.BallParams(), f(shots.t), f(shots.pos), shots.mask, shots.plane, config=cfg)
+
+
+@pytest.fixture(scope="module")
+def results(shots):
+    return {
+        ("rls", "float64"): _run(shots, "rls", np.float64),
+        ("state", "float64"): _run(shots, "state", np.float64),
+        ("state", "float32"): _run(shots, "state", np.float32),
+    }
+
+
+CASES = [("rls", "float64"), ("state", "float64"), ("state", "float32")]
+
+
+def _settled(shots):
+    """Captures after the first 10 (the filter has settled) that exist."""
+    idx = np.arange(shots.t.shape[1])[None, :]
+    return shots.mask & (idx >= 10)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_filtered_positions_beat_the_captures(shots, results, case):
+    res = results[case]
+    truth = shots.true_state[..., :3]
+    sel = _settled(shots)
+    err_filtered = np.linalg.norm(np.asarray(res.steps.state[..., :3], np.float64) - truth, axis=-1)[sel]
+    err_captured = np.linalg.norm(shots.pos - truth, axis=-1)[sel]
+    assert np.all(np.asarray(res.status) == 0)
+    # 2 mm noise per axis: captures are ~3.2 mm off in 3-D; the filter halves that (measured: ~1.6 mm).
+    assert np.median(err_filtered) < 0.6 * np.median(err_captured)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_state_covariance_is_consistent(shots, results, case):
+    res = results[case]
+    err = np.asarray(res.steps.state, np.float64) - shots.true_state
+    cov = np.asarray(res.steps.state_cov, np.float64)
+    sel = _settled(shots)
+    nees = np.einsum("...i,...ij,...j->...", err[sel], np.linalg.inv(cov[sel]), err[sel])
+    lo, hi = stats.chi2.ppf([0.025, 0.975], df=6)
+    inside = np.mean((nees > lo) & (nees < hi))
+    # A consistent filter puts 95% inside; model error at the bounce and the spin's slow convergence cost some.
+    assert inside > 0.75, f"NEES inside the 95% band on {inside:.0%} of the steps"
+    assert 2.0 < np.median(nees) < 9.0  # chi2(6) median 5.3; RLS mode is conservative (~2.9)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_fused_prediction_is_steadier_than_unfiltered(shots, results, case):
+    """The paper's Table I: per trajectory, std of the prediction error, fused < unfiltered in y, z and t."""
+    res = results[case]
+    s = res.steps
+    ok = np.asarray(s.hit_raw_valid) & np.asarray(s.hit_valid)
+    raw_err = np.asarray(s.hit_raw, np.float64) - shots.true_hit[:, None, :]
+    fused_err = np.asarray(s.hit, np.float64) - shots.true_hit[:, None, :]
+    std_raw = np.array([raw_err[i][ok[i]].std(axis=0) for i in range(N)])
+    std_fused = np.array([fused_err[i][ok[i]].std(axis=0) for i in range(N)])
+    # x is fixed by the plane x = 1.67: its std is zero for both.
+    assert np.all(std_raw[:, 0] < 1e-6) and np.all(std_fused[:, 0] < 1e-6)
+    for k in (1, 2, 3):
+        assert np.mean(std_fused[:, k]) < np.mean(std_raw[:, k])
+        # Not every trajectory: the fusion treats successive H_k as independent (NOTES.md item 5), so it settles
+        # early and a late drift of the raw prediction towards the truth shows in the fused std too.
+        assert np.mean(std_fused[:, k] < std_raw[:, k]) > 0.55
+
+
+def test_late_fused_prediction_is_accurate(shots, results):
+    """0.1 s before the crossing the fused hit is within a few mm and ms of the truth (9-D spin, float64)."""
+    s = results[("state", "float64")].steps
+    lead = shots.true_hit[:, 3:4] - shots.t
+    pick = (np.abs(lead - 0.1) < 0.0026) & np.asarray(s.hit_valid)
+    err = np.asarray(s.hit) - shots.true_hit[:, None, :]
+    pos_err = np.linalg.norm(err[..., :3], axis=-1)[pick]
+    assert pick.sum() >= N - 2
+    assert np.median(pos_err) < 0.01
+    assert np.median(np.abs(err[..., 3][pick])) < 0.003
+
+
+def test_spin_is_recovered_where_observable(shots, results):
+    """After the bounce, the component of the spin perpendicular to the velocity is estimated."""
+    for mode, tol in (("state", 0.5), ("rls", 0.8)):
+        s = results[(mode, "float64")].steps
+        errs, mags = [], []
+        for i in range(N):
+            last = np.flatnonzero(shots.mask[i])[-1]
+            # the true spin after the bounce: re-simulate to the last capture with the model
+            _, spins = ppjax.simulate(
+                ppjax.BallParams(), shots.true_state[i, 0], shots.true_spin[i], shots.t[i, : last + 1]
+            )
+            w_true = np.asarray(spins[-1])
+            v = shots.true_state[i, last, 3:]
+            u = v / np.linalg.norm(v)
+            perp = lambda w: w - (w @ u) * u
+            errs.append(np.linalg.norm(perp(np.asarray(s.spin[i, last])) - perp(w_true)))
+            mags.append(np.linalg.norm(perp(w_true)))
+        rel = np.median(np.array(errs) / np.maximum(mags, 1.0))
+        assert rel < tol, f"{mode}: median relative error of the perpendicular spin {rel:.2f}"
+
+
+def test_invalid_predictions_are_flagged_never_numbers():
+    """A ball that falls short of the table end or into the net gives no prediction."""
+    params = ppjax.BallParams()
+    times = np.arange(0.0, 0.4, 0.005)
+    net_ball = np.array([-1.5, 0.0, 0.15, 6.0, 0.0, -0.2])  # low and flat: into the net
+    short_ball = np.array([-1.5, 0.0, 0.3, 1.5, 0.0, 0.0])  # slow: bounces twice and never reaches x = 1.67
+    states = [np.asarray(ppjax.simulate(params, s, np.zeros(3), times)[0]) for s in (net_ball, short_ball)]
+    pos = np.stack([s[:, :3] for s in states])
+    res = ppjax.track(params, np.stack([times, times]), pos, None, PLANE)
+    assert not np.any(np.asarray(res.steps.hit_raw_valid))
+    assert np.all(np.asarray(res.steps.hit_raw) == 0)
+    assert list(np.asarray(res.status)) == [2, 2]  # no_crossing
+
+
+def test_hit_lies_on_the_plane_and_matches_the_truth_without_noise():
+    """From exact states the crossing is located inside the step (not on the step grid): sub-mm, sub-0.1 ms."""
+    tr = generate(4, seed=3, noise_m=0.0)
+    cfg = ppjax.FilterConfig(spin_mode="fixed", meas_std=1e-5, accel_std=1e-3)
+    res = ppjax.track(ppjax.BallParams(), tr.t, tr.pos, tr.mask, tr.plane, config=cfg, spin=tr.true_spin)
+    s = res.steps
+    ok = np.asarray(s.hit_raw_valid)
+    hits = np.asarray(s.hit_raw)[ok]
+    np.testing.assert_allclose(hits[:, 0], 1.67, atol=1e-9)
+    truth = np.broadcast_to(tr.true_hit[:, None, :], s.hit_raw.shape)[ok]
+    assert np.max(np.abs(hits[:, 1:3] - truth[:, 1:3])) < 5e-4
+    assert np.max(np.abs(hits[:, 3] - truth[:, 3])) < 1e-4
+
+
+def test_hit_covariance_matches_monte_carlo():
+    """c_h (eq. 13-14 through the linearised crossing) against sampling the state and re-predicting."""
+    jax.config.update("jax_enable_x64", True)
+    params = ppjax.BallParams().astype(jnp.float64)
+    # No process or rebound noise: the Monte Carlo samples only the initial state.
+    cfg = ppjax.FilterConfig(spin_mode="fixed", accel_std=1e-6, rebound_vel_std=0.0, rebound_spin_std=0.0)
+    cfg = cfg.astype(jnp.float64)
+    x = jnp.array([-0.5, 0.1, 0.3, 6.0, 0.2, 0.5])
+    cov = jnp.diag(jnp.array([1e-3, 1e-3, 1e-3, 0.05, 0.05, 0.05]) ** 2)
+    w = jnp.array([0.0, 100.0, 20.0])
+    plane = jnp.asarray(PLANE)
+    cov9 = jax.scipy.linalg.block_diag(cov, jnp.zeros((3, 3)))
+    predict = jax.jit(lambda x: ppjax.predict_hit(cfg, params, plane, jnp.concatenate([x, w]), cov9, jnp.zeros(())))
+    hit, c_h, valid = predict(x)
+    assert bool(valid)
+    rng = np.random.default_rng(0)
+    samples = rng.multivariate_normal(np.asarray(x), np.asarray(cov), size=400)
+    hits = np.asarray(jax.vmap(lambda s: predict(s)[0])(jnp.asarray(samples)))
+    mc = np.cov(hits.T)
+    std_lin, std_mc = np.sqrt(np.diag(np.asarray(c_h)))[1:], np.sqrt(np.diag(mc))[1:]
+    np.testing.assert_allclose(std_lin, std_mc, rtol=0.15)  # 400 samples: ~7% sampling error on a std
+
+
+def _numpy_kalman(t, z, meas_std, accel_std, g, n_init):
+    """A plain linear Kalman filter for ballistic flight without drag or spin (the independent reference)."""
+    q = accel_std**2
+    tau = t[:n_init] - t[n_init - 1]
+    h = np.stack([np.ones(n_init), tau], 1)
+    info_inv = np.linalg.inv(h.T @ h)
+    acc = np.array([0.0, 0.0, -g])
+    coef = info_inv @ h.T @ (z[:n_init] - 0.5 * tau[:, None] ** 2 * acc)
+    x = np.concatenate([coef[0], coef[1]])
+    p = np.kron(meas_std**2 * info_inv, np.eye(3))
+    xs, ps = [x], [p]
+    for k in range(n_init, len(t)):
+        dt = t[k] - t[k - 1]
+        f = np.kron(np.array([[1, dt], [0, 1]]), np.eye(3))
+        x = f @ x + np.concatenate([0.5 * dt**2 * acc, dt * acc])
+        qd = np.kron(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q, np.eye(3))
+        p = f @ p @ f.T + qd
+        s = p[:3, :3] + meas_std**2 * np.eye(3)
+        k_gain = p[:, :3] @ np.linalg.inv(s)
+        x = x + k_gain @ (z[k] - x[:3])
+        p = (np.eye(6) - k_gain @ np.hstack([np.eye(3), np.zeros((3, 3))])) @ p
+        xs.append(x)
+        ps.append(p)
+    return np.array(xs), np.array(ps)
+
+
+def test_ekf_equals_a_numpy_kalman_filter_on_linear_flight(dtype):
+    """Without drag and spin the model is linear: the EKF must reproduce a textbook Kalman filter."""
+    params = ppjax.BallParams(k_d=0.0, k_m=0.0, table_height=-10.0)
+    rng = np.random.default_rng(5)
+    t = np.cumsum(rng.uniform(0.004, 0.006, 60))  # irregular: exercises whole + partial steps
+    truth = np.array([0.0, 0.0, 1.0]) + np.outer(t, [5.0, 1.0, 2.0]) - 0.5 * 9.81 * np.outer(t**2, [0, 0, 1])
+    z = truth + rng.normal(0, 0.002, truth.shape)
+    cfg = ppjax.FilterConfig(spin_mode="fixed", gate=np.inf)
+    res = ppjax.ekf(params, t[None].astype(dtype), z[None].astype(dtype), config=cfg)
+    xs, ps = _numpy_kalman(t, z, 0.002, 0.5, 9.81, cfg.n_init)
+    tol = 1e-9 if dtype == np.float64 else 2e-3
+    np.testing.assert_allclose(np.asarray(res.state[0, cfg.n_init - 1 :]), xs, atol=tol, rtol=tol)
+    np.testing.assert_allclose(np.asarray(res.cov[0, cfg.n_init - 1 :]), ps, atol=tol * 1e-2, rtol=1e-6 if dtype == np.float64 else 5e-2)
+
+
+def test_missing_capture_is_a_pure_predict_and_outliers_are_gated(shots):
+    tr = shots.select(np.arange(4))
+    pos = tr.pos.copy()
+    mask = tr.mask.copy()
+    mask[:, 30] = False  # missing
+    pos[:, 40] += np.array([0.0, 0.5, 0.0])  # 0.5 m outlier
+    res = ppjax.track(ppjax.BallParams(), tr.t, pos, mask, tr.plane)
+    s = res.steps
+    assert not np.any(np.asarray(s.accepted)[:, 30]) and np.all(np.asarray(s.filtered)[:, 30])
+    assert not np.any(np.asarray(s.accepted)[:, 40])
+    assert np.all(np.asarray(res.n_rejected) == 1)
+    assert np.all(np.asarray(res.n_restarts) == 0)
+    err = np.linalg.norm(np.asarray(s.state)[:, 41, :3] - tr.true_state[:, 41, :3], axis=-1)
+    assert np.all(err < 0.01)
+
+
+def test_covariances_stay_positive_definite_in_float32_over_long_tracks():
+    """A 2 s track at 500 Hz in float32: every state covariance is symmetric positive definite."""
+    params = ppjax.BallParams(table_height=-100.0)  # no table: 2 s of flight
+    t = np.arange(0.0, 2.0, 0.002)
+    states, _ = ppjax.simulate(params, np.array([0.0, 0.0, 20.0, 8.0, 1.0, 10.0]), np.array([0.0, 50.0, 0.0]), t)
+    rng = np.random.default_rng(1)
+    z = np.asarray(states)[:, :3] + rng.normal(0, 0.002, (len(t), 3))
+    for mode in ("rls", "state"):
+        res = ppjax.ekf(params, t[None].astype(np.float32), z[None].astype(np.float32),
+                        config=ppjax.FilterConfig(spin_mode=mode))
+        cov = np.asarray(res.cov[0, 5:], np.float64)
+        np.testing.assert_allclose(cov, np.swapaxes(cov, -1, -2), atol=0)
+        assert np.all(np.linalg.eigvalsh(cov).min(axis=-1) > 0)
+
+
+def test_tracker_streams_the_same_numbers_as_track(shots):
+    tr = shots.select(np.arange(2))
+    res = ppjax.track(ppjax.BallParams(), tr.t, tr.pos, tr.mask, tr.plane)
+    tracker = ppjax.Tracker(ppjax.BallParams(), tr.plane)
+    for i in range(2):
+        tracker.reset()
+        for j in np.flatnonzero(tr.mask[i]):
+            pred = tracker.update(tr.t[i, j], tr.pos[i, j])
+            assert bool(pred.valid) == bool(res.steps.hit_valid[i, j])
+            np.testing.assert_allclose(np.asarray(pred.hit), np.asarray(res.steps.hit[i, j]), rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(
+                np.asarray(pred.hit_cov), np.asarray(res.steps.hit_cov[i, j]), rtol=1e-7, atol=1e-14
+            )
+    assert tracker._step._cache_size() == 1  # jitted once, no retrace per call
+
+
+def test_plane_validation_names_the_problem():
+    with pytest.raises(ValueError, match="zero normal"):
+        validate_plane([0.0, 0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="shape"):
+        validate_plane([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(validate_plane([2.0, 0.0, 0.0, 3.0]), [1.0, 0.0, 0.0, 1.5])
