@@ -1,0 +1,128 @@
+"""How close is the tracker to the best estimate the captures allow? (issue 3's yardstick)
+
+On a seeded synthetic set (the true coefficients), at lead times 0.1, 0.2, 0.3 s before the true crossing, compare
+the median hitting-point error of:
+- `track` fused (H_bar) and unfiltered (H_k), with the spin by RLS (the paper) and in the 9-D state;
+- a batch fit: Gauss-Newton on the initial state and spin against every capture so far (same model, same noise,
+  the same spin prior as the filter), then the crossing predicted from the fitted state. It uses all the
+  information a causal estimator has, so it is a fair yardstick for what is achievable.
+
+    python benchmarks/yardstick.py --n 200 --json benchmarks/results/yardstick.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import ppjax  # noqa: E402
+from ppjax._synth import generate  # noqa: E402
+
+LEADS = (0.1, 0.2, 0.3)
+
+
+def batch_fit_hits(params, config, traj, cutoffs, iters=8):
+    """Crossing predicted from a Gauss-Newton fit of (state0, spin0) to the captures at or before each cutoff."""
+    sigma, prior = float(config.meas_std), float(config.spin_prior_std)
+    plane = jnp.asarray(traj.plane, jnp.float64)
+
+    def one(t, z, m, cutoff):
+        use = m & (t <= cutoff)
+        first = jnp.argmax(use)
+        t_rel = jnp.maximum(t - t[first], 0.0)  # samples before `first` are unused anyway
+        k = jnp.cumsum(use)
+        # initial guess: least squares line through the first three used captures
+        w3 = use & (k <= 3)
+        tt = jnp.where(w3, t_rel, 0.0)
+        n3 = w3.sum()
+        tm = tt.sum() / n3
+        zm = (z * w3[:, None]).sum(0) / n3
+        v0 = ((tt - tm)[:, None] * (z - zm) * w3[:, None]).sum(0) / ((tt - tm) ** 2 * w3).sum()
+        theta = jnp.concatenate([zm - v0 * tm, v0, jnp.zeros(3)])
+
+        def resid(theta):
+            states, _ = ppjax.simulate(params, theta[:6], theta[6:], t_rel)
+            r = jnp.where(use[:, None], (states[:, :3] - z) / sigma, 0.0)
+            return jnp.concatenate([r.ravel(), theta[6:] / prior])
+
+        def gn(theta, _):
+            r = resid(theta)
+            jac = jax.jacfwd(resid)(theta)
+            lhs = jac.T @ jac + 1e-9 * jnp.eye(9)
+            return theta - jnp.linalg.solve(lhs, jac.T @ r), None
+
+        theta, _ = jax.lax.scan(gn, theta, None, length=iters)
+        hit, _, valid = ppjax.predict_hit(config, params, plane, theta, jnp.eye(9) * 1e-6, t[first])
+        return hit, valid
+
+    f = jax.jit(jax.vmap(one))
+    return f(jnp.asarray(traj.t), jnp.asarray(traj.pos), jnp.asarray(traj.mask), jnp.asarray(cutoffs))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", help="write the numbers here")
+    args = ap.parse_args(argv)
+
+    traj = generate(args.n, seed=args.seed, rate_hz=200.0, noise_m=0.002)
+    params = ppjax.BallParams().astype(jnp.float64)
+    truth = traj.true_hit
+    rows, out = [], {"n": args.n, "seed": args.seed, "leads_s": LEADS}
+    results = {}
+    for mode in ("rls", "state"):
+        cfg = ppjax.FilterConfig(spin_mode=mode)
+        t0 = time.perf_counter()
+        results[mode] = ppjax.track(params, traj.t, traj.pos, traj.mask, traj.plane, config=cfg)
+        jax.block_until_ready(results[mode])
+        print(f"track {mode}: {time.perf_counter() - t0:.1f} s", flush=True)
+    cfg = ppjax.FilterConfig(spin_mode="state").astype(jnp.float64)
+    for lead in LEADS:
+        # the last capture at least `lead` before the true crossing
+        target = truth[:, 3:4] - lead
+        idx = np.where(traj.mask & (traj.t <= target), np.arange(traj.t.shape[1]), -1).max(axis=1)
+        have = idx >= 0
+        rows_i = np.arange(len(traj))
+        cutoff = traj.t[rows_i, np.maximum(idx, 0)]
+        t0 = time.perf_counter()
+        fit_hit, fit_valid = batch_fit_hits(params, cfg, traj, cutoff)
+        fit_hit, fit_valid = np.asarray(fit_hit), np.asarray(fit_valid) & have
+        print(f"batch fit at lead {lead}: {time.perf_counter() - t0:.1f} s", flush=True)
+        entry = {}
+
+        def med(h, ok):
+            e = h - truth
+            return float(np.median(np.linalg.norm(e[ok, :3], axis=1))), float(np.median(np.abs(e[ok, 3])))
+
+        entry["batch_fit"] = med(fit_hit, fit_valid)
+        for mode, res in results.items():
+            s = res.steps
+            for kind, h, v in (("fused", s.hit, s.hit_valid), ("unfiltered", s.hit_raw, s.hit_raw_valid)):
+                h = np.asarray(h)[rows_i, np.maximum(idx, 0)]
+                ok = np.asarray(v)[rows_i, np.maximum(idx, 0)] & have
+                entry[f"{mode}_{kind}"] = med(h, ok)
+        out[str(lead)] = entry
+        for name, (pos, tm) in entry.items():
+            ratio = pos / entry["batch_fit"][0]
+            rows.append((lead, name, pos * 1000, tm * 1000, ratio))
+
+    print(f"\nmedian hitting-point error, {args.n} synthetic shots, 200 Hz, 2 mm noise, true coefficients")
+    print(f"{'lead s':>6} {'estimator':<18} {'pos mm':>8} {'time ms':>8} {'pos / batch fit':>16}")
+    for lead, name, pos, tm, ratio in rows:
+        print(f"{lead:>6.1f} {name:<18} {pos:>8.2f} {tm:>8.2f} {ratio:>16.2f}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
