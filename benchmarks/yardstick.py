@@ -72,6 +72,10 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the numbers here")
+    ap.add_argument("--accel-std", type=float, default=None, help="FilterConfig.accel_std (default: its default)")
+    ap.add_argument("--rebound-std", type=float, nargs=2, default=None, metavar=("VEL", "SPIN"),
+                    help="FilterConfig.rebound_vel_std and rebound_spin_std")
+    ap.add_argument("--forget", type=float, default=None, help="FilterConfig.fusion_forget")
     args = ap.parse_args(argv)
 
     traj = generate(args.n, seed=args.seed, rate_hz=200.0, noise_m=0.002)
@@ -79,8 +83,16 @@ def main(argv=None):
     truth = traj.true_hit
     rows, out = [], {"n": args.n, "seed": args.seed, "leads_s": LEADS}
     results = {}
+    noise = {}
+    if args.accel_std is not None:
+        noise["accel_std"] = args.accel_std
+    if args.rebound_std is not None:
+        noise["rebound_vel_std"], noise["rebound_spin_std"] = args.rebound_std
+    if args.forget is not None:
+        noise["fusion_forget"] = args.forget
+    out["noise"] = noise
     for mode in ("rls", "state"):
-        cfg = ppjax.FilterConfig(spin_mode=mode)
+        cfg = ppjax.FilterConfig(spin_mode=mode, **noise)
         t0 = time.perf_counter()
         results[mode] = ppjax.track(params, traj.t, traj.pos, traj.mask, traj.plane, config=cfg)
         jax.block_until_ready(results[mode])

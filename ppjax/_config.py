@@ -30,6 +30,8 @@ class FilterConfig(eqx.Module):
     - `gate`: chi-square gate on the innovation's squared Mahalanobis distance (3 dof); 16.27 keeps 99.9% of good
       captures. `inf` turns gating off.
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion).
+    - `fusion_forget`: fading memory of the hitting-point fusion, in (0, 1]; 1 is eq. 15 as in the paper (see
+      `fuse`).
 
     **Static options:**
 
@@ -50,6 +52,7 @@ class FilterConfig(eqx.Module):
     rebound_spin_std: Float[Array, ""] = _leaf(30.0)
     gate: Float[Array, ""] = _leaf(16.27)
     reset_gap: Float[Array, ""] = _leaf(0.25)
+    fusion_forget: Float[Array, ""] = _leaf(1.0)
     spin_mode: str = eqx.field(static=True, default="rls")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)

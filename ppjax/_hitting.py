@@ -103,12 +103,14 @@ def predict_hit(
     jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
     c_h = symmetrize(jac @ cc @ jac.T)
+    p = p - (gap(xc) / (n @ n)) * n  # onto the plane exactly (the Newton residual), so fusing keeps it there
     hit = jnp.concatenate([p, (t + t_cross)[None]])
     ok = ok & jnp.all(jnp.isfinite(hit)) & jnp.all(jnp.isfinite(c_h))
     return jnp.where(ok, hit, 0.0), jnp.where(ok, c_h, 0.0), ok
 
 
 def fuse(
+    forget: Float[Array, ""],
     plane: Float[Array, "4"],
     h_bar: Float[Array, "4"],
     c_bar: Float[Array, "4 4"],
@@ -119,11 +121,16 @@ def fuse(
 ):
     """Eq. 15 as corrected in NOTES.md item 5: `K = C_h[k-1] (C_h[k-1] + c_h)^-1`, `H += K (H_k - H)`.
 
+    `forget` in (0, 1] divides the old covariance before each fusion (fading memory): 1 is the paper's filter,
+    which treats successive H_k as independent and so grows over-confident (they share most of their
+    information); below 1 older predictions are discounted and the fused point follows the improving ones.
+
     Both covariances are singular along the plane normal (the point lies on the plane), so the solve adds a
     unit variance in that one direction only; it changes nothing else, since no innovation lies along it.
 
     **Returns:** the fused `(h_bar, c_bar, fused)`; the first valid prediction starts the fusion.
     """
+    c_bar = c_bar / forget
     normal = jnp.concatenate([plane[:3], jnp.zeros((1,), plane.dtype)])
     c_s = c_bar + c_h + jnp.outer(normal, normal)
     gain = spd_solve(c_s, c_bar).T  # c_bar c_s^-1 (both symmetric)

@@ -153,8 +153,11 @@ def step(
     free = flight_step(params, state, spin, dt)
     z0 = state[2] - contact
     z1 = free[2] - contact
-    crossing = (z0 >= 0) & (z1 < 0)
-    tau0 = _hermite_root(z0, state[5], z1, free[5], dt, crossing)
+    # A state that starts a little below the contact height while still coming down (a filtered state can, from
+    # noise) bounces at once, rather than falling through the table.
+    sunk = (z0 < 0) & (z0 > -params.ball_radius) & (state[5] < 0)
+    crossing = ((z0 >= 0) | sunk) & (z1 < 0)
+    tau0 = jnp.where(sunk, 0.0, _hermite_root(z0, state[5], z1, free[5], dt, crossing))
     tau, impact = solve_event_time(
         lambda s: s[2] - contact,
         lambda tau: flight_step(params, state, spin, tau),

@@ -152,6 +152,7 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
         hit_raw, c_h, valid = predict_hit(config, params, plane, x, cov, t_new)
         valid = valid & tracking_now & (accepted | start)
         h_bar, c_bar, fused = fuse(
+            config.fusion_forget,
             plane,
             jnp.where(fresh, 0.0, carry.h_bar),
             jnp.where(fresh, 0.0, carry.c_bar),
