@@ -31,12 +31,15 @@ class FilterConfig(eqx.Module):
       captures. `inf` turns gating off.
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion).
     - `fusion_forget`: fading memory of the hitting-point fusion, in (0, 1]; 1 is eq. 15 as in the paper (see
-      `fuse`).
+      `fuse`). Default 0.9: on the synthetic yardstick (benchmarks/yardstick.py) it makes the fused point more
+      accurate than the unfiltered one at every lead time, where the paper's 1.0 makes it less accurate.
 
     **Static options:**
 
-    - `spin_mode`: `"rls"` (the paper: spin by recursive least squares on filtered velocities), `"state"` (spin
-      in a 9-D EKF state), `"fixed"` (spin held at the given value: zero, a measured spin, or the truth).
+    - `spin_mode`: `"state"` (default: spin in the EKF state, beyond the paper), `"rls"` (the paper: spin by
+      recursive least squares on the filtered velocities), `"fixed"` (spin held at the given value: zero, a
+      measured spin, or the truth). On the synthetic yardstick "state" is 1.0-1.7x the batch-fit error where
+      "rls" is 2.7-4.7x (benchmarks/yardstick.py).
     - `n_init`: captures used by the least-squares initialisation (>= 2).
     - `max_step`, `n_substeps`: the integration step [s] and the steps per capture interval (Part A).
     - `hit_step`, `horizon`: the integration step of the hitting-point prediction [s] and how far ahead it looks.
@@ -52,8 +55,8 @@ class FilterConfig(eqx.Module):
     rebound_spin_std: Float[Array, ""] = _leaf(30.0)
     gate: Float[Array, ""] = _leaf(16.27)
     reset_gap: Float[Array, ""] = _leaf(0.25)
-    fusion_forget: Float[Array, ""] = _leaf(1.0)
-    spin_mode: str = eqx.field(static=True, default="rls")
+    fusion_forget: Float[Array, ""] = _leaf(0.9)
+    spin_mode: str = eqx.field(static=True, default="state")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)
     n_substeps: int = eqx.field(static=True, default=2)
