@@ -19,8 +19,8 @@ def shots():
     return generate(N, seed=11, rate_hz=200.0, noise_m=0.002, spin_max=600.0)
 
 
-def _run(shots, mode, dtype):
-    cfg = ppjax.FilterConfig(spin_mode=mode)
+def _run(shots, mode, dtype, **kw):
+    cfg = ppjax.FilterConfig(spin_mode=mode, **kw)
     f = lambda a: np.asarray(a, dtype)
     return ppjax.track(ppjax.BallParams(), f(shots.t), f(shots.pos), shots.mask, shots.plane, config=cfg)
 
@@ -32,6 +32,12 @@ def results(shots):
         ("state", "float64"): _run(shots, "state", np.float64),
         ("state", "float32"): _run(shots, "state", np.float32),
     }
+
+
+@pytest.fixture(scope="module")
+def paper_fusion(shots):
+    """The same runs with the paper's fusion (eq. 15 without fading memory): a traced leaf, so no recompile."""
+    return {case: _run(shots, case[0], np.dtype(case[1]), fusion_forget=1.0) for case in CASES}
 
 
 CASES = [("rls", "float64"), ("state", "float64"), ("state", "float32")]
@@ -70,9 +76,9 @@ def test_state_covariance_is_consistent(shots, results, case):
 
 
 @pytest.mark.parametrize("case", CASES)
-def test_fused_prediction_is_steadier_than_unfiltered(shots, results, case):
+def test_fused_prediction_is_steadier_than_unfiltered(shots, paper_fusion, case):
     """The paper's Table I: per trajectory, std of the prediction error, fused < unfiltered in y, z and t."""
-    res = results[case]
+    res = paper_fusion[case]
     s = res.steps
     ok = np.asarray(s.hit_raw_valid) & np.asarray(s.hit_valid)
     raw_err = np.asarray(s.hit_raw, np.float64) - shots.true_hit[:, None, :]
