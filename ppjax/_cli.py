@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
+import zlib
 
 
 def _floats(text: str, n: int, what: str) -> list[float]:
@@ -14,6 +16,16 @@ def _floats(text: str, n: int, what: str) -> list[float]:
     if len(values) != n:
         raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers, got {text!r}")
     return values
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
 
 
 def _plane(text: str) -> list[float]:
@@ -48,6 +60,80 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _load_set(path, plane):
+    """A trajectory set and the plane to use: `--plane` if given, else the set's own."""
+    from ._data import load_trajectories
+    from ._track import validate_plane
+
+    traj = load_trajectories(path)
+    if plane is None:
+        plane = traj.plane
+    if plane is None:
+        raise ValueError(f"{path}: the set has no hitting plane; pass --plane nx,ny,nz,d")
+    return traj, validate_plane(plane, len(traj))
+
+
+def _cmd_track(args) -> int:
+    """Track every trajectory of the set, `--chunk` at a time (one compile), streaming the results to the NPZ.
+
+    Memory stays bounded by the chunk, not the set: see `ppjax._chunks` for the bound.
+    """
+    from ._chunks import open_rows, track_to_npz
+
+    params = _params(args.params)
+    with open_rows(args.input) as rows:
+        n = rows.n
+        if args.plane is None and rows.shared_plane is None and not rows.has("plane"):
+            raise ValueError(f"{args.input}: the set has no hitting plane; pass --plane nx,ny,nz,d")
+        counts = track_to_npz(params, rows, args.out, plane=args.plane, chunk=args.chunk)
+    print(f"wrote {args.out}: {n} trajectories, status {counts}")
+    return 0
+
+
+def _known_spin(traj):
+    """A measured spin where the set has one (NaN rows -> 0), as the prior of the spin estimate."""
+    import numpy as np
+
+    return None if traj.spin is None else np.nan_to_num(traj.spin)
+
+
+def _cmd_evaluate(args) -> int:
+    """Table I, error against lead time with baselines, consistency and spin error, per input set."""
+    import json
+    from pathlib import Path
+
+    from ._data import load_trajectories
+    from ._evaluate import evaluate_set, format_report
+    from ._params import write_text_atomic
+
+    params = _params(args.params)
+    baselines = tuple(b for b in args.baselines.split(",") if b) if args.baselines else ()
+    unknown = sorted(set(baselines) - {"poly", "nospin", "oracle"})
+    if unknown:
+        raise ValueError(f"--baselines: unknown {unknown}; known: poly, nospin, oracle")
+    results = []
+    for path in args.inputs:
+        traj = load_trajectories(path)
+        name = Path(path).stem if Path(path).is_file() else Path(path).name
+        res = evaluate_set(
+            traj, params, plane=args.plane, chunk=args.chunk, baselines=baselines, progress=not args.quiet,
+            name=name,
+        )
+        res["summary"]["input"] = str(path)
+        print(format_report(res["summary"], rows=args.rows))
+        print()
+        if args.plots:
+            from ._plots import save_figures
+
+            for f in save_figures(res, args.plots, prefix=name):
+                print(f"wrote {f}")
+        results.append(res["summary"])
+    if args.json:
+        write_text_atomic(Path(args.json), json.dumps({"sets": results}, indent=1, allow_nan=False) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ppjax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -65,18 +151,60 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--params", help="BallParams JSON (default: the sourced defaults)")
     sim.add_argument("--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: behind the far table end)")
     sim.set_defaults(func=_cmd_simulate)
+
+    trk = sub.add_parser("track", help="run the tracker over a trajectory set and write its predictions (NPZ)")
+    trk.add_argument("input", help="an NPZ set, a CSV, or a folder of CSVs")
+    trk.add_argument("--out", required=True, help="output NPZ")
+    trk.add_argument("--params", help="BallParams JSON")
+    trk.add_argument("--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: the set's own)")
+    trk.add_argument(
+        "--chunk", type=_positive_int, default=1024, help="trajectories per chunk: bounds the memory (default 1024)"
+    )
+    trk.set_defaults(func=_cmd_track)
+
+    ev = sub.add_parser("evaluate", help="Table I, error vs lead time, consistency, spin error")
+    ev.add_argument("inputs", nargs="+", metavar="IN", help="NPZ sets, CSVs or CSV folders")
+    ev.add_argument("--params", help="BallParams JSON (the table frame; the truth on synthetic sets)")
+    ev.add_argument(
+        "--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: the set's own, else the plane rule)"
+    )
+    ev.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR (matplotlib)")
+    ev.add_argument("--json", metavar="OUT", help="write every number to this JSON file")
+    ev.add_argument("--baselines", default="poly,nospin,oracle", help="subset of poly,nospin,oracle")
+    ev.add_argument("--chunk", type=_positive_int, default=1024, help="trajectories per track call")
+    ev.add_argument("--rows", type=int, default=11, help="Table I rows to print")
+    ev.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    ev.set_defaults(func=_cmd_evaluate)
     return parser
 
 
+# What bad input (arguments, files) can raise: a corrupt zip member surfaces as zlib.error, BadZipFile or
+# EOFError from the standard library, without the file's name.
+_CORRUPT_FILE_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError)
+
+
+def _one_line(err: BaseException, args) -> str:
+    text = " ".join(str(err).split("\n")) or type(err).__name__
+    if isinstance(err, _CORRUPT_FILE_ERRORS):
+        inputs = [args.input] if hasattr(args, "input") else list(getattr(args, "inputs", []))
+        where = ", ".join(map(str, inputs)) or "input"
+        text = f"{where}: corrupt or truncated file ({type(err).__name__}: {text})"
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; bad input: one line on stderr, exit status 2 (130 if interrupted), no traceback."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as err:
-        print(f"ppjax {args.command}: error: {err}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"ppjax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, *_CORRUPT_FILE_ERRORS) as err:
+        print(f"ppjax {args.command}: error: {_one_line(err, args)}", file=sys.stderr)
         return 2
 
 

@@ -120,9 +120,13 @@ def load_params(path: str | os.PathLike) -> BallParams:
     """
     path = Path(path)
     try:
-        values = json.loads(path.read_text())
+        values = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: not valid JSON (line {err.lineno}): {err.msg}") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not UTF-8 text (byte {err.start}): a binary file?") from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply") from None
     if not isinstance(values, dict):
         raise ValueError(f"{path}: expected a JSON object of parameter names to numbers")
     return params_from_dict(values, source=str(path))

@@ -6,6 +6,7 @@ over trajectories, the `Tracker` calls it once per capture. So their numbers agr
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import equinox as eqx
@@ -230,12 +231,36 @@ def _is_traced(*xs) -> bool:
 
 
 def _dtype_of(pos) -> np.dtype:
-    return jax.dtypes.canonicalize_dtype(jnp.result_type(pos))
+    """The computation's dtype: that of `pos`, or the default float for integer positions."""
+    dtype = jnp.result_type(pos)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.float64
+    return jax.dtypes.canonicalize_dtype(dtype)
+
+
+def _check_spin(spin, n: int | None) -> np.ndarray:
+    """A finite spin (3,) (or (n, 3)) as float64; a `ValueError` naming the shape or the bad row otherwise."""
+    want = "(3,)" if n is None else f"(3,) or ({n}, 3)"
+    try:
+        arr = np.asarray(spin, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"spin must be finite numbers with shape {want}, got {spin!r}") from None
+    if arr.shape != (3,) and (n is None or arr.shape != (n, 3)):
+        raise ValueError(f"spin must have shape {want}, got {arr.shape}")
+    bad = ~np.all(np.isfinite(arr.reshape(-1, 3)), axis=1)
+    if bad.any():
+        where = f"spin of trajectory {int(np.argmax(bad))}" if arr.ndim == 2 else "spin"
+        raise ValueError(f"{where} is not finite: {arr.reshape(-1, 3)[np.argmax(bad)].tolist()}")
+    return arr
 
 
 def validate_plane(plane, n: int | None = None) -> np.ndarray:
     """A plane `nx, ny, nz, d` (or (N, 4) of them) as float64 with a unit normal; a clear error otherwise."""
-    arr = np.asarray(plane, dtype=np.float64)
+    try:
+        arr = np.asarray(plane, dtype=np.float64)
+    except (TypeError, ValueError):
+        what = "4 numbers nx, ny, nz, d (or a row of them per trajectory)"
+        raise ValueError(f"plane must be {what}, got {plane!r}") from None
     if arr.shape != (4,) and not (arr.ndim == 2 and arr.shape[1] == 4 and (n is None or arr.shape[0] == n)):
         want = "(4,)" if n is None else f"(4,) or ({n}, 4)"
         raise ValueError(f"plane must have shape {want} (nx, ny, nz, d), got {arr.shape}")
@@ -255,19 +280,22 @@ def validate_batch(t, pos, mask=None):
     **Raises:** `ValueError` naming the trajectory and sample of a non-finite timestamp where a capture is
     present, or the array with a wrong shape. Non-finite positions are allowed: they count as missing captures.
     """
-    t = np.asarray(t)
-    pos = np.asarray(pos)
+    t, pos = _as_array(t, "t"), _as_array(pos, "pos")
     if t.ndim != 2:
         raise ValueError(f"t must have shape (N, T), got {t.shape}")
     n, length = t.shape
+    if length == 0 and n > 0:
+        raise ValueError("t has no sample columns (T = 0): give every trajectory at least one (mask False)")
     if pos.shape != (n, length, 3):
         raise ValueError(f"pos must have shape ({n}, {length}, 3) to match t, got {pos.shape}")
     for name, arr in (("t", t), ("pos", pos)):
         if not np.issubdtype(arr.dtype, np.floating) and not np.issubdtype(arr.dtype, np.integer):
             raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
+        if np.issubdtype(arr.dtype, np.floating) and np.finfo(arr.dtype).bits < 32:
+            raise ValueError(f"{name} has dtype {arr.dtype}, too coarse for the filter (use float32/64)")
     if mask is None:
         mask = np.ones((n, length), bool)
-    mask = np.asarray(mask)
+    mask = _as_array(mask, "mask")
     if mask.shape != (n, length):
         raise ValueError(f"mask must have shape ({n}, {length}), got {mask.shape}")
     if mask.dtype != bool:
@@ -275,8 +303,55 @@ def validate_batch(t, pos, mask=None):
     bad = mask & ~np.isfinite(t)
     if bad.any():
         i, j = np.argwhere(bad)[0]
-        raise ValueError(f"trajectory {i}, sample {j}: timestamp {t[i, j]!r} is not finite ({bad.sum()} such)")
+        raise ValueError(
+            f"trajectory {i}, sample {j}: timestamp {float(t[i, j])} is not finite ({bad.sum()} such)"
+        )
     return t, pos, mask
+
+
+def _as_array(x, name: str) -> np.ndarray:
+    try:
+        return np.asarray(x)
+    except (TypeError, ValueError) as err:  # ragged nested lists, say
+        raise ValueError(f"{name} is not a rectangular numeric array: {err}") from None
+
+
+# FilterConfig leaves that must be finite and >= 0 (meas_std > 0); `gate` and `reset_gap` > 0, inf allowed.
+_CONFIG_NONNEGATIVE = ("accel_std", "spin_std", "spin_prior_std", "rebound_vel_std", "rebound_spin_std")
+_CONFIG_MAY_BE_INF = ("gate", "reset_gap")
+
+
+def validate_model(params: BallParams, config: FilterConfig) -> None:
+    """Check the concrete leaves of `params` and `config` (traced ones, under `jax.grad`, are skipped).
+
+    **Raises:** `ValueError` naming the field: a wrong shape, a non-finite coefficient, a NaN, negative or
+    zero noise level (`gate` and `reset_gap` may be `inf`).
+    """
+    for name, value in vars(params).items():
+        if _is_traced(value):
+            continue
+        arr = np.asarray(value)
+        want = (2,) if name in ("table_x", "table_y") else ()
+        if arr.shape != want:
+            raise ValueError(f"params.{name} must have shape {want}, got {arr.shape}")
+        if not np.issubdtype(arr.dtype, np.number) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"params.{name} is not finite: {value}")
+    for name in _CONFIG_NONNEGATIVE + ("meas_std",) + _CONFIG_MAY_BE_INF:
+        value = getattr(config, name)
+        if _is_traced(value):
+            continue
+        arr = np.asarray(value)
+        if arr.shape != ():
+            raise ValueError(f"config.{name} must be a scalar, got shape {arr.shape}")
+        v = float(arr)
+        if name in _CONFIG_MAY_BE_INF:
+            ok, what = v > 0, "> 0 (inf allowed)"  # NaN fails
+        elif name == "meas_std":
+            ok, what = math.isfinite(v) and v > 0, "finite and > 0"
+        else:
+            ok, what = math.isfinite(v) and v >= 0, "finite and >= 0"
+        if not ok:
+            raise ValueError(f"config.{name} must be {what}, got {v}")
 
 
 def _prepare(params, config, t, pos, mask, plane, spin):
@@ -285,11 +360,9 @@ def _prepare(params, config, t, pos, mask, plane, spin):
     if not _is_traced(t, pos, mask):
         t, pos, mask = validate_batch(t, pos, mask)
         n = t.shape[0]
-        for name, value in vars(params).items():
-            if not np.all(np.isfinite(np.asarray(value))):
-                raise ValueError(f"params.{name} is not finite: {value}")
     elif mask is None:
         mask = jnp.ones(jnp.shape(t), bool)
+    validate_model(params, config)
     dtype = _dtype_of(pos)
     if plane is None:
         plane = np.array([1.0, 0.0, 0.0, 1e9])  # never crossed; for Part A alone
@@ -299,9 +372,7 @@ def _prepare(params, config, t, pos, mask, plane, spin):
     if spin is None:
         spin = np.zeros(3)
     if not _is_traced(spin):
-        spin = np.asarray(spin, np.float64)
-        if spin.shape not in ((3,), (n, 3)) or not np.all(np.isfinite(spin)):
-            raise ValueError(f"spin must be finite with shape (3,) or ({n}, 3), got shape {spin.shape}")
+        spin = _check_spin(spin, n)
     spin = jnp.broadcast_to(jnp.asarray(spin, dtype), (n, 3))
     # Each trajectory runs on its own clock, starting at its first present capture: float32 keeps 0.1 us there.
     if _is_traced(t):
@@ -407,17 +478,23 @@ def ekf(
 class Prediction(NamedTuple):
     """What `Tracker.update` returns: the fused hitting point and the filter's view of the ball."""
 
-    hit: Float[Array, "4"]  # fused x, y, z [m], t [s] (the input's clock)
+    hit: Float[Array, "4"]  # fused x, y, z [m], t [s] (the input's clock): float64 NumPy, whatever the dtype
     hit_cov: Float[Array, "4 4"]
     valid: Bool[Array, ""]
     step: Step  # everything else about this capture (hit times in the tracker's own clock)
+
+
+_TRACKER_STEPS: dict = {}  # (dtype, tree structure of params and config) -> the jitted step
+_status_jit = jax.jit(_status)  # a handful of ops: eagerly, ~10 ms a call
 
 
 class Tracker:
     """Streaming tracker for robot code: one capture in, the updated fused prediction out.
 
     The step is the one `track` runs, jitted once per (params dtype, config): no retrace per call. Times are
-    kept relative to the first capture after `reset` (as `track` does), so float32 keeps its precision.
+    kept relative to the first capture after `reset` (as `track` does), so float32 keeps its precision; the
+    origin moves up to the latest capture whenever it falls more than `REANCHOR_S` behind (a tracker left
+    running without `reset`), and the hit time comes back in float64, so any clock (Unix time, say) works.
 
     **Arguments:**
 
@@ -427,22 +504,41 @@ class Tracker:
 
     def __init__(self, params: BallParams, plane, *, config: FilterConfig = FilterConfig(), spin=None, dtype=None):
         self.dtype = jax.dtypes.canonicalize_dtype(dtype or jnp.float64)
+        if self.dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise ValueError(f"dtype must be float32 or float64, got {np.dtype(dtype)}")
+        validate_model(params, config)
+        plane = validate_plane(plane)
+        if plane.shape != (4,):
+            raise ValueError(f"plane must have shape (4,) (nx, ny, nz, d) for one ball, got {plane.shape}")
         self.params = params.astype(self.dtype)
         self.config = config.astype(self.dtype)
-        self.plane = jnp.asarray(validate_plane(plane), self.dtype)
-        spin = np.zeros(3) if spin is None else np.asarray(spin, np.float64)
-        if spin.shape != (3,) or not np.all(np.isfinite(spin)):
-            raise ValueError(f"spin must be 3 finite numbers, got {spin!r}")
-        self.spin = jnp.asarray(spin, self.dtype)
-        self._step = jax.jit(
-            lambda params, config, plane, w0, carry, cap: _capture_step(config, params, plane, w0, True, carry, cap),
-        )
+        self.plane = jnp.asarray(plane, self.dtype)
+        self.spin = jnp.asarray(_check_spin(np.zeros(3) if spin is None else spin, None), self.dtype)
+        # Trackers with the same dtype and static settings share one jitted step (one compile per process).
+        key = (self.dtype, jax.tree.structure((self.params, self.config)))
+        if key not in _TRACKER_STEPS:
+            _TRACKER_STEPS[key] = jax.jit(
+                lambda params, config, plane, w0, carry, cap: _capture_step(
+                    config, params, plane, w0, True, carry, cap
+                ),
+            )
+        self._step = _TRACKER_STEPS[key]
         self.reset()
+
+    REANCHOR_S = 10.0  # [s] the relative clock's origin moves up once it lies this far behind a capture
 
     def reset(self) -> None:
         """Forget the current ball; the next capture starts a new track."""
         self._t0: float | None = None
         self._carry = _init_carry(self.config, 0.0, self.spin, self.dtype)
+
+    def _reanchor(self, t: float) -> None:
+        """Move the relative clock's origin to `t`: every time the carry holds moves back by as much."""
+        shift = jnp.asarray(t - self._t0, self.dtype)
+        c = self._carry
+        h_bar = c.h_bar.at[3].add(jnp.where(c.fused, -shift, 0.0))
+        self._carry = c._replace(t=c.t - shift, buf_t=c.buf_t - shift, h_bar=h_bar)
+        self._t0 = t
 
     def update(self, t: float, pos, present: bool = True) -> Prediction:
         """Process one capture at time `t` [s] (any clock) at position `pos` (3,) [m].
@@ -450,21 +546,29 @@ class Tracker:
         A NaN position or `present=False` is a missing capture (pure predict); a capture older than the last
         one is dropped. **Returns:** the current `Prediction`.
         """
-        t = float(t)
+        try:
+            t = float(t)
+            pos = np.asarray(pos, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"update needs a number t and 3 numbers pos, got t={t!r}, pos={pos!r}") from None
         if not np.isfinite(t):
             raise ValueError(f"timestamp {t!r} is not finite")
-        pos = np.asarray(pos, dtype=np.float64)
         if pos.shape != (3,):
             raise ValueError(f"pos must have shape (3,), got {pos.shape}")
+        present = bool(present)
         if self._t0 is None and present:
             self._t0 = t
+        elif present and t - self._t0 > self.REANCHOR_S:
+            self._reanchor(t)
         rel = t - (self._t0 if self._t0 is not None else t)
-        cap = (jnp.asarray(rel, self.dtype), jnp.asarray(pos, self.dtype), jnp.asarray(bool(present)))
+        cap = (jnp.asarray(rel, self.dtype), jnp.asarray(pos, self.dtype), jnp.asarray(present))
         self._carry, out = self._step(self.params, self.config, self.plane, self.spin, self._carry, cap)
-        hit = out.hit.at[3].add(jnp.asarray(self._t0 or 0.0, self.dtype))
-        return Prediction(hit=jnp.where(out.hit_valid, hit, out.hit), hit_cov=out.hit_cov, valid=out.hit_valid, step=out)
+        hit = np.array(out.hit, dtype=np.float64)  # the input's clock in float64: Unix times lose nothing
+        if bool(out.hit_valid):
+            hit[3] += self._t0
+        return Prediction(hit=hit, hit_cov=out.hit_cov, valid=out.hit_valid, step=out)
 
     @property
     def status(self) -> str:
         """The current track's status name (as in `STATUS_NAMES`)."""
-        return STATUS_NAMES[int(_status(self._carry))]
+        return STATUS_NAMES[int(_status_jit(self._carry))]

@@ -1,0 +1,147 @@
+"""`python -m calibration fit IN [IN ...] --out P.json ...`: calibrate the ball model on trajectory sets."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _plane(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--plane must be 4 comma-separated numbers, got {text!r}") from None
+    if len(values) != 4:
+        raise argparse.ArgumentTypeError(
+            f"--plane must be 4 comma-separated numbers nx,ny,nz,d, got {text!r}"
+        )
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m calibration", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    f = sub.add_parser("fit", help="fit coefficients to trajectory sets and write a params JSON")
+    f.add_argument(
+        "inputs", nargs="+", metavar="IN", help="NPZ set, CSV, or folder of CSVs (several: joined)"
+    )
+    f.add_argument("--out", required=True, help="output params JSON (read by ppjax.load_params / --params)")
+    f.add_argument("--init", help="starting params JSON (also the frame: table height and extent)")
+    f.add_argument(
+        "--free", default=None, help="comma-separated coefficients to fit (default k_d,k_m,a1,a2,b1,b2,e_z)"
+    )
+    f.add_argument(
+        "--loss",
+        choices=("fit", "nll"),
+        default="fit",
+        help="fit: robust trajectory fit (default); nll: EKF innovation likelihood",
+    )
+    f.add_argument("--steps", type=int, default=300, help="Adam steps (default 300)")
+    f.add_argument("--lr", type=float, default=0.02, help="Adam peak learning rate (default 0.02)")
+    f.add_argument(
+        "--polish",
+        type=int,
+        default=20,
+        help="Gauss-Newton (fit) / Newton (nll) iterations after Adam (default 20)",
+    )
+    f.add_argument(
+        "--holdout",
+        type=float,
+        default=0.2,
+        help="fraction of trajectories held out for the hitting-point error (default 0.2)",
+    )
+    f.add_argument("--seed", type=int, default=0, help="seed of the held-out split")
+    f.add_argument(
+        "--plane",
+        type=_plane,
+        help="hitting plane nx,ny,nz,d (default: the set's own, else one per trajectory by the rule of "
+        "ppjax evaluate: 0.15 s after the first bounce)",
+    )
+    f.add_argument(
+        "--eval-spin",
+        choices=("auto", "fixed", "default", "both"),
+        default="auto",
+        help="tracker spin for the held-out error: fixed at the known spin, the default tracker "
+        "(spin estimated), both, or auto (fixed where a spin is known)",
+    )
+    f.add_argument("--robust", choices=("huber", "cauchy", "l2"), default="huber")
+    f.add_argument("--delta", type=float, default=3.0, help="robust threshold in noise units (default 3)")
+    f.add_argument(
+        "--meas-std", type=float, default=0.002, help="camera noise the residuals are scaled by [m]"
+    )
+    f.add_argument(
+        "--spin",
+        choices=("auto", "measured", "truth", "none"),
+        default="auto",
+        help="known spin: the set's measured one, a synthetic set's truth, or none (default auto)",
+    )
+    f.add_argument(
+        "--spin-mode",
+        choices=("prior", "fixed", "free"),
+        default=None,
+        help="how the known spin enters the fit (default prior if known, else free)",
+    )
+    f.add_argument("--spin-std", type=float, default=30.0, help="std of the spin prior [rad/s]")
+    f.add_argument(
+        "--trim",
+        type=float,
+        default=10.0,
+        help="leave out trajectories with loss over TRIM x the median (0: keep all)",
+    )
+    f.add_argument("--json", help="also write the whole report as JSON here")
+    f.set_defaults(func=_cmd_fit)
+    return parser
+
+
+def _cmd_fit(args) -> int:
+    from ._fit import fit
+
+    res = fit(
+        args.inputs,
+        init=args.init,
+        free=args.free,
+        loss=args.loss,
+        steps=args.steps,
+        lr=args.lr,
+        polish=args.polish,
+        holdout=args.holdout,
+        seed=args.seed,
+        plane=args.plane,
+        robust=args.robust,
+        delta=args.delta,
+        meas_std=args.meas_std,
+        spin_source=args.spin,
+        spin_mode=args.spin_mode,
+        spin_std=args.spin_std,
+        trim=args.trim,
+        eval_spin=args.eval_spin,
+        progress=True,
+    )
+    res.save(args.out)
+    print()
+    print(res.report())
+    print(f"\nwrote {args.out}")
+    if args.json:
+        from ._report import to_json
+
+        with open(args.json, "w") as fh:
+            json.dump(to_json(res), fh, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as err:
+        print(f"calibration {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""Which coefficients can be fitted, the range each must stay in, and the map to unconstrained variables.
+
+Every free coefficient `c` is optimised as an unconstrained number `u`:
+
+- a positive coefficient (`k_d`, `k_m`, `g`, `a3`, `b4`, the noise levels) as `c = s * softplus(u)`, with the
+  scale `s` fixed at the starting value, so that `u` starts at `softplus^-1(1) = 0.541` for every one of them
+  and a
+  step in `u` is a *relative* change of `c` (the units of `k_m` ~1e-3 and `b4` ~30 do not matter to the
+  optimiser);
+- a negative one (`a4`, `b3`) as `c = -s * softplus(u)`;
+- a bounded one (`a1`, `a2`, `e_z` in (0, 1); `b1`, `b2` in (-1, 1); `e_w` in (0, 1.2)) as
+  `c = lo + (hi - lo) * sigmoid(u)`.
+
+The ranges are those of the friction model of Nakashima et al. 2010 (NOTES.md): velocity retention and normal
+restitution below 1, spin retention `1 - 3 alpha / 2` in (-1, 1), friction couplings with the signs
+`a3 > 0, a4 < 0, b3 < 0, b4 > 0`. `e_w` (spin about the normal) is allowed slightly above 1 so that its
+default of 1
+is inside the range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# name -> ("positive" | "negative" | "interval", lo, hi)
+BALL_BOUNDS: dict[str, tuple[str, float, float]] = {
+    "k_d": ("positive", 0.0, math.inf),
+    "k_m": ("positive", 0.0, math.inf),
+    "g": ("positive", 0.0, math.inf),
+    "a1": ("interval", 0.0, 1.0),
+    "a2": ("interval", 0.0, 1.0),
+    "a3": ("positive", 0.0, math.inf),
+    "a4": ("negative", -math.inf, 0.0),
+    "b1": ("interval", -1.0, 1.0),
+    "b2": ("interval", -1.0, 1.0),
+    "b3": ("negative", -math.inf, 0.0),
+    "b4": ("positive", 0.0, math.inf),
+    "e_z": ("interval", 0.0, 1.0),
+    "e_w": ("interval", 0.0, 1.2),
+}
+# Noise levels of the filter (FilterConfig leaves); only the EKF likelihood loss can fit them.
+NOISE_BOUNDS: dict[str, tuple[str, float, float]] = {
+    "meas_std": ("positive", 0.0, math.inf),
+    "accel_std": ("positive", 0.0, math.inf),
+    "rebound_vel_std": ("positive", 0.0, math.inf),
+    "rebound_spin_std": ("positive", 0.0, math.inf),
+    "spin_std": ("positive", 0.0, math.inf),
+}
+REBOUND_NAMES = ("a1", "a2", "a3", "a4", "b1", "b2", "b3", "b4", "e_z", "e_w")
+# Coefficients that act only through the spin before the bounce (no spin: nothing to see).
+SPIN_NAMES = ("k_m", "a3", "a4", "b1", "b2", "e_w")
+DEFAULT_FREE = ("k_d", "k_m", "a1", "a2", "b1", "b2", "e_z")
+_SOFTPLUS_INV_1 = math.log(math.e - 1.0)  # softplus(0.5413) = 1
+
+
+def _softplus_inv(y):
+    return y + np.log(-np.expm1(-y))
+
+
+@dataclasses.dataclass(frozen=True)
+class Coefficient:
+    """One free coefficient: its name, range and the scale of its softplus (the starting magnitude)."""
+
+    name: str
+    kind: str
+    lo: float
+    hi: float
+    scale: float = 1.0
+
+    @property
+    def is_noise(self) -> bool:
+        return self.name in NOISE_BOUNDS
+
+    def to_u(self, value: float) -> float:
+        """The unconstrained variable of a value (which must lie strictly inside the range)."""
+        value = float(value)
+        if not (self.lo < value < self.hi):
+            raise ValueError(
+                f"{self.name} = {value:g} is outside its allowed range ({self.lo:g}, {self.hi:g}); "
+                "start from a value inside it"
+            )
+        if self.kind == "positive":
+            return float(_softplus_inv(value / self.scale))
+        if self.kind == "negative":
+            return float(_softplus_inv(-value / self.scale))
+        p = (value - self.lo) / (self.hi - self.lo)
+        return float(math.log(p) - math.log1p(-p))
+
+    def from_u(self, u, scale=None):
+        """The coefficient from its unconstrained variable (jnp, differentiable); `scale` may be traced."""
+        return transform(self.kind, self.lo, self.hi, self.scale if scale is None else scale, u)
+
+    @property
+    def spec(self) -> tuple[str, str, float, float]:
+        """The static part (name, kind, lo, hi); the scale travels as an array."""
+        return (self.name, self.kind, self.lo, self.hi)
+
+    def dvalue_du(self, u: float) -> float:
+        """d coefficient / d u at `u` (for mapping a covariance from u to the coefficient)."""
+        if self.kind in ("positive", "negative"):
+            sign = 1.0 if self.kind == "positive" else -1.0
+            return sign * self.scale / (1.0 + math.exp(-u))
+        s = 1.0 / (1.0 + math.exp(-u))
+        return (self.hi - self.lo) * s * (1.0 - s)
+
+
+def transform(kind: str, lo: float, hi: float, scale, u):
+    """Unconstrained `u` -> coefficient (see the module docstring)."""
+    if kind == "positive":
+        return scale * jax.nn.softplus(u)
+    if kind == "negative":
+        return -scale * jax.nn.softplus(u)
+    return lo + (hi - lo) * jax.nn.sigmoid(u)
+
+
+def parse_free(free) -> tuple[str, ...]:
+    """A tuple of names from a tuple or a comma-separated string; a clear error for an unknown or repeated
+    one."""
+    if free is None:
+        return DEFAULT_FREE
+    if isinstance(free, str):
+        free = [f.strip() for f in free.split(",") if f.strip()]
+    names = tuple(free)
+    known = {**BALL_BOUNDS, **NOISE_BOUNDS}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(
+            f"cannot fit {unknown}: the free coefficients must be among {list(BALL_BOUNDS)} "
+            f"(and, with the EKF likelihood loss, the noise levels {list(NOISE_BOUNDS)})"
+        )
+    if len(set(names)) != len(names):
+        raise ValueError(f"free coefficients repeated: {list(names)}")
+    return names
+
+
+def make_coefficients(names, start: dict[str, float]) -> tuple[Coefficient, ...]:
+    """The `Coefficient` of each free name, with the softplus scale set by its starting value."""
+    out = []
+    for name in names:
+        kind, lo, hi = {**BALL_BOUNDS, **NOISE_BOUNDS}[name]
+        value = float(start[name])
+        scale = abs(value) if kind != "interval" and value != 0 else 1.0
+        out.append(Coefficient(name, kind, lo, hi, scale))
+    return tuple(out)
+
+
+def values_from_u(specs, scales, u) -> dict:
+    """name -> coefficient value (jnp) for the unconstrained vector `u`; `specs` from `Coefficient.spec`."""
+    return {name: transform(kind, lo, hi, scales[i], u[i]) for i, (name, kind, lo, hi) in enumerate(specs)}
+
+
+def u_from_values(coefs, values: dict) -> np.ndarray:
+    return np.array([c.to_u(values[c.name]) for c in coefs], dtype=np.float64)
+
+
+def jacobian_diag(coefs, u) -> np.ndarray:
+    """d value / d u for every free coefficient (the map is elementwise, so its Jacobian is diagonal)."""
+    return np.array([c.dvalue_du(float(u[i])) for i, c in enumerate(coefs)])
+
+
+def apply_values(params, config, values: dict):
+    """`params` and `config` with the named leaves replaced (the others, frozen, untouched)."""
+    ball = {k: jnp.asarray(v) for k, v in values.items() if k in BALL_BOUNDS}
+    noise = {k: jnp.asarray(v) for k, v in values.items() if k in NOISE_BOUNDS}
+    if ball:
+        params = dataclasses.replace(params, **ball)
+    if noise and config is not None:
+        config = dataclasses.replace(config, **noise)
+    return params, config
+
+
+__all__ = [
+    "BALL_BOUNDS",
+    "DEFAULT_FREE",
+    "NOISE_BOUNDS",
+    "REBOUND_NAMES",
+    "SPIN_NAMES",
+    "Coefficient",
+    "make_coefficients",
+    "parse_free",
+]

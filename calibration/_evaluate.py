@@ -1,0 +1,184 @@
+"""Hitting-point prediction error on (held-out) trajectories: what calibration is for.
+
+For each trajectory the reference crossing of the hitting plane is the set's `true_hit` (synthetic) or, for
+recorded data, the crossing interpolated linearly between the two captures on either side of the plane (the
+paper's rule). Without a plane, each trajectory gets one by the rule of `ppjax evaluate`
+(`ppjax._evaluate.plane_rule`: perpendicular to the table's long axis, facing the travel, through the captured
+ball 0.15 s after its first bounce). `ppjax.track` runs on the captures up to that crossing, and its fused
+prediction `H_bar` is scored
+at two moments:
+
+- `pre_bounce`: at the last capture before the bounce (the prediction relies on the rebound model: the
+  calibration of e_z, a_i, b_i shows here). The bounce is where the true height (synthetic) has its first
+  local
+  minimum within 5 cm of the contact height, or for recorded data the bounce capture of `ppjax evaluate`
+  (`ppjax._evaluate.find_bounce`); the capture before it counts as the last one before the bounce.
+- `final`: at the last capture before the crossing (little left to predict: a check on the flight model).
+
+Errors are the 3-D distance [m] between the predicted and reference (x, y, z), and |dt| [s].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+import ppjax
+
+BOUNCE_WINDOW = 0.05  # [m] above the contact height: a local minimum of the height there is a bounce
+
+
+@dataclasses.dataclass(frozen=True)
+class HitErrors:
+    """Per-trajectory hitting-point errors (NaN where not scored) and their summary.
+
+    - `pos_pre`, `t_pre`: (N,) 3-D position error [m] and |time error| [s] at the last capture before the
+      bounce.
+    - `pos_final`, `t_final`: (N,) the same at the last capture before the crossing.
+    - `reason`: (N,) `""` where scored, else why not (no crossing in the captures, no bounce before it, no
+      valid
+      prediction).
+    """
+
+    pos_pre: np.ndarray
+    t_pre: np.ndarray
+    pos_final: np.ndarray
+    t_final: np.ndarray
+    reason: np.ndarray
+
+    def summary(self, mask=None) -> dict:
+        """Medians and 90th percentiles over the scored trajectories (or those in `mask`)."""
+        out = {}
+        for key in ("pos_pre", "t_pre", "pos_final", "t_final"):
+            v = getattr(self, key)
+            ok = np.isfinite(v) if mask is None else (np.isfinite(v) & mask)
+            out[key] = {
+                "n": int(ok.sum()),
+                "median": float(np.median(v[ok])) if ok.any() else float("nan"),
+                "p90": float(np.percentile(v[ok], 90)) if ok.any() else float("nan"),
+                "mean": float(np.mean(v[ok])) if ok.any() else float("nan"),
+            }
+        return out
+
+
+def reference_crossings(traj: ppjax.Trajectories, plane) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4) reference crossing (x, y, z, t) and (N,) the index of the last capture before it (-1: none).
+
+    With `true_hit` (synthetic) the reference is the truth; else the first crossing of the captures along +n.
+    """
+    plane = np.broadcast_to(np.asarray(plane, np.float64), (len(traj), 4))
+    out = np.full((len(traj), 4), np.nan)
+    last = np.full(len(traj), -1)
+    for i in range(len(traj)):
+        n, d = plane[i, :3] / np.linalg.norm(plane[i, :3]), plane[i, 3] / np.linalg.norm(plane[i, :3])
+        idx = np.flatnonzero(traj.mask[i])
+        if traj.true_hit is not None and np.all(np.isfinite(traj.true_hit[i])):
+            before = idx[traj.t[i, idx] < traj.true_hit[i, 3]]
+            if before.size:
+                out[i], last[i] = traj.true_hit[i], before[-1]
+            continue
+        gap = traj.pos[i, idx] @ n - d
+        up = np.flatnonzero((gap[:-1] < 0) & (gap[1:] >= 0))
+        if up.size == 0:
+            continue
+        j = up[0]
+        last[i] = idx[j]
+        f = -gap[j] / (gap[j + 1] - gap[j])
+        p0, p1 = traj.pos[i, idx[j]], traj.pos[i, idx[j + 1]]
+        t0, t1 = traj.t[i, idx[j]], traj.t[i, idx[j + 1]]
+        out[i, :3] = p0 + f * (p1 - p0)
+        out[i, 3] = t0 + f * (t1 - t0)
+    return out, last
+
+
+def pre_bounce_index(traj: ppjax.Trajectories, params: ppjax.BallParams, last: np.ndarray) -> np.ndarray:
+    """(N,) index of the last capture before the first bounce that comes before `last` (-1: none)."""
+    from ppjax._evaluate import find_bounce
+
+    contact = float(params.table_height) + float(params.ball_radius)
+    out = np.full(len(traj), -1)
+    bounce = None if traj.true_state is not None else find_bounce(params, traj.t, traj.pos, traj.mask)
+    for i in range(len(traj)):
+        if last[i] < 0:
+            continue
+        idx = np.flatnonzero(traj.mask[i])
+        idx = idx[idx <= last[i]]
+        if bounce is not None:
+            before = idx[idx < bounce[i]]
+            if bounce[i] >= 0 and bounce[i] <= last[i] and before.size >= 2:
+                out[i] = before[-1]
+            continue
+        z = traj.true_state[i, idx, 2]
+        low = z < contact + BOUNCE_WINDOW
+        minima = np.flatnonzero((z[1:-1] < z[:-2]) & (z[1:-1] <= z[2:]) & low[1:-1]) + 1
+        if minima.size and minima[0] >= 2:
+            out[i] = idx[minima[0] - 1]
+    return out
+
+
+def planes_for(traj: ppjax.Trajectories, params: ppjax.BallParams, plane=None):
+    """`(planes (N, 4), reason (N,))`: `plane` (or the set's own) for every trajectory, else the plane
+    rule."""
+    from ppjax._evaluate import plane_rule
+
+    plane = traj.plane if plane is None else plane
+    if plane is not None:
+        return np.broadcast_to(np.asarray(plane, np.float64), (len(traj), 4)).copy(), np.full(len(traj), "")
+    planes, ok, reason = plane_rule(params, traj.t, traj.pos, traj.mask)
+    return planes, np.asarray(reason, dtype=str)
+
+
+def hit_errors(
+    params: ppjax.BallParams,
+    traj: ppjax.Trajectories,
+    plane=None,
+    *,
+    config: ppjax.FilterConfig | None = None,
+    spin=None,
+) -> HitErrors:
+    """Score `ppjax.track`'s fused prediction against the reference crossings (see the module docstring).
+
+    **Arguments:** `params` (the coefficients under test; its table geometry also places the rule's planes),
+    `traj`, `plane` ((4,) or (N, 4); default the set's own, else the plane rule), `config` (default
+    `FilterConfig()`), `spin` ((N, 3) spin for the tracker: its prior, or its value with `spin_mode="fixed"`).
+    """
+    config = ppjax.FilterConfig() if config is None else config
+    plane, plane_reason = planes_for(traj, params, plane)
+    ref, last = reference_crossings(traj, plane)
+    last = np.where(plane_reason == "", last, -1)
+    pre = pre_bounce_index(traj, params, last)
+    n = len(traj)
+    reason = np.array([""] * n, dtype=object)
+    reason[last < 0] = "no crossing in the captures"
+    reason[plane_reason != ""] = plane_reason[plane_reason != ""]
+    scored = last >= 0
+    pos_pre, t_pre, pos_fin, t_fin = (np.full(n, np.nan) for _ in range(4))
+    if scored.any():
+        rows = np.flatnonzero(scored)
+        width = int(last[rows].max()) + 1
+        mask = traj.mask[rows, :width] & (np.arange(width)[None, :] <= last[rows, None])
+        plane_arr = np.asarray(plane, np.float64)
+        plane_rows = plane_arr[rows] if plane_arr.ndim == 2 else plane_arr
+        spin_rows = None if spin is None else np.nan_to_num(np.asarray(spin, np.float64)[rows])
+        res = ppjax.track(
+            params,
+            traj.t[rows, :width],
+            traj.pos[rows, :width],
+            mask,
+            plane_rows,
+            config=config,
+            spin=spin_rows,
+        )
+        hit = np.asarray(res.steps.hit)
+        valid = np.asarray(res.steps.hit_valid)
+        for r, i in enumerate(rows):
+            for j, (pos_out, t_out) in ((last[i], (pos_fin, t_fin)), (pre[i], (pos_pre, t_pre))):
+                if j >= 0 and valid[r, j]:
+                    pos_out[i] = np.linalg.norm(hit[r, j, :3] - ref[i, :3])
+                    t_out[i] = abs(hit[r, j, 3] - ref[i, 3])
+            if not np.isfinite(pos_fin[i]):
+                reason[i] = "no valid prediction"
+            elif pre[i] < 0:
+                reason[i] = "no bounce before the crossing (final error only)"
+    return HitErrors(pos_pre, t_pre, pos_fin, t_fin, reason.astype(str))

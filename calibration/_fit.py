@@ -1,0 +1,566 @@
+"""`fit`: calibrate the ball model's coefficients on recorded (or synthetic) trajectories.
+
+Pipeline of the trajectory-fit loss (`loss="fit"`):
+
+1. Data: valid samples first, each trajectory on its own clock, gaps refined (`_data.prepare`); initial states
+   from a quadratic fit of the first samples, spins from the known (measured or synthetic-truth) spin, else 0.
+2. Nuisances profiled at the initial coefficients (Levenberg-Marquardt per trajectory): "loss before" is the best
+   the initial coefficients can do, so before/after compare coefficients, not initial-state guesses.
+3. Adam (optax) on everything, coefficients and nuisances, `steps` steps with a warmup + cosine schedule. Why Adam:
+   its per-coordinate normalisation makes one learning rate fit unknowns of very different sizes (positions in cm,
+   spins in hundreds of rad/s, coefficients in unconstrained units), and it tolerates the kinks of the robust loss
+   and of bounces that appear or vanish at the table edge. The warmup keeps its first, badly normalised steps small;
+   the cosine decay lets it settle instead of jittering around the optimum.
+4. Trajectories the model cannot fit at all (per-sample loss over `trim` times the median: a bounce at the table
+   edge that the simulation misses, a ball hitting the net or the edge) are left out, named in the report.
+5. Polish by Levenberg-Marquardt (Gauss-Newton on the IRLS-weighted residuals, the nuisances eliminated by the
+   Schur complement): near the optimum the problem is a smooth least squares, where Gauss-Newton converges in a
+   few steps to a precision that first-order methods reach only after thousands.
+6. Uncertainty from the curvature at the optimum with the nuisances profiled out (the Schur complement of the
+   Gauss-Newton information): the Laplace value `sigma_laplace` (independent noise, scale estimated from the
+   residuals) and the per-trajectory sandwich `sigma_robust` (a linearised bootstrap over trajectories: it holds
+   when residuals within a trajectory are correlated, i.e. when the model is imperfect, as on real data). The
+   reported sigma is the larger one.
+
+With `loss="nll"` the loss is the EKF's innovation negative log-likelihood (no nuisances; the filter's noise
+levels can be free too), Adam then damped Newton (Hessian by forward-over-reverse), the same two uncertainties.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ppjax
+
+from . import _solve
+from ._coeffs import (
+    NOISE_BOUNDS,
+    REBOUND_NAMES,
+    SPIN_NAMES,
+    jacobian_diag,
+    make_coefficients,
+    parse_free,
+    u_from_values,
+    values_from_u,
+)
+from ._data import initial_states, known_spin, prepare, split
+from ._evaluate import HitErrors, hit_errors
+from ._losses import EKFLikelihood, TrajectoryFit
+
+LOSSES = ("fit", "nll")
+# Adam's learning rate of the nuisances relative to the coefficients' (see `_solve.adam`).
+NUISANCE_LR = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class CoefficientFit:
+    """One free coefficient: start, fitted value, uncertainties (1 sigma) and what the data can say about it."""
+
+    name: str
+    before: float
+    after: float
+    sigma: float  # the larger of the two below
+    sigma_laplace: float
+    sigma_robust: float
+    flag: str = ""  # "" when determined; else why not (or how poorly)
+
+    @property
+    def rel_sigma(self) -> float:
+        return self.sigma / abs(self.after) if self.after != 0 else math.inf
+
+
+@dataclasses.dataclass(eq=False)
+class FitResult:
+    """What `fit` returns. `params` (and, for `loss="nll"`, `config`) are the fitted model; `save` writes it."""
+
+    params: ppjax.BallParams
+    init_params: ppjax.BallParams
+    config: ppjax.FilterConfig | None
+    loss: str
+    coefficients: dict[str, CoefficientFit]
+    loss_before: float  # per residual component (fit) or per capture coordinate (nll)
+    loss_after: float
+    correlation: np.ndarray  # (k, k) of the free coefficients
+    history: list  # (stage, step, loss, elapsed_s)
+    train: np.ndarray  # indices into the input set
+    holdout: np.ndarray
+    names: np.ndarray  # names of the fitted (train) trajectories
+    excluded: np.ndarray  # names of train trajectories left out of the final fit (see `trim`)
+    n_bounced: int  # fitted trajectories whose simulation bounces (fit loss; -1 for nll)
+    spin_source: str
+    settings: dict
+    elapsed_s: float
+    states0: np.ndarray | None = None  # (N_train, 6) fitted initial states (fit loss)
+    spins0: np.ndarray | None = None  # (N_train, 3) fitted initial spins
+    hit_before: HitErrors | None = None  # held-out hitting-point errors, initial coefficients
+    hit_after: HitErrors | None = None  # ... fitted coefficients
+    evaluations: dict = dataclasses.field(default_factory=dict)  # label -> (before, after), first = hit_*
+    notes: list = dataclasses.field(default_factory=list)
+
+    @property
+    def free(self) -> tuple[str, ...]:
+        return tuple(self.coefficients)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the fitted `BallParams` as JSON (readable by `ppjax.load_params`)."""
+        ppjax.save_params(self.params, path)
+
+    def report(self) -> str:
+        from ._report import format_report
+
+        return format_report(self)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _as_trajectories(data) -> ppjax.Trajectories:
+    """A `Trajectories`, a path, or several of either (concatenated; a spin missing from one set is NaN)."""
+    if isinstance(data, ppjax.Trajectories):
+        return data
+    if isinstance(data, (str, os.PathLike)):
+        return ppjax.load_trajectories(data)
+    sets = [_as_trajectories(d) for d in data]
+    if len(sets) == 1:
+        return sets[0]
+    items, names, spins, truth = [], [], [], []
+    for k, s in enumerate(sets):
+        for i in range(len(s)):
+            m = s.mask[i]
+            items.append((s.t[i][m], s.pos[i][m]))
+            names.append(f"{k}:{s.names[i]}")
+        spins.append(s.spin if s.spin is not None else np.full((len(s), 3), np.nan))
+        truth.append(s.true_spin if s.true_spin is not None else np.full((len(s), 3), np.nan))
+    spin = np.concatenate(spins)
+    true_spin = np.concatenate(truth)
+    return ppjax.stack_trajectories(
+        items,
+        names,
+        spin=None if np.all(np.isnan(spin)) else spin,
+        true_spin=None if np.all(np.isnan(true_spin)) else true_spin,
+    )
+
+
+def _uncertainty(info: np.ndarray, scores: np.ndarray, scale: float, dvdu: np.ndarray):
+    """Laplace and sandwich standard deviations in coefficient units, the correlation, and degenerate directions.
+
+    `info` (k, k) is the information in the unconstrained coordinates (curvature of the loss), `scores` (N, k) the
+    per-trajectory gradients, `scale` the residual variance factor of the Laplace value, `dvdu` (k,) the
+    coefficient's derivative with respect to its unconstrained variable.
+    """
+    k = info.shape[0]
+    evals, evecs = np.linalg.eigh(0.5 * (info + info.T))
+    top = max(evals.max(), 1e-300)
+    good = evals > 1e-10 * top
+    inv = (evecs[:, good] / evals[good]) @ evecs[:, good].T
+    cov_l = scale * inv
+    n = scores.shape[0]
+    meat = scores.T @ scores * (n / max(n - 1, 1))
+    cov_r = inv @ meat @ inv
+    sig_l = np.sqrt(np.maximum(np.diag(cov_l), 0.0)) * np.abs(dvdu)
+    sig_r = np.sqrt(np.maximum(np.diag(cov_r), 0.0)) * np.abs(dvdu)
+    # Directions the data does not see at all: infinite uncertainty along them.
+    null = evecs[:, ~good]
+    loading = np.sum(null**2, axis=1) if null.size else np.zeros(k)
+    sig_l = np.where(loading > 1e-2, np.inf, sig_l)
+    sig_r = np.where(loading > 1e-2, np.inf, sig_r)
+    sd = np.sqrt(np.maximum(np.diag(cov_l), 1e-300))
+    corr = cov_l / np.outer(sd, sd)
+    return sig_l, sig_r, corr, loading
+
+
+def _flags(names, values, sigmas, loading, corr, coefs, *, n_bounced, spin_known_any, spin_mode, rel_tol):
+    flags = {}
+    for i, name in enumerate(names):
+        notes = []
+        if name in REBOUND_NAMES and n_bounced == 0:
+            notes.append("not determined: no bounce in the fitted data")
+        elif loading[i] > 1e-2 or not np.isfinite(sigmas[i]):
+            notes.append("not determined: the loss is flat along it")
+        elif abs(values[i]) > 0 and sigmas[i] / abs(values[i]) > rel_tol:
+            notes.append(f"poorly determined: sigma/value {sigmas[i] / abs(values[i]):.0%} > {rel_tol:.0%}")
+        c = coefs[i]
+        if c.kind == "interval":
+            frac = (values[i] - c.lo) / (c.hi - c.lo)
+            if frac < 1e-3 or frac > 1 - 1e-3:
+                notes.append(f"at the edge of its range ({c.lo:g}, {c.hi:g})")
+        elif abs(values[i]) < 1e-3 * c.scale:
+            notes.append(f"at the edge of its range (driven to 0 from {c.scale:g})")
+        if name in SPIN_NAMES and not spin_known_any and spin_mode != "fixed":
+            notes.append("spin unknown: confounded with the fitted spins")
+        strong = [names[j] for j in range(len(names)) if j != i and abs(corr[i, j]) > 0.95]
+        if strong:
+            notes.append("correlated (|r| > 0.95) with " + ", ".join(strong))
+        flags[name] = "; ".join(notes)
+    return flags
+
+
+EVAL_SPIN = ("auto", "fixed", "default", "both")
+
+
+def _eval_configs(eval_spin, eval_config, known, measured):
+    """The tracker settings the held-out error is scored with: `[(label, config, spin), ...]`.
+
+    - "spin fixed at the known spin": `spin_mode="fixed"` at the spin the fit knew (measured or synthetic truth),
+      so that the coefficients, not the spin estimate, decide the prediction;
+    - "default tracker": `FilterConfig()` (spin estimated in the EKF state) with the set's measured spin, if any,
+      as its prior (what `ppjax track` does), never a synthetic truth.
+    """
+    if eval_spin not in EVAL_SPIN:
+        raise ValueError(f"eval_spin must be one of {EVAL_SPIN}, got {eval_spin!r}")
+    fixed = ("tracker with the spin fixed at the known spin", ppjax.FilterConfig(spin_mode="fixed"), known)
+    default = ("default tracker (spin estimated)", eval_config or ppjax.FilterConfig(), measured)
+    if eval_spin == "fixed" and known is None:
+        raise ValueError("eval_spin='fixed' needs a known spin")
+    if eval_spin == "fixed" or (eval_spin == "auto" and known is not None):
+        return [fixed]
+    if eval_spin == "both" and known is not None:
+        return [fixed, default]
+    return [default]
+
+
+def fit(
+    data,
+    *,
+    init: ppjax.BallParams | str | os.PathLike | None = None,
+    free: Sequence[str] | str | None = None,
+    loss: str = "fit",
+    steps: int = 300,
+    lr: float = 0.02,
+    polish: int = 20,
+    profile: int = 6,
+    robust: str = "huber",
+    delta: float = 3.0,
+    meas_std: float = 0.002,
+    spin_mode: str | None = None,
+    spin_std: float = 30.0,
+    spin_source: str = "auto",
+    config: ppjax.FilterConfig | None = None,
+    holdout: float = 0.0,
+    seed: int = 0,
+    plane=None,
+    trim: float = 10.0,
+    rel_tol: float = 0.1,
+    max_interval: float = 0.01,
+    eval_config: ppjax.FilterConfig | None = None,
+    eval_spin: str = "auto",
+    progress: Callable[[str], None] | bool | None = None,
+) -> FitResult:
+    """Fit the free coefficients of `init` to trajectories; every other coefficient (and the table) stays frozen.
+
+    **Arguments:**
+
+    - `data`: a `ppjax.Trajectories`, a path `ppjax.load_trajectories` reads, or a list of them (concatenated).
+    - `init`: the starting `BallParams` (or a JSON path); it also carries the frame: table height and extent.
+    - `free`: names to fit (tuple or "k_d,k_m,..."); default `k_d, k_m, a1, a2, b1, b2, e_z`. The noise levels
+      `meas_std, accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be free with `loss="nll"`.
+    - `loss`: `"fit"` (trajectory fit, robust) or `"nll"` (EKF innovation likelihood).
+    - `steps`, `lr`: Adam steps and peak learning rate (unconstrained units; 0.02 = about 2% per step).
+    - `polish`: Levenberg-Marquardt (fit) or Newton (nll) iterations after Adam; `profile`: nuisance-only
+      iterations before Adam (fit).
+    - `robust`, `delta`: `"huber"`, `"cauchy"` or `"l2"`, and the threshold in units of `meas_std` [m], the
+      camera noise the residuals are scaled by.
+    - `spin_mode`: `"prior"` (fit each spin, Gaussian prior of std `spin_std` [rad/s] at the known spin),
+      `"fixed"` (hold it at the known spin), `"free"` (fit it, no prior). Default: `"prior"` where a spin is
+      known, else `"free"`. `spin_source`: `"auto"` (the set's measured spin, else a synthetic set's truth),
+      `"measured"`, `"truth"`, `"none"`.
+    - `config`: the filter settings of `loss="nll"` (default `FilterConfig(gate=inf)`, spin `"fixed"` at the
+      known spin where there is one, else `"rls"`). The gate is off by default: gated captures make the
+      likelihood piecewise.
+    - `holdout`, `seed`: the fraction of trajectories held out (never fitted) and the seed of the split; the
+      held-out hitting-point error is scored with the initial and the fitted coefficients on `plane` (default the
+      set's own, else a plane per trajectory by the rule of `ppjax evaluate`). `eval_spin`: the tracker's spin
+      there: `"fixed"` at the known spin, `"default"` (`eval_config`, default `FilterConfig()`, spin estimated),
+      `"both"`, or `"auto"` (fixed where a spin is known, else default).
+    - `trim`: leave out trajectories whose loss per residual exceeds `trim` times the median (0: keep all).
+    - `rel_tol`: a coefficient with sigma / |value| above it is flagged as poorly determined.
+    - `max_interval`: longest integration step of the trajectory fit [s] (longer gaps are split).
+    - `progress`: a callable taking a line of text (or True: print) for progress.
+
+    **Returns:** a `FitResult`. The work runs in float64.
+    """
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if progress is True:
+        progress = lambda line: print(line, flush=True)  # noqa: E731
+    say = progress or (lambda line: None)
+    with jax.enable_x64(True):
+        return _fit(
+            _as_trajectories(data),
+            init=init,
+            free=parse_free(free),
+            loss=loss,
+            steps=int(steps),
+            lr=float(lr),
+            polish=int(polish),
+            profile=int(profile),
+            robust=robust,
+            delta=float(delta),
+            meas_std=float(meas_std),
+            spin_mode=spin_mode,
+            spin_std=float(spin_std),
+            spin_source=spin_source,
+            config=config,
+            holdout=float(holdout),
+            seed=int(seed),
+            plane=plane,
+            trim=float(trim),
+            rel_tol=float(rel_tol),
+            max_interval=float(max_interval),
+            eval_config=eval_config,
+            eval_spin=eval_spin,
+            say=say,
+            progress=progress,
+        )
+
+
+def _fit(
+    traj,
+    *,
+    init,
+    free,
+    loss,
+    steps,
+    lr,
+    polish,
+    profile,
+    robust,
+    delta,
+    meas_std,
+    spin_mode,
+    spin_std,
+    spin_source,
+    config,
+    holdout,
+    seed,
+    plane,
+    trim,
+    rel_tol,
+    max_interval,
+    eval_config,
+    eval_spin,
+    say,
+    progress,
+):
+    t_start = time.perf_counter()
+    if isinstance(init, (str, os.PathLike)):
+        init = ppjax.load_params(init)
+    params0 = (ppjax.BallParams() if init is None else init).astype(jnp.float64)
+    if loss == "fit" and any(n in NOISE_BOUNDS for n in free):
+        raise ValueError(
+            f"the noise levels {[n for n in free if n in NOISE_BOUNDS]} can only be fitted with "
+            "loss='nll' (the trajectory fit has no filter)"
+        )
+    if robust not in ("huber", "cauchy", "l2"):
+        raise ValueError(f"robust must be 'huber', 'cauchy' or 'l2', got {robust!r}")
+    train, held = split(len(traj), holdout, seed)
+    fit_set = traj.select(train)
+    fd = prepare(fit_set, spin_source, max_interval=max_interval if loss == "fit" else math.inf)
+    any_known = bool(fd.spin_known.any())
+    if spin_mode is None:
+        spin_mode = "prior" if any_known else "free"
+    if spin_mode not in ("prior", "fixed", "free"):
+        raise ValueError(f"spin_mode must be 'prior', 'fixed' or 'free', got {spin_mode!r}")
+
+    base_config = (
+        config
+        if config is not None
+        else ppjax.FilterConfig(gate=math.inf, spin_mode="fixed" if any_known else "rls")
+    )
+    base_config = base_config.astype(jnp.float64)
+    start_values = {n: float(getattr(base_config if n in NOISE_BOUNDS else params0, n)) for n in free}
+    coefs = make_coefficients(free, start_values)
+    u0 = jnp.asarray(u_from_values(coefs, start_values))
+    specs = tuple(c.spec for c in coefs)
+    scales = jnp.asarray([c.scale for c in coefs], jnp.float64)
+    history = []
+    notes = []
+    say(
+        f"fitting {len(fd)} trajectories ({fd.n_obs // 3} captures), free: {', '.join(free)}; loss {loss}, "
+        f"spin {spin_source if fd.spin_source == 'none' else fd.spin_source} ({spin_mode})"
+    )
+
+    if loss == "fit":
+        prob = TrajectoryFit(
+            base=params0,
+            scales=scales,
+            specs=specs,
+            robust=robust,
+            delta=delta,
+            meas_std=meas_std,
+            spin_mode=spin_mode,
+            spin_std=spin_std,
+        )
+        s0 = np.zeros((len(fd), 9))
+        s0[:, :6] = initial_states(fd)
+        s0[:, 6:] = fd.spin
+        weight = np.ones(len(fd))
+        arrays = lambda w: tuple(
+            jnp.asarray(x) for x in (s0, fd.t, fd.pos, fd.mask, fd.spin, fd.spin_known, w)
+        )
+        batch = arrays(weight)
+        n_obs = fd.n_obs
+        nu = jnp.zeros((len(fd), prob.n_nuisance))
+        nu, loss0 = _solve.profile_nuisance(prob, u0, nu, batch, profile, progress=progress, n_obs=n_obs)
+        history.append(("profile", profile, loss0 / n_obs, time.perf_counter() - t_start))
+        per_b = np.asarray(_solve._per_traj_loss(prob, u0, nu, batch))
+        u = u0
+        if steps > 0:
+            vg = lambda x: _solve._fit_value_and_grad(prob, x[0], x[1], batch)  # noqa: E731
+            (u, nu), hist = _solve.adam(
+                vg, (u, nu), steps, lr, progress=progress, n_obs=n_obs, factors=(1.0, NUISANCE_LR)
+            )
+            history += [("adam",) + h for h in hist]
+        if polish > 0:  # a first pass, to tell the trajectories the model cannot follow from the others
+            u, nu, _, hist = _solve.levenberg_marquardt(
+                prob, u, nu, batch, polish, progress=progress, n_obs=n_obs, tol=1e-4 if trim > 0 else 1e-10
+            )
+            history += [("polish",) + h for h in hist]
+        if trim > 0:
+            per = np.asarray(_solve._per_traj_loss(prob, u, nu, batch)) / (3 * fd.mask.sum(axis=1))
+            weight = (per <= trim * np.median(per)).astype(np.float64)
+            if weight.sum() < len(weight):
+                say(
+                    f"left out {int(len(weight) - weight.sum())} trajectories the model cannot follow "
+                    f"(loss per residual > {trim:g} x median {np.median(per):.3g})"
+                )
+                batch = arrays(weight)
+            if polish > 0:
+                n_used = int(3 * fd.mask[weight > 0].sum())
+                u, nu, _, hist = _solve.levenberg_marquardt(
+                    prob, u, nu, batch, polish, progress=progress, n_obs=n_used
+                )
+                history += [("polish",) + h for h in hist]
+        used = weight > 0
+        n_obs_used = int(3 * fd.mask[used].sum())
+        info, scores, scale, bounced = _solve.fit_curvature(prob, u, nu, batch, n_obs_used)
+        per = np.asarray(_solve._per_traj_loss(prob, u, nu, batch))
+        loss_after = float(per[used].sum()) / n_obs_used
+        # Loss before on the same trajectories as after (nuisances profiled at the initial coefficients).
+        loss_before = float(per_b[used].sum()) / n_obs_used
+        n_bounced = int(np.asarray(bounced)[used].sum())
+        states0, spins0 = jax.vmap(prob.nuisance)(nu, batch[0])
+        states0, spins0 = np.asarray(states0), np.asarray(spins0)
+        excluded = fd.names[~used]
+        params, fitted_config = prob.params(u), None
+        if scale > 4:
+            notes.append(
+                f"residuals are {math.sqrt(scale):.1f}x the assumed noise ({1e3 * meas_std:g} mm): the "
+                "model does not follow the data to the noise (sigma_laplace scaled by it)"
+            )
+    else:
+        prob = EKFLikelihood(base=params0, config=base_config, scales=scales, specs=specs)
+        spin = np.where(fd.spin_known[:, None], fd.spin, 0.0)
+        batch = tuple(jnp.asarray(x) for x in (fd.t, fd.pos, fd.mask, spin))
+        n_obs = fd.n_obs
+        loss_before = float(_solve._nll_loss(prob, u0, batch)) / n_obs
+        u = u0
+        if steps > 0:
+            vg = lambda x: _solve._nll_value_and_grad(prob, x, batch)  # noqa: E731
+            u, hist = _solve.adam(vg, u, steps, lr, progress=progress, n_obs=n_obs)
+            history += [("adam",) + h for h in hist]
+        if polish > 0:
+            u, _, hist = _solve.newton(prob, u, batch, polish, progress=progress, n_obs=n_obs)
+            history += [("polish",) + h for h in hist]
+        info, scores = _solve.nll_curvature(prob, u, batch)
+        scale = 1.0
+        loss_after = float(_solve._nll_loss(prob, u, batch)) / n_obs
+        params, fitted_config = prob.apply(u)
+        n_bounced = -1
+        excluded = np.array([], dtype=str)
+        states0 = spins0 = None
+        used = np.ones(len(fd), bool)
+
+    values = {k: float(v) for k, v in values_from_u(specs, scales, u).items()}
+    dvdu = jacobian_diag(coefs, np.asarray(u))
+    sig_l, sig_r, corr, loading = _uncertainty(np.asarray(info), np.asarray(scores)[used], scale, dvdu)
+    sigma = np.maximum(sig_l, sig_r)
+    names = [c.name for c in coefs]
+    n_b = n_bounced if n_bounced >= 0 else 1
+    flags = _flags(
+        names,
+        [values[n] for n in names],
+        sigma,
+        loading,
+        corr,
+        coefs,
+        n_bounced=n_b,
+        spin_known_any=any_known,
+        spin_mode=spin_mode,
+        rel_tol=rel_tol,
+    )
+    coefficients = {
+        n: CoefficientFit(
+            n, start_values[n], values[n], float(sigma[i]), float(sig_l[i]), float(sig_r[i]), flags[n]
+        )
+        for i, n in enumerate(names)
+    }
+    params = params.astype(jnp.float64)
+    result = FitResult(
+        params=params,
+        init_params=params0,
+        config=fitted_config,
+        loss=loss,
+        coefficients=coefficients,
+        loss_before=loss_before,
+        loss_after=loss_after,
+        correlation=corr,
+        history=history,
+        train=train,
+        holdout=held,
+        names=fd.names,
+        excluded=np.asarray(excluded),
+        n_bounced=n_bounced,
+        spin_source=fd.spin_source,
+        elapsed_s=0.0,
+        states0=states0,
+        spins0=spins0,
+        notes=notes,
+        settings=dict(
+            free=free,
+            loss=loss,
+            steps=steps,
+            lr=lr,
+            polish=polish,
+            robust=robust,
+            delta=delta,
+            meas_std=meas_std,
+            spin_mode=spin_mode,
+            spin_std=spin_std,
+            holdout=holdout,
+            seed=seed,
+            trim=trim,
+            n_fit=len(fd),
+            n_used=int(used.sum()),
+        ),
+    )
+    result.elapsed_s = time.perf_counter() - t_start
+    say(f"fit done in {result.elapsed_s:.1f} s")
+
+    if held.size:
+        held_set = traj.select(held)
+        plane_held = None
+        if plane is not None:
+            plane_arr = np.asarray(plane, np.float64)
+            plane_held = plane_arr[held] if plane_arr.ndim == 2 else plane_arr
+        spin_held, _ = known_spin(held_set, spin_source)
+        for label, ec, spin_ec in _eval_configs(eval_spin, eval_config, spin_held, held_set.spin):
+            ec_fit = ec
+            if fitted_config is not None:
+                ec_fit = dataclasses.replace(
+                    ec, **{n: getattr(fitted_config, n) for n in free if n in NOISE_BOUNDS}
+                )
+            say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")
+            before = hit_errors(params0, held_set, plane_held, config=ec, spin=spin_ec)
+            after = hit_errors(params, held_set, plane_held, config=ec_fit, spin=spin_ec)
+            result.evaluations[label] = (before, after)
+        result.hit_before, result.hit_after = next(iter(result.evaluations.values()))
+    return result

@@ -1,0 +1,125 @@
+"""The plain-text report of a `FitResult`."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def _num(x: float) -> str:
+    if not math.isfinite(x):
+        return "inf" if x > 0 else ("nan" if x != x else "-inf")
+    return f"{x:.5g}"
+
+
+def _holdout_lines(label, before, after) -> list[str]:
+    ok = np.isfinite(before.pos_final) & np.isfinite(after.pos_final)
+    okp = np.isfinite(before.pos_pre) & np.isfinite(after.pos_pre)
+    b, a = before.summary(ok), after.summary(ok)
+    bp, ap = before.summary(okp), after.summary(okp)
+    mm = lambda d, k, q: f"{1e3 * d[k][q]:.1f}"  # noqa: E731
+    ms = lambda d, k: f"{1e3 * d[k]['median']:.2f}"  # noqa: E731
+    lines = [
+        f"held-out hitting-point error, {label} (fused prediction; median [90th pct]), initial -> fitted:"
+    ]
+    lines.append(
+        f"  at the last capture before the bounce ({int(okp.sum())} trajectories): position "
+        f"{mm(bp, 'pos_pre', 'median')} [{mm(bp, 'pos_pre', 'p90')}] -> {mm(ap, 'pos_pre', 'median')} "
+        f"[{mm(ap, 'pos_pre', 'p90')}] mm, time {ms(bp, 't_pre')} -> {ms(ap, 't_pre')} ms"
+    )
+    lines.append(
+        f"  at the last capture before the plane ({int(ok.sum())}): position {mm(b, 'pos_final', 'median')} "
+        f"[{mm(b, 'pos_final', 'p90')}] -> {mm(a, 'pos_final', 'median')} [{mm(a, 'pos_final', 'p90')}] mm, "
+        f"time {ms(b, 't_final')} -> {ms(a, 't_final')} ms"
+    )
+    reasons = [r for r in before.reason if r and "final error only" not in r]
+    if reasons:
+        from collections import Counter
+
+        counts = ", ".join(f"{n} {r}" for r, n in Counter(reasons).most_common())
+        lines.append(f"  not scored: {counts}")
+    return lines
+
+
+def format_report(res) -> str:
+    st = res.settings
+    lines = []
+    head = f"calibration ({res.loss} loss"
+    if res.loss == "fit":
+        head += f", {st['robust']} at {st['delta']:g} x {1e3 * st['meas_std']:g} mm"
+    head += f"): {st['n_used']} of {st['n_fit']} trajectories fitted"
+    if res.holdout.size:
+        head += f", {res.holdout.size} held out"
+    head += f"; {res.elapsed_s:.1f} s"
+    lines.append(head)
+    spin = {"measured": "measured", "truth": "synthetic truth", "none": "none"}[res.spin_source]
+    lines.append(
+        f"known spin: {spin}; spin mode {st['spin_mode']}"
+        + (f" (prior std {st['spin_std']:g} rad/s)" if st["spin_mode"] == "prior" else "")
+    )
+    if res.n_bounced >= 0:
+        lines.append(f"trajectories whose fitted flight bounces: {res.n_bounced} of {st['n_used']}")
+    if res.excluded.size:
+        shown = ", ".join(res.excluded[:8]) + (" ..." if res.excluded.size > 8 else "")
+        lines.append(f"left out (model cannot follow them): {res.excluded.size}: {shown}")
+    lines.append("")
+    lines.append(
+        f"{'coefficient':<16}{'before':>11}  ->{'after':>11} {'± sigma':>11} {'(rel)':>8}"
+        f"  {'laplace':>9} {'per-traj':>9}  note"
+    )
+    for c in res.coefficients.values():
+        rel = c.rel_sigma
+        rel_s = f"({100 * rel:.2g}%)" if math.isfinite(rel) else "(inf)"
+        lines.append(
+            f"{c.name:<16}{_num(c.before):>11}  ->{_num(c.after):>11} {'± ' + _num(c.sigma):>11} "
+            f"{rel_s:>8}  {_num(c.sigma_laplace):>9} {_num(c.sigma_robust):>9}  {c.flag}"
+        )
+    lines.append("")
+    unit = "per residual (noise units)" if res.loss == "fit" else "per capture coordinate (-loglik)"
+    lines.append(f"loss {unit}: before {res.loss_before:.6g} -> after {res.loss_after:.6g}")
+    for label, (before, after) in res.evaluations.items():
+        lines.extend(_holdout_lines(label, before, after))
+    for note in res.notes:
+        lines.append(f"note: {note}")
+    return "\n".join(lines)
+
+
+def to_json(res) -> dict:
+    """The report's numbers as a JSON-ready dict."""
+
+    def clean(x):
+        return x if math.isfinite(x) else None
+
+    out = {
+        "loss": res.loss,
+        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in res.settings.items()},
+        "coefficients": {
+            c.name: {
+                "before": c.before,
+                "after": c.after,
+                "sigma": clean(c.sigma),
+                "sigma_laplace": clean(c.sigma_laplace),
+                "sigma_robust": clean(c.sigma_robust),
+                "flag": c.flag,
+            }
+            for c in res.coefficients.values()
+        },
+        "loss_before": res.loss_before,
+        "loss_after": res.loss_after,
+        "n_bounced": res.n_bounced,
+        "excluded": [str(n) for n in res.excluded],
+        "spin_source": res.spin_source,
+        "elapsed_s": res.elapsed_s,
+        "notes": list(res.notes),
+    }
+    if res.evaluations:
+        out["holdout"] = {}
+        for label, (before, after) in res.evaluations.items():
+            ok = np.isfinite(before.pos_final) & np.isfinite(after.pos_final)
+            okp = np.isfinite(before.pos_pre) & np.isfinite(after.pos_pre)
+            out["holdout"][label] = {
+                "initial": {"pre_bounce": before.summary(okp), "final": before.summary(ok)},
+                "fitted": {"pre_bounce": after.summary(okp), "final": after.summary(ok)},
+            }
+    return out

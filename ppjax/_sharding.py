@@ -1,0 +1,183 @@
+"""`track` and `ekf` with the batch axis sharded over a `jax.sharding.Mesh`: one device, several, or several
+hosts.
+
+Trajectories are independent, so the batch axis splits across devices with no communication: the batch is
+padded to a multiple of the device count (padding rows have no captures and are dropped again), every array
+with a leading batch axis is placed with `NamedSharding(mesh, P("batch"))`, the parameters and the config are
+replicated, and the same jitted program as `track`/`ekf` (`_run_batch`) is partitioned by XLA into one shard
+per device. Each device runs exactly the per-trajectory arithmetic of the one-device program, so the results
+are the same (tests/test_performance.py checks them for equality on two host devices).
+
+**One machine, several CPU cores:** XLA runs a CPU backend as one device; ask for more before JAX starts, e.g.
+`XLA_FLAGS=--xla_force_host_platform_device_count=2 python ...`, and each device runs its shard on its own
+core.
+
+**Several GPUs on one host:** nothing to change; `batch_mesh()` takes every device `jax.devices()` lists.
+
+**Several hosts** (`jax.distributed`): start one process per host (or per GPU) and call, in each process,
+before any other JAX call,
+
+```python
+jax.distributed.initialize(coordinator_address="host0:1234", num_processes=P, process_id=i)
+res = ppjax.sharded_track(params, t, pos, mask, plane)   # the same (global) arrays in every process
+```
+
+`jax.devices()` then lists the devices of all processes, the mesh spans them, each process computes only the
+rows of its own devices, and `gather=True` (the default) brings the full result back to every process with
+`multihost_utils.process_allgather` (pass `gather=False` to keep global `jax.Array`s, sharded over the hosts).
+On a cluster manager (SLURM, Cloud TPU, Kubernetes) `jax.distributed.initialize()` finds its arguments itself.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ._config import FilterConfig
+from ._params import BallParams
+from ._track import OK, TOO_SHORT, EKFResult, TrackResult, _prepare, _result, _run_batch, validate_batch
+
+__all__ = ["batch_mesh", "sharded_ekf", "sharded_track"]
+
+AXIS = "batch"
+
+
+def batch_mesh(devices=None, axis: str = AXIS) -> Mesh:
+    """A one-axis `Mesh` named `axis` over `devices` (default: all of `jax.devices()`, every host's)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices, dtype=object), (axis,))
+
+
+def _pad_rows(a: np.ndarray, n_pad: int, fill) -> np.ndarray:
+    """`a` with `n_pad` more rows along axis 0: `fill`, or copies of the first row for `fill=None`."""
+    if n_pad == 0:
+        return a
+    extra = np.repeat(a[:1], n_pad, axis=0) if fill is None else np.full((n_pad, *a.shape[1:]), fill, a.dtype)
+    return np.concatenate([a, extra], axis=0)
+
+
+def _per_row(x, n: int, width: int, name: str):
+    """An optional `(width,)` or `(n, width)` argument as an `(n, width)` NumPy array (None stays None)."""
+    if x is None:
+        return None
+    arr = np.asarray(x, np.float64)
+    if arr.shape == (width,):
+        arr = np.broadcast_to(arr, (n, width))
+    if arr.shape != (n, width):
+        raise ValueError(f"{name} must have shape ({width},) or ({n}, {width}), got {arr.shape}")
+    return np.ascontiguousarray(arr)
+
+
+def _place(x, sharding: NamedSharding):
+    """A global `jax.Array` with `sharding` from a host array (each process fills only its own devices)."""
+    host = np.asarray(x)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+
+def _host(x, n: int, gather: bool):
+    """The first `n` rows of a (maybe multi-host) result leaf: NumPy, or a `jax.Array` if not gathered."""
+    if x.is_fully_addressable:
+        return np.asarray(x)[:n]
+    if not gather:
+        return x
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))[:n]
+
+
+def n_rows(x) -> int:
+    return x.shape[0]
+
+
+def _run(params, config, t, pos, mask, plane, spin, mesh, with_hit, gather):
+    mesh = batch_mesh() if mesh is None else mesh
+    axis = mesh.axis_names[0]
+    n_dev = mesh.shape[axis]
+    t, pos, mask = validate_batch(t, pos, mask)
+    n = t.shape[0]
+    if n == 0:
+        raise ValueError("the batch is empty")
+    n_pad = -n % n_dev
+    # Padding rows have no captures (their status is "too_short"); they are dropped from the result.
+    t = _pad_rows(t, n_pad, 0)
+    pos = _pad_rows(np.asarray(pos), n_pad, 0.0)
+    mask = _pad_rows(mask, n_pad, False)
+    plane = _per_row(plane, n, 4, "plane")
+    spin = _per_row(spin, n, 3, "spin")
+    plane = None if plane is None else _pad_rows(plane, n_pad, None)
+    spin = None if spin is None else _pad_rows(spin, n_pad, 0.0)
+    # Validation and the relative clock run on the host, so no accelerator holds the whole batch at once.
+    with jax.default_device(jax.devices("cpu")[0]):
+        params, config, t_rel, pos, mask, plane, spin, t0 = _prepare(
+            params, config, t, pos, mask, plane, spin
+        )
+        params, config, t_rel, pos, mask, plane, spin, t0 = jax.tree.map(
+            np.asarray, (params, config, t_rel, pos, mask, plane, spin, t0)
+        )
+    rows = NamedSharding(mesh, P(axis))
+    whole = NamedSharding(mesh, P())
+    params, config = jax.tree.map(lambda x: _place(x, whole), (params, config))
+    t_rel, pos, mask, plane, spin = (_place(x, rows) for x in (t_rel, pos, mask, plane, spin))
+    out, status, counts = _run_batch(config, params, plane, spin, t_rel, pos, mask, with_hit)
+    out, status, counts = jax.tree.map(lambda x: _host(x, n, gather), (out, status, counts))
+    return out, status, counts, t0[:n], pos.dtype
+
+
+def sharded_track(
+    params: BallParams,
+    t,
+    pos,
+    mask=None,
+    plane=None,
+    *,
+    config: FilterConfig = FilterConfig(),
+    spin=None,
+    mesh: Mesh | None = None,
+    gather: bool = True,
+) -> TrackResult:
+    """`track` with the batch axis split across the devices of `mesh` (default: `batch_mesh()`, all devices).
+
+    **Arguments:** as for `track`, plus
+
+    - `mesh`: a `Mesh` whose first axis the batch is split along.
+    - `gather`: on several hosts, bring every row back to every process (see the module notes).
+
+    **Returns:** a `TrackResult` equal to `track`'s, as NumPy arrays (one row per input row).
+    """
+    if plane is None:
+        raise ValueError("track needs a hitting plane (nx, ny, nz, d)")
+    out, status, counts, t0, dtype = _run(params, config, t, pos, mask, plane, spin, mesh, True, gather)
+    as_jax = lambda x: x if isinstance(x, jax.Array) else jnp.asarray(x)
+    res = _result(jax.tree.map(as_jax, out), as_jax(status), as_jax(counts), t0, dtype)
+    return res if not gather else jax.tree.map(lambda x: _host(x, n_rows(x), True), res)
+
+
+def sharded_ekf(
+    params: BallParams,
+    t,
+    pos,
+    mask=None,
+    *,
+    config: FilterConfig = FilterConfig(),
+    spin=None,
+    mesh: Mesh | None = None,
+    gather: bool = True,
+) -> EKFResult:
+    """`ekf` with the batch axis split across the devices of `mesh`; arguments as for `sharded_track`.
+
+    **Returns:** an `EKFResult` equal to `ekf`'s, as NumPy arrays.
+    """
+    out, status, _, _, _ = _run(params, config, t, pos, mask, None, spin, mesh, False, gather)
+    status = np.where(np.asarray(status) == TOO_SHORT, TOO_SHORT, OK)
+    return EKFResult(
+        state=out.state,
+        cov=out.state_cov,
+        spin=out.spin,
+        filtered=out.filtered,
+        accepted=out.accepted,
+        loglik=np.asarray(jnp.asarray(out.loglik).sum(axis=1)),
+        status=status,
+    )

@@ -1,0 +1,229 @@
+"""Calibration (issue 5): coefficient recovery on synthetic data, uncertainties, identifiability flags, the CLI.
+
+The recovery test makes a synthetic set with known, perturbed coefficients (one bounce per trajectory, 2 mm noise),
+starts 20% off and checks the issue's tolerances. It fits 48 trajectories to keep the suite short; the
+200-trajectory run of the README gives the same picture with ~2x smaller uncertainties.
+"""
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import calibration
+import ppjax
+from calibration import _coeffs, _data, _sim
+from ppjax._params import params_from_dict
+from ppjax._synth import generate
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+
+# Truth: the defaults perturbed by 3-10%; start: 20% off the truth (e_z down, to stay below 1).
+TRUTH = dict(
+    k_d=0.13 * 1.05, k_m=1e-3 * 0.9, e_z=0.9 * 1.03, a1=0.6 * 0.9, a2=0.6 * 1.1, b1=0.4 * 1.1, b2=0.4 * 0.9
+)
+START = dict(k_d=0.2, k_m=-0.2, a1=0.2, a2=-0.2, b1=0.2, b2=-0.2, e_z=-0.2)
+TOL = dict(k_d=0.03, k_m=0.03, e_z=0.02, a1=0.05, a2=0.05, b1=0.05, b2=0.05)
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return generate(60, params=params_from_dict(TRUTH), seed=3, noise_m=0.002)
+
+
+@pytest.fixture(scope="module")
+def recovery(synthetic):
+    init = params_from_dict({k: v * (1 + START[k]) for k, v in TRUTH.items()})
+    return calibration.fit(synthetic, init=init, steps=60, polish=15, holdout=0.2, seed=0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pieces
+
+
+def test_reparametrisation_round_trip_and_ranges():
+    start = {"k_d": 0.13, "a4": -0.008, "e_z": 0.9, "b1": -0.3, "meas_std": 0.002}
+    coefs = _coeffs.make_coefficients(tuple(start), start)
+    u = _coeffs.u_from_values(coefs, start)
+    np.testing.assert_allclose(
+        u[[0, 1, 4]], math.log(math.e - 1)
+    )  # scaled softplus: every one starts at 0.541
+    back = _coeffs.values_from_u([c.spec for c in coefs], [c.scale for c in coefs], jnp.asarray(u))
+    for name, value in start.items():
+        assert float(back[name]) == pytest.approx(value, rel=1e-12)
+    for c in coefs:  # any u maps inside the range
+        for x in (-50.0, 0.0, 50.0):
+            v = float(c.from_u(jnp.asarray(x)))
+            assert c.lo <= v <= c.hi
+    with pytest.raises(ValueError, match="outside its allowed range"):
+        _coeffs.make_coefficients(("e_z",), {"e_z": 1.1})[0].to_u(1.1)
+
+
+def test_parse_free_rejects_unknown_and_frozen_geometry():
+    assert _coeffs.parse_free("k_d, e_z") == ("k_d", "e_z")
+    with pytest.raises(ValueError, match="table_height"):
+        _coeffs.parse_free("k_d,table_height")
+    with pytest.raises(ValueError, match="repeated"):
+        _coeffs.parse_free(["k_d", "k_d"])
+
+
+def test_grid_simulation_matches_ppjax_simulate_and_refines_gaps():
+    params = ppjax.BallParams().astype(jnp.float64)
+    state0 = jnp.array([-1.5, 0.1, 0.25, 6.0, 0.2, 1.0])
+    spin0 = jnp.array([50.0, -300.0, 100.0])
+    times = jnp.linspace(0.0, 0.6, 121)
+    ref, ref_spin = ppjax.simulate(params, state0, spin0, times, max_step=0.01, n_steps=1)
+    got, got_spin, bounced = _sim.simulate_grid(params, state0, spin0, times)
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+    np.testing.assert_allclose(got_spin, ref_spin, atol=1e-9)
+    assert bool(bounced)
+    t = np.array([[0.0, 0.007, 0.05, 0.057]])
+    rt, rp, rm = _sim.refine_grid(t, np.ones((1, 4, 3)), np.ones((1, 4), bool), 0.01)
+    assert np.max(np.diff(rt[0])) <= 0.01 + 1e-12 and rm.sum() == 4 and rt[0, -1] == 0.057
+
+
+def test_prepare_orders_and_initial_states_track_the_truth(synthetic):
+    sub = synthetic.select(np.arange(10))
+    fd = _data.prepare(sub)
+    assert fd.spin_source == "truth" and fd.spin_known.all()
+    assert np.all(fd.t[:, 0] == 0) and np.all(np.diff(fd.t, axis=1) >= 0)
+    s0 = _data.initial_states(fd)
+    err = s0 - sub.true_state[:, 0]
+    assert np.max(np.abs(err[:, :3])) < 0.005  # 2 mm noise, 8 samples
+    assert np.max(np.abs(err[:, 3:])) < 0.5
+    train, held = _data.split(10, 0.2, seed=1)
+    assert len(held) == 2 and not set(train) & set(held)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Recovery (the issue's "done when"), uncertainty, report
+
+
+def test_recovers_the_coefficients_from_20_percent_off(recovery):
+    for name, truth in TRUTH.items():
+        c = recovery.coefficients[name]
+        assert c.before == pytest.approx(truth * (1 + START[name]))
+        rel = abs(c.after / truth - 1)
+        assert rel < TOL[name], f"{name}: {c.after:.5g} vs truth {truth:.5g} ({100 * rel:.2f}%)"
+        # The uncertainty is honest: the error is within 4 sigma and sigma is not absurdly large.
+        assert abs(c.after - truth) < 4 * c.sigma, f"{name}: error {c.after - truth:.3g}, sigma {c.sigma:.3g}"
+        assert c.sigma < 0.05 * abs(truth)
+        assert c.flag == "", f"{name}: {c.flag}"
+    assert recovery.loss_after < 0.6 < 5 < recovery.loss_before  # ~0.5 is the noise floor (z^2 / 2)
+    assert recovery.n_bounced >= len(recovery.names) - 3
+
+
+def test_holdout_error_improves_and_report_is_complete(recovery, tmp_path):
+    before, after = recovery.hit_before, recovery.hit_after
+    ok = np.isfinite(before.pos_pre) & np.isfinite(after.pos_pre)
+    assert ok.sum() >= 8
+    assert np.median(after.pos_pre[ok]) < np.median(before.pos_pre[ok])
+    assert np.median(after.pos_pre[ok]) < 0.01  # with the true spin held fixed, ~2 mm
+    text = recovery.report()
+    for name in TRUTH:
+        assert name in text
+    assert "held-out hitting-point error" in text and "->" in text
+    path = tmp_path / "fitted.json"
+    recovery.save(path)
+    loaded = ppjax.load_params(path)
+    assert float(loaded.k_d) == pytest.approx(recovery.coefficients["k_d"].after)
+    assert float(loaded.a3) == pytest.approx(0.008)  # frozen coefficients stay as they were
+
+
+def test_flags_rebound_terms_without_bounces_and_spin_terms_without_spin(synthetic):
+    # Only the flight before the bounce, and no spin known or fitted: the rebound coefficients cannot be seen, and
+    # with the spin held at zero k_m has nothing to act on.
+    sub = synthetic.select(np.arange(12))
+    mask = sub.mask.copy()
+    for i in range(len(sub)):
+        z = sub.true_state[i, :, 2]
+        first_low = int(np.argmax((z < 0.05) & mask[i]))
+        mask[i, first_low - 1 :] = False
+    pre = ppjax.Trajectories(t=sub.t, pos=sub.pos, mask=mask, names=sub.names)
+    res = calibration.fit(
+        pre, free="k_d,k_m,e_z,a1", steps=0, polish=4, profile=3, spin_source="none", spin_mode="fixed"
+    )
+    assert res.n_bounced == 0
+    for name in ("e_z", "a1"):
+        assert "no bounce" in res.coefficients[name].flag
+        assert res.coefficients[name].after == pytest.approx(res.coefficients[name].before)
+    assert "not determined" in res.coefficients["k_m"].flag
+    assert res.coefficients["k_d"].flag == ""
+    assert res.coefficients["k_d"].rel_sigma < 0.05
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# CLI and shipped files
+
+
+def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
+    from calibration.__main__ import main
+
+    path = tmp_path / "syn.npz"
+    ppjax.save_trajectories(synthetic, path)
+    init = tmp_path / "init.json"
+    init.write_text(json.dumps({k: v * (1 + START[k]) for k, v in TRUTH.items()}))
+    out = tmp_path / "out.json"
+    rc = main(
+        [
+            "fit",
+            str(path),
+            "--out",
+            str(out),
+            "--init",
+            str(init),
+            "--steps",
+            "60",
+            "--polish",
+            "15",
+            "--holdout",
+            "0.2",
+            "--seed",
+            "0",
+            "--json",
+            str(tmp_path / "rep.json"),
+        ]
+    )
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "adam" in text and "loss" in text and " s" in text  # progress with the elapsed time
+    assert "held-out hitting-point error" in text
+    fitted = ppjax.load_params(out)
+    assert abs(float(fitted.k_d) / TRUTH["k_d"] - 1) < TOL["k_d"]
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    assert set(rep["coefficients"]) == set(calibration.DEFAULT_FREE)
+    assert (
+        main(["fit", str(path), "--out", str(out), "--free", "k_d,table_x"]) == 2
+    )  # a clear error, no trace
+
+
+@pytest.mark.parametrize("name", ["params_spindoe.json", "params_mpi.json"])
+def test_shipped_fitted_files_are_physical(name):
+    path = ROOT / "data" / name
+    if not path.exists():
+        pytest.skip(f"{path} not produced yet")
+    p = ppjax.load_params(path)
+    assert 0.08 < float(p.k_d) < 0.2
+    assert 0 < float(p.k_m) < 5e-3
+    assert 0.6 < float(p.e_z) < 1.0
+    assert 0 < float(p.a1) < 1 and 0 < float(p.a2) < 1
+
+
+@pytest.mark.skipif(not (SHARED / "spindoe").exists(), reason="../shared/data/spindoe is not present")
+def test_spindoe_frame_file_matches_the_data():
+    frame = ppjax.load_params(ROOT / "data" / "params_spindoe_frame.json")
+    data = ppjax.load_trajectories(SHARED / "spindoe" / "trajectories")
+    z_min = np.array([data.pos[i][data.mask[i]][:, 2].min() for i in range(len(data))])
+    bounced = np.abs(z_min) < 0.02
+    assert float(frame.table_height + frame.ball_radius) == pytest.approx(
+        np.median(z_min[bounced]), abs=0.005
+    )
+
+
+def test_x64_is_restored_after_fit_api():
+    assert jax.config.jax_enable_x64  # conftest enables it; fit must not switch it off
