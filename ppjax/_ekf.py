@@ -25,7 +25,7 @@ from ._params import BallParams
 from ._physics import acceleration, step, step_lengths
 
 
-def cross_matrix(v: Float[Array, 3]) -> Float[Array, "3 3"]:
+def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
     """`M_w(v)` of eq. 7: `M_w(v) w = w x v` (rank 2: spin along `v` is unobservable from one sample)."""
     vx, vy, vz = v
     zero = jnp.zeros_like(vx)
@@ -36,7 +36,7 @@ def symmetrize(m: Array) -> Array:
     return 0.5 * (m + jnp.swapaxes(m, -1, -2))
 
 
-def transition(params: BallParams, x: Float[Array, 9], h: Array) -> tuple[Float[Array, 9], Bool[Array, ""]]:
+def transition(params: BallParams, x: Float[Array, "9"], h: Array) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """One step of length `h` of the joint state; returns `(x', bounced)`."""
     s, w, bounced = step(params, x[:6], x[6:], h)
     return jnp.concatenate([s, w]), bounced
@@ -134,7 +134,7 @@ def spd_solve(m: Array, b: Array) -> Array:
     return jnp.stack(x)
 
 
-def update(config: FilterConfig, x, cov, z: Float[Array, 3], use: Bool[Array, ""]):
+def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, ""]):
     """Measurement update with a position capture `z`, gated by chi-square; Joseph form.
 
     **Returns:** `(x, cov, accepted, nis, loglik, dv_cov)`: `nis` is the innovation's squared Mahalanobis

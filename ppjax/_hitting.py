@@ -34,8 +34,8 @@ def _net_blocks(params: BallParams, s0: Array, s1: Array) -> Bool[Array, ""]:
 def predict_hit(
     config: FilterConfig,
     params: BallParams,
-    plane: Float[Array, 4],
-    x: Float[Array, 9],
+    plane: Float[Array, "4"],
+    x: Float[Array, "9"],
     cov: Float[Array, "9 9"],
     t: Float[Array, ""],
 ):
@@ -111,11 +111,11 @@ def predict_hit(
 
 def fuse(
     forget: Float[Array, ""],
-    plane: Float[Array, 4],
-    h_bar: Float[Array, 4],
+    plane: Float[Array, "4"],
+    h_bar: Float[Array, "4"],
     c_bar: Float[Array, "4 4"],
     fused: Bool[Array, ""],
-    hit: Float[Array, 4],
+    hit: Float[Array, "4"],
     c_h: Float[Array, "4 4"],
     valid: Bool[Array, ""],
 ):

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
+
 def _scalar(default):
     return eqx.field(converter=jnp.asarray, default=default)
 
@@ -59,8 +60,8 @@ class BallParams(eqx.Module):
     e_w: Float[Array, ""] = _scalar(default=1.0)
     ball_radius: Float[Array, ""] = _scalar(default=0.02)
     table_height: Float[Array, ""] = _scalar(default=0.0)
-    table_x: Float[Array, 2] = eqx.field(converter=jnp.asarray, default=(-1.37, 1.37))
-    table_y: Float[Array, 2] = eqx.field(converter=jnp.asarray, default=(-0.7625, 0.7625))
+    table_x: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-1.37, 1.37))
+    table_y: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-0.7625, 0.7625))
     net_height: Float[Array, ""] = _scalar(default=0.1525)
 
     def astype(self, dtype) -> BallParams:

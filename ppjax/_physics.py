@@ -23,18 +23,19 @@ from jaxtyping import Array, Bool, Float
 from ._params import BallParams
 
 
-def safe_norm(v: Float[Array, 3]) -> Float[Array, ""]:
+
+def safe_norm(v: Float[Array, "3"]) -> Float[Array, ""]:
     """|v|, with a finite gradient (zero) at v = 0."""
     sq = jnp.sum(v * v)
     positive = sq > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
-def _gravity(params: BallParams, like: Array) -> Float[Array, 3]:
+def _gravity(params: BallParams, like: Array) -> Float[Array, "3"]:
     return jnp.zeros(3, like.dtype).at[2].set(params.g)
 
 
-def acceleration(params: BallParams, vel: Float[Array, 3], spin: Float[Array, 3]) -> Float[Array, 3]:
+def acceleration(params: BallParams, vel: Float[Array, "3"], spin: Float[Array, "3"]) -> Float[Array, "3"]:
     """Eq. 2 with the errata of NOTES.md item 1: `-k_d |v| v + k_m (w x v) - g e_z` [m/s^2]."""
     return -params.k_d * safe_norm(vel) * vel + params.k_m * jnp.cross(spin, vel) - _gravity(params, vel)
 
@@ -44,8 +45,8 @@ def _derivative(params, state, spin):
 
 
 def flight_step(
-    params: BallParams, state: Float[Array, 6], spin: Float[Array, 3], dt: Float[Array, ""]
-) -> Float[Array, 6]:
+    params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
+) -> Float[Array, "6"]:
     """Free flight (no table) over `dt` seconds by one classical Runge-Kutta 4 step."""
     k1 = _derivative(params, state, spin)
     k2 = _derivative(params, state + 0.5 * dt * k1, spin)
@@ -55,15 +56,15 @@ def flight_step(
 
 
 def euler_step(
-    params: BallParams, state: Float[Array, 6], spin: Float[Array, 3], dt: Float[Array, ""]
-) -> Float[Array, 6]:
+    params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
+) -> Float[Array, "6"]:
     """The paper's transition, eq. 3: `S[n] = A S[n-1] + B U`, i.e. one explicit Euler step of eq. 2."""
     vel = state[3:]
     return jnp.concatenate([state[:3] + dt * vel, vel + dt * acceleration(params, vel, spin)])
 
 
 def printed_transition_matrix(
-    params: BallParams, state: Float[Array, 6], spin: Float[Array, 3], dt: Float[Array, ""]
+    params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
 ) -> Float[Array, "6 6"]:
     """The matrix A of eq. 4 as printed: it treats |v| as a constant, so it is not the Jacobian of `euler_step`."""
     wx, wy, wz = spin
@@ -82,8 +83,8 @@ def printed_transition_matrix(
 
 
 def rebound(
-    params: BallParams, vel: Float[Array, 3], spin: Float[Array, 3]
-) -> tuple[Float[Array, 3], Float[Array, 3]]:
+    params: BallParams, vel: Float[Array, "3"], spin: Float[Array, "3"]
+) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
     """Eq. 5-6 (NOTES.md item 7): velocity and spin just after a bounce from those just before."""
     vx, vy, vz = vel
     wx, wy, wz = spin
@@ -138,8 +139,8 @@ def solve_event_time(event, flow, rate, tau0, dt, active, iters=0):
 
 
 def step(
-    params: BallParams, state: Float[Array, 6], spin: Float[Array, 3], dt: Float[Array, ""]
-) -> tuple[Float[Array, 6], Float[Array, 3], Bool[Array, ""]]:
+    params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
+) -> tuple[Float[Array, "6"], Float[Array, "3"], Bool[Array, ""]]:
     """One sample step over `dt`: flight, and the rebound at the impact instant located inside the step.
 
     The ball bounces when its centre comes down through `table_height + ball_radius` inside the table's extent;
@@ -186,13 +187,13 @@ def step_lengths(dt: Float[Array, ""], max_step: float, n_steps: int) -> Float[A
 
 def propagate(
     params: BallParams,
-    state: Float[Array, 6],
-    spin: Float[Array, 3],
+    state: Float[Array, "6"],
+    spin: Float[Array, "3"],
     dt: Float[Array, ""],
     *,
     max_step: float = 0.005,
     n_steps: int = 4,
-) -> tuple[Float[Array, 6], Float[Array, 3], Bool[Array, ""]]:
+) -> tuple[Float[Array, "6"], Float[Array, "3"], Bool[Array, ""]]:
     """Propagate over `dt` seconds by `step`s of at most `max_step` (see `step_lengths`).
 
     **Returns:** state and spin after `dt`, and whether the ball bounced on the way.
@@ -211,8 +212,8 @@ def propagate(
 
 def simulate(
     params: BallParams,
-    state0: Float[Array, 6],
-    spin0: Float[Array, 3],
+    state0: Float[Array, "6"],
+    spin0: Float[Array, "3"],
     times: Float[Array, " T"],
     *,
     max_step: float = 0.005,

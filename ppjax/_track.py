@@ -17,7 +17,7 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from ._config import FilterConfig
-from ._ekf import initial_state, predict, update
+from ._ekf import initial_state, inv3_spd, predict, update
 from ._hitting import fuse, predict_hit
 from ._params import BallParams
 from ._spin import rls_update
@@ -49,16 +49,16 @@ class Step(NamedTuple):
     state_cov: Float[Array, "... 6 6"]
     spin: Float[Array, "... 3"]  # spin estimate [rad/s]
     spin_cov: Float[Array, "... 3 3"]
-    filtered: Bool[Array, ...]  # the filter is initialised (state is an estimate)
-    accepted: Bool[Array, ...]  # this capture updated the filter
-    nis: Float[Array, ...]  # innovation's squared Mahalanobis distance (0 where none)
-    loglik: Float[Array, ...]  # innovation log-likelihood (0 where not accepted)
+    filtered: Bool[Array, "..."]  # the filter is initialised (state is an estimate)
+    accepted: Bool[Array, "..."]  # this capture updated the filter
+    nis: Float[Array, "..."]  # innovation's squared Mahalanobis distance (0 where none)
+    loglik: Float[Array, "..."]  # innovation log-likelihood (0 where not accepted)
     hit_raw: Float[Array, "... 4"]  # H_k: x, y, z [m], t [s] predicted from this state
     hit_raw_cov: Float[Array, "... 4 4"]  # c_h
-    hit_raw_valid: Bool[Array, ...]
+    hit_raw_valid: Bool[Array, "..."]
     hit: Float[Array, "... 4"]  # fused prediction H_bar
     hit_cov: Float[Array, "... 4 4"]  # C_h
-    hit_valid: Bool[Array, ...]
+    hit_valid: Bool[Array, "..."]
 
 
 class TrackResult(NamedTuple):
@@ -405,10 +405,10 @@ def track(
     t: Float[Array, "N T"],
     pos: Float[Array, "N T 3"],
     mask: Bool[Array, "N T"] | None = None,
-    plane: Float[Array, 4] | Float[Array, "N 4"] | None = None,
+    plane: Float[Array, "4"] | Float[Array, "N 4"] | None = None,
     *,
     config: FilterConfig = FilterConfig(),
-    spin: Float[Array, 3] | Float[Array, "N 3"] | None = None,
+    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
 ) -> TrackResult:
     """Run the whole algorithm over a batch of trajectories: EKF, spin, hitting point and its fusion.
 
@@ -453,7 +453,7 @@ def ekf(
     mask: Bool[Array, "N T"] | None = None,
     *,
     config: FilterConfig = FilterConfig(),
-    spin: Float[Array, 3] | Float[Array, "N 3"] | None = None,
+    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
 ) -> EKFResult:
     """Part A alone over a batch: filtered states and covariances at every capture (spin as in `config`).
 
@@ -478,7 +478,7 @@ def ekf(
 class Prediction(NamedTuple):
     """What `Tracker.update` returns: the fused hitting point and the filter's view of the ball."""
 
-    hit: Float[Array, 4]  # fused x, y, z [m], t [s] (the input's clock): float64 NumPy, whatever the dtype
+    hit: Float[Array, "4"]  # fused x, y, z [m], t [s] (the input's clock): float64 NumPy, whatever the dtype
     hit_cov: Float[Array, "4 4"]
     valid: Bool[Array, ""]
     step: Step  # everything else about this capture (hit times in the tracker's own clock)
