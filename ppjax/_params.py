@@ -14,7 +14,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
-
 def _scalar(default):
     return eqx.field(converter=jnp.asarray, default=default)
 

@@ -23,7 +23,6 @@ from jaxtyping import Array, Bool, Float
 from ._params import BallParams
 
 
-
 def safe_norm(v: Float[Array, "3"]) -> Float[Array, ""]:
     """|v|, with a finite gradient (zero) at v = 0."""
     sq = jnp.sum(v * v)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
 
 from ._ekf import cross_matrix, spd_solve, symmetrize
 from ._params import BallParams

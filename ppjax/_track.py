@@ -17,7 +17,7 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from ._config import FilterConfig
-from ._ekf import initial_state, inv3_spd, predict, update
+from ._ekf import initial_state, predict, update
 from ._hitting import fuse, predict_hit
 from ._params import BallParams
 from ._spin import rls_update

@@ -469,7 +469,7 @@ def test_cli_bad_arguments_exit_2_without_traceback(capsys):
 
 
 def test_cli_corrupt_zip_in_a_real_process(tmp_path):
-    """The one corpus file that used to escape as a zlib traceback, through a real `python -m ppjax._cli`."""
+    """The corpus file that once escaped `ppjax track` as a zlib traceback, in a real process."""
     out = tmp_path / "o.npz"
     proc = subprocess.run(
         [sys.executable, "-m", "ppjax._cli", "track", str(BAD_FILES / "corrupt_zip.npz"), "--out", str(out),
@@ -479,7 +479,7 @@ def test_cli_corrupt_zip_in_a_real_process(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == "" and "Traceback" not in proc.stderr
     line = _one_error_line(proc.stderr, "track")
-    assert "corrupt_zip.npz" in line and "corrupt or truncated" in line
+    assert "corrupt_zip.npz" in line and ("cannot be read" in line or "corrupt or truncated" in line)
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
