@@ -4,18 +4,16 @@ Every free coefficient `c` is optimised as an unconstrained number `u`:
 
 - a positive coefficient (`k_d`, `k_m`, `g`, `a3`, `b4`, the noise levels) as `c = s * softplus(u)`, with the
   scale `s` fixed at the starting value, so that `u` starts at `softplus^-1(1) = 0.541` for every one of them
-  and a
-  step in `u` is a *relative* change of `c` (the units of `k_m` ~1e-3 and `b4` ~30 do not matter to the
+  and a step in `u` is a *relative* change of `c` (the units of `k_m` ~1e-3 and `b4` ~30 do not matter to the
   optimiser);
 - a negative one (`a4`, `b3`) as `c = -s * softplus(u)`;
-- a bounded one (`a1`, `a2`, `e_z` in (0, 1); `b1`, `b2` in (-1, 1); `e_w` in (0, 1.2)) as
-  `c = lo + (hi - lo) * sigmoid(u)`.
+- a bounded one (`a1`, `a2`, `e_z` in (0, 1); `b1`, `b2` in (-1, 1); `e_w` in (0, 1.2)) as `c = lo + (hi - lo)
+  * sigmoid(u)`.
 
 The ranges are those of the friction model of Nakashima et al. 2010 (NOTES.md): velocity retention and normal
-restitution below 1, spin retention `1 - 3 alpha / 2` in (-1, 1), friction couplings with the signs
-`a3 > 0, a4 < 0, b3 < 0, b4 > 0`. `e_w` (spin about the normal) is allowed slightly above 1 so that its
-default of 1
-is inside the range.
+restitution below 1, spin retention `1 - 3 alpha / 2` in (-1, 1), friction couplings with the signs `a3 > 0,
+a4 < 0, b3 < 0, b4 > 0`. `e_w` (spin about the normal) is allowed slightly above 1 so that its default of 1 is
+inside the range.
 """
 
 from __future__ import annotations
@@ -102,11 +100,19 @@ class Coefficient:
 
     def dvalue_du(self, u: float) -> float:
         """d coefficient / d u at `u` (for mapping a covariance from u to the coefficient)."""
+        s = _sigmoid(u)
         if self.kind in ("positive", "negative"):
             sign = 1.0 if self.kind == "positive" else -1.0
-            return sign * self.scale / (1.0 + math.exp(-u))
-        s = 1.0 / (1.0 + math.exp(-u))
+            return sign * self.scale * s
         return (self.hi - self.lo) * s * (1.0 - s)
+
+
+def _sigmoid(u: float) -> float:
+    """1 / (1 + exp(-u)) without overflow for any float."""
+    if u >= 0:
+        return 1.0 / (1.0 + math.exp(-u))
+    e = math.exp(u)
+    return e / (1.0 + e)
 
 
 def transform(kind: str, lo: float, hi: float, scale, u):

@@ -53,8 +53,7 @@ def known_spin(traj: Trajectories, source: str = "auto") -> tuple[np.ndarray | N
     """The spins to use as known, and their source.
 
     `"auto"`: the set's measured `spin` (spindoe) if it has one, else a synthetic set's `true_spin`, else
-    none.
-    Rows that are NaN count as unknown.
+    none. Rows that are NaN count as unknown.
     """
     if source not in SPIN_SOURCES:
         raise ValueError(f"spin source must be one of {SPIN_SOURCES}, got {source!r}")
@@ -111,10 +110,8 @@ def initial_states(data: FitData, n_samples: int = INIT_SAMPLES, tol: float = 0.
     """(N, 6) initial position and velocity at each trajectory's first sample, from the data.
 
     A quadratic in time fitted per axis to the first `n_samples` valid samples; while a fitted sample misses
-    by more
-    than `tol` [m] (a bounce, an outlier among them), the last sample is dropped, down to 4 samples. The
-    constant
-    and linear terms are the position and velocity at t = 0.
+    by more than `tol` [m] (a bounce, an outlier among them), the last sample is dropped, down to 4 samples.
+    The constant and linear terms are the position and velocity at t = 0.
     """
     out = np.zeros((len(data), 6))
     for i in range(len(data)):

@@ -1,22 +1,17 @@
 """The EKF innovation log-likelihood per trajectory, differentiable, with a work-around for a NaN gradient.
 
 `ppjax.ekf(...).loglik` is the quantity. Its gradient with respect to the coefficients is NaN in the core as
-it
-stands: `ppjax._track._capture_step` evaluates `ppjax._ekf.initial_state` at every capture, also while the
+it stands: `ppjax._track._capture_step` evaluates `ppjax._ekf.initial_state` at every capture, also while the
 buffer of the first `n_init` captures is not full, when its design matrix is singular (buffered times all 0 at
 the first capture); `info_inv = adjugate / det` is then inf/NaN, and although `jnp.where(start, x0, x)`
-discards
-the value, reverse mode multiplies the zero cotangent by it: 0 * NaN = NaN (the "double where" rule). The loss
-values are right; only the gradient breaks.
+discards the value, reverse mode multiplies the zero cotangent by it: 0 * NaN = NaN (the "double where" rule).
+The loss values are right; only the gradient breaks.
 
 Work-around (values unchanged): while tracing the likelihood, `initial_state` is given regular placeholder
-times
-where the buffered ones are not strictly increasing, which is exactly where the caller discards its result.
-The
-batch function is traced through `_run_batch.__wrapped__`, so the core's own jit cache (possibly traced
-unpatched
-by another caller with the same shapes) is not reused. Once the core guards the determinant, this module can
-go.
+times where the buffered ones are not strictly increasing, which is exactly where the caller discards its
+result. The batch function is traced through `_run_batch.__wrapped__`, so the core's own jit cache (possibly
+traced unpatched by another caller with the same shapes) is not reused. Once the core guards the determinant,
+this module can go.
 """
 
 from __future__ import annotations

@@ -5,13 +5,11 @@ recorded data, the crossing interpolated linearly between the two captures on ei
 paper's rule). Without a plane, each trajectory gets one by the rule of `ppjax evaluate`
 (`ppjax._evaluate.plane_rule`: perpendicular to the table's long axis, facing the travel, through the captured
 ball 0.15 s after its first bounce). `ppjax.track` runs on the captures up to that crossing, and its fused
-prediction `H_bar` is scored
-at two moments:
+prediction `H_bar` is scored at two moments:
 
 - `pre_bounce`: at the last capture before the bounce (the prediction relies on the rebound model: the
   calibration of e_z, a_i, b_i shows here). The bounce is where the true height (synthetic) has its first
-  local
-  minimum within 5 cm of the contact height, or for recorded data the bounce capture of `ppjax evaluate`
+  local minimum within 5 cm of the contact height, or for recorded data the bounce capture of `ppjax evaluate`
   (`ppjax._evaluate.find_bounce`); the capture before it counts as the last one before the bounce.
 - `final`: at the last capture before the crossing (little left to predict: a check on the flight model).
 
@@ -37,8 +35,7 @@ class HitErrors:
       bounce.
     - `pos_final`, `t_final`: (N,) the same at the last capture before the crossing.
     - `reason`: (N,) `""` where scored, else why not (no crossing in the captures, no bounce before it, no
-      valid
-      prediction).
+      valid prediction).
     """
 
     pos_pre: np.ndarray

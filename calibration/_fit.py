@@ -4,26 +4,29 @@ Pipeline of the trajectory-fit loss (`loss="fit"`):
 
 1. Data: valid samples first, each trajectory on its own clock, gaps refined (`_data.prepare`); initial states
    from a quadratic fit of the first samples, spins from the known (measured or synthetic-truth) spin, else 0.
-2. Nuisances profiled at the initial coefficients (Levenberg-Marquardt per trajectory): "loss before" is the best
-   the initial coefficients can do, so before/after compare coefficients, not initial-state guesses.
-3. Adam (optax) on everything, coefficients and nuisances, `steps` steps with a warmup + cosine schedule. Why Adam:
-   its per-coordinate normalisation makes one learning rate fit unknowns of very different sizes (positions in cm,
-   spins in hundreds of rad/s, coefficients in unconstrained units), and it tolerates the kinks of the robust loss
-   and of bounces that appear or vanish at the table edge. The warmup keeps its first, badly normalised steps small;
-   the cosine decay lets it settle instead of jittering around the optimum.
-4. Trajectories the model cannot fit at all (per-sample loss over `trim` times the median: a bounce at the table
-   edge that the simulation misses, a ball hitting the net or the edge) are left out, named in the report.
+2. Nuisances profiled at the initial coefficients (Levenberg-Marquardt per trajectory): "loss before" is the
+   best the initial coefficients can do, so before/after compare coefficients, not initial-state guesses.
+3. Adam (optax) on everything, coefficients and nuisances, `steps` steps with a warmup + cosine schedule. Why
+   Adam: its per-coordinate normalisation makes one learning rate fit unknowns of very different sizes
+   (positions in cm, spins in hundreds of rad/s, coefficients in unconstrained units), and it tolerates the
+   kinks of the robust loss and of bounces that appear or vanish at the table edge. The warmup keeps its
+   first, badly normalised steps small; the cosine decay lets it settle instead of jittering around the
+   optimum.
+4. Trajectories the model cannot fit at all (per-sample loss over `trim` times the median: a bounce at the
+   table edge that the simulation misses, a ball hitting the net or the edge) are left out, named in the
+   report.
 5. Polish by Levenberg-Marquardt (Gauss-Newton on the IRLS-weighted residuals, the nuisances eliminated by the
-   Schur complement): near the optimum the problem is a smooth least squares, where Gauss-Newton converges in a
-   few steps to a precision that first-order methods reach only after thousands.
+   Schur complement): near the optimum the problem is a smooth least squares, where Gauss-Newton converges in
+   a few steps to a precision that first-order methods reach only after thousands.
 6. Uncertainty from the curvature at the optimum with the nuisances profiled out (the Schur complement of the
    Gauss-Newton information): the Laplace value `sigma_laplace` (independent noise, scale estimated from the
-   residuals) and the per-trajectory sandwich `sigma_robust` (a linearised bootstrap over trajectories: it holds
-   when residuals within a trajectory are correlated, i.e. when the model is imperfect, as on real data). The
-   reported sigma is the larger one.
+   residuals) and the per-trajectory sandwich `sigma_robust` (a linearised bootstrap over trajectories: it
+   holds when residuals within a trajectory are correlated, i.e. when the model is imperfect, as on real
+   data). The reported sigma is the larger one.
 
 With `loss="nll"` the loss is the EKF's innovation negative log-likelihood (no nuisances; the filter's noise
-levels can be free too), Adam then damped Newton (Hessian by forward-over-reverse), the same two uncertainties.
+levels can be free too), Adam then damped Newton (Hessian by central differences of the gradient), the same two
+uncertainties.
 """
 
 from __future__ import annotations
@@ -62,7 +65,8 @@ NUISANCE_LR = 0.1
 
 @dataclasses.dataclass(frozen=True)
 class CoefficientFit:
-    """One free coefficient: start, fitted value, uncertainties (1 sigma) and what the data can say about it."""
+    """One free coefficient: start, fitted value, uncertainties (1 sigma) and what the data can say about
+    it."""
 
     name: str
     before: float
@@ -79,7 +83,8 @@ class CoefficientFit:
 
 @dataclasses.dataclass(eq=False)
 class FitResult:
-    """What `fit` returns. `params` (and, for `loss="nll"`, `config`) are the fitted model; `save` writes it."""
+    """What `fit` returns. `params` (and, for `loss="nll"`, `config`) are the fitted model; `save` writes
+    it."""
 
     params: ppjax.BallParams
     init_params: ppjax.BallParams
@@ -150,10 +155,11 @@ def _as_trajectories(data) -> ppjax.Trajectories:
 
 
 def _uncertainty(info: np.ndarray, scores: np.ndarray, scale: float, dvdu: np.ndarray):
-    """Laplace and sandwich standard deviations in coefficient units, the correlation, and degenerate directions.
+    """Laplace and sandwich standard deviations in coefficient units, the correlation, and degenerate
+    directions.
 
-    `info` (k, k) is the information in the unconstrained coordinates (curvature of the loss), `scores` (N, k) the
-    per-trajectory gradients, `scale` the residual variance factor of the Laplace value, `dvdu` (k,) the
+    `info` (k, k) is the information in the unconstrained coordinates (curvature of the loss), `scores` (N, k)
+    the per-trajectory gradients, `scale` the residual variance factor of the Laplace value, `dvdu` (k,) the
     coefficient's derivative with respect to its unconstrained variable.
     """
     k = info.shape[0]
@@ -209,10 +215,10 @@ EVAL_SPIN = ("auto", "fixed", "default", "both")
 def _eval_configs(eval_spin, eval_config, known, measured):
     """The tracker settings the held-out error is scored with: `[(label, config, spin), ...]`.
 
-    - "spin fixed at the known spin": `spin_mode="fixed"` at the spin the fit knew (measured or synthetic truth),
-      so that the coefficients, not the spin estimate, decide the prediction;
-    - "default tracker": `FilterConfig()` (spin estimated in the EKF state) with the set's measured spin, if any,
-      as its prior (what `ppjax track` does), never a synthetic truth.
+    - "spin fixed at the known spin": `spin_mode="fixed"` at the spin the fit knew (measured or synthetic
+      truth), so that the coefficients, not the spin estimate, decide the prediction;
+    - "default tracker": `FilterConfig()` (spin estimated in the EKF state) with the set's measured spin, if
+      any, as its prior (what `ppjax track` does), never a synthetic truth.
     """
     if eval_spin not in EVAL_SPIN:
         raise ValueError(f"eval_spin must be one of {EVAL_SPIN}, got {eval_spin!r}")
@@ -254,11 +260,13 @@ def fit(
     eval_spin: str = "auto",
     progress: Callable[[str], None] | bool | None = None,
 ) -> FitResult:
-    """Fit the free coefficients of `init` to trajectories; every other coefficient (and the table) stays frozen.
+    """Fit the free coefficients of `init` to trajectories; every other coefficient (and the table) stays
+    frozen.
 
     **Arguments:**
 
-    - `data`: a `ppjax.Trajectories`, a path `ppjax.load_trajectories` reads, or a list of them (concatenated).
+    - `data`: a `ppjax.Trajectories`, a path `ppjax.load_trajectories` reads, or a list of them
+      (concatenated).
     - `init`: the starting `BallParams` (or a JSON path); it also carries the frame: table height and extent.
     - `free`: names to fit (tuple or "k_d,k_m,..."); default `k_d, k_m, a1, a2, b1, b2, e_z`. The noise levels
       `meas_std, accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be free with `loss="nll"`.
@@ -276,10 +284,10 @@ def fit(
       known spin where there is one, else `"rls"`). The gate is off by default: gated captures make the
       likelihood piecewise.
     - `holdout`, `seed`: the fraction of trajectories held out (never fitted) and the seed of the split; the
-      held-out hitting-point error is scored with the initial and the fitted coefficients on `plane` (default the
-      set's own, else a plane per trajectory by the rule of `ppjax evaluate`). `eval_spin`: the tracker's spin
-      there: `"fixed"` at the known spin, `"default"` (`eval_config`, default `FilterConfig()`, spin estimated),
-      `"both"`, or `"auto"` (fixed where a spin is known, else default).
+      held-out hitting-point error is scored with the initial and the fitted coefficients on `plane` (default
+      the set's own, else a plane per trajectory by the rule of `ppjax evaluate`). `eval_spin`: the tracker's
+      spin there: `"fixed"` at the known spin, `"default"` (`eval_config`, default `FilterConfig()`, spin
+      estimated), `"both"`, or `"auto"` (fixed where a spin is known, else default).
     - `trim`: leave out trajectories whose loss per residual exceeds `trim` times the median (0: keep all).
     - `rel_tol`: a coefficient with sigma / |value| above it is flagged as poorly determined.
     - `max_interval`: longest integration step of the trajectory fit [s] (longer gaps are split).

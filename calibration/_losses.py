@@ -1,17 +1,20 @@
-"""The two losses, as pure functions of the unconstrained coefficients (and, for the trajectory fit, the nuisances).
+"""The two losses, as pure functions of the unconstrained coefficients (and, for the trajectory fit, the
+nuisances).
 
-(a) Trajectory fit. Trajectory i is simulated (`ppjax.simulate`, bounce located inside the step) from its own
-    initial state and spin, the nuisance parameters `s_i = s0_i + scale * nu_i` (position scale 1 cm, velocity
-    0.1 m/s, spin 10 rad/s: the optimiser works on numbers of order one), and compared with its captures:
+(a) Trajectory fit. Trajectory i is simulated (`_sim.simulate_grid`: `ppjax.step` per sample interval, bounce
+    located inside the step) from its own initial state and spin, the nuisance parameters `s_i = s0_i + scale
+    * nu_i` (position scale 1 cm, velocity 0.1 m/s, spin 10 rad/s: the optimiser works on numbers of order
+    one), and compared with its captures:
 
         F = sum_i sum_{valid samples, axes} rho(r / meas_std)  +  sum_i |(w_i - w_known_i) / spin_std|^2 / 2
 
-    with `rho` the Huber (or Cauchy) function of the residual in units of the camera noise; the second term is the
-    Gaussian prior of a measured spin (`spin_mode="prior"`); `"fixed"` holds the spin at the measured value,
-    `"free"` fits it without a prior. F is a negative log-likelihood up to constants, so its curvature at the
-    optimum is an information matrix.
+    with `rho` the Huber (or Cauchy) function of the residual in units of the camera noise; the second term is
+    the Gaussian prior of a measured spin (`spin_mode="prior"`); `"fixed"` holds the spin at the measured
+    value, `"free"` fits it without a prior. F is a negative log-likelihood up to constants, so its curvature
+    at the optimum is an information matrix.
 
-(b) EKF likelihood: `F = -sum_i ekf(...).loglik_i`, the innovations' Gaussian negative log-likelihood, with the
+(b) EKF likelihood: `F = -sum_i ekf(...).loglik_i`, the innovations' Gaussian negative log-likelihood, with
+the
     filter's noise levels fittable too. No nuisance: the filter estimates the states itself.
 """
 
@@ -53,7 +56,8 @@ def irls_weight(z, kind: str, delta: float):
 
 
 class TrajectoryFit(eqx.Module):
-    """The trajectory-fit loss: the frozen coefficients and the free ones' scales (arrays), settings (static)."""
+    """The trajectory-fit loss: the frozen coefficients and the free ones' scales (arrays), settings
+    (static)."""
 
     base: ppjax.BallParams
     scales: jax.Array  # (k,) softplus scales of the free coefficients
@@ -106,7 +110,8 @@ class TrajectoryFit(eqx.Module):
         return jnp.sum(rho(z, self.robust, self.delta)) + 0.5 * jnp.sum(prior**2)
 
     def per_traj_loss(self, u, nu, batch):
-        """Each trajectory's loss (N,), unweighted; `batch` = (s0, t, pos, mask, spin_known, known, weight)."""
+        """Each trajectory's loss (N,), unweighted; `batch` = (s0, t, pos, mask, spin_known, known,
+        weight)."""
         return jax.vmap(self.traj_loss, in_axes=(None, 0, 0, 0, 0, 0, 0, 0))(u, nu, *batch[:6])
 
     def total_loss(self, u, nu, batch):
@@ -116,9 +121,9 @@ class TrajectoryFit(eqx.Module):
     def blocks(self, u, nu, batch):
         """Per-trajectory Gauss-Newton blocks at (u, nu), IRLS-weighted, times the trajectory's weight.
 
-        **Returns:** `(A, B, C, g_u, g_nu, loss, bounced)`: A (N, k, k) = J_u^T W J_u, B (N, k, d) = J_u^T W J_nu,
-        C (N, d, d) = J_nu^T W J_nu, the gradients (N, k), (N, d) of each trajectory's loss, its loss (N,), and
-        whether its simulation bounced (N,).
+        **Returns:** `(A, B, C, g_u, g_nu, loss, bounced)`: A (N, k, k) = J_u^T W J_u, B (N, k, d) = J_u^T W
+        J_nu, C (N, d, d) = J_nu^T W J_nu, the gradients (N, k), (N, d) of each trajectory's loss, its loss
+        (N,), and whether its simulation bounced (N,).
         """
         k = u.shape[0]
 

@@ -2,8 +2,8 @@
 
 This is `ppjax.simulate(..., n_steps=1)` (the same RK4 step with the impact located inside it), written as one
 `lax.scan` so that its reverse-mode gradient is about 40% cheaper on CPU than the nested scans of `simulate`.
-Intervals longer than `max_interval` (dropped frames) are split beforehand by `refine_grid`, which inserts masked
-sample times, so no single RK4 step is long (RK4 at 10 ms is accurate to ~1e-6 m over a trajectory).
+Intervals longer than `max_interval` (dropped frames) are split beforehand by `refine_grid`, which inserts
+masked sample times, so no single RK4 step is long (RK4 at 10 ms is accurate to ~1e-6 m over a trajectory).
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ import ppjax
 
 
 def simulate_grid(params, state0, spin0, times):
-    """States (T, 6) and spins (T, 3) at `times` from `state0`, `spin0` at `times[0]`, and whether it bounced."""
+    """States (T, 6) and spins (T, 3) at `times` from `state0`, `spin0` at `times[0]`, and whether it
+    bounced."""
 
     def body(carry, dt):
         s, w = carry

@@ -1,7 +1,8 @@
-"""The optimisers: Adam (optax) over everything, then Levenberg-Marquardt polish, and the curvature at the optimum.
+"""The optimisers: Adam (optax) over everything, then Levenberg-Marquardt polish, and the curvature at the
+optimum.
 
-The jitted pieces take the loss object (an `eqx.Module`: arrays traced, settings static) as an argument, so one
-compilation serves every fit with the same shapes and settings.
+The jitted pieces take the loss object (an `eqx.Module`: arrays traced, settings static) as an argument, so
+one compilation serves every fit with the same shapes and settings.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import optax
 
 
 def schedule(steps: int, lr: float, warmup_frac: float = 0.05, end_frac: float = 0.01):
-    """Linear warmup over the first `warmup_frac` of the steps to `lr`, then cosine decay to `end_frac * lr`."""
+    """Linear warmup over the first `warmup_frac` of the steps to `lr`, then cosine decay to `end_frac *
+    lr`."""
     warmup = max(1, int(round(warmup_frac * steps)))
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
@@ -63,13 +65,13 @@ def adam(
 ):
     """`steps` Adam updates of the pytree `x0` on `value_and_grad(x) -> (loss, grad)`.
 
-    `factors`: a pytree like `x0` of numbers that scale each leaf's learning rate (None: all 1). The trajectory fit
-    moves its nuisances at a tenth of the coefficients' rate: Adam's normalised steps have about the same size in
-    every coordinate, also in those already at their optimum (the profiled nuisances), where full-size steps would
-    only add jitter.
+    `factors`: a pytree like `x0` of numbers that scale each leaf's learning rate (None: all 1). The
+    trajectory fit moves its nuisances at a tenth of the coefficients' rate: Adam's normalised steps have
+    about the same size in every coordinate, also in those already at their optimum (the profiled nuisances),
+    where full-size steps would only add jitter.
 
-    **Returns:** `(x, history)`: the iterate with the lowest loss seen (Adam does not decrease monotonically) and
-    `[(step, loss / n_obs, elapsed_s), ...]`.
+    **Returns:** `(x, history)`: the iterate with the lowest loss seen (Adam does not decrease monotonically)
+    and `[(step, loss / n_obs, elapsed_s), ...]`.
     """
     opt = optax.adam(schedule(steps, lr))
     state = opt.init(x0)
@@ -192,12 +194,14 @@ def _per_traj_loss(prob, u, nu, batch):
 
 @jax.jit
 def _nuisance_direction(c, gn, lam):
-    """Per-trajectory damped Gauss-Newton step of the nuisances alone, each with its own damping `lam` (N,)."""
+    """Per-trajectory damped Gauss-Newton step of the nuisances alone, each with its own damping `lam`
+    (N,)."""
     return -jnp.linalg.solve(_damped(c, lam[:, None]), gn[..., None])[..., 0]
 
 
 def profile_nuisance(prob, u, nu, batch, iters: int, *, progress=None, n_obs=1, label="nuisance"):
-    """Fit the nuisances with the coefficients held at `u`: Levenberg-Marquardt per trajectory, each with its own
+    """Fit the nuisances with the coefficients held at `u`: Levenberg-Marquardt per trajectory, each with its
+    own
     damping and acceptance (independent problems given `u`). **Returns:** `(nu, loss)`."""
     lam = np.full(nu.shape[0], 1e-3)
     losses = np.asarray(_per_traj_loss(prob, u, nu, batch))
@@ -221,8 +225,8 @@ def fit_curvature(prob, u, nu, batch, n_obs: int):
     """Information about the free coefficients at (u, nu), nuisances profiled out (Schur complement).
 
     **Returns:** `(s, scores, scale, bounced)`: the reduced Gauss-Newton information `s` (k, k) in the
-    unconstrained coordinates, the per-trajectory reduced scores (N, k), the residual variance factor
-    `sum w z^2 / (n - p)` (1 when the noise is as assumed), and which trajectories bounced (N,).
+    unconstrained coordinates, the per-trajectory reduced scores (N, k), the residual variance factor `sum w
+    z^2 / (n - p)` (1 when the noise is as assumed), and which trajectories bounced (N,).
     """
     a, b, c, gu, gn, losses, bounced = (np.asarray(x) for x in _blocks(prob, u, nu, batch))
     k = a.shape[-1]
@@ -249,18 +253,44 @@ def _irls(prob, z):
 # Newton polish and curvature for the EKF likelihood
 
 
-@eqx.filter_jit
-def _nll_hessian(prob, u, batch):
-    return jax.hessian(prob.total_loss)(u, batch)
+# Second derivatives of the EKF likelihood by central differences of its (jitted) gradient, and per-trajectory
+# scores by central differences of the per-trajectory losses: no second compile of the filter's reverse mode
+# (forward-over-reverse through the EKF takes minutes to compile on a small CPU). The step is 1e-4 in the
+# unconstrained coordinates (a 0.01% change of a coefficient): the error is ~1e-8 relative in float64.
+FD_STEP = 1e-4
 
 
 @eqx.filter_jit
-def _nll_scores(prob, u, batch):
-    return jax.jacfwd(prob.per_traj_loss)(u, batch)
+def _nll_per_traj(prob, u, batch):
+    return prob.per_traj_loss(u, batch)
+
+
+def _nll_hessian(prob, u, batch, h=FD_STEP):
+    k = u.shape[0]
+    cols = []
+    for j in range(k):
+        e = jnp.zeros_like(u).at[j].set(h)
+        gp = np.asarray(_nll_value_and_grad(prob, u + e, batch)[1])
+        gm = np.asarray(_nll_value_and_grad(prob, u - e, batch)[1])
+        cols.append((gp - gm) / (2 * h))
+    hess = np.stack(cols, axis=1)
+    return 0.5 * (hess + hess.T)
+
+
+def _nll_scores(prob, u, batch, h=FD_STEP):
+    k = u.shape[0]
+    cols = []
+    for j in range(k):
+        e = jnp.zeros_like(u).at[j].set(h)
+        lp = np.asarray(_nll_per_traj(prob, u + e, batch))
+        lm = np.asarray(_nll_per_traj(prob, u - e, batch))
+        cols.append((lp - lm) / (2 * h))
+    return np.stack(cols, axis=1)
 
 
 def newton(prob, u, batch, iters: int, *, progress=None, n_obs=1, tol=1e-10, label="newton"):
-    """Damped Newton steps on the EKF likelihood (Hessian by forward-over-reverse); **returns** `(u, loss, hist)`."""
+    """Damped Newton steps on the EKF likelihood (Hessian by differences of the gradient); **returns** `(u, loss,
+    hist)`."""
     lam = 1e-3
     loss = float(_nll_loss(prob, u, batch))
     history = []

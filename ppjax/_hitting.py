@@ -136,6 +136,9 @@ def fuse(
     gain = spd_solve(c_s, c_bar).T  # c_bar c_s^-1 (both symmetric)
     h_new = h_bar + gain @ (hit - h_bar)
     c_new = symmetrize((jnp.eye(4, dtype=hit.dtype) - gain) @ c_bar)
+    # Keep the exactly-known normal direction at zero variance: rounding would otherwise let it drift (float32).
+    proj = jnp.eye(4, dtype=hit.dtype) - jnp.outer(normal, normal)
+    c_new = proj @ c_new @ proj
     h_new = jnp.where(fused, h_new, hit)
     c_new = jnp.where(fused, c_new, c_h)
     return jnp.where(valid, h_new, h_bar), jnp.where(valid, c_new, c_bar), fused | valid

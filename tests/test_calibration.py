@@ -1,7 +1,8 @@
-"""Calibration (issue 5): coefficient recovery on synthetic data, uncertainties, identifiability flags, the CLI.
+"""Calibration (issue 5): coefficient recovery on synthetic data, uncertainties, identifiability flags, the
+CLI.
 
-The recovery test makes a synthetic set with known, perturbed coefficients (one bounce per trajectory, 2 mm noise),
-starts 20% off and checks the issue's tolerances. It fits 48 trajectories to keep the suite short; the
+The recovery test makes a synthetic set with known, perturbed coefficients (one bounce per trajectory, 2 mm
+noise), starts 20% off and checks the issue's tolerances. It fits 48 trajectories to keep the suite short; the
 200-trajectory run of the README gives the same picture with ~2x smaller uncertainties.
 """
 
@@ -136,7 +137,8 @@ def test_holdout_error_improves_and_report_is_complete(recovery, tmp_path):
 
 
 def test_flags_rebound_terms_without_bounces_and_spin_terms_without_spin(synthetic):
-    # Only the flight before the bounce, and no spin known or fitted: the rebound coefficients cannot be seen, and
+    # Only the flight before the bounce, and no spin known or fitted: the rebound coefficients cannot be
+    # seen, and
     # with the spin held at zero k_m has nothing to act on.
     sub = synthetic.select(np.arange(12))
     mask = sub.mask.copy()

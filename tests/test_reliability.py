@@ -894,12 +894,6 @@ def test_tracker_long_track_float32_state_covariances(long_track32):
     assert np.all(eig[:, 0] >= -1e-5 * eig[:, -1])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug in _hitting.fuse: in float32 the fused C_h's variance along the plane normal (0 in "
-    "theory) drifts negative and grows (-1e-12 after 230 fusions, -1.4 m^2 after 470), until spd_solve's "
-    "Cholesky sees a negative pivot: C_h and H become inf/NaN while hit_valid stays True",
-)
 def test_tracker_long_track_float32_fused_covariance(long_track32):
     s, hit = long_track32
     v = s.hit_valid
@@ -956,9 +950,9 @@ NOISE_LEAVES = ("meas_std", "accel_std", "spin_std", "spin_prior_std", "rebound_
 
 @pytest.mark.xfail(
     strict=True,
-    reason="core bug: _ekf.initial_state runs on the half-empty init buffer at every capture (all times 0: "
-    "det = 0, inf/NaN) and its NaN cotangent leaks through jnp.where(start, x0, x) in _track._capture_step; "
-    "the gradient of ekf().loglik is NaN (k_d, k_m, g, meas_std) even on clean data",
+    reason="core bug: the gradient of ekf().loglik is non-finite (k_d, k_m, g, meas_std, ... ) even on clean data; "
+    "guarding the determinant of _ekf.initial_state's half-filled buffer was not enough: another where-guarded "
+    "branch of _track._capture_step still leaks a NaN cotangent",
 )
 def test_gradients_finite_with_a_bad_trajectory(pool):
     """jax.grad of the summed log-likelihood w.r.t. BallParams and the noise levels, under jit with traced
