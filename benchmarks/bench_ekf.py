@@ -6,7 +6,8 @@ true spin (the peers' model), the rest of `FilterConfig()` as shipped; two more 
 `FilterConfig()` itself (its own spin mode) and `n_substeps=1`. filterpy runs on the first `--filterpy-n`
 trajectories (its rate does not depend on N). Also: arithmetic per update (counted on the jaxpr, `_flops`)
 against the measured matmul peak, and each filter's position error against the truth (captures 3 onward, where
-every filter has started).
+every filter has started; for ppjax over the captures where it has an estimate: a track that restarts has none
+for the few captures of its re-initialisation, counted in `unfiltered_captures`).
 
     python benchmarks/bench_ekf.py                      # 10,000 x 200, float64 and float32
     python benchmarks/bench_ekf.py --n 1000 --repeats 2 # quicker
@@ -41,9 +42,11 @@ def ppjax_flops_per_update(config, dtype, with_hit=False) -> dict:
     return _flops.count(lambda c, x: _capture_step(cfg, params, plane, w0, with_hit, c, x), carry, cap)
 
 
-def rmse(states, truth, start=3) -> float:
-    err = np.asarray(states, np.float64)[:, start:, :3] - truth[:, start:, :3]
-    return float(np.sqrt(np.mean(np.sum(err**2, axis=-1))))
+def rmse(states, truth, start=3, filtered=None) -> float:
+    """Position RMSE from capture `start` on, over the captures where the filter has an estimate (`filtered`)."""
+    err = np.sum((np.asarray(states, np.float64)[:, start:, :3] - truth[:, start:, :3]) ** 2, axis=-1)
+    keep = np.ones(err.shape, bool) if filtered is None else np.asarray(filtered)[:, start:]
+    return float(np.sqrt(np.mean(err[keep])))
 
 
 def main():
@@ -137,7 +140,11 @@ def main():
                 "updates_per_cpu_s": updates / cpu[name],
                 "ppjax_speedup": base / rate,
                 "compile_s": max(first[name] - best[name], 0.0),
-                "pos_rmse_mm": 1e3 * rmse(states_of(name), truth),
+                "pos_rmse_mm": 1e3
+                * rmse(states_of(name), truth, filtered=getattr(outs[name], "filtered", None)),
+                "unfiltered_captures": int((~np.asarray(outs[name].filtered)[:, 3:]).sum())
+                if hasattr(outs[name], "filtered")
+                else 0,
             }
             if not name.startswith("ppjax"):
                 row["max_abs_diff_vs_numpy"] = float(

@@ -71,20 +71,19 @@ def run_part(args) -> list[dict]:
                 cpu.append(time.process_time() - c)
     finally:
         gc.enable()
-    rows = [
-        {"dtype": dname, "what": "Tracker.update (dispatch included)", "compile_s": compile_s, **stats(lat)}
-    ]
+    rows = [{"dtype": dname, "what": "Tracker.update, gc off", "compile_s": compile_s, **stats(lat, cpu)}]
     # With the garbage collector on, as robot code would run it (same captures, a second pass).
-    lat_gc = []
+    lat_gc, cpu_gc = [], []
     for i in range(n_shots):
         tracker.reset()
         for k in range(length):
             if len(lat_gc) == args.captures:
                 break
-            s = time.perf_counter()
+            c, s = time.process_time(), time.perf_counter()
             jax.block_until_ready(tracker.update(float(d["t"][i, k]), d["pos"][i, k]))
             lat_gc.append(time.perf_counter() - s)
-    rows.append({"dtype": dname, "what": "Tracker.update, gc enabled", **stats(lat_gc)})
+            cpu_gc.append(time.process_time() - c)
+    rows.append({"dtype": dname, "what": "Tracker.update, gc on", **stats(lat_gc, cpu_gc)})
     # The compiled step alone: inputs already on the device, the carry threaded through.
     step = tracker._step
     tracker.reset()

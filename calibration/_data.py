@@ -131,6 +131,23 @@ def initial_states(data: FitData, n_samples: int = INIT_SAMPLES, tol: float = 0.
     return out
 
 
+def before_first_low(data: FitData) -> np.ndarray:
+    """(N, T) mask of the valid samples before each trajectory's lowest one, where that is not its first or last
+    sample (the first bounce, or the ball leaving the table); all valid samples otherwise.
+
+    The nuisances are first fitted to these alone: the free flight then fixes where the simulated ball meets the
+    table, so the whole-trajectory fit starts on the right side of the bounce (from a poor start it may find a
+    flight that misses the table and fit the post-bounce samples as well as it can without it).
+    """
+    out = data.mask.copy()
+    for i in range(len(data)):
+        idx = np.flatnonzero(data.mask[i])
+        low = int(np.argmin(data.pos[i, idx, 2]))
+        if 4 <= low < idx.size - 1:
+            out[i, idx[low - 1] :] = False
+    return out
+
+
 def split(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Random (train, held-out) index arrays; `fraction` of the trajectories (at least 1 if > 0) held out."""
     if not 0.0 <= fraction < 1.0:

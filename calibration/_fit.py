@@ -4,8 +4,10 @@ Pipeline of the trajectory-fit loss (`loss="fit"`):
 
 1. Data: valid samples first, each trajectory on its own clock, gaps refined (`_data.prepare`); initial states
    from a quadratic fit of the first samples, spins from the known (measured or synthetic-truth) spin, else 0.
-2. Nuisances profiled at the initial coefficients (Levenberg-Marquardt per trajectory): "loss before" is the
-   best the initial coefficients can do, so before/after compare coefficients, not initial-state guesses.
+2. Nuisances profiled at the initial coefficients (Levenberg-Marquardt per trajectory, first on the flight
+   before the bounce alone so that the simulated ball meets the table where the captured one did): "loss
+   before" is the best the initial coefficients can do, so before/after compare coefficients, not initial-state
+   guesses.
 3. Adam (optax) on everything, coefficients and nuisances, `steps` steps with a warmup + cosine schedule. Why
    Adam: its per-coordinate normalisation makes one learning rate fit unknowns of very different sizes
    (positions in cm, spins in hundreds of rad/s, coefficients in unconstrained units), and it tolerates the
@@ -54,7 +56,7 @@ from ._coeffs import (
     u_from_values,
     values_from_u,
 )
-from ._data import initial_states, known_spin, prepare, split
+from ._data import before_first_low, initial_states, known_spin, prepare, split
 from ._evaluate import HitErrors, hit_errors
 from ._losses import EKFLikelihood, TrajectoryFit
 
@@ -417,6 +419,18 @@ def _fit(
         batch = arrays(weight)
         n_obs = fd.n_obs
         nu = jnp.zeros((len(fd), prob.n_nuisance))
+        if profile > 0:  # the flight before the bounce first (see `_data.before_first_low`)
+            early = batch[:3] + (jnp.asarray(before_first_low(fd)),) + batch[4:]
+            nu, _ = _solve.profile_nuisance(
+                prob,
+                u0,
+                nu,
+                early,
+                profile,
+                progress=progress,
+                n_obs=n_obs,
+                label="nuisance (before the bounce)",
+            )
         nu, loss0 = _solve.profile_nuisance(prob, u0, nu, batch, profile, progress=progress, n_obs=n_obs)
         history.append(("profile", profile, loss0 / n_obs, time.perf_counter() - t_start))
         per_b = np.asarray(_solve._per_traj_loss(prob, u0, nu, batch))
@@ -433,6 +447,9 @@ def _fit(
             )
             history += [("polish",) + h for h in hist]
         if trim > 0:
+            # Each trajectory's nuisances once more on their own (own damping), at the fitted coefficients: one
+            # stuck while the others pulled the shared step is not mistaken for one the model cannot follow.
+            nu, _ = _solve.profile_nuisance(prob, u, nu, batch, profile)
             per = np.asarray(_solve._per_traj_loss(prob, u, nu, batch)) / (3 * fd.mask.sum(axis=1))
             weight = (per <= trim * np.median(per)).astype(np.float64)
             if weight.sum() < len(weight):
@@ -441,6 +458,8 @@ def _fit(
                     f"(loss per residual > {trim:g} x median {np.median(per):.3g})"
                 )
                 batch = arrays(weight)
+                n_out = int(len(weight) - weight.sum())
+                history.append(("trim", n_out, float("nan"), time.perf_counter() - t_start))
             if polish > 0:
                 n_used = int(3 * fd.mask[weight > 0].sum())
                 u, nu, _, hist = _solve.levenberg_marquardt(
@@ -505,6 +524,21 @@ def _fit(
         spin_mode=spin_mode,
         rel_tol=rel_tol,
     )
+    # A coefficient the data does not determine at all keeps its starting value: wherever the optimiser left it
+    # (a stray gradient, the edge of its range), that value is not a measurement.
+    undetermined = [i for i, n in enumerate(names) if flags[n].startswith("not determined")]
+    if undetermined:
+        u = jnp.asarray(u).at[jnp.asarray(undetermined)].set(u0[jnp.asarray(undetermined)])
+        for i in undetermined:
+            values[names[i]] = start_values[names[i]]
+            flags[names[i]] += "; kept at its starting value"
+        if loss == "fit":
+            params = prob.params(u)
+            per = np.asarray(_solve._per_traj_loss(prob, u, nu, batch))
+            loss_after = float(per[used].sum()) / n_obs_used
+        else:
+            params, fitted_config = prob.apply(u)
+            loss_after = float(_solve._nll_loss(prob, u, batch)) / n_obs
     coefficients = {
         n: CoefficientFit(
             n, start_values[n], values[n], float(sigma[i]), float(sig_l[i]), float(sig_r[i]), flags[n]

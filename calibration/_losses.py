@@ -27,7 +27,6 @@ import jax.numpy as jnp
 import ppjax
 
 from ._coeffs import apply_values, values_from_u
-from ._ekf_nll import ekf_loglik
 from ._sim import simulate_grid
 
 ROBUST = ("huber", "cauchy", "l2")
@@ -161,7 +160,7 @@ class EKFLikelihood(eqx.Module):
         """`-loglik` per trajectory; `batch` = (t, pos, mask, spin)."""
         t, pos, mask, spin = batch
         params, config = self.apply(u)
-        return -ekf_loglik(params, config, t, pos, mask, spin)  # = -ppjax.ekf(...).loglik, see _ekf_nll
+        return -ppjax.ekf(params, t, pos, mask, config=config, spin=spin).loglik
 
     def total_loss(self, u, batch):
         return jnp.sum(self.per_traj_loss(u, batch))

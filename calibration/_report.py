@@ -54,10 +54,13 @@ def format_report(res) -> str:
     head += f"; {res.elapsed_s:.1f} s"
     lines.append(head)
     spin = {"measured": "measured", "truth": "synthetic truth", "none": "none"}[res.spin_source]
-    lines.append(
-        f"known spin: {spin}; spin mode {st['spin_mode']}"
-        + (f" (prior std {st['spin_std']:g} rad/s)" if st["spin_mode"] == "prior" else "")
-    )
+    if res.loss == "fit":
+        mode = f"spin mode {st['spin_mode']}"
+        if st["spin_mode"] == "prior":
+            mode += f" (prior std {st['spin_std']:g} rad/s)"
+    else:
+        mode = f"filter spin mode {res.config.spin_mode}"
+    lines.append(f"known spin: {spin}; {mode}")
     if res.n_bounced >= 0:
         lines.append(f"trajectories whose fitted flight bounces: {res.n_bounced} of {st['n_used']}")
     if res.excluded.size:

@@ -133,7 +133,12 @@ def _lm_direction(blocks, lam):
     if k == 0:
         return jnp.zeros((0,), gu.dtype), -cinv_g
     s = jnp.sum(a - b @ cinv_bt, axis=0)
-    s = s + lam * jnp.diag(jnp.diagonal(jnp.sum(a, axis=0))) + 1e-12 * jnp.eye(k, dtype=s.dtype)
+    # Marquardt damping, and a floor relative to the best-determined direction: a coefficient the data (nearly)
+    # cannot see must not be thrown to the edge of its range by a stray gradient (a trial step that makes a
+    # trajectory bounce, say); in the unconstrained coordinates every coefficient is O(1), so one floor fits all.
+    diag_a = jnp.diagonal(jnp.sum(a, axis=0))
+    floor = 1e-6 * jnp.max(jnp.abs(jnp.diagonal(s))) + 1e-12
+    s = s + jnp.diag(lam * diag_a + floor)
     r = jnp.sum(gu - jnp.einsum("nkd,nd->nk", b, cinv_g), axis=0)
     du = -jnp.linalg.solve(s, r)
     dnu = -(cinv_g + jnp.einsum("ndk,k->nd", cinv_bt, du))

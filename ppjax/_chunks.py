@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._atomic import atomic_path
 from ._config import FilterConfig
 from ._params import BallParams
 
@@ -289,26 +290,11 @@ class _NpyAppender:
 
 def _stream_to_npz(out: Path, members: Mapping[str, Path]) -> Path:
     """The `.npy` files `members` into a compressed NPZ at `out`, atomically, `COPY_BLOCK` bytes at a time."""
-    from ._data import _default_mode
-
-    mode = _default_mode(out)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(out) as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
             for key, npy in members.items():
                 with open(npy, "rb") as src, zf.open(key + ".npy", "w", force_zip64=True) as dst:
                     shutil.copyfileobj(src, dst, COPY_BLOCK)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, out)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
     return out
 
 

@@ -12,7 +12,9 @@ def _floats(text: str, n: int, what: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"{what} must be {n} comma-separated numbers, got {text!r}"
+        ) from None
     if len(values) != n:
         raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers, got {text!r}")
     return values
@@ -102,9 +104,9 @@ def _cmd_evaluate(args) -> int:
     import json
     from pathlib import Path
 
+    from ._atomic import write_text_atomic
     from ._data import load_trajectories
     from ._evaluate import evaluate_set, format_report
-    from ._params import write_text_atomic
 
     params = _params(args.params)
     baselines = tuple(b for b in args.baselines.split(",") if b) if args.baselines else ()
@@ -116,7 +118,12 @@ def _cmd_evaluate(args) -> int:
         traj = load_trajectories(path)
         name = Path(path).stem if Path(path).is_file() else Path(path).name
         res = evaluate_set(
-            traj, params, plane=args.plane, chunk=args.chunk, baselines=baselines, progress=not args.quiet,
+            traj,
+            params,
+            plane=args.plane,
+            chunk=args.chunk,
+            baselines=baselines,
+            progress=not args.quiet,
             name=name,
         )
         res["summary"]["input"] = str(path)
@@ -147,18 +154,27 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--spin-max", type=float, default=600.0, help="largest spin magnitude [rad/s]")
     sim.add_argument("--jitter-s", type=float, default=0.0, help="timestamp jitter std [s]")
     sim.add_argument("--drop-prob", type=float, default=0.0, help="probability that a capture is missing")
-    sim.add_argument("--outlier-prob", type=float, default=0.0, help="probability that a capture is an outlier")
+    sim.add_argument(
+        "--outlier-prob", type=float, default=0.0, help="probability that a capture is an outlier"
+    )
     sim.add_argument("--params", help="BallParams JSON (default: the sourced defaults)")
-    sim.add_argument("--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: behind the far table end)")
+    sim.add_argument(
+        "--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: behind the far table end)"
+    )
     sim.set_defaults(func=_cmd_simulate)
 
-    trk = sub.add_parser("track", help="run the tracker over a trajectory set and write its predictions (NPZ)")
+    trk = sub.add_parser(
+        "track", help="run the tracker over a trajectory set and write its predictions (NPZ)"
+    )
     trk.add_argument("input", help="an NPZ set, a CSV, or a folder of CSVs")
     trk.add_argument("--out", required=True, help="output NPZ")
     trk.add_argument("--params", help="BallParams JSON")
     trk.add_argument("--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: the set's own)")
     trk.add_argument(
-        "--chunk", type=_positive_int, default=1024, help="trajectories per chunk: bounds the memory (default 1024)"
+        "--chunk",
+        type=_positive_int,
+        default=1024,
+        help="trajectories per chunk: bounds the memory (default 1024)",
     )
     trk.set_defaults(func=_cmd_track)
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 import warnings
 import zipfile
 import zlib
@@ -19,6 +18,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from ._atomic import atomic_path
 
 __all__ = [
     "GAP_FACTOR",
@@ -405,21 +406,6 @@ def _write_npz(fh, arrays: dict[str, np.ndarray]) -> None:
     np.savez_compressed(fh, **arrays)
 
 
-def _default_mode(path: Path) -> int:
-    try:
-        return path.stat().st_mode & 0o777
-    except OSError:
-        pass
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return 0o666 & ~int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    return 0o644
-
-
 def save_trajectories(traj: Trajectories, path: str | os.PathLike) -> Path:
     """Write a trajectory set to an NPZ file, atomically.
 
@@ -448,25 +434,10 @@ def save_trajectories(traj: Trajectories, path: str | os.PathLike) -> Path:
 
 
 def write_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:
-    """Write `arrays` to a compressed NPZ at `path` through a temporary file and `os.replace` (all or nothing)."""
-    path = Path(path)
-    mode = _default_mode(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            _write_npz(fh, arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return path
+    """Write `arrays` to a compressed NPZ at `path`, all or nothing (`_atomic.atomic_path`)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        _write_npz(fh, arrays)
+    return Path(path)
 
 
 def _npz_error(path: Path, e: BaseException) -> ValueError:

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
+
+from ._atomic import write_text_atomic
 
 
 def _scalar(default):
@@ -78,7 +79,9 @@ def _check_value(name: str, value, source: str):
         ok = isinstance(value, (list, tuple)) and len(value) == 2
         ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
         if not ok:
-            raise ValueError(f"{where}parameter {name!r} must be a list of two numbers [min, max], got {value!r}")
+            raise ValueError(
+                f"{where}parameter {name!r} must be a list of two numbers [min, max], got {value!r}"
+            )
         if not all(math.isfinite(v) for v in value) or value[0] >= value[1]:
             raise ValueError(f"{where}parameter {name!r} must be finite with min < max, got {value!r}")
         return [float(v) for v in value]
@@ -134,15 +137,3 @@ def load_params(path: str | os.PathLike) -> BallParams:
 def save_params(params: BallParams, path: str | os.PathLike) -> None:
     """Write every field of `params` to `path` as a flat JSON object, atomically."""
     write_text_atomic(Path(path), json.dumps(params_to_dict(params), indent=2) + "\n")
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write `text` to a temporary file beside `path`, then rename it into place."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

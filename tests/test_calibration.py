@@ -21,9 +21,6 @@ from calibration import _coeffs, _data, _sim
 from ppjax._params import params_from_dict
 from ppjax._synth import generate
 
-# Issue 5 is unfinished at this stop (see its note): the calibration tests run, but a failure does not fail CI.
-pytestmark = pytest.mark.xfail(strict=False, reason="calibration (issue 5) unfinished at this stop")
-
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 
@@ -139,11 +136,9 @@ def test_holdout_error_improves_and_report_is_complete(recovery, tmp_path):
     assert float(loaded.a3) == pytest.approx(0.008)  # frozen coefficients stay as they were
 
 
-@pytest.mark.xfail(strict=False, reason="calibration (issue 5) unfinished at this stop: see the issue note")
 def test_flags_rebound_terms_without_bounces_and_spin_terms_without_spin(synthetic):
-    # Only the flight before the bounce, and no spin known or fitted: the rebound coefficients cannot be
-    # seen, and
-    # with the spin held at zero k_m has nothing to act on.
+    # Only the flight before the bounce, and no spin known or fitted: the rebound coefficients cannot be seen,
+    # and with the spin held at zero k_m has nothing to act on.
     sub = synthetic.select(np.arange(12))
     mask = sub.mask.copy()
     for i in range(len(sub)):
@@ -208,6 +203,38 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     )  # a clear error, no trace
 
 
+def test_nll_loss_fits_drag_and_camera_noise():
+    # The EKF likelihood, differentiated through the filter; it also fits the camera noise. Small: the filter's
+    # reverse mode takes long to compile.
+    data = generate(6, seed=2, noise_m=0.003)
+    n = 60
+    data = ppjax.Trajectories(
+        t=data.t[:, :n],
+        pos=data.pos[:, :n],
+        mask=data.mask[:, :n],
+        names=data.names,
+        true_spin=data.true_spin,
+    )
+    cfg = ppjax.FilterConfig(gate=math.inf, spin_mode="fixed")
+    res = calibration.fit(
+        data,
+        init=params_from_dict({"k_d": 0.15}),
+        free="k_d,meas_std",
+        loss="nll",
+        config=cfg,
+        steps=8,
+        lr=0.05,
+        polish=3,
+    )
+    assert res.loss_after < res.loss_before
+    k_d, meas = res.coefficients["k_d"], res.coefficients["meas_std"]
+    assert abs(k_d.after - 0.13) < 0.02 and math.isfinite(k_d.sigma)
+    assert abs(meas.after - 0.003) < 0.0005 and meas.sigma < 0.0005
+    assert float(res.config.meas_std) == pytest.approx(meas.after)
+    with pytest.raises(ValueError, match="only be fitted with loss='nll'"):
+        calibration.fit(data, free="meas_std", steps=0)
+
+
 @pytest.mark.parametrize("name", ["params_spindoe.json", "params_mpi.json"])
 def test_shipped_fitted_files_are_physical(name):
     path = ROOT / "data" / name
@@ -221,9 +248,8 @@ def test_shipped_fitted_files_are_physical(name):
 
 
 @pytest.mark.skipif(not (SHARED / "spindoe").exists(), reason="../shared/data/spindoe is not present")
-@pytest.mark.xfail(strict=False, reason="calibration (issue 5) unfinished at this stop: see the issue note")
 def test_spindoe_frame_file_matches_the_data():
-    frame = ppjax.load_params(ROOT / "data" / "params_spindoe_frame.json")
+    frame = ppjax.load_params(ROOT / "data" / "frame_spindoe.json")
     data = ppjax.load_trajectories(SHARED / "spindoe" / "trajectories")
     z_min = np.array([data.pos[i][data.mask[i]][:, 2].min() for i in range(len(data))])
     bounced = np.abs(z_min) < 0.02

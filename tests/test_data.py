@@ -509,3 +509,19 @@ def test_real_data_npz_round_trip(spindoe, tmp_path):
     path = save_trajectories(spindoe, tmp_path / "spindoe.npz")
     assert os.path.getsize(path) < 2_000_000
     _assert_same(spindoe, load_trajectories(path))
+
+
+def test_atomic_writes_get_the_mode_of_a_plain_write(tmp_path):
+    # mkstemp alone creates 0600 files: parameter files must stay readable by the other users of the robot.
+    import ppjax
+
+    umask = os.umask(0o022)
+    try:
+        ppjax.save_params(ppjax.BallParams(), tmp_path / "p.json")
+        assert (tmp_path / "p.json").stat().st_mode & 0o777 == 0o644
+        os.chmod(tmp_path / "p.json", 0o640)  # an existing file keeps its mode
+        ppjax.save_params(ppjax.BallParams(), tmp_path / "p.json")
+        assert (tmp_path / "p.json").stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(umask)
+    assert [p.name for p in tmp_path.iterdir()] == ["p.json"]  # no temporary left behind
