@@ -84,20 +84,20 @@ def run_part(args) -> list[dict]:
             lat_gc.append(time.perf_counter() - s)
             cpu_gc.append(time.process_time() - c)
     rows.append({"dtype": dname, "what": "Tracker.update, gc on", **stats(lat_gc, cpu_gc)})
-    # The compiled step alone: inputs already on the device, the carry threaded through.
+    # The compiled step alone: inputs already on the device, the (packed) carry threaded through.
     step = tracker._step
     tracker.reset()
-    carry = tracker._carry
+    carry = tracker._carry_vec
     caps = [
-        (jnp.asarray(d["t"][i, k], dtype), jnp.asarray(d["pos"][i, k], dtype), jnp.asarray(True))
+        jnp.asarray([d["t"][i, k], *d["pos"][i, k], 1.0], dtype)
         for i in range(min(n_shots, 5))
         for k in range(length)
     ]
     lat_step, cpu_step = [], []
     for cap in caps:
         c, s = time.process_time(), time.perf_counter()
-        carry, out = step(tracker.params, tracker.config, tracker.plane, tracker.spin, carry, cap)
-        out.hit.block_until_ready()
+        carry, out = step(tracker._model, carry, cap)
+        out.block_until_ready()
         lat_step.append(time.perf_counter() - s)
         cpu_step.append(time.process_time() - c)
     rows.append({"dtype": dname, "what": "jitted step alone (device inputs)", **stats(lat_step, cpu_step)})

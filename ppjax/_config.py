@@ -59,7 +59,7 @@ class FilterConfig(eqx.Module):
     spin_mode: str = eqx.field(static=True, default="state")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)
-    n_substeps: int = eqx.field(static=True, default=2)
+    n_substeps: int = eqx.field(static=True, default=1)
     hit_step: float = eqx.field(static=True, default=0.05)
     horizon: float = eqx.field(static=True, default=1.2)
     hit_cov_steps: int = eqx.field(static=True, default=4)

@@ -36,20 +36,25 @@ def symmetrize(m: Array) -> Array:
     return 0.5 * (m + jnp.swapaxes(m, -1, -2))
 
 
-def transition(params: BallParams, x: Float[Array, "9"], h: Array) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
+def transition(
+    params: BallParams, x: Float[Array, "9"], h: Array
+) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """One step of length `h` of the joint state; returns `(x', bounced)`."""
     s, w, bounced = step(params, x[:6], x[6:], h)
     return jnp.concatenate([s, w]), bounced
 
 
-def transition_jacobian(params: BallParams, x: Array, h: Array):
-    """`(x', bounced, A)` with `A = d x' / d x` (9x9) by `jax.jacfwd`: exact, bounce included."""
+def transition_jacobian(params: BallParams, x: Array, h: Array, n_free: int = 9):
+    """`(x', bounced, A)` with `A = d x' / d x[:n_free]` (9 x n_free) by `jax.jacfwd`: exact, bounce included.
 
-    def f(x):
-        x2, bounced = transition(params, x, h)
+    `n_free=6` leaves the spin out (a known spin: its tangents would only multiply a zero covariance).
+    """
+
+    def f(free):
+        x2, bounced = transition(params, jnp.concatenate([free, x[n_free:]]), h)
         return x2, (x2, bounced)
 
-    a, (x2, bounced) = jax.jacfwd(f, has_aux=True)(x)
+    a, (x2, bounced) = jax.jacfwd(f, has_aux=True)(x[:n_free])
     return x2, bounced, a
 
 
@@ -66,18 +71,27 @@ def process_noise(config: FilterConfig, h: Array) -> Array:
 def rebound_noise(config: FilterConfig, dtype) -> Array:
     """Covariance added at a bounce: the rebound model's error in velocity and (unless fixed) spin."""
     vel = config.rebound_vel_std**2 * jnp.ones(3, dtype)
-    spin = jnp.zeros(3, dtype) if config.spin_mode == "fixed" else config.rebound_spin_std**2 * jnp.ones(3, dtype)
+    spin = (
+        jnp.zeros(3, dtype)
+        if config.spin_mode == "fixed"
+        else config.rebound_spin_std**2 * jnp.ones(3, dtype)
+    )
     return jnp.diag(jnp.concatenate([jnp.zeros(3, dtype), vel, spin]))
 
 
 def covariance_step(config: FilterConfig, params: BallParams, x, cov, h):
     """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise).
 
+    With `spin_mode="fixed"` the spin is known (zero covariance, kept so across bounces): only the 6 position
+    and velocity columns of A are computed, 2/3 of the tangents and a 6x6 product.
+
     **Returns:** `(x', cov', bounced)`.
     """
-    x2, bounced, a = transition_jacobian(params, x, h)
-    cov2 = a @ cov @ a.T + process_noise(config, h)
-    cov2 = cov2 + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x.dtype)
+    n_free = 6 if config.spin_mode == "fixed" else 9
+    x2, bounced, a = transition_jacobian(params, x, h, n_free)
+    a = a[:n_free]
+    cov2 = jnp.zeros_like(cov).at[:n_free, :n_free].set(a @ cov[:n_free, :n_free] @ a.T)
+    cov2 = cov2 + process_noise(config, h) + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x.dtype)
     return x2, symmetrize(cov2), bounced
 
 
@@ -93,7 +107,8 @@ def predict(config: FilterConfig, params: BallParams, x, cov, dt):
         return (x, cov, bounced | b), None
 
     lengths = step_lengths(dt, config.max_step, config.n_substeps)
-    (x, cov, bounced), _ = lax.scan(body, (x, cov, jnp.zeros((), bool)), lengths)
+    # Unrolled: a few steps, and a loop's per-iteration overhead would dominate one trajectory's step.
+    (x, cov, bounced), _ = lax.scan(body, (x, cov, jnp.zeros((), bool)), lengths, unroll=True)
     return x, cov, bounced
 
 
@@ -145,7 +160,9 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
     if config.spin_mode != "state":  # the spin is not the Kalman update's to change
         cov = cov.at[:6, 6:].set(0.0).at[6:, :6].set(0.0)
     r = config.meas_std**2 * jnp.eye(3, dtype=x.dtype)
-    z = jnp.where(use, z, x[:3])  # masked or non-finite captures never enter the arithmetic (double-where rule)
+    z = jnp.where(
+        use, z, x[:3]
+    )  # masked or non-finite captures never enter the arithmetic (double-where rule)
     nu = z - x[:3]
     s = symmetrize(cov[:3, :3] + r)
     s_inv, det = inv3_spd(s)
@@ -179,7 +196,9 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
     design = jnp.stack([jnp.ones_like(tau), tau], axis=1)  # (n, 2)
     info = design.T @ design
     det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
-    det = jnp.where(det > 0, det, 1.0)  # a half-filled buffer (unused result) must not put NaN in the gradient
+    det = jnp.where(
+        det > 0, det, 1.0
+    )  # a half-filled buffer (unused result) must not put NaN in the gradient
     info_inv = jnp.stack([jnp.stack([info[1, 1], -info[0, 1]]), jnp.stack([-info[0, 1], info[0, 0]])]) / det
 
     def fit(accel):

@@ -59,20 +59,25 @@ def predict_hit(
     def gap(s):
         return s[:3] @ n - d
 
-    def body(carry, i):
-        xc, done, bad, start = carry
+    def body(carry):
+        i, xc, done, bad, start = carry
         x2, _ = transition(params, xc, h)
-        crossing = ~done & (gap(xc) < 0) & (gap(x2) >= 0)
+        crossing = (gap(xc) < 0) & (gap(x2) >= 0)
         blocked = (x2[2] < params.table_height) | _net_blocks(params, xc, x2)
-        bad = bad | (~done & ~crossing & blocked)
+        bad = ~crossing & blocked
         here = (xc, gap(x2), i * h)  # the crossing step: its start, the gap at its end, its start time
         start = jax.tree.map(lambda a, b: jnp.where(crossing, a, b), here, start)
-        return (x2, done | crossing, bad, start), None
+        return i + 1, x2, crossing, bad, start
 
+    # Step until the crossing, or until the ball is blocked (the result is then invalid), or the horizon; a ball
+    # already past the plane has nothing ahead. A while loop, so that one ball stops early (the Tracker); under
+    # vmap it runs until every ball has stopped.
     false = jnp.zeros((), bool)
     zero = jnp.zeros((), x.dtype)
-    steps = jnp.arange(config.hit_steps, dtype=x.dtype)
-    (_, crossed, bad, (xs, g_end, t_start)), _ = lax.scan(body, (x, false, false, (x, zero, zero)), steps)
+    keep_going = lambda c: (c[0] < config.hit_steps) & ~c[2] & ~c[3] & (gap(c[1]) < 0)
+    _, _, crossed, bad, (xs, g_end, t_start) = lax.while_loop(
+        keep_going, body, (zero, x, false, false, (x, zero, zero))
+    )
 
     # Locate the crossing inside its step: secant guess, then Newton on the step map (a bounce may lie inside).
     g0 = gap(xs)
@@ -94,7 +99,7 @@ def predict_hit(
         xk, ck, _ = covariance_step(config, params, xk, ck, t_cross / config.hit_cov_steps)
         return (xk, ck), None
 
-    (_, cc), _ = lax.scan(cov_body, (x, cov), None, length=config.hit_cov_steps)
+    (_, cc), _ = lax.scan(cov_body, (x, cov), None, length=config.hit_cov_steps, unroll=True)
 
     p, v = xc[:3], xc[3:6]
     nv = v @ n

@@ -8,9 +8,9 @@ Integrator: classical RK4, with each interval split into steps of at most `max_s
 NumPy RK4 reference at 0.1 ms with a bisected impact (tests/test_physics.py), the largest position error after 1 s
 of flight with a bounce and spins up to 600 rad/s is 2e-10 m at 5 ms steps, 4e-9 m at 10 ms, 6e-8 m at 20 ms and
 2e-6 m at 50 ms (float64; float32 rounding adds ~2e-6 m). The paper's Euler step (`euler_step`) is 5e-2 m off at
-5 ms: it is kept only as the printed reference of eq. 3-4. A step costs three RK4 evaluations (free flight, the
-impact point, the flight after it), so 50 ms steps (the hitting-point prediction) are 10x cheaper than 5 ms steps
-for the same time ahead at still negligible error.
+5 ms: it is kept only as the printed reference of eq. 3-4. A step costs two RK4 evaluations (the flight to the
+impact, or to the end of the step, and the flight after it), so 50 ms steps (the hitting-point prediction) are 10x
+cheaper than 5 ms steps for the same time ahead at still negligible error.
 """
 
 from __future__ import annotations
@@ -93,23 +93,6 @@ def rebound(
     return vel2, spin2
 
 
-def _hermite_root(g0, r0, g1, r1, dt, active):
-    """Root in [0, dt] of the cubic Hermite interpolant of `g` with values g0, g1 and rates r0, r1 at the ends.
-
-    Scalar arithmetic only: this is the cheap first guess of an event time, from the two states a step already
-    has. Over a step of 50 ms of flight its error is ~1e-7 s, which one Newton step on the flight map removes.
-    """
-    ok = active & (g0 != g1)
-    s = jnp.clip(jnp.where(ok, g0 / jnp.where(ok, g0 - g1, 1.0), 0.0), 0.0, 1.0)  # the secant
-    a0, a1 = r0 * dt, r1 * dt
-    for _ in range(3):  # Newton on the cubic
-        p = (2 * s**3 - 3 * s**2 + 1) * g0 + (s**3 - 2 * s**2 + s) * a0 + (3 * s**2 - 2 * s**3) * g1 + (s**3 - s**2) * a1
-        dp = (6 * s**2 - 6 * s) * (g0 - g1) + (3 * s**2 - 4 * s + 1) * a0 + (3 * s**2 - 2 * s) * a1
-        dp = jnp.where(ok & (dp != 0), dp, 1.0)
-        s = jnp.clip(s - jnp.where(ok, p / dp, 0.0), 0.0, 1.0)
-    return s * dt
-
-
 def solve_event_time(event, flow, rate, tau0, dt, active, iters=0):
     """The time `tau` in [0, dt] where `event(flow(tau))` is zero, and the state `flow(tau)` there.
 
@@ -131,9 +114,9 @@ def solve_event_time(event, flow, rate, tau0, dt, active, iters=0):
     tau = lax.stop_gradient(tau0)
     for _ in range(iters):
         _, _, value, value_dot = lax.stop_gradient(value_and_rate(tau))
-        tau = jnp.clip(tau - value / value_dot, 0.0, lax.stop_gradient(dt))
+        tau = jnp.where(active, jnp.clip(tau - value / value_dot, 0.0, lax.stop_gradient(dt)), tau)
     s, s_dot, value, value_dot = value_and_rate(tau)
-    new_tau = jnp.clip(tau - value / value_dot, 0.0, dt)
+    new_tau = jnp.where(active, jnp.clip(tau - value / value_dot, 0.0, dt), tau)
     return new_tau, s + s_dot * (new_tau - tau)
 
 
@@ -143,20 +126,31 @@ def step(
     """One sample step over `dt`: flight, and the rebound at the impact instant located inside the step.
 
     The ball bounces when its centre comes down through `table_height + ball_radius` inside the table's extent;
-    outside the extent it falls through. The impact time comes from a cubic Hermite guess on the step's two end
-    states refined by one Newton step on the flight map: three RK4 evaluations per step in all.
+    outside the extent it falls through. Two RK4 evaluations: the flight to the impact (to the end of the step
+    when there is none), then the rest of the step after the rebound (a zero-length step when there is none).
+    Whether and when the ball reaches the table comes from its height to third order in time (the fourth-order
+    term is ~1e-9 m over 5 ms, 3e-5 m over 50 ms), refined by one Newton step on the flight map, taken with
+    gradients (the implicit-function derivative of the impact time).
 
     **Returns:** the state and spin after `dt`, and whether it bounced.
     """
     contact = params.table_height + params.ball_radius
-    free = flight_step(params, state, spin, dt)
-    z0 = state[2] - contact
-    z1 = free[2] - contact
+    z0, vz = state[2] - contact, state[5]
+    accel = lambda v: acceleration(params, v, spin)
+    az, jz = (a[2] for a in jax.jvp(accel, (state[3:],), (accel(state[3:]),)))  # d2z/dt2, d3z/dt3
+    height = lambda tau: z0 + tau * (vz + tau * (az / 2 + tau * jz / 6))  # to third order in time
     # A state that starts a little below the contact height while still coming down (a filtered state can, from
-    # noise) bounces at once, rather than falling through the table.
-    sunk = (z0 < 0) & (z0 > -params.ball_radius) & (state[5] < 0)
-    crossing = ((z0 >= 0) | sunk) & (z1 < 0)
-    tau0 = jnp.where(sunk, 0.0, _hermite_root(z0, state[5], z1, free[5], dt, crossing))
+    # noise, or a previous step that just missed the impact) bounces at once, rather than falling through.
+    sunk = (z0 < 0) & (z0 > -params.ball_radius) & (vz < 0)
+    crossing = ((z0 >= 0) | sunk) & (height(dt) < 0)
+    # Its root in [0, dt]: the quadratic's (in the form stable for small z0), then Newton on the cubic.
+    disc = vz**2 - 2 * az * z0
+    denom = jnp.sqrt(jnp.where(disc > 0, disc, 0.0)) - vz
+    tau = jnp.clip(2 * z0 / jnp.where(crossing & (denom > 0), denom, 1.0), 0.0, dt)
+    for _ in range(2):
+        rate = vz + tau * (az + tau * jz / 2)
+        tau = jnp.clip(tau - height(tau) / jnp.where(crossing & (rate < 0), rate, -1.0), 0.0, dt)
+    tau0 = jnp.where(crossing, jnp.where(sunk, 0.0, tau), dt)
     tau, impact = solve_event_time(
         lambda s: s[2] - contact,
         lambda tau: flight_step(params, state, spin, tau),
@@ -166,11 +160,17 @@ def step(
         crossing,
     )
     x, y = impact[0], impact[1]
-    inside = (x >= params.table_x[0]) & (x <= params.table_x[1]) & (y >= params.table_y[0]) & (y <= params.table_y[1])
+    inside = (
+        (x >= params.table_x[0])
+        & (x <= params.table_x[1])
+        & (y >= params.table_y[0])
+        & (y <= params.table_y[1])
+    )
     bounced = crossing & inside
     vel2, spin2 = rebound(params, impact[3:], spin)
-    after = flight_step(params, jnp.concatenate([impact[:3], vel2]), spin2, dt - tau)
-    return jnp.where(bounced, after, free), jnp.where(bounced, spin2, spin), bounced
+    spin = jnp.where(bounced, spin2, spin)
+    mid = jnp.where(bounced, jnp.concatenate([impact[:3], vel2]), impact)
+    return flight_step(params, mid, spin, dt - tau), spin, bounced
 
 
 def step_lengths(dt: Float[Array, ""], max_step: float, n_steps: int) -> Float[Array, " n_steps"]:

@@ -7,6 +7,7 @@ over trajectories, the `Tracker` calls it once per capture. So their numbers agr
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import equinox as eqx
@@ -129,7 +130,11 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
     # Restarts: a long gap, too many rejections in a row, or a non-finite filter.
     rejects = jnp.where(accepted, 0, carry.rejects + rejected.astype(jnp.int32))
     broken = ~(jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(cov)))
-    restart = measured & tracking & (((dt > config.reset_gap) & in_order) | (rejects >= config.max_rejects) | broken)
+    restart = (
+        measured
+        & tracking
+        & (((dt > config.reset_gap) & in_order) | (rejects >= config.max_rejects) | broken)
+    )
 
     # Buffer captures until the least-squares initialisation, then start the filter.
     fresh = restart | (carry.count == 0)
@@ -382,7 +387,16 @@ def _prepare(params, config, t, pos, mask, plane, spin):
         t0 = np.where(mask.any(axis=1), t[np.arange(n), first], 0.0).astype(np.float64)
         t = np.where(np.isfinite(t), t - t0[:, None], 0.0)
     t_rel = jnp.asarray(t - t0[:, None] if _is_traced(t) else t, dtype)
-    return params.astype(dtype), config.astype(dtype), t_rel, jnp.asarray(pos, dtype), jnp.asarray(mask), plane, spin, t0
+    return (
+        params.astype(dtype),
+        config.astype(dtype),
+        t_rel,
+        jnp.asarray(pos, dtype),
+        jnp.asarray(mask),
+        plane,
+        spin,
+        t0,
+    )
 
 
 def _result(out: Step, status, counts, t0, dtype) -> TrackResult:
@@ -484,8 +498,65 @@ class Prediction(NamedTuple):
     step: Step  # everything else about this capture (hit times in the tracker's own clock)
 
 
-_TRACKER_STEPS: dict = {}  # (dtype, tree structure of params and config) -> the jitted step
+class _Flat:
+    """A pytree of arrays as one vector of `dtype` and back (shapes and dtypes from an example or `eval_shape`).
+
+    The Tracker's jitted step takes and returns a few such vectors instead of ~80 arrays: JAX's dispatch costs
+    1-3 us per argument and result, which for the whole tree would cost as much as the step itself.
+    """
+
+    def __init__(self, example, dtype):
+        leaves, self.treedef = jax.tree.flatten(example)
+        self.shapes = [tuple(leaf.shape) for leaf in leaves]
+        self.dtypes = [np.dtype(leaf.dtype) for leaf in leaves]
+        self.dtype = dtype
+
+    def pack(self, tree) -> Array:
+        return jnp.concatenate([jnp.ravel(leaf).astype(self.dtype) for leaf in jax.tree.leaves(tree)])
+
+    def unpack(self, vec, xp=jnp):
+        """The tree from `vec`; `xp=np` unpacks on the host (a NumPy `vec`)."""
+        leaves, i = [], 0
+        for shape, dtype in zip(self.shapes, self.dtypes):
+            n = math.prod(shape)
+            leaves.append(xp.reshape(vec[i : i + n], shape).astype(dtype))
+            i += n
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
+class _TrackerStep(NamedTuple):
+    step: Callable  # jitted (model, carry, capture) vectors -> (carry, Step) vectors
+    model: _Flat
+    carry: _Flat
+    out: _Flat
+
+
+_TRACKER_STEPS: dict = {}  # (dtype, tree structure of params, config, plane, spin) -> _TrackerStep
 _status_jit = jax.jit(_status)  # a handful of ops: eagerly, ~10 ms a call
+
+
+def _tracker_step(params, config, plane, spin, dtype) -> _TrackerStep:
+    """The jitted step on packed vectors, shared by every Tracker with the same dtype and static settings."""
+    model = (params, config, plane, spin)
+    key = (dtype, jax.tree.structure(model))
+    if key not in _TRACKER_STEPS:
+        flat_model = _Flat(model, dtype)
+        carry = _init_carry(config, 0.0, spin, dtype)
+        flat_carry = _Flat(carry, dtype)
+        cap = (jnp.zeros((), dtype), jnp.zeros(3, dtype), jnp.ones((), bool))
+        out_shape = jax.eval_shape(
+            lambda c: _capture_step(config, params, plane, spin, True, c, cap)[1], carry
+        )
+        flat_out = _Flat(out_shape, dtype)
+
+        def step(model_vec, carry_vec, cap_vec):
+            params, config, plane, w0 = flat_model.unpack(model_vec)
+            capture = (cap_vec[0], cap_vec[1:4], cap_vec[4] > 0)
+            carry, out = _capture_step(config, params, plane, w0, True, flat_carry.unpack(carry_vec), capture)
+            return flat_carry.pack(carry), flat_out.pack(out)
+
+        _TRACKER_STEPS[key] = _TrackerStep(jax.jit(step), flat_model, flat_carry, flat_out)
+    return _TRACKER_STEPS[key]
 
 
 class Tracker:
@@ -495,6 +566,7 @@ class Tracker:
     kept relative to the first capture after `reset` (as `track` does), so float32 keeps its precision; the
     origin moves up to the latest capture whenever it falls more than `REANCHOR_S` behind (a tracker left
     running without `reset`), and the hit time comes back in float64, so any clock (Unix time, say) works.
+    What `update` returns is on the host (NumPy): nothing waits on the device afterwards.
 
     **Arguments:**
 
@@ -502,7 +574,9 @@ class Tracker:
     - `dtype`: computation dtype (default: float64 when x64 is enabled, else float32).
     """
 
-    def __init__(self, params: BallParams, plane, *, config: FilterConfig = FilterConfig(), spin=None, dtype=None):
+    def __init__(
+        self, params: BallParams, plane, *, config: FilterConfig = FilterConfig(), spin=None, dtype=None
+    ):
         self.dtype = jax.dtypes.canonicalize_dtype(dtype or jnp.float64)
         if self.dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
             raise ValueError(f"dtype must be float32 or float64, got {np.dtype(dtype)}")
@@ -514,18 +588,20 @@ class Tracker:
         self.config = config.astype(self.dtype)
         self.plane = jnp.asarray(plane, self.dtype)
         self.spin = jnp.asarray(_check_spin(np.zeros(3) if spin is None else spin, None), self.dtype)
-        # Trackers with the same dtype and static settings share one jitted step (one compile per process).
-        key = (self.dtype, jax.tree.structure((self.params, self.config)))
-        if key not in _TRACKER_STEPS:
-            _TRACKER_STEPS[key] = jax.jit(
-                lambda params, config, plane, w0, carry, cap: _capture_step(
-                    config, params, plane, w0, True, carry, cap
-                ),
-            )
-        self._step = _TRACKER_STEPS[key]
+        self._compiled = _tracker_step(self.params, self.config, self.plane, self.spin, self.dtype)
+        self._step = self._compiled.step
+        self._model = self._compiled.model.pack((self.params, self.config, self.plane, self.spin))
         self.reset()
 
     REANCHOR_S = 10.0  # [s] the relative clock's origin moves up once it lies this far behind a capture
+
+    @property
+    def _carry(self) -> _Carry:
+        return self._compiled.carry.unpack(self._carry_vec)
+
+    @_carry.setter
+    def _carry(self, carry: _Carry) -> None:
+        self._carry_vec = self._compiled.carry.pack(carry)
 
     def reset(self) -> None:
         """Forget the current ball; the next capture starts a new track."""
@@ -561,10 +637,11 @@ class Tracker:
         elif present and t - self._t0 > self.REANCHOR_S:
             self._reanchor(t)
         rel = t - (self._t0 if self._t0 is not None else t)
-        cap = (jnp.asarray(rel, self.dtype), jnp.asarray(pos, self.dtype), jnp.asarray(present))
-        self._carry, out = self._step(self.params, self.config, self.plane, self.spin, self._carry, cap)
-        hit = np.array(out.hit, dtype=np.float64)  # the input's clock in float64: Unix times lose nothing
-        if bool(out.hit_valid):
+        cap = np.array([rel, *pos, float(present)], self.dtype)
+        self._carry_vec, out_vec = self._step(self._model, self._carry_vec, cap)
+        out = self._compiled.out.unpack(np.asarray(out_vec), xp=np)
+        hit = out.hit.astype(np.float64)  # the input's clock in float64: Unix times lose nothing
+        if out.hit_valid:
             hit[3] += self._t0
         return Prediction(hit=hit, hit_cov=out.hit_cov, valid=out.hit_valid, step=out)
 
