@@ -29,6 +29,7 @@ OK, TOO_SHORT, NO_CROSSING, DIVERGED = range(4)
 
 class _Carry(NamedTuple):
     t: Array  # time of the last capture the filter has reached
+    t_seen: Array  # time of the last measured capture (the reset gap is timed from it)
     x: Array  # (9,) joint state: position, velocity, spin
     cov: Array  # (9, 9)
     buf_t: Array  # (n_init,) captures waiting for the initialisation
@@ -69,8 +70,8 @@ class TrackResult(NamedTuple):
     status: Int[Array, " N"]  # index into `STATUS_NAMES`
     n_used: Int[Array, " N"]
     n_rejected: Int[Array, " N"]  # by the chi-square gate
-    n_missing: Int[Array, " N"]  # masked or non-finite captures
-    n_out_of_order: Int[Array, " N"]  # captures older than the last one, dropped
+    n_missing: Int[Array, " N"]  # present captures without a finite position
+    n_out_of_order: Int[Array, " N"]  # dropped: older than the last one (or its repeat while initialising)
     n_restarts: Int[Array, " N"]
 
 
@@ -85,6 +86,7 @@ def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
     false = jnp.zeros((), bool)
     return _Carry(
         t=jnp.asarray(t0, dtype),
+        t_seen=jnp.asarray(t0, dtype),
         x=jnp.zeros(9, dtype).at[6:].set(w0),
         cov=jax.scipy.linalg.block_diag(jnp.eye(6, dtype=dtype), _spin_prior_cov(config, dtype)),
         buf_t=jnp.zeros(config.n_init, dtype),
@@ -100,18 +102,39 @@ def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
     )
 
 
+# Beyond these the state is no ball's (a runaway filter): |position| [m], |velocity| [m/s], |spin| [rad/s].
+_STATE_BOUNDS = (1e3, 1e3, 1e5)
+
+
+def _sane(x, cov) -> Bool[Array, ""]:
+    """A finite state inside `_STATE_BOUNDS` with a finite covariance: one step of the model from it stays
+    finite (even in float32), so neither its values nor their gradients can turn NaN."""
+    bound = jnp.repeat(jnp.asarray(_STATE_BOUNDS, x.dtype), 3)
+    return jnp.all(jnp.abs(x) <= bound) & jnp.all(jnp.isfinite(cov))
+
+
 def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
     """Process one capture `(t, z, present)`: predict, gate, update, spin, hitting point, fusion."""
     t, z, present = capture
     dtype = z.dtype
     n_init = config.n_init
+    # A runaway state (possible only without a gate) is replaced before any arithmetic touches it, and ends the
+    # track: its values would be discarded anyway, but their NaN would reach the gradients (0 * inf).
+    blank = _init_carry(config, 0.0, w0, dtype)
+    sane = _sane(carry.x, carry.cov)
+    carry = carry._replace(x=jnp.where(sane, carry.x, blank.x), cov=jnp.where(sane, carry.cov, blank.cov))
     measured = present & jnp.all(jnp.isfinite(z)) & jnp.isfinite(t)
     tracking = carry.count >= n_init
+    runaway = tracking & ~sane
     dt = jnp.where(jnp.isfinite(t), t - carry.t, 0.0)
     in_order = (dt >= 0) | (carry.count == 0)
+    # A long gap since the last measured capture ends the track (or a half-filled initialisation): this capture
+    # starts the next one. Missing captures in between do not hide the gap.
+    gap = measured & in_order & (carry.count > 0) & (t - carry.t_seen > config.reset_gap)
 
-    # Part A: predict to t (missing captures too), then update.
-    advance = tracking & in_order & jnp.isfinite(t)
+    # Part A: predict to t (a present capture without a position too: pure predict), then update. An absent
+    # (masked) capture's timestamp means nothing: the filter stays where it is.
+    advance = tracking & in_order & jnp.isfinite(t) & present & ~gap & ~runaway
     dt_go = jnp.where(advance, dt, 0.0)
     x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go)
     use = advance & measured
@@ -129,15 +152,13 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
 
     # Restarts: a long gap, too many rejections in a row, or a non-finite filter.
     rejects = jnp.where(accepted, 0, carry.rejects + rejected.astype(jnp.int32))
-    broken = ~(jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(cov)))
-    restart = (
-        measured
-        & tracking
-        & (((dt > config.reset_gap) & in_order) | (rejects >= config.max_rejects) | broken)
-    )
+    broken = runaway | (tracking & ~_sane(x, cov))
+    restart = gap | runaway | (measured & tracking & ((rejects >= config.max_rejects) | broken))
 
     # Buffer captures until the least-squares initialisation, then start the filter.
     fresh = restart | (carry.count == 0)
+    x = jnp.where(fresh, blank.x, x)  # nothing of an ended track is carried while the next one starts
+    cov = jnp.where(fresh, blank.cov, cov)
     count = jnp.where(fresh, 0, carry.count)
     last_t = jnp.where(count > 0, carry.buf_t[jnp.maximum(count - 1, 0)], -jnp.inf)
     buffer = measured & (fresh | (~tracking & (t > last_t)))
@@ -171,11 +192,15 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
         hit_raw, c_h, valid = jnp.zeros(4, dtype), jnp.zeros((4, 4), dtype), jnp.zeros((), bool)
         h_bar, c_bar, fused = carry.h_bar, carry.c_bar, carry.fused
 
+    # A measured capture is used (or rejected) by the update, buffered for a start, or dropped: older than the
+    # last one, or a repeated timestamp while the filter initialises.
+    dropped = measured & ~use & ~buffer
     counts = carry.counts + jnp.stack(
-        [accepted | start, rejected, present & ~measured, measured & ~in_order, restart]
+        [accepted | start, rejected, present & ~measured, dropped, restart]
     ).astype(jnp.int32)
     new = _Carry(
         t=t_new,
+        t_seen=jnp.where(use | buffer, t, carry.t_seen),
         x=x,
         cov=cov,
         buf_t=buf_t,
@@ -187,7 +212,7 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
         fused=fused,
         counts=counts,
         ever_valid=carry.ever_valid | valid,
-        diverged=carry.diverged | (broken & tracking),
+        diverged=carry.diverged | broken,
     )
     state = jnp.where(tracking_now, x[:6], jnp.zeros(6, dtype))
     out = Step(
@@ -400,8 +425,19 @@ def _prepare(params, config, t, pos, mask, plane, spin):
 
 
 def _result(out: Step, status, counts, t0, dtype) -> TrackResult:
-    t0 = jnp.asarray(t0, dtype)[:, None]
-    hit_t = lambda h, valid: jnp.where(valid[..., None], h.at[..., 3].add(t0), h)
+    """Counts by name, and hit times back in the input's clock: for a concrete clock in float64 on the host
+    (float32 spacing at a Unix time of 1.7e9 s is 128 s), under a trace in the computation's dtype."""
+    if _is_traced(t0):
+        t0 = jnp.asarray(t0, dtype)[:, None]
+        hit_t = lambda h, valid: jnp.where(valid[..., None], h.at[..., 3].add(t0), h)
+    else:
+        t0 = np.asarray(t0, np.float64)[:, None]
+
+        def hit_t(h, valid):
+            h = np.array(h, np.float64)
+            h[..., 3] += np.where(np.asarray(valid), t0, 0.0)
+            return h
+
     out = out._replace(hit_raw=hit_t(out.hit_raw, out.hit_raw_valid), hit=hit_t(out.hit, out.hit_valid))
     return TrackResult(
         steps=out,
@@ -613,7 +649,7 @@ class Tracker:
         shift = jnp.asarray(t - self._t0, self.dtype)
         c = self._carry
         h_bar = c.h_bar.at[3].add(jnp.where(c.fused, -shift, 0.0))
-        self._carry = c._replace(t=c.t - shift, buf_t=c.buf_t - shift, h_bar=h_bar)
+        self._carry = c._replace(t=c.t - shift, t_seen=c.t_seen - shift, buf_t=c.buf_t - shift, h_bar=h_bar)
         self._t0 = t
 
     def update(self, t: float, pos, present: bool = True) -> Prediction:

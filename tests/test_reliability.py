@@ -153,8 +153,8 @@ def apply_fault(kind, row, k, rng):
         p[k, axes] = np.nan
     elif kind == "inf":
         p[k, rng.integers(3)] = rng.choice([np.inf, -np.inf])
-    elif kind == "occlusion":  # 0.25 s of missing captures
-        p[k : k + 25] = np.nan
+    elif kind == "occlusion":  # 0.24 s of missing captures: 0.25 s between measured ones, = reset_gap
+        p[k : k + 24] = np.nan
     elif kind == "duplicate":  # the same timestamp twice, measured twice
         t = np.insert(t, k, t[k])
         p = np.insert(p, k, p[k] + rng.normal(0, 0.002, 3), axis=0)
@@ -582,13 +582,13 @@ FAULT_TABLE = {
     "clean": (_cut(None), OK, lambda L: (L - 2, 0, 0, 0, 0), True),
     "NaN position": (_fault("nan"), OK, lambda L: (L - 3, 0, 1, 0, 0), True),
     "inf position": (_fault("inf"), OK, lambda L: (L - 3, 0, 1, 0, 0), True),
-    "0.25 s of NaN positions": (_fault("occlusion", 20), OK, lambda L: (L - 27, 0, 25, 0, 0), True),
+    "0.24 s of NaN positions": (_fault("occlusion", 20), OK, lambda L: (L - 26, 0, 24, 0, 0), True),
     "masked capture inside": (_fault("dropped"), OK, lambda L: (L - 2, 0, 0, 0, 0), True),
     "duplicated timestamp": (_fault("duplicate"), OK, lambda L: (L - 2, 0, 0, 0, 0), True),
     "stale capture (out of order)": (_fault("stale"), OK, lambda L: (L - 3, 0, 0, 1, 0), True),
     "two captures swapped": (_fault("swap"), OK, lambda L: (L - 3, 0, 0, 1, 0), True),
     "100 ms gap": (_fault("gap", 20), OK, lambda L: (L - 2, 0, 0, 0, 0), True),
-    "gap > reset_gap (0.3-2 s)": (_fault("long_gap"), OK, lambda L: (L - 4, 1, 0, 0, 1), True),
+    "gap > reset_gap (0.3-2 s)": (_fault("long_gap"), OK, lambda L: (L - 4, 0, 0, 0, 1), True),
     "1 m outlier": (_fault("outlier"), OK, lambda L: (L - 3, 1, 0, 0, 0), True),
     "1e6 m position": (_fault("huge"), OK, lambda L: (L - 3, 1, 0, 0, 0), True),
     "six 1 m outliers in a row": (_fault("burst"), OK, lambda L: (None, None, 0, 0, None), True),
@@ -948,12 +948,6 @@ def test_float32_faulted_batch(pool):
 NOISE_LEAVES = ("meas_std", "accel_std", "spin_std", "spin_prior_std", "rebound_vel_std", "rebound_spin_std")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: the gradient of ekf().loglik is non-finite (k_d, k_m, g, meas_std, ... ) even on clean data; "
-    "guarding the determinant of _ekf.initial_state's half-filled buffer was not enough: another where-guarded "
-    "branch of _track._capture_step still leaks a NaN cotangent",
-)
 def test_gradients_finite_with_a_bad_trajectory(pool):
     """jax.grad of the summed log-likelihood w.r.t. BallParams and the noise levels, under jit with traced
     inputs, on 7 clean shots and one with NaN, inf and 1 m outliers: finite; the good rows are unchanged."""
@@ -990,7 +984,7 @@ def test_gradients_finite_with_a_bad_trajectory(pool):
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Core bugs found here (strict xfail: they pass once `_track._capture_step` is fixed; see the README note)
+# Bugs found here, fixed in `_track._capture_step` / `_track._result`: regression tests
 # ------------------------------------------------------------------------------------------------------------
 
 
@@ -1006,11 +1000,6 @@ def _two_balls(pool, between):
     return row, ref
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: _capture_step measures reset_gap from the last capture of any kind; masked or NaN "
-    "captures every 10 ms through a 0.31 s gap hide it, and the next ball loses max_rejects captures",
-)
 @pytest.mark.parametrize("kind", ["masked", "nan"])
 def test_gap_of_missing_captures_restarts(pool, kind):
     between = lambda t_end: (  # noqa: E731
@@ -1024,11 +1013,6 @@ def test_gap_of_missing_captures_restarts(pool, kind):
     assert res.n_rejected[0] == 0, f"{res.n_rejected[0]} captures of the second ball rejected"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: _capture_step predicts to the time of a masked (absent) capture; a padding timestamp "
-    "far ahead makes the state non-finite where `filtered` is True",
-)
 def test_masked_timestamps_are_ignored(pool):
     t, p, m = clean_row(pool[BASE])
     m[30], t[30] = False, 1e6  # an absent capture: its timestamp means nothing
@@ -1038,11 +1022,6 @@ def test_masked_timestamps_are_ignored(pool):
     assert res.n_out_of_order[0] == 0 and res.n_restarts[0] == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: _capture_step checks reset_gap only while tracking; captures buffered for the "
-    "initialisation before a long gap (a lone false detection, say) start the next ball's track",
-)
 def test_gap_while_initialising_drops_stale_captures(pool):
     ref = tuple(a[:40] for a in clean_row(pool[3]))
     lone = (np.r_[-1.0, ref[0]], np.r_[[[0.5, 0.5, 0.5]], ref[1]], np.r_[True, ref[2]])  # 1 s before the ball
@@ -1051,11 +1030,6 @@ def test_gap_while_initialising_drops_stale_captures(pool):
     assert res.n_used[0] == res.n_used[1]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: a duplicated timestamp while the filter initialises is dropped by _capture_step "
-    "(t > last_t) without being counted anywhere",
-)
 def test_duplicate_while_initialising_is_counted(pool):
     t, p, m = apply_fault("duplicate", clean_row(pool[BASE]), 1, np.random.default_rng(0))
     res = run(*pad_rows([(t, p, m)]))
@@ -1063,11 +1037,6 @@ def test_duplicate_while_initialising_is_counted(pool):
     assert accounted == m.sum()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug in _track._result: float32 hit times come back as t_rel + t0 in float32, so an absolute "
-    "clock (Unix time) loses the crossing time (float32 spacing at 1.7e9 s is 128 s)",
-)
 def test_float32_hit_time_on_an_absolute_clock(clean_batch):
     (t, pos, mask), a = clean_batch
     unix = 1.7e9 + 0.123456  # t stays float64 (the input's clock); pos in float32 sets the computation
