@@ -16,7 +16,7 @@ GB):
 
 - one chunk of inputs, `chunk * T * 5 * 8` bytes (t, pos, mask; float64), read by `open_rows`;
 - one chunk of `track`'s results with XLA's temporaries, about `chunk * T * 2.4 kB` in float64 (measured in
-  benchmarks/bench_memory.py; the results alone are ~0.8 kB per capture, every `Step` field);
+  benchmarks/bench_compile_memory.py; the results alone are ~0.8 kB per capture, every `Step` field);
 - one copy block (`COPY_BLOCK`, 16 MiB) while the NPZ is assembled.
 
 With the default `chunk=1024` and T = 200 captures: ~0.5 GB above the runtime, whatever the number of rows.

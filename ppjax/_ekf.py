@@ -156,22 +156,22 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
     distance, `loglik` the Gaussian log-likelihood of the innovation (0 where not accepted), `dv_cov` the
     covariance of the velocity correction `K_v S K_v^T` (the noise of a filtered velocity change, for the RLS).
     """
-    dim = x.shape[-1]
     if config.spin_mode != "state":  # the spin is not the Kalman update's to change
         cov = cov.at[:6, 6:].set(0.0).at[6:, :6].set(0.0)
     r = config.meas_std**2 * jnp.eye(3, dtype=x.dtype)
-    z = jnp.where(
-        use, z, x[:3]
-    )  # masked or non-finite captures never enter the arithmetic (double-where rule)
+    # Masked or non-finite captures never enter the arithmetic (the double-where rule).
+    z = jnp.where(use, z, x[:3])
     nu = z - x[:3]
     s = symmetrize(cov[:3, :3] + r)
     s_inv, det = inv3_spd(s)
     nis = nu @ s_inv @ nu
     accepted = use & (nis <= config.gate)
     k = cov[:, :3] @ s_inv
-    i_kh = jnp.eye(dim, dtype=x.dtype).at[:, :3].add(-k)
     x_new = x + k @ nu
-    cov_new = symmetrize(i_kh @ cov @ i_kh.T + k @ r @ k.T)
+    # Joseph form (I - K H) P (I - K H)^T + K R K^T, with H = [I 0] picking the position: the products by
+    # (I - K H) are rank-3 corrections, a third of the dense 9x9 arithmetic.
+    m = cov - k @ cov[:3, :]
+    cov_new = symmetrize(m - m[:, :3] @ k.T + config.meas_std**2 * (k @ k.T))
     loglik = -0.5 * (nis + jnp.log(jnp.where(det > 0, det, 1.0)) + 3 * jnp.log(2 * jnp.pi))
     return (
         jnp.where(accepted, x_new, x),

@@ -88,10 +88,6 @@ def _host(x, n: int, gather: bool):
     return np.asarray(multihost_utils.process_allgather(x, tiled=True))[:n]
 
 
-def n_rows(x) -> int:
-    return x.shape[0]
-
-
 def _run(params, config, t, pos, mask, plane, spin, mesh, with_hit, gather):
     mesh = batch_mesh() if mesh is None else mesh
     axis = mesh.axis_names[0]
@@ -150,9 +146,8 @@ def sharded_track(
     if plane is None:
         raise ValueError("track needs a hitting plane (nx, ny, nz, d)")
     out, status, counts, t0, dtype = _run(params, config, t, pos, mask, plane, spin, mesh, True, gather)
-    as_jax = lambda x: x if isinstance(x, jax.Array) else jnp.asarray(x)
-    res = _result(jax.tree.map(as_jax, out), as_jax(status), as_jax(counts), t0, dtype)
-    return res if not gather else jax.tree.map(lambda x: _host(x, n_rows(x), True), res)
+    # Gathered, the result is on the host already; otherwise it stays in global (sharded) jax.Arrays.
+    return _result(out, status, counts, t0, dtype, host=gather)
 
 
 def sharded_ekf(

@@ -424,12 +424,12 @@ def _prepare(params, config, t, pos, mask, plane, spin):
     )
 
 
-def _result(out: Step, status, counts, t0, dtype) -> TrackResult:
-    """Counts by name, and hit times back in the input's clock: for a concrete clock in float64 on the host
-    (float32 spacing at a Unix time of 1.7e9 s is 128 s), under a trace in the computation's dtype."""
-    if _is_traced(t0):
+def _result(out: Step, status, counts, t0, dtype, host: bool) -> TrackResult:
+    """Counts by name, and hit times back in the input's clock: with `host`, in float64 NumPy (float32 spacing
+    at a Unix time of 1.7e9 s is 128 s); otherwise (under a trace) in the computation's dtype."""
+    if not host:
         t0 = jnp.asarray(t0, dtype)[:, None]
-        hit_t = lambda h, valid: jnp.where(valid[..., None], h.at[..., 3].add(t0), h)
+        hit_t = lambda h, valid: jnp.where(jnp.asarray(valid)[..., None], jnp.asarray(h).at[..., 3].add(t0), h)
     else:
         t0 = np.asarray(t0, np.float64)[:, None]
 
@@ -481,7 +481,7 @@ def track(
         raise ValueError("track needs a hitting plane (nx, ny, nz, d)")
     params, config, t_rel, pos, mask, plane, spin, t0 = _prepare(params, config, t, pos, mask, plane, spin)
     out, status, counts = _run_batch(config, params, plane, spin, t_rel, pos, mask, True)
-    return _result(out, status, counts, t0, pos.dtype)
+    return _result(out, status, counts, t0, pos.dtype, host=not _is_traced(t0))
 
 
 class EKFResult(NamedTuple):
