@@ -3,7 +3,8 @@
 Every filter runs on the same N x T captures (`_common.captures`), the same ball model and noise (`_peers`),
 in this one process, timed in turns (best of `--repeats`). `ppjax.ekf` runs with `spin_mode="fixed"` and the
 true spin (the peers' model), the rest of `FilterConfig()` as shipped; two more ppjax rows show
-`FilterConfig()` itself (its own spin mode) and `n_substeps=1`. filterpy runs on the first `--filterpy-n`
+`FilterConfig()` itself (its own spin mode) and `n_substeps=2` (the default before 200 Hz captures were
+seen to make its second step zero-length). filterpy runs on the first `--filterpy-n`
 trajectories (its rate does not depend on N). Also: arithmetic per update (counted on the jaxpr, `_flops`)
 against the measured matmul peak, and each filter's position error against the truth (captures 3 onward, where
 every filter has started; for ppjax over the captures where it has an estimate: a track that restarts has none
@@ -83,9 +84,9 @@ def main():
             "ppjax.ekf": lambda: ppjax.ekf(params, t, pos, mask, config=fixed, spin=spin),
         }
         if not args.no_extra:
-            one = ppjax.FilterConfig(spin_mode="fixed", n_substeps=1)
+            two = ppjax.FilterConfig(spin_mode="fixed", n_substeps=2)  # the old default: a zero-length 2nd step
             shipped = ppjax.FilterConfig()
-            entries["ppjax.ekf n_substeps=1"] = lambda: ppjax.ekf(params, t, pos, mask, config=one, spin=spin)
+            entries["ppjax.ekf n_substeps=2"] = lambda: ppjax.ekf(params, t, pos, mask, config=two, spin=spin)
             entries[f"ppjax.ekf FilterConfig() ({shipped.spin_mode})"] = lambda: ppjax.ekf(
                 params, t, pos, mask, config=shipped, spin=spin
             )

@@ -21,6 +21,8 @@ from ._physics import propagate as propagate
 from ._physics import rebound as rebound
 from ._physics import simulate as simulate
 from ._physics import step as step
+from ._sharding import sharded_ekf as sharded_ekf
+from ._sharding import sharded_track as sharded_track
 from ._track import STATUS_NAMES as STATUS_NAMES
 from ._track import EKFResult as EKFResult
 from ._track import Prediction as Prediction

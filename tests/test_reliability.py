@@ -823,20 +823,14 @@ def test_tracker_survives_faults_and_recovers(pool, tracker32, reference_stream,
         np.testing.assert_array_equal(h, h_ref)
     # The faulted ball, then, without reset, the next ball 1 s after its last capture: a restart on the gap.
     tracker32.reset()
-    faulted = _stream(tracker32, row)
+    _stream(tracker32, row)
     offset = (np.max(row[0]) if len(row[0]) else 0.0) + 1.0 - ref_row[0][0]
     after = _stream(tracker32, ref_row, offset)
     hit, valid, _ = after[-1]
     assert valid
-    tracking = bool(faulted) and faulted[-1][2]
-    if tracking or not faulted or not row[2].any():
-        # The old track was running (or there was none): the new ball restarts cleanly.
-        np.testing.assert_allclose(hit[:3], ref[-1][0][:3], atol=1e-3)
-        assert abs(hit[3] - offset - ref[-1][0][3]) < 1e-3
-    else:
-        # A track still being initialised takes its stale captures into the new ball's start (see
-        # test_gap_while_initialising_drops_stale_captures): the tracker recovers, not as cleanly.
-        np.testing.assert_allclose(hit[:3], ref[-1][0][:3], atol=0.05)
+    # Whatever state the faulted ball left (tracking, or a start half-filled), the new ball restarts cleanly.
+    np.testing.assert_allclose(hit[:3], ref[-1][0][:3], atol=1e-3)
+    assert abs(hit[3] - offset - ref[-1][0][3]) < 1e-3
 
 
 def test_tracker_bad_call_changes_nothing(pool, tracker32, reference_stream):
