@@ -84,7 +84,8 @@ def main():
             "ppjax.ekf": lambda: ppjax.ekf(params, t, pos, mask, config=fixed, spin=spin),
         }
         if not args.no_extra:
-            two = ppjax.FilterConfig(spin_mode="fixed", n_substeps=2)  # the old default: a zero-length 2nd step
+            # The previous default: at 200 Hz its second step has zero length.
+            two = ppjax.FilterConfig(spin_mode="fixed", n_substeps=2)
             shipped = ppjax.FilterConfig()
             entries["ppjax.ekf n_substeps=2"] = lambda: ppjax.ekf(params, t, pos, mask, config=two, spin=spin)
             entries[f"ppjax.ekf FilterConfig() ({shipped.spin_mode})"] = lambda: ppjax.ekf(
