@@ -187,6 +187,17 @@ def _present_order(mask: np.ndarray):
     return order, mask.sum(axis=1)
 
 
+def _present_first(t, pos, mask, plane):
+    """`(plane, order, count, tt, pp)`: the plane per row (N, 4), `_present_order`, and the times (N, T) and
+    positions (N, T, 3) in that order, all float64."""
+    t, pos, mask = np.asarray(t, np.float64), np.asarray(pos, np.float64), np.asarray(mask, bool)
+    plane = np.broadcast_to(np.asarray(plane, np.float64), (t.shape[0], 4))
+    order, count = _present_order(mask)
+    tt = np.take_along_axis(t, order, axis=1)
+    pp = np.take_along_axis(pos, order[..., None], axis=1)
+    return plane, order, count, tt, pp
+
+
 def _contact(params) -> float:
     return float(np.asarray(params.table_height)) + float(np.asarray(params.ball_radius))
 
@@ -268,14 +279,8 @@ def crossing_from_captures(t, pos, mask, plane):
     index of the first capture on or beyond the plane (-1 where none), (N,) bool, (N,) the reason where not
     ok.
     """
-    t = np.asarray(t, np.float64)
-    pos = np.asarray(pos, np.float64)
-    mask = np.asarray(mask, bool)
-    n, length = t.shape
-    plane = np.broadcast_to(np.asarray(plane, np.float64), (n, 4))
-    order, count = _present_order(mask)
-    tt = np.take_along_axis(t, order, axis=1)
-    pp = np.take_along_axis(pos, order[..., None], axis=1)
+    n, length = np.shape(t)
+    plane, order, count, tt, pp = _present_first(t, pos, mask, plane)
     gap = np.einsum("ntk,nk->nt", pp, plane[:, :3]) - plane[:, 3:4]
     j = np.arange(length)[None, :]
     up = np.zeros((n, length), bool)
@@ -336,14 +341,8 @@ def polynomial_baseline(
 
     **Returns:** `(hit, valid)`: (N, T, 4) predicted x, y, z, t at every capture and (N, T) bool.
     """
-    t = np.asarray(t, np.float64)
-    pos = np.asarray(pos, np.float64)
-    mask = np.asarray(mask, bool)
-    n, length = t.shape
-    plane = np.broadcast_to(np.asarray(plane, np.float64), (n, 4))
-    order, count = _present_order(mask)
-    tt = np.take_along_axis(t, order, axis=1)
-    pp = np.take_along_axis(pos, order[..., None], axis=1)
+    n, length = np.shape(t)
+    plane, order, count, tt, pp = _present_first(t, pos, mask, plane)
     jj = np.arange(length)
     present = jj[None, :] < count[:, None]
 
