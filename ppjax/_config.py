@@ -41,7 +41,9 @@ class FilterConfig(eqx.Module):
       measured spin, or the truth). On the synthetic yardstick "state" is 1.0-1.7x the batch-fit error where
       "rls" is 2.7-4.7x (benchmarks/yardstick.py).
     - `n_init`: captures used by the least-squares initialisation (>= 2).
-    - `max_step`, `n_substeps`: the integration step [s] and the steps per capture interval (Part A).
+    - `max_step`, `n_substeps`: the integration step [s] and the steps per capture interval (Part A): whole
+      steps of `max_step` then a partial one, or `n_substeps` equal steps for a longer interval. Default 1: at
+      200 Hz one 5 ms step; a 10 ms interval is one step, 4e-9 m off a fine integration.
     - `hit_step`, `horizon`: the integration step of the hitting-point prediction [s] and how far ahead it looks.
     - `hit_cov_steps`: steps of the covariance propagation to the crossing (Part B, eq. 13).
     - `max_rejects`: this many gated captures in a row restart the track.

@@ -196,9 +196,8 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
     design = jnp.stack([jnp.ones_like(tau), tau], axis=1)  # (n, 2)
     info = design.T @ design
     det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
-    det = jnp.where(
-        det > 0, det, 1.0
-    )  # a half-filled buffer (unused result) must not put NaN in the gradient
+    # A half-filled buffer (its result unused) must not put NaN in the gradient.
+    det = jnp.where(det > 0, det, 1.0)
     info_inv = jnp.stack([jnp.stack([info[1, 1], -info[0, 1]]), jnp.stack([-info[0, 1], info[0, 0]])]) / det
 
     def fit(accel):
