@@ -145,6 +145,42 @@ def _lm_direction(blocks, lam):
     return du, dnu
 
 
+def _damped_descent(x, loss_of, linearise, iters: int, *, progress, n_obs, tol: float, label: str):
+    """The damping loop both polishes share: `linearise(x)` gives `propose(lam)`, the trial point for damping
+    `lam` (None where its system is singular); `lam` grows 10x until a trial does not raise the loss (12 tries)
+    and shrinks 10x after each accepted step; stops on a relative decrease below `tol`.
+
+    **Returns:** `(x, loss, history)`.
+    """
+    lam = 1e-3
+    loss = float(loss_of(x))
+    history = []
+    start = time.perf_counter()
+    for i in range(iters):
+        propose = linearise(x)
+        accepted = False
+        for _ in range(12):
+            trial = propose(lam)
+            if trial is not None:
+                new = float(loss_of(trial))
+                if np.isfinite(new) and new <= loss:
+                    accepted = True
+                    break
+            lam *= 10.0
+        if not accepted:
+            break
+        decrease = (loss - new) / max(abs(loss), 1e-300)
+        x, loss = trial, new
+        lam = max(lam / 10.0, 1e-9)
+        elapsed = time.perf_counter() - start
+        history.append((i + 1, loss / n_obs, elapsed))
+        if progress:
+            progress(f"{label} {i + 1:3d}/{iters}  loss {loss / n_obs:.6g}  {elapsed:7.1f} s")
+        if decrease < tol:
+            break
+    return x, loss, history
+
+
 def levenberg_marquardt(
     prob,
     u,
@@ -160,35 +196,29 @@ def levenberg_marquardt(
 ):
     """Up to `iters` Levenberg-Marquardt steps on (u, nu) (nu only with `fix_u`); stops on a relative decrease
     below `tol`. **Returns:** `(u, nu, loss, history)`."""
-    lam = 1e-3
-    loss = float(_fit_loss(prob, u, nu, batch))
-    history = []
-    start = time.perf_counter()
-    for i in range(iters):
+
+    def linearise(x):
+        u, nu = x
         blocks = _blocks(prob, u, nu, batch)
         if fix_u:
             blocks = (blocks[0][:, :0, :0], blocks[1][:, :0, :], blocks[2], blocks[3][:, :0], blocks[4])
-        accepted = False
-        for _ in range(12):
+
+        def propose(lam):
             du, dnu = _lm_direction(blocks[:5], lam)
-            u_new = u if fix_u else u + du
-            nu_new = nu + dnu
-            new = float(_fit_loss(prob, u_new, nu_new, batch))
-            if np.isfinite(new) and new <= loss:
-                accepted = True
-                break
-            lam *= 10.0
-        if not accepted:
-            break
-        decrease = (loss - new) / max(abs(loss), 1e-300)
-        u, nu, loss = u_new, nu_new, new
-        lam = max(lam / 10.0, 1e-9)
-        elapsed = time.perf_counter() - start
-        history.append((i + 1, loss / n_obs, elapsed))
-        if progress:
-            progress(f"{label} {i + 1:3d}/{iters}  loss {loss / n_obs:.6g}  {elapsed:7.1f} s")
-        if decrease < tol:
-            break
+            return (u if fix_u else u + du, nu + dnu)
+
+        return propose
+
+    (u, nu), loss, history = _damped_descent(
+        (u, nu),
+        lambda x: _fit_loss(prob, x[0], x[1], batch),
+        linearise,
+        iters,
+        progress=progress,
+        n_obs=n_obs,
+        tol=tol,
+        label=label,
+    )
     return u, nu, loss, history
 
 
@@ -296,39 +326,30 @@ def _nll_scores(prob, u, batch, h=FD_STEP):
 def newton(prob, u, batch, iters: int, *, progress=None, n_obs=1, tol=1e-10, label="newton"):
     """Damped Newton steps on the EKF likelihood (Hessian by differences of the gradient); **returns** `(u, loss,
     hist)`."""
-    lam = 1e-3
-    loss = float(_nll_loss(prob, u, batch))
-    history = []
-    start = time.perf_counter()
-    for i in range(iters):
-        loss_, grad = _nll_value_and_grad(prob, u, batch)
+
+    def linearise(u):
+        grad = np.asarray(_nll_value_and_grad(prob, u, batch)[1])
         h = np.asarray(_nll_hessian(prob, u, batch))
-        grad = np.asarray(grad)
-        accepted = False
-        for _ in range(12):
+
+        def propose(lam):
             hd = h + lam * np.diag(np.abs(np.diag(h))) + 1e-12 * np.eye(len(u))
             try:
-                du = -np.linalg.solve(hd, grad)
+                return u - np.linalg.solve(hd, grad)
             except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            new = float(_nll_loss(prob, u + du, batch))
-            if np.isfinite(new) and new <= loss:
-                accepted = True
-                break
-            lam *= 10.0
-        if not accepted:
-            break
-        decrease = (loss - new) / max(abs(loss), 1e-300)
-        u, loss = u + du, new
-        lam = max(lam / 10.0, 1e-9)
-        elapsed = time.perf_counter() - start
-        history.append((i + 1, loss / n_obs, elapsed))
-        if progress:
-            progress(f"{label} {i + 1:3d}/{iters}  loss {loss / n_obs:.6g}  {elapsed:7.1f} s")
-        if decrease < tol:
-            break
-    return u, loss, history
+                return None
+
+        return propose
+
+    return _damped_descent(
+        u,
+        lambda u: _nll_loss(prob, u, batch),
+        linearise,
+        iters,
+        progress=progress,
+        n_obs=n_obs,
+        tol=tol,
+        label=label,
+    )
 
 
 def nll_curvature(prob, u, batch):
