@@ -22,6 +22,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._config import FilterConfig
 from ._params import BallParams
+from ._linalg import inv3_spd, matmul, symmetrize
 from ._physics import acceleration, step, step_lengths
 
 
@@ -30,10 +31,6 @@ def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
     vx, vy, vz = v
     zero = jnp.zeros_like(vx)
     return jnp.stack([jnp.stack([zero, vz, -vy]), jnp.stack([-vz, zero, vx]), jnp.stack([vy, -vx, zero])])
-
-
-def symmetrize(m: Array) -> Array:
-    return 0.5 * (m + jnp.swapaxes(m, -1, -2))
 
 
 def transition(
@@ -90,7 +87,7 @@ def covariance_step(config: FilterConfig, params: BallParams, x, cov, h):
     n_free = 6 if config.spin_mode == "fixed" else 9
     x2, bounced, a = transition_jacobian(params, x, h, n_free)
     a = a[:n_free]
-    cov2 = jnp.zeros_like(cov).at[:n_free, :n_free].set(a @ cov[:n_free, :n_free] @ a.T)
+    cov2 = jnp.zeros_like(cov).at[:n_free, :n_free].set(matmul(matmul(a, cov[:n_free, :n_free]), a.T))
     cov2 = cov2 + process_noise(config, h) + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x.dtype)
     return x2, symmetrize(cov2), bounced
 
@@ -112,43 +109,6 @@ def predict(config: FilterConfig, params: BallParams, x, cov, dt):
     return x, cov, bounced
 
 
-def inv3_spd(m: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """Inverse of a symmetric 3x3 matrix by its adjugate: exact, branch-free and cheap under vmap."""
-    a, b, c = m[0, 0], m[0, 1], m[0, 2]
-    d, e, f = m[1, 1], m[1, 2], m[2, 2]
-    c00 = d * f - e * e
-    c01 = c * e - b * f
-    c02 = b * e - c * d
-    c11 = a * f - c * c
-    c12 = b * c - a * e
-    c22 = a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    adj = jnp.stack([jnp.stack([c00, c01, c02]), jnp.stack([c01, c11, c12]), jnp.stack([c02, c12, c22])])
-    return adj / det, det
-
-
-def spd_solve(m: Array, b: Array) -> Array:
-    """`m^-1 b` for a small symmetric positive definite `m`, by an unrolled Cholesky factorisation.
-
-    Plain arithmetic on the entries instead of a LAPACK call: under `vmap` over thousands of trajectories the
-    library call per 3x3 or 4x4 matrix costs far more than the few flops it does.
-    """
-    n = m.shape[-1]
-    low = [[None] * n for _ in range(n)]
-    for j in range(n):
-        d = m[j, j] - sum(low[j][k] ** 2 for k in range(j))
-        low[j][j] = jnp.sqrt(jnp.maximum(d, jnp.finfo(m.dtype).tiny))
-        for i in range(j + 1, n):
-            low[i][j] = (m[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
-    y = []
-    for i in range(n):  # forward: L y = b
-        y.append((b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
-    x = [None] * n
-    for i in reversed(range(n)):  # backward: L^T x = y
-        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
-    return jnp.stack(x)
-
-
 def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, ""]):
     """Measurement update with a position capture `z`, gated by chi-square; Joseph form.
 
@@ -164,14 +124,14 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
     nu = z - x[:3]
     s = symmetrize(cov[:3, :3] + r)
     s_inv, det = inv3_spd(s)
-    nis = nu @ s_inv @ nu
+    nis = matmul(matmul(nu, s_inv), nu)
     accepted = use & (nis <= config.gate)
-    k = cov[:, :3] @ s_inv
-    x_new = x + k @ nu
+    k = matmul(cov[:, :3], s_inv)
+    x_new = x + matmul(k, nu)
     # Joseph form (I - K H) P (I - K H)^T + K R K^T, with H = [I 0] picking the position: the products by
     # (I - K H) are rank-3 corrections, a third of the dense 9x9 arithmetic.
-    m = cov - k @ cov[:3, :]
-    cov_new = symmetrize(m - m[:, :3] @ k.T + config.meas_std**2 * (k @ k.T))
+    m = cov - matmul(k, cov[:3, :])
+    cov_new = symmetrize(m - matmul(m[:, :3], k.T) + config.meas_std**2 * matmul(k, k.T))
     loglik = -0.5 * (nis + jnp.log(jnp.where(det > 0, det, 1.0)) + 3 * jnp.log(2 * jnp.pi))
     return (
         jnp.where(accepted, x_new, x),
@@ -179,7 +139,7 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
         accepted,
         nis,
         jnp.where(accepted, loglik, 0.0),
-        k[3:6] @ s @ k[3:6].T,
+        matmul(matmul(k[3:6], s), k[3:6].T),
     )
 
 
@@ -194,7 +154,7 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
     dtype = points.dtype
     tau = times - times[-1]
     design = jnp.stack([jnp.ones_like(tau), tau], axis=1)  # (n, 2)
-    info = design.T @ design
+    info = matmul(design.T, design)
     det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
     # A half-filled buffer (its result unused) must not put NaN in the gradient.
     det = jnp.where(det > 0, det, 1.0)
@@ -202,7 +162,7 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
 
     def fit(accel):
         target = points - 0.5 * tau[:, None] ** 2 * accel[None, :]
-        return info_inv @ design.T @ target  # (2, 3): rows p, v
+        return matmul(matmul(info_inv, design.T), target)  # (2, 3): rows p, v
 
     first = fit(acceleration(params, jnp.zeros(3, dtype), spin))
     coef = fit(acceleration(params, first[1], spin))

@@ -8,7 +8,8 @@ from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from ._config import FilterConfig
-from ._ekf import covariance_step, spd_solve, symmetrize, transition
+from ._ekf import covariance_step, transition
+from ._linalg import dot, matmul, spd_solve, symmetrize
 from ._params import BallParams
 from ._physics import _derivative, solve_event_time
 
@@ -57,7 +58,7 @@ def predict_hit(
     h = jnp.asarray(config.hit_step, x.dtype)
 
     def gap(s):
-        return s[:3] @ n - d
+        return dot(s[:3], n) - d
 
     def body(carry):
         i, xc, done, bad, start = carry
@@ -102,13 +103,13 @@ def predict_hit(
     (_, cc), _ = lax.scan(cov_body, (x, cov), None, length=config.hit_cov_steps, unroll=True)
 
     p, v = xc[:3], xc[3:6]
-    nv = v @ n
+    nv = dot(v, n)
     ok = crossed & ~bad & (nv > 0)
     dt_dp = -n / jnp.where(ok, nv, 1.0)  # (3,)
     jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
-    c_h = symmetrize(jac @ cc @ jac.T)
-    p = p - (gap(xc) / (n @ n)) * n  # onto the plane exactly (the Newton residual), so fusing keeps it there
+    c_h = symmetrize(matmul(matmul(jac, cc), jac.T))
+    p = p - (gap(xc) / dot(n, n)) * n  # onto the plane exactly (the Newton residual), so fusing keeps it there
     hit = jnp.concatenate([p, (t + t_cross)[None]])
     ok = ok & jnp.all(jnp.isfinite(hit)) & jnp.all(jnp.isfinite(c_h))
     return jnp.where(ok, hit, 0.0), jnp.where(ok, c_h, 0.0), ok
@@ -139,11 +140,11 @@ def fuse(
     normal = jnp.concatenate([plane[:3], jnp.zeros((1,), plane.dtype)])
     c_s = c_bar + c_h + jnp.outer(normal, normal)
     gain = spd_solve(c_s, c_bar).T  # c_bar c_s^-1 (both symmetric)
-    h_new = h_bar + gain @ (hit - h_bar)
-    c_new = symmetrize((jnp.eye(4, dtype=hit.dtype) - gain) @ c_bar)
+    h_new = h_bar + matmul(gain, hit - h_bar)
+    c_new = symmetrize(matmul(jnp.eye(4, dtype=hit.dtype) - gain, c_bar))
     # Keep the exactly-known normal direction at zero variance: rounding would otherwise let it drift (float32).
     proj = jnp.eye(4, dtype=hit.dtype) - jnp.outer(normal, normal)
-    c_new = proj @ c_new @ proj
+    c_new = matmul(matmul(proj, c_new), proj)
     h_new = jnp.where(fused, h_new, hit)
     c_new = jnp.where(fused, c_new, c_h)
     return jnp.where(valid, h_new, h_bar), jnp.where(valid, c_new, c_bar), fused | valid

@@ -20,12 +20,13 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
+from ._linalg import dot
 from ._params import BallParams
 
 
 def safe_norm(v: Float[Array, "3"]) -> Float[Array, ""]:
     """|v|, with a finite gradient (zero) at v = 0."""
-    sq = jnp.sum(v * v)
+    sq = dot(v, v)
     positive = sq > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 

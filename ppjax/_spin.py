@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._ekf import cross_matrix, spd_solve, symmetrize
+from ._ekf import cross_matrix
+from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
 from ._physics import safe_norm
 
@@ -25,10 +26,10 @@ def rls_update(params: BallParams, w, w_cov, v0, v1, dv_cov, dt, use):
     delta = (v1 - v0 + (params.k_d * safe_norm(vm) * vm + gravity) * dt) / scale
     m = cross_matrix(vm)
     r = dv_cov / scale**2 + 1e-6 * jnp.eye(3, dtype=dtype)  # floor: [rad/s]^2, keeps s invertible
-    s = symmetrize(m @ w_cov @ m.T + r)
-    k = spd_solve(s, m @ w_cov).T  # w_cov m^T s^-1
-    w_new = w + k @ (delta - m @ w)
-    i_km = jnp.eye(3, dtype=dtype) - k @ m
-    cov_new = symmetrize(i_km @ w_cov @ i_km.T + k @ r @ k.T)
+    s = symmetrize(matmul(matmul(m, w_cov), m.T) + r)
+    k = spd_solve(s, matmul(m, w_cov)).T  # w_cov m^T s^-1
+    w_new = w + matmul(k, delta - matmul(m, w))
+    i_km = jnp.eye(3, dtype=dtype) - matmul(k, m)
+    cov_new = symmetrize(matmul(matmul(i_km, w_cov), i_km.T) + matmul(matmul(k, r), k.T))
     use = use & (dt > 0)
     return jnp.where(use, w_new, w), jnp.where(use, cov_new, w_cov)
