@@ -21,8 +21,8 @@ from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from ._config import FilterConfig
-from ._params import BallParams
 from ._linalg import inv3_spd, matmul, symmetrize
+from ._params import BallParams
 from ._physics import acceleration, step, step_lengths
 
 
