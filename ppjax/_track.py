@@ -429,7 +429,9 @@ def _result(out: Step, status, counts, t0, dtype, host: bool) -> TrackResult:
     at a Unix time of 1.7e9 s is 128 s); otherwise (under a trace) in the computation's dtype."""
     if not host:
         t0 = jnp.asarray(t0, dtype)[:, None]
-        hit_t = lambda h, valid: jnp.where(jnp.asarray(valid)[..., None], jnp.asarray(h).at[..., 3].add(t0), h)
+        hit_t = lambda h, valid: jnp.where(
+            jnp.asarray(valid)[..., None], jnp.asarray(h).at[..., 3].add(t0), h
+        )
     else:
         t0 = np.asarray(t0, np.float64)[:, None]
 
@@ -543,20 +545,25 @@ class _Flat:
 
     def __init__(self, example, dtype):
         leaves, self.treedef = jax.tree.flatten(example)
-        self.shapes = [tuple(leaf.shape) for leaf in leaves]
-        self.dtypes = [np.dtype(leaf.dtype) for leaf in leaves]
         self.dtype = dtype
+        self._fields = []  # (start, stop, shape, dtype to cast to or None)
+        start = 0
+        for leaf in leaves:
+            stop = start + math.prod(leaf.shape)
+            cast = None if np.dtype(leaf.dtype) == np.dtype(dtype) else np.dtype(leaf.dtype)
+            self._fields.append((start, stop, tuple(leaf.shape), cast))
+            start = stop
 
     def pack(self, tree) -> Array:
         return jnp.concatenate([jnp.ravel(leaf).astype(self.dtype) for leaf in jax.tree.leaves(tree)])
 
-    def unpack(self, vec, xp=jnp):
-        """The tree from `vec`; `xp=np` unpacks on the host (a NumPy `vec`)."""
-        leaves, i = [], 0
-        for shape, dtype in zip(self.shapes, self.dtypes):
-            n = math.prod(shape)
-            leaves.append(xp.reshape(vec[i : i + n], shape).astype(dtype))
-            i += n
+    def unpack(self, vec):
+        """The tree from `vec` (a JAX or NumPy vector); leaves of the vector's dtype are views into it (on the
+        host this runs once per `Tracker.update`: no copies)."""
+        leaves = []
+        for start, stop, shape, cast in self._fields:
+            leaf = vec[start:stop].reshape(shape)
+            leaves.append(leaf if cast is None else leaf.astype(cast))
         return jax.tree.unflatten(self.treedef, leaves)
 
 
@@ -675,7 +682,7 @@ class Tracker:
         rel = t - (self._t0 if self._t0 is not None else t)
         cap = np.array([rel, *pos, float(present)], self.dtype)
         self._carry_vec, out_vec = self._step(self._model, self._carry_vec, cap)
-        out = self._compiled.out.unpack(np.asarray(out_vec), xp=np)
+        out = self._compiled.out.unpack(np.array(out_vec))  # a writable copy on the host
         hit = out.hit.astype(np.float64)  # the input's clock in float64: Unix times lose nothing
         if out.hit_valid:
             hit[3] += self._t0
