@@ -9,7 +9,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._config import FilterConfig
 from ._ekf import covariance_step, transition
-from ._linalg import dot, matmul, spd_solve, symmetrize
+from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
 from ._physics import _derivative, solve_event_time
 
@@ -58,7 +58,7 @@ def predict_hit(
     h = jnp.asarray(config.hit_step, x.dtype)
 
     def gap(s):
-        return dot(s[:3], n) - d
+        return jnp.vdot(s[:3], n) - d
 
     def body(carry):
         i, xc, done, bad, start = carry
@@ -103,14 +103,14 @@ def predict_hit(
     (_, cc), _ = lax.scan(cov_body, (x, cov), None, length=config.hit_cov_steps, unroll=True)
 
     p, v = xc[:3], xc[3:6]
-    nv = dot(v, n)
+    nv = jnp.vdot(v, n)
     ok = crossed & ~bad & (nv > 0)
     dt_dp = -n / jnp.where(ok, nv, 1.0)  # (3,)
     jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
     c_h = symmetrize(matmul(matmul(jac, cc), jac.T))
     p = (
-        p - (gap(xc) / dot(n, n)) * n
+        p - (gap(xc) / jnp.vdot(n, n)) * n
     )  # onto the plane exactly (the Newton residual), so fusing keeps it there
     hit = jnp.concatenate([p, (t + t_cross)[None]])
     ok = ok & jnp.all(jnp.isfinite(hit)) & jnp.all(jnp.isfinite(c_h))

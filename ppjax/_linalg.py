@@ -1,11 +1,11 @@
 """Linear algebra on the filter's tiny matrices (3x3 to 9x9), written as plain elementwise arithmetic.
 
-Why not `@` and `jnp.sum`: under `vmap` over thousands of trajectories XLA's CPU backend lowers a batched dot or
-a reduction over 3-9 entries to a library kernel (a batched GEMM, a YNNPACK reduction) whose per-matrix cost is
-several times the few flops it does, and which breaks the surrounding loop fusion. The same products unrolled over
-their inner dimension are multiply-adds that fuse with their neighbours: measured on 1,000 trajectories, the
-6x6 covariance product `A P A^T` went from 1.07 to 0.26 us per trajectory and step, and the Jacobian of a step
-(`jax.jacfwd`) from 2.7 to 1.8 us once the velocity norm stopped being a reduction.
+Why not `@`: under `vmap` over thousands of trajectories XLA's CPU backend lowers a batched product of 3x3 to 9x9
+matrices to a batched-GEMM kernel whose per-matrix cost is several times the few flops it does, and which cuts
+the surrounding loop fusion apart. The same product unrolled over its inner dimension is a chain of
+multiply-adds that fuses with its neighbours: measured on 1,000 trajectories, the 6x6 covariance product
+`A P A^T` went from 1.07 to 0.26 us per trajectory and step. (Vector dot products stay `jnp.vdot`: unrolled, XLA
+fuses them into every consumer and recomputes them there, which made the primal RK4 step 4x slower.)
 """
 
 from __future__ import annotations
@@ -27,14 +27,6 @@ def matmul(a: Array, b: Array) -> Array:
         out = out[0]
     if b.ndim == 1:
         out = out[..., 0]
-    return out
-
-
-def dot(u: Float[Array, " n"], v: Float[Array, " n"]) -> Float[Array, ""]:
-    """`u . v` of two short vectors, as a chain of multiply-adds."""
-    out = u[0] * v[0]
-    for k in range(1, u.shape[0]):
-        out = out + u[k] * v[k]
     return out
 
 

@@ -442,3 +442,20 @@ def test_simulate_vmap_1000_one_compile(shots):
         single = sim(BallParams(), jnp.asarray(s0[i]), jnp.asarray(w0[i]), jnp.asarray(TIMES))
         assert tree_allclose((out1[0][i], out1[1][i]), single, rtol=1e-12, atol=1e-12)
     assert _max_position_error(out1[0][: len(ref_s0)], ref) < 1e-3
+
+
+def test_safe_norm_derivatives():
+    """The hand-written derivative of |v|: v/|v| and (I - u u^T)/|v| (forward and reverse), zero at v = 0."""
+    from ppjax._physics import safe_norm
+
+    with jax.enable_x64(True):
+        v = jnp.array([3.0, -4.0, 12.0])
+        n = 13.0
+        u = np.asarray(v) / n
+        np.testing.assert_allclose(jax.grad(safe_norm)(v), u, rtol=1e-14)
+        np.testing.assert_allclose(jax.jacfwd(safe_norm)(v), u, rtol=1e-14)
+        np.testing.assert_allclose(jax.hessian(safe_norm)(v), (np.eye(3) - np.outer(u, u)) / n, atol=1e-15)
+        zero = jnp.zeros(3)
+        assert float(safe_norm(zero)) == 0.0
+        np.testing.assert_array_equal(jax.grad(safe_norm)(zero), np.zeros(3))
+        assert np.all(np.isfinite(jax.hessian(safe_norm)(zero)))
