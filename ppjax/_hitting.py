@@ -109,9 +109,8 @@ def predict_hit(
     jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
     c_h = symmetrize(matmul(matmul(jac, cc), jac.T))
-    p = (
-        p - (gap(xc) / jnp.vdot(n, n)) * n
-    )  # onto the plane exactly (the Newton residual), so fusing keeps it there
+    # Onto the plane exactly (the Newton residual), so that fusing keeps the point there.
+    p = p - (gap(xc) / jnp.vdot(n, n)) * n
     hit = jnp.concatenate([p, (t + t_cross)[None]])
     ok = ok & jnp.all(jnp.isfinite(hit)) & jnp.all(jnp.isfinite(c_h))
     return jnp.where(ok, hit, 0.0), jnp.where(ok, c_h, 0.0), ok
