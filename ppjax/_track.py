@@ -130,11 +130,14 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
     in_order = (dt >= 0) | (carry.count == 0)
     # A long gap since the last measured capture ends the track (or a half-filled initialisation): this capture
     # starts the next one. Missing captures in between do not hide the gap.
-    gap = measured & in_order & (carry.count > 0) & (t - carry.t_seen > config.reset_gap)
+    since_seen = t - carry.t_seen > config.reset_gap
+    gap = measured & in_order & (carry.count > 0) & since_seen
 
     # Part A: predict to t (a present capture without a position too: pure predict), then update. An absent
-    # (masked) capture's timestamp means nothing: the filter stays where it is.
-    advance = tracking & in_order & jnp.isfinite(t) & present & ~gap & ~runaway
+    # (masked) capture's timestamp means nothing: the filter stays where it is. No pure predict reaches past
+    # `reset_gap` from the last measured capture: that track is over (the next measured capture restarts it),
+    # and one RK4 step over a long gap would blow its covariance up to non-positive-definite.
+    advance = tracking & in_order & jnp.isfinite(t) & present & ~since_seen & ~runaway
     dt_go = jnp.where(advance, dt, 0.0)
     x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go)
     use = advance & measured

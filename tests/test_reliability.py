@@ -722,7 +722,7 @@ FAULT_COUNTS: dict = {}  # fault kind -> rows drawn with it (printed with -s; th
 
 @settings(
     max_examples=BATCH_EXAMPLES,
-    derandomize=True,  # reproducible CI; the random search found a known open bug (see README Reliability)
+    derandomize=True,  # reproducible CI; what a wider random search finds goes into FOUND_ROWS below
     deadline=None,
     suppress_health_check=[
         HealthCheck.too_slow,
@@ -754,6 +754,21 @@ def test_faulted_batches(pool, data):
     for k in range(N_ROWS):
         if k != j:
             assert res1.status[k] == TOO_SHORT and not res1.steps.filtered[k].any()
+
+
+# Rows the random search above found, kept as fixed regressions: (base, faults, cut, seed) of `faulted_rows`.
+FOUND_ROWS = {
+    # NaN captures 1.3-2 s after the last measured one: one pure-predict RK4 step over the whole gap gave a state
+    # covariance of 1e10 m^2 that rounded to non-positive-definite (min eigenvalue -1.7e6).
+    "pure_predict_over_long_gap": (0, (("nan", 3), ("long_gap", 3), ("burst", 2)), None, 0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FOUND_ROWS))
+def test_found_rows(pool, name):
+    spec = FOUND_ROWS[name]
+    row = build_row(pool[spec[0]], spec)
+    _assert_row_invariants(row, row_of(run(*pad_rows([row])), 0))
 
 
 def test_every_fault_kind_was_drawn():
