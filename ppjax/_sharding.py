@@ -117,7 +117,7 @@ def _run(params, config, t, pos, mask, plane, spin, mesh, with_hit, gather):
     whole = NamedSharding(mesh, P())
     params, config = jax.tree.map(lambda x: _place(x, whole), (params, config))
     t_rel, pos, mask, plane, spin = (_place(x, rows) for x in (t_rel, pos, mask, plane, spin))
-    out, status, counts = _run_batch(config, params, plane, spin, t_rel, pos, mask, with_hit)
+    out, status, counts = _run_batch(config, params, plane, spin, t_rel, pos, mask, with_hit, block=None)
     out, status, counts = jax.tree.map(lambda x: _host(x, n, gather), (out, status, counts))
     return out, status, counts, t0[:n], pos.dtype
 

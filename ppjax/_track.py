@@ -244,15 +244,33 @@ def _status(carry: _Carry) -> Int[Array, ""]:
     return jnp.where(started, status, TOO_SHORT).astype(jnp.int32)
 
 
+# Trajectories filtered together in one vmapped scan: a larger batch runs block after block, so that the scan's
+# carry and per-step temporaries stay in cache (measured, `ekf` on 10,000 x 200: ~230k updates/s in one block,
+# ~290k in blocks of 1,024).
+BLOCK_ROWS = 1024
+
+
 @eqx.filter_jit
-def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit):
+def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int | None = BLOCK_ROWS):
+    """Every trajectory's `(Step per capture, status, counts)`; `block=None` vmaps the whole batch at once (the
+    sharded path: there XLA splits the batch axis over the devices, which blocks would get in the way of)."""
+
     def one(plane, w0, t, pos, mask):
         carry = _init_carry(config, 0.0, w0, pos.dtype)
         step = lambda c, cap: _capture_step(config, params, plane, w0, with_hit, c, cap)
         carry, out = lax.scan(step, carry, (t, pos, mask))
         return out, _status(carry), carry.counts
 
-    return jax.vmap(one)(plane, spin0, t, pos, mask)
+    rows = (plane, spin0, t, pos, mask)
+    n = t.shape[0]
+    if block is None or n <= block:
+        return jax.vmap(one)(*rows)
+    n_blocks = -(-n // block)
+    # Padding rows repeat the last one (finite, valid input); their results are cut off below.
+    pad = lambda a: jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n_blocks * block - n, *a.shape[1:]))])
+    blocks = jax.tree.map(lambda a: pad(a).reshape(n_blocks, block, *a.shape[1:]), rows)
+    out = lax.map(lambda r: jax.vmap(one)(*r), blocks)
+    return jax.tree.map(lambda a: a.reshape(n_blocks * block, *a.shape[2:])[:n], out)
 
 
 # ---------------------------------------------------------------------------------------------------------------

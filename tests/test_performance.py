@@ -1,6 +1,7 @@
 """Issue 6: no retrace for one shape, chunked == unchunked, sharded == one device (no timing asserts)."""
 
 import contextlib
+import functools
 import os
 import subprocess
 import sys
@@ -96,6 +97,15 @@ def test_tracker_update_does_not_retrace(shots):
         tracker.reset()
         jax.block_until_ready(tracker.update(0.0, shots.pos[1, 0]))
     assert names == [], names
+
+
+def test_blocked_batch_equals_one_block(shots, reference, monkeypatch):
+    """A batch larger than `BLOCK_ROWS` runs block after block (10 rows in blocks of 4: the last padded)."""
+    from ppjax import _track
+
+    monkeypatch.setattr(_track, "_run_batch", functools.partial(_track._run_batch, block=CHUNK))
+    res = ppjax.track(ppjax.BallParams(), shots.t, shots.pos, shots.mask, shots.plane)
+    jax.tree.map(assert_close, res, reference)
 
 
 def test_chunked_track_equals_one_call_and_compiles_once(shots, reference, tmp_path):
