@@ -44,15 +44,18 @@ def transition(
 def transition_jacobian(params: BallParams, x: Array, h: Array, n_free: int = 9):
     """`(x', bounced, A)` with `A = d x' / d x[:n_free]` (9 x n_free) by `jax.jacfwd`: exact, bounce included.
 
-    `n_free=6` leaves the spin out (a known spin: its tangents would only multiply a zero covariance).
+    `n_free=6` leaves the spin out (a known spin: its tangents would only multiply a zero covariance). The flight
+    and the rebound do not depend on the horizontal position (the table's edges decide only whether the ball
+    bounces, which has no derivative), so A's x and y columns are unit vectors: only the other columns are traced,
+    7 tangents instead of 9 (tests/test_estimator.py checks them against the full `jacfwd`).
     """
 
     def f(free):
-        x2, bounced = transition(params, jnp.concatenate([free, x[n_free:]]), h)
+        x2, bounced = transition(params, jnp.concatenate([x[:2], free, x[n_free:]]), h)
         return x2, (x2, bounced)
 
-    a, (x2, bounced) = jax.jacfwd(f, has_aux=True)(x[:n_free])
-    return x2, bounced, a
+    a, (x2, bounced) = jax.jacfwd(f, has_aux=True)(x[2:n_free])
+    return x2, bounced, jnp.concatenate([jnp.eye(9, 2, dtype=a.dtype), a], axis=1)
 
 
 def process_noise(config: FilterConfig, h: Array) -> Array:

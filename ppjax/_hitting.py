@@ -8,7 +8,7 @@ from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from ._config import FilterConfig
-from ._ekf import covariance_step, transition
+from ._ekf import process_noise, rebound_noise, transition, transition_jacobian
 from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
 from ._physics import _derivative, solve_event_time
@@ -94,26 +94,47 @@ def predict_hit(
     )
     t_cross = t_start + tau
 
-    # The covariance at the crossing: eq. 13 in equal steps from the filtered state.
-    def cov_body(carry, _):
-        xk, ck = carry
-        xk, ck, _ = covariance_step(config, params, xk, ck, t_cross / config.hit_cov_steps)
-        return (xk, ck), None
-
-    (_, cc), _ = lax.scan(cov_body, (x, cov), None, length=config.hit_cov_steps, unroll=True)
-
     p, v = xc[:3], xc[3:6]
     nv = jnp.vdot(v, n)
     ok = crossed & ~bad & (nv > 0)
     dt_dp = -n / jnp.where(ok, nv, 1.0)  # (3,)
     jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
-    c_h = symmetrize(matmul(matmul(jac, cc), jac.T))
+    c_h = _hit_covariance(config, params, x, cov, t_cross, jac)
     # Onto the plane exactly (the Newton residual), so that fusing keeps the point there.
     p = p - (gap(xc) / jnp.vdot(n, n)) * n
     hit = jnp.concatenate([p, (t + t_cross)[None]])
     ok = ok & jnp.all(jnp.isfinite(hit)) & jnp.all(jnp.isfinite(c_h))
     return jnp.where(ok, hit, 0.0), jnp.where(ok, c_h, 0.0), ok
+
+
+def _hit_covariance(config, params, x, cov, t_cross, jac):
+    """`jac C jac^T`, with `C` the covariance propagated by eq. 13 from `(x, cov)` over `t_cross` in
+    `hit_cov_steps` equal steps (the step Jacobians by `jax.jacfwd`, process and rebound noise as in
+    `covariance_step`).
+
+    `jac` (4 x 9) reads only the position, so rather than carry the 9 x 9 covariance forwards, this carries `jac`
+    backwards through the steps, `L_k = L_{k+1} A_k`, and sums `L_0 cov L_0^T + sum_k L_{k+1} c_c[k] L_{k+1}^T`:
+    the same quantity with a 4-row product per step instead of two 9 x 9 ones.
+    """
+    n_free = 6 if config.spin_mode == "fixed" else 9  # a known spin has no covariance (see covariance_step)
+    h = t_cross / config.hit_cov_steps
+
+    def forward(xk, _):
+        x2, bounced, a = transition_jacobian(params, xk, h, n_free)
+        return x2, (a[:n_free], bounced)
+
+    _, (a_steps, bounced) = lax.scan(forward, x, None, length=config.hit_cov_steps, unroll=True)
+    process = process_noise(config, h)[:n_free, :n_free]
+    rebound = rebound_noise(config, x.dtype)[:n_free, :n_free]
+
+    def backward(rows, step):  # rows = L_{k+1} -> L_k
+        a, b = step
+        noise = matmul(matmul(rows, process + jnp.where(b, 1.0, 0.0) * rebound), rows.T)
+        return matmul(rows, a), noise
+
+    rows0, noises = lax.scan(backward, jac[:, :n_free], (a_steps, bounced), reverse=True, unroll=True)
+    return symmetrize(matmul(matmul(rows0, cov[:n_free, :n_free]), rows0.T) + noises.sum(axis=0))
 
 
 def fuse(

@@ -178,6 +178,71 @@ def test_hit_covariance_matches_monte_carlo():
     np.testing.assert_allclose(std_lin, std_mc, rtol=0.15)  # 400 samples: ~7% sampling error on a std
 
 
+# States for the Jacobian checks: a ball in flight, one about to bounce inside a 50 ms step, one at the table's
+# edge (the bounce decided by its x), one with a large spin.
+_STATES = np.array(
+    [
+        [-0.5, 0.1, 0.6, 6.0, 0.2, 1.0, 0.0, 100.0, 20.0],
+        [0.5, 0.2, 0.10, 4.0, 0.3, -2.5, 30.0, -150.0, 10.0],
+        [1.36, 0.0, 0.03, 3.0, 0.0, -2.0, 0.0, 50.0, 0.0],
+        [-1.0, -0.3, 1.0, 7.0, 1.0, 0.5, 400.0, -300.0, 200.0],
+    ]
+)
+
+
+def test_transition_jacobian_equals_full_jacfwd(dtype):
+    """The x and y columns set as unit vectors (not traced) equal what `jacfwd` over all 9 components gives."""
+    from ppjax._ekf import transition, transition_jacobian
+
+    params = ppjax.BallParams().astype(dtype)
+    h = jnp.asarray(0.05, dtype)
+    xs = jnp.asarray(_STATES, dtype)
+    full = jax.jit(jax.vmap(jax.jacfwd(lambda v: transition(params, v, h)[0])))(xs)
+    x_next, bounced = jax.jit(jax.vmap(lambda v: transition(params, v, h)))(xs)
+    assert bool(bounced[1]) and not bool(bounced[0])
+    for n_free in (6, 9):
+        x2, _, a = jax.jit(jax.vmap(lambda v: transition_jacobian(params, v, h, n_free)))(xs)
+        np.testing.assert_array_equal(np.asarray(x2), np.asarray(x_next))
+        tol = 1e-12 if dtype == np.float64 else 1e-6  # float32: XLA may fuse the two programs differently
+        np.testing.assert_allclose(np.asarray(a), np.asarray(full[..., :n_free]), rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("mode", ["state", "fixed"])  # "rls" shares the 9-column path of "state"
+def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
+    """Part B's backward sweep (`jac` through the steps) against eq. 13 carried forwards with `covariance_step`,
+    noise and a bounce included."""
+    from ppjax._ekf import covariance_step
+    from ppjax._hitting import _hit_covariance
+
+    cfg = ppjax.FilterConfig(spin_mode=mode).astype(dtype)
+    params = ppjax.BallParams().astype(dtype)
+    rng = np.random.default_rng(3)
+    root = rng.normal(size=(9, 9)) * np.array([1e-3] * 3 + [0.05] * 3 + [20.0] * 3)
+    cov = root @ root.T
+    if mode == "fixed":
+        cov[6:] = cov[:, 6:] = 0.0
+    cov = jnp.asarray(cov, dtype)
+    jac = jnp.asarray(np.hstack([rng.normal(size=(4, 3)), np.zeros((4, 6))]), dtype)
+    t_cross = jnp.asarray(0.4, dtype)
+
+    @jax.jit
+    def forward(x):
+        xk, ck, bounced = x, cov, False
+        for _ in range(cfg.hit_cov_steps):
+            xk, ck, b = covariance_step(cfg, params, xk, ck, t_cross / cfg.hit_cov_steps)
+            bounced |= b
+        return jac @ ck @ jac.T, bounced
+
+    xs = jnp.asarray(_STATES[:2], dtype)  # the second bounces on the way
+    want, bounced = jax.vmap(forward)(xs)
+    assert list(np.asarray(bounced)) == [False, True]
+    got = jax.jit(jax.vmap(lambda x: _hit_covariance(cfg, params, x, cov, t_cross, jac)))(xs)
+    want, got = np.asarray(want, np.float64), np.asarray(got, np.float64)
+    tol = 1e-10 if dtype == np.float64 else 2e-4
+    for w, g in zip(want, got):
+        np.testing.assert_allclose(g, w, rtol=tol, atol=tol * np.abs(w).max())
+
+
 def _numpy_kalman(t, z, meas_std, accel_std, g, n_init):
     """A plain linear Kalman filter for ballistic flight without drag or spin (the independent reference)."""
     q = accel_std**2
