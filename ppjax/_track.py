@@ -265,9 +265,12 @@ def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int 
     n = t.shape[0]
     if block is None or n <= block:
         return jax.vmap(one)(*rows)
+    # Equal blocks of at most `block` rows, padded by fewer rows than there are blocks (none when they divide the
+    # batch: then no copy of the result is made to cut them off). Padding rows repeat the last row.
     n_blocks = -(-n // block)
-    # Padding rows repeat the last one (finite, valid input); their results are cut off below.
-    pad = lambda a: jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n_blocks * block - n, *a.shape[1:]))])
+    block = -(-n // n_blocks)
+    n_pad = n_blocks * block - n
+    pad = lambda a: jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n_pad, *a.shape[1:]))]) if n_pad else a
     blocks = jax.tree.map(lambda a: pad(a).reshape(n_blocks, block, *a.shape[1:]), rows)
     out = lax.map(lambda r: jax.vmap(one)(*r), blocks)
     return jax.tree.map(lambda a: a.reshape(n_blocks * block, *a.shape[2:])[:n], out)
