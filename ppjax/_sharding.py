@@ -4,8 +4,8 @@ hosts.
 Trajectories are independent, so the batch axis splits across devices with no communication: the batch is
 padded to a multiple of the device count (padding rows have no captures and are dropped again), every array
 with a leading batch axis is placed with `NamedSharding(mesh, P("batch"))`, the parameters and the config are
-replicated, and the same jitted program as `track`/`ekf` (`_run_batch`) is partitioned by XLA into one shard
-per device. Each device runs exactly the per-trajectory arithmetic of the one-device program, so the results
+replicated, and each device runs `track`'s own program (`_run_batch`, block by block) on its rows, by
+`jax.shard_map`. Each device runs exactly the per-trajectory arithmetic of the one-device program, so the results
 are the same (tests/test_performance.py checks them for equality on two host devices).
 
 **One machine, several CPU cores:** XLA runs a CPU backend as one device; ask for more before JAX starts, e.g.
@@ -29,6 +29,8 @@ On a cluster manager (SLURM, Cloud TPU, Kubernetes) `jax.distributed.initialize(
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -88,6 +90,17 @@ def _host(x, n: int, gather: bool):
     return np.asarray(multihost_utils.process_allgather(x, tiled=True))[:n]
 
 
+@functools.partial(jax.jit, static_argnames=("mesh", "with_hit"))
+def _sharded_run_batch(config, params, plane, spin, t, pos, mask, *, mesh, with_hit):
+    """`_run_batch` on each device's own rows (`shard_map`): every device runs its shard block by block, as
+    `track` does on one device (XLA partitioning the one-device program would see one batch, without blocks)."""
+    rows = P(mesh.axis_names[0])
+    args = (config, params, plane, spin, t, pos, mask)
+    specs = tuple(jax.tree.map(lambda _: P() if i < 2 else rows, a) for i, a in enumerate(args))
+    local = lambda *a: _run_batch(*a, with_hit)
+    return jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=rows, check_vma=False)(*args)
+
+
 def _run(params, config, t, pos, mask, plane, spin, mesh, with_hit, gather):
     mesh = batch_mesh() if mesh is None else mesh
     axis = mesh.axis_names[0]
@@ -117,7 +130,9 @@ def _run(params, config, t, pos, mask, plane, spin, mesh, with_hit, gather):
     whole = NamedSharding(mesh, P())
     params, config = jax.tree.map(lambda x: _place(x, whole), (params, config))
     t_rel, pos, mask, plane, spin = (_place(x, rows) for x in (t_rel, pos, mask, plane, spin))
-    out, status, counts = _run_batch(config, params, plane, spin, t_rel, pos, mask, with_hit, block=None)
+    out, status, counts = _sharded_run_batch(
+        config, params, plane, spin, t_rel, pos, mask, mesh=mesh, with_hit=with_hit
+    )
     out, status, counts = jax.tree.map(lambda x: _host(x, n, gather), (out, status, counts))
     return out, status, counts, t0[:n], pos.dtype
 

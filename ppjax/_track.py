@@ -252,8 +252,8 @@ BLOCK_ROWS = 1024
 
 @eqx.filter_jit
 def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int | None = BLOCK_ROWS):
-    """Every trajectory's `(Step per capture, status, counts)`; `block=None` vmaps the whole batch at once (the
-    sharded path: there XLA splits the batch axis over the devices, which blocks would get in the way of)."""
+    """Every trajectory's `(Step per capture, status, counts)`, in blocks of at most `block` trajectories
+    (`None`: the whole batch in one)."""
 
     def one(plane, w0, t, pos, mask):
         carry = _init_carry(config, 0.0, w0, pos.dtype)
