@@ -93,7 +93,7 @@ def _host(x, n: int, gather: bool):
 @functools.partial(jax.jit, static_argnames=("mesh", "with_hit"))
 def _sharded_run_batch(config, params, plane, spin, t, pos, mask, *, mesh, with_hit):
     """`_run_batch` on each device's own rows (`shard_map`): every device runs its shard block by block, as
-    `track` does on one device (XLA partitioning the one-device program would see one batch, without blocks)."""
+    `track` does on one device (left to XLA's partitioner, the blocks would cut across the devices' shards)."""
     rows = P(mesh.axis_names[0])
     args = (config, params, plane, spin, t, pos, mask)
     specs = tuple(jax.tree.map(lambda _: P() if i < 2 else rows, a) for i, a in enumerate(args))

@@ -251,9 +251,8 @@ BLOCK_ROWS = 1024
 
 
 @eqx.filter_jit
-def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int | None = BLOCK_ROWS):
-    """Every trajectory's `(Step per capture, status, counts)`, in blocks of at most `block` trajectories
-    (`None`: the whole batch in one)."""
+def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int = BLOCK_ROWS):
+    """Every trajectory's `(Step per capture, status, counts)`, in blocks of at most `block` trajectories."""
 
     def one(plane, w0, t, pos, mask):
         carry = _init_carry(config, 0.0, w0, pos.dtype)
@@ -263,7 +262,7 @@ def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int 
 
     rows = (plane, spin0, t, pos, mask)
     n = t.shape[0]
-    if block is None or n <= block:
+    if n <= block:
         return jax.vmap(one)(*rows)
     # Equal blocks of at most `block` rows, padded by fewer rows than there are blocks (none when they divide the
     # batch: then no copy of the result is made to cut them off). Padding rows repeat the last row.
