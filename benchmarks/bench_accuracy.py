@@ -3,7 +3,7 @@
 Shots from `ppjax._synth.generate` (`--n` of them, seed 2, 200 Hz, 2 mm noise, 5% of the captures dropped, so
 some intervals are 10-15 ms), tracked by `ppjax.track` under one `FilterConfig` per row, varying one setting
 at a time around the shipped default: Part A's `max_step` / `n_substeps`, Part B's `hit_step` (and
-`hit_cov_steps` where the config has it). Two errors per row:
+`hit_cov_steps`). Two errors of the point per row:
 
 - **integration error**: the fused hitting point against the same filter with very fine steps (the reference
   row), at the same captures: what the discretisation alone costs;
@@ -12,7 +12,14 @@ at a time around the shipped default: Part A's `max_step` / `n_substeps`, Part B
 
 Both as median / 90th percentile over the shots, in mm (position) and ms (time), and the row's captures/s (all
 rows timed in turns, best of `--repeats`; captures per CPU-second too, which the machine's load does not
-move).
+move). And two of the predicted covariance `c_h` (the raw prediction of every capture, where the row and the
+reference are both valid), since Part B's covariance steps change it and hardly the point:
+
+- **std error**: the predicted standard deviations of y, z, t against the reference's, `|std / std_ref - 1|`,
+  the largest of the three per prediction; median and 90th percentile;
+- **NEES**: the raw prediction's normalised squared error against the true crossing, `e^T c_h^+ e` over
+  (y, z, t) (the plane is x = const), median over the predictions: what the covariance is worth as a weight
+  (a consistent 3-dof covariance gives 2.37; the reference's own value says how far the model is from that).
 
     python benchmarks/bench_accuracy.py
 """
@@ -35,11 +42,9 @@ LEADS = (0.3, 0.2, 0.1)
 
 
 def variants() -> list[tuple[str, dict]]:
-    fields = ppjax.FilterConfig.__dataclass_fields__
     default = ppjax.FilterConfig()
     ref = {"max_step": 0.000625, "n_substeps": 16, "hit_step": 0.0025}
-    if "hit_cov_steps" in fields:
-        ref["hit_cov_steps"] = 64
+    ref["hit_cov_steps"] = 64
     rows = [("reference (fine steps)", ref), ("default", {})]
     for h in (0.01, 0.02, 0.05, 0.1):
         if h != default.hit_step:
@@ -47,13 +52,10 @@ def variants() -> list[tuple[str, dict]]:
     for ms, ns in ((0.005, 1), (0.005, 2), (0.005, 3), (0.0025, 4)):
         if (ms, ns) != (default.max_step, default.n_substeps):
             rows.append((f"max_step={ms}, n_substeps={ns}", {"max_step": ms, "n_substeps": ns}))
-    if "hit_cov_steps" in fields:
-        for k in (2, 4, 8, 16):
-            if k != default.hit_cov_steps:
-                rows.append((f"hit_cov_steps={k}", {"hit_cov_steps": k}))
+    for k in (2, 3, 4, 8, 16):
+        if k != default.hit_cov_steps:
+            rows.append((f"hit_cov_steps={k}", {"hit_cov_steps": k}))
     cheap = {"n_substeps": 1, "hit_step": 0.1}
-    if "hit_cov_steps" in fields:
-        cheap["hit_cov_steps"] = 2
     rows.append(("cheap: " + ", ".join(f"{k}={v}" for k, v in cheap.items()), cheap))
     return rows
 
@@ -83,6 +85,23 @@ def err_stats(a, b, prefix):
         f"{prefix}_t_med_ms": float(np.median(tim)),
         f"{prefix}_t_p90_ms": float(np.percentile(tim, 90)),
         f"{prefix}_count": int(keep.sum()),
+    }
+
+
+def cov_stats(res, ref, traj):
+    """Covariance metrics of the raw predictions (see the module docstring)."""
+    both = np.asarray(res.steps.hit_raw_valid) & np.asarray(ref.steps.hit_raw_valid)
+    cov = np.asarray(res.steps.hit_raw_cov)[both][:, 1:, 1:]  # y, z, t: x is the plane's normal
+    std = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
+    std_ref = np.sqrt(np.diagonal(np.asarray(ref.steps.hit_raw_cov)[both][:, 1:, 1:], axis1=-2, axis2=-1))
+    rel = np.max(np.abs(std / std_ref - 1), axis=1)
+    err = (np.asarray(res.steps.hit_raw) - traj.true_hit[:, None, :])[both][:, 1:]
+    nees = np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[..., None])[..., 0])
+    return {
+        "std_err_med": float(np.median(rel)),
+        "std_err_p90": float(np.percentile(rel, 90)),
+        "nees_med": float(np.median(nees)),
+        "cov_count": int(both.sum()),
     }
 
 
@@ -128,6 +147,7 @@ def main():
             np.asarray(res.steps.hit)[..., :3] - np.asarray(ref.steps.hit)[..., :3], axis=-1
         )
         row["integ_all_max_mm"] = float(diff[both].max()) if both.any() else float("nan")
+        row.update(cov_stats(res, ref, traj))
         row["valid_fraction"] = float(np.asarray(res.steps.hit_valid)[traj.mask].mean())
     lead = 0.2
     cols = [
@@ -141,6 +161,9 @@ def main():
         (f"total@{lead}_pos_med_mm", f"total err @{lead}s med mm", ".1f"),
         (f"total@{lead}_pos_p90_mm", "p90 mm", ".1f"),
         (f"total@{lead}_t_med_ms", "med ms", ".2f"),
+        ("std_err_med", "c_h std err med", ".1%"),
+        ("std_err_p90", "p90", ".1%"),
+        ("nees_med", "NEES med", ".2f"),
     ]
     print(
         f"\n{args.n} shots, {captures} captures; errors of the fused hitting point {lead} s before crossing"

@@ -82,6 +82,9 @@ TABLES = {
             ("integ_all_max_mm", "max mm", ".2f"),
             ("total@0.2_pos_med_mm", "total err. median mm", ".1f"),
             ("total@0.2_pos_p90_mm", "p90 mm", ".1f"),
+            ("std_err_med", "c_h std err. median", ".1%"),
+            ("std_err_p90", "p90", ".1%"),
+            ("nees_med", "NEES median", ".2f"),
         ],
     ),
 }

@@ -45,7 +45,9 @@ class FilterConfig(eqx.Module):
       steps of `max_step` then a partial one, or `n_substeps` equal steps for a longer interval. Default 1: at
       200 Hz one 5 ms step; a 10 ms interval is one step, 4e-9 m off a fine integration.
     - `hit_step`, `horizon`: the integration step of the hitting-point prediction [s] and how far ahead it looks.
-    - `hit_cov_steps`: steps of the covariance propagation to the crossing (Part B, eq. 13).
+    - `hit_cov_steps`: steps of the covariance propagation to the crossing (Part B, eq. 13), >= 2: half of them
+      before the first bounce and half after, with one more short step across it. Default 2: the predicted
+      standard deviations within ~2% of a fine integration at the 90th percentile (benchmarks/bench_accuracy.py).
     - `max_rejects`: this many gated captures in a row restart the track.
     """
 
@@ -64,7 +66,7 @@ class FilterConfig(eqx.Module):
     n_substeps: int = eqx.field(static=True, default=1)
     hit_step: float = eqx.field(static=True, default=0.05)
     horizon: float = eqx.field(static=True, default=1.2)
-    hit_cov_steps: int = eqx.field(static=True, default=4)
+    hit_cov_steps: int = eqx.field(static=True, default=2)
     max_rejects: int = eqx.field(static=True, default=5)
 
     def __check_init__(self):
@@ -74,8 +76,12 @@ class FilterConfig(eqx.Module):
             raise ValueError(f"n_init must be at least 2, got {self.n_init}")
         if not (self.max_step > 0 and self.hit_step > 0 and self.horizon > 0):
             raise ValueError("max_step, hit_step and horizon must be positive")
-        if self.n_substeps < 1 or self.max_rejects < 1 or self.hit_cov_steps < 1:
-            raise ValueError("n_substeps, hit_cov_steps and max_rejects must be at least 1")
+        if self.n_substeps < 1 or self.max_rejects < 1:
+            raise ValueError("n_substeps and max_rejects must be at least 1")
+        if self.hit_cov_steps < 2:
+            raise ValueError(
+                f"hit_cov_steps must be at least 2 (one before a bounce, one after), got {self.hit_cov_steps}"
+            )
 
     @property
     def hit_steps(self) -> int:

@@ -68,6 +68,14 @@ def process_noise(config: FilterConfig, h: Array) -> Array:
     return jax.scipy.linalg.block_diag(jnp.kron(blk, eye3), walk * eye3)
 
 
+def noise_density(config: FilterConfig, dtype) -> Float[Array, "9"]:
+    """The diagonal of the continuous-time noise density that `process_noise` discretises: `accel_std^2` on the
+    velocity, `spin_std^2` on the spin in `"state"` mode, zero on the position."""
+    walk = config.spin_std**2 if config.spin_mode == "state" else jnp.zeros((), dtype)
+    zero, one = jnp.zeros(3, dtype), jnp.ones(3, dtype)
+    return jnp.concatenate([zero, config.accel_std**2 * one, walk * one])
+
+
 def rebound_noise(config: FilterConfig, dtype) -> Array:
     """Covariance added at a bounce: the rebound model's error in velocity and (unless fixed) spin."""
     vel = config.rebound_vel_std**2 * jnp.ones(3, dtype)

@@ -8,10 +8,10 @@ from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from ._config import FilterConfig
-from ._ekf import process_noise, rebound_noise, transition, transition_jacobian
+from ._ekf import noise_density, rebound_noise, transition, transition_jacobian
 from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
-from ._physics import _derivative, solve_event_time
+from ._physics import _derivative, impact_guess, solve_event_time
 
 
 def _net_blocks(params: BallParams, s0: Array, s1: Array) -> Bool[Array, ""]:
@@ -45,10 +45,10 @@ def predict_hit(
     Two passes. The first propagates the state alone by steps of `hit_step` (bounces included) up to `horizon`
     and locates the crossing inside its step by Newton on the flight map: that gives the hitting point and time.
     The second propagates the covariance by eq. 13 (Jacobians by `jax.jacfwd`, process noise step by step) in
-    `hit_cov_steps` equal steps to exactly the crossing time: the covariance needs far less integration accuracy
-    than the point, and this halves the cost. With `v` the velocity at the crossing, a state error moves the
-    crossing by `dt = -n.dp / n.v` and `dp_hit = dp + v dt`, which gives the (4, 4) covariance `c_h` of
-    `(x, y, z, t)` (rank 3: the point stays on the plane).
+    `hit_cov_steps` steps to exactly the crossing time, and a short one across the first bounce (`_cov_steps`):
+    the covariance needs far less integration accuracy than the point. With `v` the velocity at the crossing, a
+    state error moves the crossing by `dt = -n.dp / n.v` and `dp_hit = dp + v dt`, which gives the (4, 4)
+    covariance `c_h` of `(x, y, z, t)` (rank 3: the point stays on the plane).
 
     **Returns:** `(hit, c_h, valid)`: `hit` = x, y, z [m], t [s] (`t` plus the time to the plane); invalid (and
     zeroed) when the ball does not reach the plane within the horizon, hits the net, or drops below the table
@@ -61,14 +61,16 @@ def predict_hit(
         return jnp.vdot(s[:3], n) - d
 
     def body(carry):
-        i, xc, done, bad, start = carry
-        x2, _ = transition(params, xc, h)
+        i, xc, done, bad, start, first_bounce = carry
+        x2, bounced = transition(params, xc, h)
         crossing = (gap(xc) < 0) & (gap(x2) >= 0)
         blocked = (x2[2] < params.table_height) | _net_blocks(params, xc, x2)
         bad = ~crossing & blocked
         here = (xc, gap(x2), i * h)  # the crossing step: its start, the gap at its end, its start time
         start = jax.tree.map(lambda a, b: jnp.where(crossing, a, b), here, start)
-        return i + 1, x2, crossing, bad, start
+        first = bounced & jnp.isinf(first_bounce[1])
+        first_bounce = jax.tree.map(lambda a, b: jnp.where(first, a, b), (xc, i * h), first_bounce)
+        return i + 1, x2, crossing, bad, start, first_bounce
 
     # Step until the crossing, or until the ball is blocked (the result is then invalid), or the horizon; a ball
     # already past the plane has nothing ahead. A while loop, so that one ball stops early (the Tracker); under
@@ -76,9 +78,10 @@ def predict_hit(
     false = jnp.zeros((), bool)
     zero = jnp.zeros((), x.dtype)
     keep_going = lambda c: (c[0] < config.hit_steps) & ~c[2] & ~c[3] & (gap(c[1]) < 0)
-    _, _, crossed, bad, (xs, g_end, t_start) = lax.while_loop(
-        keep_going, body, (zero, x, false, false, (x, zero, zero))
+    _, _, crossed, bad, (xs, g_end, t_start), (xb, tb) = lax.while_loop(
+        keep_going, body, (zero, x, false, false, (x, zero, zero), (x, jnp.asarray(jnp.inf, x.dtype)))
     )
+    t_impact = tb + impact_guess(params, xb[:6], xb[6:], h)[1]  # the first bounce: its step's start + inside
 
     # Locate the crossing inside its step: secant guess, then Newton on the step map (a bounce may lie inside).
     g0 = gap(xs)
@@ -100,7 +103,7 @@ def predict_hit(
     dt_dp = -n / jnp.where(ok, nv, 1.0)  # (3,)
     jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
-    c_h = _hit_covariance(config, params, x, cov, t_cross, jac)
+    c_h = _hit_covariance(config, params, x, cov, _cov_steps(config.hit_cov_steps, t_cross, t_impact), jac)
     # Onto the plane exactly (the Newton residual), so that fusing keeps the point there.
     p = p - (gap(xc) / jnp.vdot(n, n)) * n
     hit = jnp.concatenate([p, (t + t_cross)[None]])
@@ -108,32 +111,59 @@ def predict_hit(
     return jnp.where(ok, hit, 0.0), jnp.where(ok, c_h, 0.0), ok
 
 
-def _hit_covariance(config, params, x, cov, t_cross, jac):
-    """`jac C jac^T`, with `C` the covariance propagated by eq. 13 from `(x, cov)` over `t_cross` in
-    `hit_cov_steps` equal steps (the step Jacobians by `jax.jacfwd`, process and rebound noise as in
-    `covariance_step`).
+def _cov_steps(n_steps: int, t_cross: Array, t_impact: Array) -> Array:
+    """Step lengths of Part B's covariance propagation over `[0, t_cross]`: `n_steps - n_steps // 2` equal steps
+    up to 1 ms before the first impact at `t_impact`, a 2 ms step across it, and `n_steps // 2` equal steps
+    after it; with no impact before the crossing, `n_steps` equal steps and a zero-length one.
+
+    The rebound's noise enters at the end of the step that holds the impact, and the noise of a step is
+    integrated as if the step's Jacobian held throughout it: a long step across the impact gets both wrong, a
+    short one neither (benchmarks/bench_accuracy.py: the predicted stds 9.5% off a fine integration at the 90th
+    percentile with 4 equal steps, 0.8% with 2 steps and this one).
+    """
+    before, after = n_steps - n_steps // 2, n_steps // 2
+    mid = t_cross * before / n_steps
+    bounce = t_impact < t_cross
+    start = jnp.where(bounce, jnp.clip(t_impact - 1e-3, 0.0, t_cross), mid)
+    end = jnp.where(bounce, jnp.clip(t_impact + 1e-3, 0.0, t_cross), mid)
+    return jnp.concatenate(
+        [jnp.full(before, start / before), (end - start)[None], jnp.full(after, (t_cross - end) / after)]
+    )
+
+
+def _hit_covariance(config, params, x, cov, steps, jac):
+    """`jac C jac^T`, with `C` the covariance propagated by eq. 13 from `(x, cov)` over the step lengths `steps`
+    (the step Jacobians `A_k` by `jax.jacfwd`; each step's noise `Q_k` integrated along its Jacobian, see below,
+    and the rebound noise at the step with a bounce).
 
     `jac` (4 x 9) reads only the position, so rather than carry the 9 x 9 covariance forwards, this carries `jac`
-    backwards through the steps, `L_k = L_{k+1} A_k`, and sums `L_0 cov L_0^T + sum_k L_{k+1} c_c[k] L_{k+1}^T`:
+    backwards through the steps, `L_k = L_{k+1} A_k`, and sums `L_0 cov L_0^T + sum_k L_{k+1} Q_k L_{k+1}^T`:
     the same quantity with a 4-row product per step instead of two 9 x 9 ones.
     """
     n_free = 6 if config.spin_mode == "fixed" else 9  # a known spin has no covariance (see covariance_step)
-    h = t_cross / config.hit_cov_steps
 
-    def forward(xk, _):
+    def forward(xk, h):
         x2, bounced, a = transition_jacobian(params, xk, h, n_free)
         return x2, (a[:n_free], bounced)
 
-    _, (a_steps, bounced) = lax.scan(forward, x, None, length=config.hit_cov_steps, unroll=True)
-    process = process_noise(config, h)[:n_free, :n_free]
+    _, (a_steps, bounced) = lax.scan(forward, x, steps, unroll=True)
     rebound = rebound_noise(config, x.dtype)[:n_free, :n_free]
+    density = noise_density(config, x.dtype)[:n_free]
 
     def backward(rows, step):  # rows = L_{k+1} -> L_k
-        a, b = step
-        noise = matmul(matmul(rows, process + jnp.where(b, 1.0, 0.0) * rebound), rows.T)
-        return matmul(rows, a), noise
+        a, b, h = step
+        after = matmul(rows, a)
+        # The step's noise, int_0^h Phi(s) W Phi(s)^T ds with the flow's Jacobian from time s to the step's end
+        # interpolated linearly between A (s = 0) and I (s = h): exact for a free particle (it is then
+        # `process_noise`), and it follows the drag and the rebound, which over Part B's long steps matter.
+        aw, rw = after * density, rows * density
+        noise = h * (
+            (matmul(aw, after.T) + matmul(rw, rows.T)) / 3 + (matmul(aw, rows.T) + matmul(rw, after.T)) / 6
+        )
+        noise = noise + jnp.where(b, 1.0, 0.0) * matmul(matmul(rows, rebound), rows.T)
+        return after, noise
 
-    rows0, noises = lax.scan(backward, jac[:, :n_free], (a_steps, bounced), reverse=True, unroll=True)
+    rows0, noises = lax.scan(backward, jac[:, :n_free], (a_steps, bounced, steps), reverse=True, unroll=True)
     return symmetrize(matmul(matmul(rows0, cov[:n_free, :n_free]), rows0.T) + noises.sum(axis=0))
 
 

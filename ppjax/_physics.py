@@ -134,6 +134,29 @@ def solve_event_time(event, flow, rate, tau0, dt, active, iters=0):
     return new_tau, s + s_dot * (new_tau - tau)
 
 
+def impact_guess(
+    params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
+) -> tuple[Bool[Array, ""], Float[Array, ""]]:
+    """Whether the ball comes down to the table's height within `dt` (anywhere: `step` checks the extent at the
+    impact), and when: the root of its height to third order in time (`dt` when there is none)."""
+    z0, vz = state[2] - (params.table_height + params.ball_radius), state[5]
+    accel = lambda v: acceleration(params, v, spin)
+    az, jz = (a[2] for a in jax.jvp(accel, (state[3:],), (accel(state[3:]),)))  # d2z/dt2, d3z/dt3
+    height = lambda tau: z0 + tau * (vz + tau * (az / 2 + tau * jz / 6))  # to third order in time
+    # A state that starts a little below the contact height while still coming down (a filtered state can, from
+    # noise, or a previous step that just missed the impact) bounces at once, rather than falling through.
+    sunk = (z0 < 0) & (z0 > -params.ball_radius) & (vz < 0)
+    crossing = ((z0 >= 0) | sunk) & (height(dt) < 0)
+    # Its root in [0, dt]: the quadratic's (in the form stable for small z0), then Newton on the cubic.
+    disc = vz**2 - 2 * az * z0
+    denom = jnp.sqrt(jnp.where(disc > 0, disc, 0.0)) - vz
+    tau = jnp.clip(2 * z0 / jnp.where(crossing & (denom > 0), denom, 1.0), 0.0, dt)
+    for _ in range(2):
+        rate = vz + tau * (az + tau * jz / 2)
+        tau = jnp.clip(tau - height(tau) / jnp.where(crossing & (rate < 0), rate, -1.0), 0.0, dt)
+    return crossing, jnp.where(crossing, jnp.where(sunk, 0.0, tau), dt)
+
+
 def step(
     params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
 ) -> tuple[Float[Array, "6"], Float[Array, "3"], Bool[Array, ""]]:
@@ -149,22 +172,7 @@ def step(
     **Returns:** the state and spin after `dt`, and whether it bounced.
     """
     contact = params.table_height + params.ball_radius
-    z0, vz = state[2] - contact, state[5]
-    accel = lambda v: acceleration(params, v, spin)
-    az, jz = (a[2] for a in jax.jvp(accel, (state[3:],), (accel(state[3:]),)))  # d2z/dt2, d3z/dt3
-    height = lambda tau: z0 + tau * (vz + tau * (az / 2 + tau * jz / 6))  # to third order in time
-    # A state that starts a little below the contact height while still coming down (a filtered state can, from
-    # noise, or a previous step that just missed the impact) bounces at once, rather than falling through.
-    sunk = (z0 < 0) & (z0 > -params.ball_radius) & (vz < 0)
-    crossing = ((z0 >= 0) | sunk) & (height(dt) < 0)
-    # Its root in [0, dt]: the quadratic's (in the form stable for small z0), then Newton on the cubic.
-    disc = vz**2 - 2 * az * z0
-    denom = jnp.sqrt(jnp.where(disc > 0, disc, 0.0)) - vz
-    tau = jnp.clip(2 * z0 / jnp.where(crossing & (denom > 0), denom, 1.0), 0.0, dt)
-    for _ in range(2):
-        rate = vz + tau * (az + tau * jz / 2)
-        tau = jnp.clip(tau - height(tau) / jnp.where(crossing & (rate < 0), rate, -1.0), 0.0, dt)
-    tau0 = jnp.where(crossing, jnp.where(sunk, 0.0, tau), dt)
+    crossing, tau0 = impact_guess(params, state, spin, dt)
     tau, impact = solve_event_time(
         lambda s: s[2] - contact,
         lambda tau: flight_step(params, state, spin, tau),

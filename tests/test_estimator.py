@@ -209,10 +209,10 @@ def test_transition_jacobian_equals_full_jacfwd(dtype):
 
 @pytest.mark.parametrize("mode", ["state", "fixed"])  # "rls" shares the 9-column path of "state"
 def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
-    """Part B's backward sweep (`jac` through the steps) against eq. 13 carried forwards with `covariance_step`,
-    noise and a bounce included."""
-    from ppjax._ekf import covariance_step
-    from ppjax._hitting import _hit_covariance
+    """Part B's backward sweep (`jac` through the steps) against eq. 13 carried forwards, `C = A C A^T + Q`, with
+    the same step noise (`noise_density` through the interpolated flow, see `_hit_covariance`), a bounce included."""
+    from ppjax._ekf import noise_density, rebound_noise, transition_jacobian
+    from ppjax._hitting import _cov_steps, _hit_covariance
 
     cfg = ppjax.FilterConfig(spin_mode=mode).astype(dtype)
     params = ppjax.BallParams().astype(dtype)
@@ -223,20 +223,26 @@ def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
         cov[6:] = cov[:, 6:] = 0.0
     cov = jnp.asarray(cov, dtype)
     jac = jnp.asarray(np.hstack([rng.normal(size=(4, 3)), np.zeros((4, 6))]), dtype)
-    t_cross = jnp.asarray(0.4, dtype)
+    steps = _cov_steps(4, jnp.asarray(0.4, dtype), jnp.asarray(0.13, dtype))  # 0.064 x 2, 0.002, 0.134 x 2
+    m = 6 if mode == "fixed" else 9  # a known spin stays known (see covariance_step)
+    w = jnp.diag(noise_density(cfg, dtype))[:m, :m]
+    rebound = rebound_noise(cfg, dtype)[:m, :m]
 
     @jax.jit
     def forward(x):
-        xk, ck, bounced = x, cov, False
-        for _ in range(cfg.hit_cov_steps):
-            xk, ck, b = covariance_step(cfg, params, xk, ck, t_cross / cfg.hit_cov_steps)
+        xk, ck, bounced = x, cov[:m, :m], False
+        for h in steps:
+            xk, b, a = transition_jacobian(params, xk, h, m)
+            a = a[:m]
+            q = h * ((a @ w @ a.T + w) / 3 + (a @ w + w @ a.T) / 6) + jnp.where(b, 1.0, 0.0) * rebound
+            ck = a @ ck @ a.T + q
             bounced |= b
-        return jac @ ck @ jac.T, bounced
+        return jac[:, :m] @ ck @ jac[:, :m].T, bounced
 
     xs = jnp.asarray(_STATES[:2], dtype)  # the second bounces on the way
     want, bounced = jax.vmap(forward)(xs)
     assert list(np.asarray(bounced)) == [False, True]
-    got = jax.jit(jax.vmap(lambda x: _hit_covariance(cfg, params, x, cov, t_cross, jac)))(xs)
+    got = jax.jit(jax.vmap(lambda x: _hit_covariance(cfg, params, x, cov, steps, jac)))(xs)
     want, got = np.asarray(want, np.float64), np.asarray(got, np.float64)
     tol = 1e-10 if dtype == np.float64 else 2e-4
     for w, g in zip(want, got):
@@ -337,3 +343,48 @@ def test_plane_validation_names_the_problem():
     with pytest.raises(ValueError, match="shape"):
         validate_plane([1.0, 0.0, 0.0])
     np.testing.assert_allclose(validate_plane([2.0, 0.0, 0.0, 3.0]), [1.0, 0.0, 0.0, 1.5])
+
+
+def test_config_needs_a_covariance_step_on_each_side_of_a_bounce():
+    with pytest.raises(ValueError, match="hit_cov_steps must be at least 2"):
+        ppjax.FilterConfig(hit_cov_steps=1)
+
+
+def test_cov_steps_put_a_short_step_across_the_bounce():
+    from ppjax._hitting import _cov_steps
+
+    t_cross, inf = jnp.asarray(0.4), jnp.asarray(jnp.inf)
+    np.testing.assert_allclose(_cov_steps(4, t_cross, jnp.asarray(0.101)), [0.05, 0.05, 0.002, 0.149, 0.149])
+    np.testing.assert_allclose(_cov_steps(3, t_cross, jnp.asarray(0.101)), [0.05, 0.05, 0.002, 0.298])
+    np.testing.assert_allclose(_cov_steps(4, t_cross, inf), [0.1, 0.1, 0.0, 0.1, 0.1])  # no bounce
+    np.testing.assert_allclose(_cov_steps(2, t_cross, jnp.asarray(0.5)), [0.2, 0.0, 0.2])  # after the plane
+    np.testing.assert_allclose(_cov_steps(2, t_cross, jnp.asarray(0.0)), [0.0, 0.001, 0.399])  # bouncing now
+
+
+def test_hit_covariance_through_a_bounce_against_fine_steps(dtype):
+    """Part B's few long covariance steps against eq. 13 carried forwards in 1 ms steps (`covariance_step`, the
+    EKF's recursion) through a bounce: 2 steps and the short one across the impact within 3% in std, where as
+    many equal steps (one of them spanning the impact) are further off."""
+    from ppjax._ekf import covariance_step
+    from ppjax._hitting import _cov_steps, _hit_covariance
+
+    cfg = ppjax.FilterConfig().astype(dtype)
+    params = ppjax.BallParams().astype(dtype)
+    x = jnp.asarray([-0.5, 0.1, 0.3, 5.0, 0.2, 0.0, 0.0, 50.0, 0.0], dtype)
+    cov = jnp.asarray(np.diag([1e-3] * 3 + [0.05] * 3 + [20.0] * 3) ** 2, dtype)
+    jac = jnp.asarray(np.hstack([np.eye(4, 3), np.zeros((4, 6))]), dtype)
+    h = jnp.asarray(0.001, dtype)
+    step = jax.jit(lambda xk, ck: covariance_step(cfg, params, xk, ck, h))
+    xk, ck, t_impact = x, cov, None
+    for k in range(600):  # 0.6 s; the impact at ~0.24 s
+        xk, ck, bounced = step(xk, ck)
+        if bool(bounced) and t_impact is None:
+            t_impact = k * 0.001 + 0.0005
+    assert t_impact is not None and 0.2 < t_impact < 0.3
+    fine = np.sqrt(np.diag(np.asarray(jac @ ck @ jac.T, np.float64))[:3])
+    c_h = jax.jit(lambda steps: _hit_covariance(cfg, params, x, cov, steps, jac))
+    err = lambda steps: np.max(np.abs(np.sqrt(np.diag(np.asarray(c_h(steps), np.float64))[:3]) / fine - 1))
+    t_cross = jnp.asarray(0.6, dtype)
+    split = err(_cov_steps(2, t_cross, jnp.asarray(t_impact, dtype)))
+    equal = err(jnp.full(3, t_cross / 3))
+    assert split < 0.03 and equal > 2 * split, (split, equal)
