@@ -47,7 +47,7 @@ class FilterConfig(eqx.Module):
     - `hit_step`, `horizon`: the integration step of the hitting-point prediction [s] and how far ahead it looks.
     - `hit_cov_steps`: steps of the covariance propagation to the crossing (Part B, eq. 13), >= 2: half of them
       before the first bounce and half after, with one more short step across it. Default 2: the predicted
-      standard deviations within ~2% of a fine integration at the 90th percentile (benchmarks/bench_accuracy.py).
+      standard deviations 0.8% off a fine integration at the 90th percentile (benchmarks/bench_accuracy.py).
     - `max_rejects`: this many gated captures in a row restart the track.
     """
 
