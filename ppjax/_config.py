@@ -32,14 +32,15 @@ class FilterConfig(eqx.Module):
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion).
     - `fusion_forget`: fading memory of the hitting-point fusion, in (0, 1]; 1 is eq. 15 as in the paper (see
       `fuse`). Default 0.9: on the synthetic yardstick (benchmarks/yardstick.py) it makes the fused point more
-      accurate than the unfiltered one at every lead time, where the paper's 1.0 makes it less accurate.
+      accurate than the unfiltered one 0.1 and 0.2 s before the crossing (not at 0.3 s, before the bounce), where
+      the paper's 1.0 makes it less accurate at every lead time.
 
     **Static options:**
 
     - `spin_mode`: `"state"` (default: spin in the EKF state, beyond the paper), `"rls"` (the paper: spin by
       recursive least squares on the filtered velocities), `"fixed"` (spin held at the given value: zero, a
       measured spin, or the truth). On the synthetic yardstick "state" is 1.0-1.7x the batch-fit error where
-      "rls" is 2.7-4.7x (benchmarks/yardstick.py).
+      "rls" is 2.6-5.7x (benchmarks/yardstick.py).
     - `n_init`: captures used by the least-squares initialisation (>= 2).
     - `max_step`, `n_substeps`: the integration step [s] and the steps per capture interval (Part A): whole
       steps of `max_step` then a partial one, or `n_substeps` equal steps for a longer interval. Default 1: at
