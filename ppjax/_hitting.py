@@ -150,18 +150,19 @@ def _hit_covariance(config, params, x, cov, steps, jac):
     rebound = rebound_noise(config, x.dtype)[:n_free, :n_free]
     density = noise_density(config, x.dtype)[:n_free]
 
-    def backward(rows, step):  # rows = L_{k+1} -> L_k
+    def backward(rows, step):  # rows = L_{k+1} (from the step's end) -> L_k (from its start)
         a, b, h = step
-        after = matmul(rows, a)
+        rows_start = matmul(rows, a)
         # The step's noise, int_0^h Phi(s) W Phi(s)^T ds with the flow's Jacobian from time s to the step's end
         # interpolated linearly between A (s = 0) and I (s = h): exact for a free particle (it is then
         # `process_noise`), and it follows the drag and the rebound, which over Part B's long steps matter.
-        aw, rw = after * density, rows * density
+        sw, ew = rows_start * density, rows * density
         noise = h * (
-            (matmul(aw, after.T) + matmul(rw, rows.T)) / 3 + (matmul(aw, rows.T) + matmul(rw, after.T)) / 6
+            (matmul(sw, rows_start.T) + matmul(ew, rows.T)) / 3
+            + (matmul(sw, rows.T) + matmul(ew, rows_start.T)) / 6
         )
         noise = noise + jnp.where(b, 1.0, 0.0) * matmul(matmul(rows, rebound), rows.T)
-        return after, noise
+        return rows_start, noise
 
     rows0, noises = lax.scan(backward, jac[:, :n_free], (a_steps, bounced, steps), reverse=True, unroll=True)
     return symmetrize(matmul(matmul(rows0, cov[:n_free, :n_free]), rows0.T) + noises.sum(axis=0))
