@@ -43,8 +43,7 @@ LEADS = (0.3, 0.2, 0.1)
 
 def variants() -> list[tuple[str, dict]]:
     default = ppjax.FilterConfig()
-    ref = {"max_step": 0.000625, "n_substeps": 16, "hit_step": 0.0025}
-    ref["hit_cov_steps"] = 64
+    ref = {"max_step": 0.000625, "n_substeps": 16, "hit_step": 0.0025, "hit_cov_steps": 64}
     rows = [("reference (fine steps)", ref), ("default", {})]
     for h in (0.01, 0.02, 0.05, 0.1):
         if h != default.hit_step:

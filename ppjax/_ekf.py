@@ -58,22 +58,22 @@ def transition_jacobian(params: BallParams, x: Array, h: Array, n_free: int = 9)
     return x2, bounced, jnp.concatenate([jnp.eye(9, 2, dtype=a.dtype), a], axis=1)
 
 
-def process_noise(config: FilterConfig, h: Array) -> Array:
-    """The per-step noise `c_c` of eq. 13: white acceleration noise over `h` (plus a spin random walk in
-    `"state"` mode), so that steps of any length get the noise they should."""
-    q = config.accel_std**2
-    blk = jnp.stack([jnp.stack([h**3 / 3, h**2 / 2]), jnp.stack([h**2 / 2, h])]) * q
-    eye3 = jnp.eye(3, dtype=h.dtype)
-    walk = config.spin_std**2 * h if config.spin_mode == "state" else jnp.zeros_like(h)
-    return jax.scipy.linalg.block_diag(jnp.kron(blk, eye3), walk * eye3)
-
-
 def noise_density(config: FilterConfig, dtype) -> Float[Array, "9"]:
-    """The diagonal of the continuous-time noise density that `process_noise` discretises: `accel_std^2` on the
-    velocity, `spin_std^2` on the spin in `"state"` mode, zero on the position."""
+    """The diagonal of the continuous-time noise density: `accel_std^2` on the velocity (white acceleration
+    noise), `spin_std^2` on the spin in `"state"` mode (a random walk), zero on the position."""
     walk = config.spin_std**2 if config.spin_mode == "state" else jnp.zeros((), dtype)
     zero, one = jnp.zeros(3, dtype), jnp.ones(3, dtype)
     return jnp.concatenate([zero, config.accel_std**2 * one, walk * one])
+
+
+def process_noise(config: FilterConfig, h: Array) -> Array:
+    """The per-step noise `c_c` of eq. 13: `noise_density` integrated over a free flight of length `h`, so that
+    steps of any length get the noise they should."""
+    density = noise_density(config, h.dtype)
+    q, walk = density[3], density[6]
+    blk = jnp.stack([jnp.stack([h**3 / 3, h**2 / 2]), jnp.stack([h**2 / 2, h])]) * q
+    eye3 = jnp.eye(3, dtype=h.dtype)
+    return jax.scipy.linalg.block_diag(jnp.kron(blk, eye3), walk * h * eye3)
 
 
 def rebound_noise(config: FilterConfig, dtype) -> Array:
