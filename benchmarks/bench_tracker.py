@@ -8,6 +8,10 @@ its inputs already on the device (what is left once Python's share is gone). Bes
 process's CPU time per call (all threads, `time.process_time`): on a shared machine the wall time includes
 waiting for a core, the CPU time is what the call itself costs.
 
+Each dtype runs twice, in its own process each: with JAX's CPU defaults, and with
+`JAX_CPU_ENABLE_ASYNC_DISPATCH=false`, which runs a computation on the calling thread instead of handing it to
+a worker thread and waiting for it (the setting the README recommends for robot code on a CPU).
+
     python benchmarks/bench_tracker.py --captures 5000
 """
 
@@ -101,7 +105,9 @@ def run_part(args) -> list[dict]:
         lat_step.append(time.perf_counter() - s)
         cpu_step.append(time.process_time() - c)
     rows.append({"dtype": dname, "what": "jitted step alone (device inputs)", **stats(lat_step, cpu_step)})
+    dispatch = "async (default)" if jax.config.jax_cpu_enable_async_dispatch else "inline"
     for r in rows:
+        r["dispatch"] = dispatch
         r["target_p99_1ms_met"] = bool(r["p99_us"] <= 1000)
     return rows
 
@@ -117,9 +123,17 @@ def main():
         C.write_json("part", {"results": run_part(args)}, args.out)
         return
     argv = C.strip_args(sys.argv[1:], ("--dtypes", "--out"))
-    results = [r for p in C.run_per_dtype(__file__, argv, args.dtypes.split(",")) for r in p["results"]]
+    inline = {"JAX_CPU_ENABLE_ASYNC_DISPATCH": "false"}
+    results = [
+        r
+        for dname in args.dtypes.split(",")
+        for env in (None, inline)
+        for p in C.run_per_dtype(__file__, argv, [dname], env)
+        for r in p["results"]
+    ]
     cols = [
         ("dtype", "dtype", ""),
+        ("dispatch", "dispatch", ""),
         ("what", "what", ""),
         ("median_us", "median us", ".0f"),
         ("p90_us", "p90 us", ".0f"),

@@ -41,6 +41,7 @@ TABLES = {
         "results",
         [
             ("dtype", "dtype", ""),
+            ("dispatch", "dispatch", ""),
             ("what", "what", ""),
             ("median_us", "median us", ".0f"),
             ("p99_us", "p99 us", ".0f"),

@@ -34,14 +34,14 @@ def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
 
 
 def transition(
-    params: BallParams, x: Float[Array, "9"], h: Array
+    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool = False
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
-    """One step of length `h` of the joint state; returns `(x', bounced)`."""
-    s, w, bounced = step(params, x[:6], x[6:], h)
+    """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`)."""
+    s, w, bounced = step(params, x[:6], x[6:], h, branch=branch)
     return jnp.concatenate([s, w]), bounced
 
 
-def transition_jacobian(params: BallParams, x: Array, h: Array, n_free: int = 9):
+def transition_jacobian(params: BallParams, x: Array, h: Array, n_free: int = 9, *, branch: bool = False):
     """`(x', bounced, A)` with `A = d x' / d x[:n_free]` (9 x n_free) by `jax.jacfwd`: exact, bounce included.
 
     `n_free=6` leaves the spin out (a known spin: its tangents would only multiply a zero covariance). The flight
@@ -51,7 +51,7 @@ def transition_jacobian(params: BallParams, x: Array, h: Array, n_free: int = 9)
     """
 
     def f(free):
-        x2, bounced = transition(params, jnp.concatenate([x[:2], free, x[n_free:]]), h)
+        x2, bounced = transition(params, jnp.concatenate([x[:2], free, x[n_free:]]), h, branch=branch)
         return x2, (x2, bounced)
 
     a, (x2, bounced) = jax.jacfwd(f, has_aux=True)(x[2:n_free])
@@ -87,7 +87,7 @@ def rebound_noise(config: FilterConfig, dtype) -> Array:
     return jnp.diag(jnp.concatenate([jnp.zeros(3, dtype), vel, spin]))
 
 
-def covariance_step(config: FilterConfig, params: BallParams, x, cov, h):
+def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool = False):
     """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise).
 
     With `spin_mode="fixed"` the spin is known (zero covariance, kept so across bounces): only the 6 position
@@ -96,22 +96,23 @@ def covariance_step(config: FilterConfig, params: BallParams, x, cov, h):
     **Returns:** `(x', cov', bounced)`.
     """
     n_free = 6 if config.spin_mode == "fixed" else 9
-    x2, bounced, a = transition_jacobian(params, x, h, n_free)
+    x2, bounced, a = transition_jacobian(params, x, h, n_free, branch=branch)
     a = a[:n_free]
     cov2 = jnp.zeros_like(cov).at[:n_free, :n_free].set(matmul(matmul(a, cov[:n_free, :n_free]), a.T))
     cov2 = cov2 + process_noise(config, h) + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x.dtype)
     return x2, symmetrize(cov2), bounced
 
 
-def predict(config: FilterConfig, params: BallParams, x, cov, dt):
-    """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step.
+def predict(config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool = False):
+    """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step (`branch`: see
+    `step`).
 
     **Returns:** `(x, cov, bounced)`: whether the ball bounced on the way.
     """
 
     def body(carry, h):
         x, cov, bounced = carry
-        x, cov, b = covariance_step(config, params, x, cov, h)
+        x, cov, b = covariance_step(config, params, x, cov, h, branch=branch)
         return (x, cov, bounced | b), None
 
     lengths = step_lengths(dt, config.max_step, config.n_substeps)

@@ -39,6 +39,8 @@ def predict_hit(
     x: Float[Array, "9"],
     cov: Float[Array, "9 9"],
     t: Float[Array, ""],
+    *,
+    branch: bool = False,
 ):
     """Predict where and when the ball crosses the plane `n.p = d` along +n, from state `x` (covariance `cov`).
 
@@ -48,7 +50,7 @@ def predict_hit(
     `hit_cov_steps` steps to exactly the crossing time, and a short one across the first bounce (`_cov_steps`):
     the covariance needs far less integration accuracy than the point. With `v` the velocity at the crossing, a
     state error moves the crossing by `dt = -n.dp / n.v` and `dp_hit = dp + v dt`, which gives the (4, 4)
-    covariance `c_h` of `(x, y, z, t)` (rank 3: the point stays on the plane).
+    covariance `c_h` of `(x, y, z, t)` (rank 3: the point stays on the plane). `branch`: see `step`.
 
     **Returns:** `(hit, c_h, valid)`: `hit` = x, y, z [m], t [s] (`t` plus the time to the plane); invalid (and
     zeroed) when the ball does not reach the plane within the horizon, hits the net, or drops below the table
@@ -62,7 +64,7 @@ def predict_hit(
 
     def body(carry):
         i, xc, done, bad, start, first_bounce = carry
-        x2, bounced = transition(params, xc, h)
+        x2, bounced = transition(params, xc, h, branch=branch)
         crossing = (gap(xc) < 0) & (gap(x2) >= 0)
         blocked = (x2[2] < params.table_height) | _net_blocks(params, xc, x2)
         bad = ~crossing & blocked
@@ -88,7 +90,7 @@ def predict_hit(
     tau0 = jnp.where(crossed, h * g0 / jnp.where(crossed, g0 - g_end, 1.0), 0.0)
     tau, xc = solve_event_time(
         gap,
-        lambda tau: transition(params, xs, tau)[0],
+        lambda tau: transition(params, xs, tau, branch=branch)[0],
         lambda s: jnp.concatenate([_derivative(params, s[:6], s[6:]), jnp.zeros(3, s.dtype)]),
         tau0,
         h,
@@ -103,7 +105,8 @@ def predict_hit(
     dt_dp = -n / jnp.where(ok, nv, 1.0)  # (3,)
     jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
-    c_h = _hit_covariance(config, params, x, cov, _cov_steps(config.hit_cov_steps, t_cross, t_impact), jac)
+    steps = _cov_steps(config.hit_cov_steps, t_cross, t_impact)
+    c_h = _hit_covariance(config, params, x, cov, steps, jac, branch=branch)
     # Onto the plane exactly (the Newton residual), so that fusing keeps the point there.
     p = p - (gap(xc) / jnp.vdot(n, n)) * n
     hit = jnp.concatenate([p, (t + t_cross)[None]])
@@ -131,7 +134,7 @@ def _cov_steps(n_steps: int, t_cross: Array, t_impact: Array) -> Array:
     )
 
 
-def _hit_covariance(config, params, x, cov, steps, jac):
+def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
     """`jac C jac^T`, with `C` the covariance propagated by eq. 13 from `(x, cov)` over the step lengths `steps`
     (the step Jacobians `A_k` by `jax.jacfwd`; each step's noise `Q_k` integrated along its Jacobian, see below,
     and the rebound noise at the step with a bounce).
@@ -143,7 +146,7 @@ def _hit_covariance(config, params, x, cov, steps, jac):
     n_free = 6 if config.spin_mode == "fixed" else 9  # a known spin has no covariance (see covariance_step)
 
     def forward(xk, h):
-        x2, bounced, a = transition_jacobian(params, xk, h, n_free)
+        x2, bounced, a = transition_jacobian(params, xk, h, n_free, branch=branch)
         return x2, (a[:n_free], bounced)
 
     _, (a_steps, bounced) = lax.scan(forward, x, steps, unroll=True)

@@ -158,7 +158,12 @@ def impact_guess(
 
 
 def step(
-    params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
+    params: BallParams,
+    state: Float[Array, "6"],
+    spin: Float[Array, "3"],
+    dt: Float[Array, ""],
+    *,
+    branch: bool = False,
 ) -> tuple[Float[Array, "6"], Float[Array, "3"], Bool[Array, ""]]:
     """One sample step over `dt`: flight, and the rebound at the impact instant located inside the step.
 
@@ -169,10 +174,26 @@ def step(
     term is ~1e-9 m over 5 ms, 3e-5 m over 50 ms), refined by one Newton step on the flight map, taken with
     gradients (the implicit-function derivative of the impact time).
 
+    `branch=True` runs only the path the step needs (`lax.cond`: the flight alone when the ball cannot reach the
+    table within `dt`), with the same result; one trajectory's step (the `Tracker`) is then 1.5-2x cheaper. Under
+    `vmap` a cond on a batched predicate runs both paths and selects, which costs more than the bounce path
+    alone (it handles both cases), so the batched entry points leave it off.
+
     **Returns:** the state and spin after `dt`, and whether it bounced.
     """
-    contact = params.table_height + params.ball_radius
     crossing, tau0 = impact_guess(params, state, spin, dt)
+    if not branch:
+        return _step_with_impact(params, state, spin, dt, crossing, tau0)
+    return lax.cond(
+        crossing,
+        lambda: _step_with_impact(params, state, spin, dt, crossing, tau0),
+        lambda: (flight_step(params, state, spin, dt), spin, jnp.zeros((), bool)),
+    )
+
+
+def _step_with_impact(params, state, spin, dt, crossing, tau0):
+    """`step` from `impact_guess`'s `(crossing, tau0)`; with no crossing, exactly one `flight_step` over `dt`."""
+    contact = params.table_height + params.ball_radius
     tau, impact = solve_event_time(
         lambda s: s[2] - contact,
         lambda tau: flight_step(params, state, spin, tau),

@@ -113,8 +113,11 @@ def _sane(x, cov) -> Bool[Array, ""]:
     return jnp.all(jnp.abs(x) <= bound) & jnp.all(jnp.isfinite(cov))
 
 
-def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
-    """Process one capture `(t, z, present)`: predict, gate, update, spin, hitting point, fusion."""
+def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture, branch=False):
+    """Process one capture `(t, z, present)`: predict, gate, update, spin, hitting point, fusion.
+
+    `branch=True` (one trajectory, the `Tracker`) steps the ball with `lax.cond`s that skip the bounce's
+    arithmetic where no impact is possible (see `step`); the batched entry points vmap it and leave it off."""
     t, z, present = capture
     dtype = z.dtype
     n_init = config.n_init
@@ -139,7 +142,7 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
     # and one RK4 step over a long gap would blow its covariance up to non-positive-definite.
     advance = tracking & in_order & jnp.isfinite(t) & present & ~since_seen & ~runaway
     dt_go = jnp.where(advance, dt, 0.0)
-    x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go)
+    x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go, branch=branch)
     use = advance & measured
     x, cov, accepted, nis, loglik, dv_cov = update(config, x, cov, z, use)
     rejected = use & ~accepted
@@ -179,7 +182,7 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture):
 
     # Part B: predict the hitting point from the filtered state, then fuse.
     if with_hit:
-        hit_raw, c_h, valid = predict_hit(config, params, plane, x, cov, t_new)
+        hit_raw, c_h, valid = predict_hit(config, params, plane, x, cov, t_new, branch=branch)
         valid = valid & tracking_now & (accepted | start)
         h_bar, c_bar, fused = fuse(
             config.fusion_forget,
@@ -618,7 +621,8 @@ def _tracker_step(params, config, plane, spin, dtype) -> _TrackerStep:
         def step(model_vec, carry_vec, cap_vec):
             params, config, plane, w0 = flat_model.unpack(model_vec)
             capture = (cap_vec[0], cap_vec[1:4], cap_vec[4] > 0)
-            carry, out = _capture_step(config, params, plane, w0, True, flat_carry.unpack(carry_vec), capture)
+            carry = flat_carry.unpack(carry_vec)
+            carry, out = _capture_step(config, params, plane, w0, True, carry, capture, branch=True)
             return flat_carry.pack(carry), flat_out.pack(out)
 
         _TRACKER_STEPS[key] = _TrackerStep(jax.jit(step), flat_model, flat_carry, flat_out)

@@ -350,6 +350,44 @@ def test_step_jacobian_across_bounce_matches_finite_differences():
         np.testing.assert_allclose(np.asarray(jac[k]).reshape(fd.shape), fd, rtol=1e-6, atol=1e-6)
 
 
+def test_branching_step_is_the_same_step(dtype):
+    """`step(branch=True)` (a `lax.cond` that skips the bounce's arithmetic when no impact is possible) gives the
+    same state, spin, bounce flag and Jacobian as the select-both form, one state at a time and under vmap."""
+    params = BallParams().astype(dtype)
+    states = _arr(
+        [
+            [0.3, 0.1, 0.045, 4.0, 0.5, -5.0],  # bounces inside the step
+            [0.3, 0.9, 0.045, 4.0, 0.5, -5.0],  # beside the table: falls through
+            [0.3, 0.1, 0.5, 4.0, 0.5, 1.0],  # free flight, far above the table
+            [0.3, 0.1, 0.019, 4.0, 0.5, -1.0],  # a little below the contact height, coming down
+        ],
+        dtype,
+    )
+    spin, dt = _arr([150.0, -300.0, 80.0], dtype), jnp.asarray(0.01, dtype)
+
+    def f(branch):
+        def one(state):
+            s, w, bounced = ph.step(params, state, spin, dt, branch=branch)
+            return jnp.concatenate([s, w]), bounced
+
+        value = jax.jit(jax.vmap(one))
+        each = jax.jit(one)
+        jac = jax.jit(jax.vmap(jax.jacfwd(lambda s: one(s)[0])))
+        return value(states), [each(s) for s in states], jac(states)
+
+    (x_sel, b_sel), each_sel, jac_sel = f(False)
+    (x_br, b_br), each_br, jac_br = f(True)
+    # Equal to rounding: XLA fuses the two programs differently (measured: 2e-16 relative in float64).
+    tol = dict(rtol=8 * np.finfo(dtype).eps, atol=8 * np.finfo(dtype).eps)
+    np.testing.assert_array_equal(np.asarray(b_sel), [True, False, False, True])
+    np.testing.assert_array_equal(np.asarray(b_br), np.asarray(b_sel))
+    np.testing.assert_allclose(np.asarray(x_br), np.asarray(x_sel), **tol)
+    np.testing.assert_allclose(np.asarray(jac_br), np.asarray(jac_sel), **tol)
+    for (x1, b1), (x2, b2) in zip(each_br, each_sel):  # one state at a time: the cond really branches
+        assert bool(b1) == bool(b2)
+        np.testing.assert_allclose(np.asarray(x1), np.asarray(x2), **tol)
+
+
 def _phase_times(offset, h, n, t_end, dtype):
     """`[0, offset + h, ..., offset + (n - 1) h, t_end]`: the interior samples shifted by `offset`."""
     return jnp.concatenate(
