@@ -235,15 +235,14 @@ def max_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_per_dtype(script: str, argv: list[str], dtypes: list[str], env: dict | None = None) -> list[dict]:
-    """Run `script` once per dtype, each in its own process (float32 with x64 off, `env` added to the
-    environment); merge the parts."""
+def run_per_dtype(script: str, argv: list[str], dtypes: list[str]) -> list[dict]:
+    """Run `script` once per dtype, each in its own process (float32 with x64 off); merge the parts."""
     rows = []
     for dname in dtypes:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "part.json"
             cmd = [sys.executable, script, *argv, "--dtypes", dname, "--out", str(out), "--part"]
-            subprocess.run(cmd, check=True, cwd=HERE, env={**os.environ, **(env or {})})
+            subprocess.run(cmd, check=True, cwd=HERE)
             rows.append(json.loads(out.read_text()))
     return rows
 

@@ -9,8 +9,10 @@ process's CPU time per call (all threads, `time.process_time`): on a shared mach
 waiting for a core, the CPU time is what the call itself costs.
 
 Each dtype runs twice, in its own process each: with JAX's CPU defaults, and with
-`JAX_CPU_ENABLE_ASYNC_DISPATCH=false`, which runs a computation on the calling thread instead of handing it to
-a worker thread and waiting for it (the setting the README recommends for robot code on a CPU).
+`jax.config.update("jax_cpu_enable_async_dispatch", False)` before the first computation, which runs a
+computation on the calling thread instead of handing it to a worker thread and waiting for it (the setting the
+README recommends for robot code on a CPU; JAX reads it when it creates the CPU client, and not from the
+environment).
 
     python benchmarks/bench_tracker.py --captures 5000
 """
@@ -26,6 +28,8 @@ import _common as C
 import numpy as np
 
 jax = C.setup_jax(x64=C.wants_x64(sys.argv))
+if "--inline-dispatch" in sys.argv:  # before the CPU client exists
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
 import jax.numpy as jnp  # noqa: E402
 
 import ppjax  # noqa: E402
@@ -105,7 +109,7 @@ def run_part(args) -> list[dict]:
         lat_step.append(time.perf_counter() - s)
         cpu_step.append(time.process_time() - c)
     rows.append({"dtype": dname, "what": "jitted step alone (device inputs)", **stats(lat_step, cpu_step)})
-    dispatch = "async (default)" if jax.config.jax_cpu_enable_async_dispatch else "inline"
+    dispatch = "async (default)" if jax.config.read("jax_cpu_enable_async_dispatch") else "inline"
     for r in rows:
         r["dispatch"] = dispatch
         r["target_p99_1ms_met"] = bool(r["p99_us"] <= 1000)
@@ -118,17 +122,17 @@ def main():
     ap.add_argument("--dtypes", default="float64,float32")
     ap.add_argument("--out")
     ap.add_argument("--part", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--inline-dispatch", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.part:
         C.write_json("part", {"results": run_part(args)}, args.out)
         return
     argv = C.strip_args(sys.argv[1:], ("--dtypes", "--out"))
-    inline = {"JAX_CPU_ENABLE_ASYNC_DISPATCH": "false"}
     results = [
         r
         for dname in args.dtypes.split(",")
-        for env in (None, inline)
-        for p in C.run_per_dtype(__file__, argv, [dname], env)
+        for extra in ([], ["--inline-dispatch"])
+        for p in C.run_per_dtype(__file__, [*argv, *extra], [dname])
         for r in p["results"]
     ]
     cols = [

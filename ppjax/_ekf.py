@@ -23,7 +23,7 @@ from jaxtyping import Array, Bool, Float
 from ._config import FilterConfig
 from ._linalg import inv3_spd, matmul, symmetrize
 from ._params import BallParams
-from ._physics import acceleration, step, step_lengths
+from ._physics import acceleration, flight_step, step, step_lengths
 
 
 def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
@@ -34,15 +34,24 @@ def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
 
 
 def transition(
-    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool = False
+    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool = False, impact: bool = True
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
-    """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`)."""
+    """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`).
+
+    `impact=False` is for a step known to hold no impact: the flight alone (`flight_step`), ~4x cheaper under
+    `jacfwd` than the bounce-aware `step`, which it equals where there is no impact.
+    """
+    if not impact:
+        return jnp.concatenate([flight_step(params, x[:6], x[6:], h), x[6:]]), jnp.zeros((), bool)
     s, w, bounced = step(params, x[:6], x[6:], h, branch=branch)
     return jnp.concatenate([s, w]), bounced
 
 
-def transition_jacobian(params: BallParams, x: Array, h: Array, n_free: int = 9, *, branch: bool = False):
-    """`(x', bounced, A)` with `A = d x' / d x[:n_free]` (9 x n_free) by `jax.jacfwd`: exact, bounce included.
+def transition_jacobian(
+    params: BallParams, x: Array, h: Array, n_free: int = 9, *, branch: bool = False, impact: bool = True
+):
+    """`(x', bounced, A)` with `A = d x' / d x[:n_free]` (9 x n_free) by `jax.jacfwd`: exact, bounce included
+    (`branch`, `impact`: see `transition`).
 
     `n_free=6` leaves the spin out (a known spin: its tangents would only multiply a zero covariance). The flight
     and the rebound do not depend on the horizontal position (the table's edges decide only whether the ball
@@ -51,7 +60,9 @@ def transition_jacobian(params: BallParams, x: Array, h: Array, n_free: int = 9,
     """
 
     def f(free):
-        x2, bounced = transition(params, jnp.concatenate([x[:2], free, x[n_free:]]), h, branch=branch)
+        x2, bounced = transition(
+            params, jnp.concatenate([x[:2], free, x[n_free:]]), h, branch=branch, impact=impact
+        )
         return x2, (x2, bounced)
 
     a, (x2, bounced) = jax.jacfwd(f, has_aux=True)(x[2:n_free])

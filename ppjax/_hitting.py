@@ -137,7 +137,8 @@ def _cov_steps(n_steps: int, t_cross: Array, t_impact: Array) -> Array:
 def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
     """`jac C jac^T`, with `C` the covariance propagated by eq. 13 from `(x, cov)` over the step lengths `steps`
     (the step Jacobians `A_k` by `jax.jacfwd`; each step's noise `Q_k` integrated along its Jacobian, see below,
-    and the rebound noise at the step with a bounce).
+    and the rebound noise at the step with a bounce). `steps` are laid out by `_cov_steps` from the ball's first
+    impact: the steps before the short one must hold no impact.
 
     `jac` (4 x 9) reads only the position, so rather than carry the 9 x 9 covariance forwards, this carries `jac`
     backwards through the steps, `L_k = L_{k+1} A_k`, and sums `L_0 cov L_0^T + sum_k L_{k+1} Q_k L_{k+1}^T`:
@@ -145,11 +146,17 @@ def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
     """
     n_free = 6 if config.spin_mode == "fixed" else 9  # a known spin has no covariance (see covariance_step)
 
-    def forward(xk, h):
-        x2, bounced, a = transition_jacobian(params, xk, h, n_free, branch=branch)
-        return x2, (a[:n_free], bounced)
-
-    _, (a_steps, bounced) = lax.scan(forward, x, steps, unroll=True)
+    # The steps before the bounce step end 1 ms before the first impact (`_cov_steps`), so they hold none: the
+    # flight alone, whose Jacobian costs a quarter of the bounce-aware step's. The steps after it keep the
+    # bounce (a serve bounces twice before the plane).
+    n_steps = steps.shape[0] - 1
+    before = n_steps - n_steps // 2
+    xk, a_steps, bounced = x, [], []
+    for k in range(steps.shape[0]):
+        xk, b, a = transition_jacobian(params, xk, steps[k], n_free, branch=branch, impact=k >= before)
+        a_steps.append(a[:n_free])
+        bounced.append(b)
+    a_steps, bounced = jnp.stack(a_steps), jnp.stack(bounced)
     rebound = rebound_noise(config, x.dtype)[:n_free, :n_free]
     density = noise_density(config, x.dtype)[:n_free]
 

@@ -29,7 +29,9 @@ def safe_norm(v: Float[Array, "3"]) -> Float[Array, ""]:
 
     Its derivative is written out (`v . dv / |v|`) rather than traced through the square root: under `jacfwd` of a
     step that is the cheapest form XLA's CPU backend gets (measured: a step's Jacobian 2.7 -> 1.5 us per trajectory,
-    the primal step unchanged), and it keeps the `where` guard out of the tangents.
+    the primal step unchanged), and it keeps the `where` guard out of the tangents. The tangent's dot product is
+    unrolled: under `jacfwd` a `vdot` with batched tangents is a batched matrix-vector product, which XLA's CPU
+    backend runs as a library call of its own per RK4 stage instead of fusing it (`ppjax.ekf` +10-15%).
     """
     sq = jnp.vdot(v, v)
     positive = sq > 0
@@ -41,7 +43,8 @@ def _safe_norm_jvp(primals, tangents):
     (v,), (dv,) = primals, tangents
     norm = safe_norm(v)
     positive = norm > 0
-    return norm, jnp.where(positive, jnp.vdot(v, dv) / jnp.where(positive, norm, 1.0), 0.0)
+    v_dv = v[0] * dv[0] + v[1] * dv[1] + v[2] * dv[2]
+    return norm, jnp.where(positive, v_dv / jnp.where(positive, norm, 1.0), 0.0)
 
 
 def _gravity(params: BallParams, like: Array) -> Float[Array, "3"]:

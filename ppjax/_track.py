@@ -636,7 +636,14 @@ class Tracker:
     kept relative to the first capture after `reset` (as `track` does), so float32 keeps its precision; the
     origin moves up to the latest capture whenever it falls more than `REANCHOR_S` behind (a tracker left
     running without `reset`), and the hit time comes back in float64, so any clock (Unix time, say) works.
-    What `update` returns is on the host (NumPy): nothing waits on the device afterwards.
+    What `update` returns is on the host (NumPy): nothing waits on the device afterwards. The step is one ball's,
+    so it branches (`lax.cond`) where the batch selects: no bounce arithmetic on steps that cannot reach the
+    table.
+
+    On a CPU, robot code gets the lowest latency by running
+    `jax.config.update("jax_cpu_enable_async_dispatch", False)` before its first JAX computation: the step then
+    runs on the calling thread, rather than on a worker thread that `update` waits for (README, Performance
+    table 3). ppjax leaves that process-wide choice to the application.
 
     **Arguments:**
 

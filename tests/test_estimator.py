@@ -229,7 +229,8 @@ def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
         cov[6:] = cov[:, 6:] = 0.0
     cov = jnp.asarray(cov, dtype)
     jac = jnp.asarray(np.hstack([rng.normal(size=(4, 3)), np.zeros((4, 6))]), dtype)
-    steps = _cov_steps(4, jnp.asarray(0.4, dtype), jnp.asarray(0.13, dtype))  # 0.064 x 2, 0.002, 0.134 x 2
+    # The second state's first impact is 30.5-31.0 ms ahead (simulated at 0.5 ms): 0.0149 x 2, 0.002, 0.1846 x 2.
+    steps = _cov_steps(4, jnp.asarray(0.4, dtype), jnp.asarray(0.0308, dtype))
     m = 6 if mode == "fixed" else 9  # a known spin stays known (see covariance_step)
     w = jnp.diag(noise_density(cfg, dtype))[:m, :m]
     rebound = rebound_noise(cfg, dtype)[:m, :m]
@@ -367,7 +368,17 @@ def test_cov_steps_put_a_short_step_across_the_bounce():
     np.testing.assert_allclose(_cov_steps(2, t_cross, jnp.asarray(0.0)), [0.0, 0.001, 0.399])  # bouncing now
 
 
-def test_hit_covariance_through_a_bounce_against_fine_steps(dtype):
+@pytest.mark.parametrize(
+    "x0, t_cross, impact_range",
+    [
+        ([-0.5, 0.1, 0.3, 5.0, 0.2, 0.0, 0.0, 50.0, 0.0], 0.6, (0.2, 0.3)),
+        # A slow ball, its bounce 0.36 s ahead: one long step up to 1 ms before it. Bounce-aware, that step's
+        # third-order impact test placed an impact inside it (7.7% off in std; the flight alone: 2.9%).
+        ([-0.48, 0.16, 0.74, 3.15, -0.1, -0.29, 255.0, 127.0, 18.0], 0.9, (0.35, 0.37)),
+    ],
+    ids=["fast", "slow"],
+)
+def test_hit_covariance_through_a_bounce_against_fine_steps(dtype, x0, t_cross, impact_range):
     """Part B's few long covariance steps against eq. 13 carried forwards in 1 ms steps (`covariance_step`, the
     EKF's recursion) through a bounce: 2 steps and the short one across the impact within 3% in std, where as
     many equal steps (one of them spanning the impact) are further off."""
@@ -376,21 +387,21 @@ def test_hit_covariance_through_a_bounce_against_fine_steps(dtype):
 
     cfg = ppjax.FilterConfig().astype(dtype)
     params = ppjax.BallParams().astype(dtype)
-    x = jnp.asarray([-0.5, 0.1, 0.3, 5.0, 0.2, 0.0, 0.0, 50.0, 0.0], dtype)
+    x = jnp.asarray(x0, dtype)
     cov = jnp.asarray(np.diag([1e-3] * 3 + [0.05] * 3 + [20.0] * 3) ** 2, dtype)
     jac = jnp.asarray(np.hstack([np.eye(4, 3), np.zeros((4, 6))]), dtype)
     h = jnp.asarray(0.001, dtype)
     step = jax.jit(lambda xk, ck: covariance_step(cfg, params, xk, ck, h))
     xk, ck, t_impact = x, cov, None
-    for k in range(600):  # 0.6 s; the impact at ~0.24 s
+    for k in range(round(t_cross / 0.001)):
         xk, ck, bounced = step(xk, ck)
         if bool(bounced) and t_impact is None:
             t_impact = k * 0.001 + 0.0005
-    assert t_impact is not None and 0.2 < t_impact < 0.3
+    assert t_impact is not None and impact_range[0] < t_impact < impact_range[1]
     fine = np.sqrt(np.diag(np.asarray(jac @ ck @ jac.T, np.float64))[:3])
     c_h = jax.jit(lambda steps: _hit_covariance(cfg, params, x, cov, steps, jac))
     err = lambda steps: np.max(np.abs(np.sqrt(np.diag(np.asarray(c_h(steps), np.float64))[:3]) / fine - 1))
-    t_cross = jnp.asarray(0.6, dtype)
+    t_cross = jnp.asarray(t_cross, dtype)
     split = err(_cov_steps(2, t_cross, jnp.asarray(t_impact, dtype)))
     equal = err(jnp.full(3, t_cross / 3))
     assert split < 0.03 and equal > 2 * split, (split, equal)
