@@ -178,9 +178,9 @@ def step(
     gradients (the implicit-function derivative of the impact time).
 
     `branch=True` runs only the path the step needs (`lax.cond`: the flight alone when the ball cannot reach the
-    table within `dt`), with the same result; one trajectory's step (the `Tracker`) is then 1.5-2x cheaper. Under
-    `vmap` a cond on a batched predicate runs both paths and selects, which costs more than the bounce path
-    alone (it handles both cases), so the batched entry points leave it off.
+    table within `dt`), with the same result; for one trajectory that is cheaper (`Tracker.update` 15-20% faster,
+    README table 3). Under `vmap` a cond on a batched predicate runs both paths and selects, which costs more
+    than the bounce path alone (it handles both cases), so the batched entry points leave it off.
 
     **Returns:** the state and spin after `dt`, and whether it bounced.
     """

@@ -229,7 +229,7 @@ def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
         cov[6:] = cov[:, 6:] = 0.0
     cov = jnp.asarray(cov, dtype)
     jac = jnp.asarray(np.hstack([rng.normal(size=(4, 3)), np.zeros((4, 6))]), dtype)
-    # The second state's first impact is 30.5-31.0 ms ahead (simulated at 0.5 ms): 0.0149 x 2, 0.002, 0.1846 x 2.
+    # The second state's first impact is 30.5-31.0 ms ahead (simulated at 0.5 ms): 0.0149 x 2, 0.002, 0.1841 x 2.
     steps = _cov_steps(4, jnp.asarray(0.4, dtype), jnp.asarray(0.0308, dtype))
     m = 6 if mode == "fixed" else 9  # a known spin stays known (see covariance_step)
     w = jnp.diag(noise_density(cfg, dtype))[:m, :m]

@@ -370,9 +370,10 @@ def test_branching_step_is_the_same_step(dtype):
             s, w, bounced = ph.step(params, state, spin, dt, branch=branch)
             return jnp.concatenate([s, w]), bounced
 
+        jac_one = jax.jacfwd(lambda s: one(s)[0])
         value = jax.jit(jax.vmap(one))
-        each = jax.jit(one)
-        jac = jax.jit(jax.vmap(jax.jacfwd(lambda s: one(s)[0])))
+        each = jax.jit(lambda s: (*one(s), jac_one(s)))  # one state: the cond really branches
+        jac = jax.jit(jax.vmap(jac_one))
         return value(states), [each(s) for s in states], jac(states)
 
     (x_sel, b_sel), each_sel, jac_sel = f(False)
@@ -383,9 +384,10 @@ def test_branching_step_is_the_same_step(dtype):
     np.testing.assert_array_equal(np.asarray(b_br), np.asarray(b_sel))
     np.testing.assert_allclose(np.asarray(x_br), np.asarray(x_sel), **tol)
     np.testing.assert_allclose(np.asarray(jac_br), np.asarray(jac_sel), **tol)
-    for (x1, b1), (x2, b2) in zip(each_br, each_sel):  # one state at a time: the cond really branches
+    for (x1, b1, j1), (x2, b2, j2) in zip(each_br, each_sel):
         assert bool(b1) == bool(b2)
         np.testing.assert_allclose(np.asarray(x1), np.asarray(x2), **tol)
+        np.testing.assert_allclose(np.asarray(j1), np.asarray(j2), **tol)
 
 
 def _phase_times(offset, h, n, t_end, dtype):
