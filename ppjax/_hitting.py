@@ -114,6 +114,11 @@ def predict_hit(
     return jnp.where(ok, hit, 0.0), jnp.where(ok, c_h, 0.0), ok
 
 
+def _steps_before_bounce(n_steps: int) -> int:
+    """How many of `_cov_steps`' long steps come before its short step across the bounce."""
+    return n_steps - n_steps // 2
+
+
 def _cov_steps(n_steps: int, t_cross: Array, t_impact: Array) -> Array:
     """Step lengths of Part B's covariance propagation over `[0, t_cross]`: `n_steps - n_steps // 2` equal steps
     up to 1 ms before the first impact at `t_impact`, a 2 ms step across it, and `n_steps // 2` equal steps
@@ -124,7 +129,8 @@ def _cov_steps(n_steps: int, t_cross: Array, t_impact: Array) -> Array:
     short one neither (benchmarks/bench_accuracy.py: the predicted stds 9.5% off a fine integration at the 90th
     percentile with 4 equal steps, 0.8% with 2 steps and this one).
     """
-    before, after = n_steps - n_steps // 2, n_steps // 2
+    before = _steps_before_bounce(n_steps)
+    after = n_steps - before
     mid = t_cross * before / n_steps
     bounce = t_impact < t_cross
     start = jnp.where(bounce, jnp.clip(t_impact - 1e-3, 0.0, t_cross), mid)
@@ -149,8 +155,7 @@ def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
     # The steps before the bounce step end 1 ms before the first impact (`_cov_steps`), so they hold none: the
     # flight alone, whose Jacobian costs a quarter of the bounce-aware step's. The steps after it keep the
     # bounce (a serve bounces twice before the plane).
-    n_steps = steps.shape[0] - 1
-    before = n_steps - n_steps // 2
+    before = _steps_before_bounce(steps.shape[0] - 1)
     xk, a_steps, bounced = x, [], []
     for k in range(steps.shape[0]):
         xk, b, a = transition_jacobian(params, xk, steps[k], n_free, branch=branch, impact=k >= before)
