@@ -63,7 +63,9 @@ def main():
     for label, patch in VARIANTS.items():  # each variant traced with its stand-ins, then the originals back
         for name, fn in {**originals, **patch}.items():
             setattr(T, name, fn)
-        f = jax.jit(lambda w, t, p, m: T._run_batch(cfg, params, plane, w, t, p, m, False))
+        # The function under `_run_batch`'s jit: through the jitted one, every variant would get the first
+        # variant's cached trace (same static arguments), i.e. the same program five times.
+        f = jax.jit(lambda w, t, p, m: T._run_batch.__wrapped__(cfg, params, plane, w, t, p, m, False))
         jax.block_until_ready(f(*inputs))
         fns[label] = f
     for name, fn in originals.items():

@@ -34,7 +34,7 @@ def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
 
 
 def transition(
-    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool = False, impact: bool = True
+    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool | str = False, impact: bool = True
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`).
 
@@ -48,7 +48,13 @@ def transition(
 
 
 def transition_jacobian(
-    params: BallParams, x: Array, h: Array, n_free: int = 9, *, branch: bool = False, impact: bool = True
+    params: BallParams,
+    x: Array,
+    h: Array,
+    n_free: int = 9,
+    *,
+    branch: bool | str = False,
+    impact: bool = True,
 ):
     """`(x', bounced, A)` with `A = d x' / d x[:n_free]` (9 x n_free) by `jax.jacfwd`: exact, bounce included
     (`branch`, `impact`: see `transition`).
@@ -98,7 +104,7 @@ def rebound_noise(config: FilterConfig, dtype) -> Array:
     return jnp.diag(jnp.concatenate([jnp.zeros(3, dtype), vel, spin]))
 
 
-def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool = False):
+def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool | str = False):
     """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise).
 
     With `spin_mode="fixed"` the spin is known (zero covariance, kept so across bounces): only the 6 position
@@ -114,7 +120,7 @@ def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, bran
     return x2, symmetrize(cov2), bounced
 
 
-def predict(config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool = False):
+def predict(config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool | str = False):
     """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step (`branch`: see
     `step`).
 
@@ -139,7 +145,10 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
     distance, `loglik` the Gaussian log-likelihood of the innovation (0 where not accepted), `dv_cov` the
     covariance of the velocity correction `K_v S K_v^T` (the noise of a filtered velocity change, for the RLS).
     """
-    if config.spin_mode != "state":  # the spin is not the Kalman update's to change
+    # Outside `"state"` mode the spin is not the Kalman update's to change: the position-spin cross-covariance
+    # is cleared, and the update works on the 6 x 6 position-velocity block alone (the spin's block is kept).
+    n = 9 if config.spin_mode == "state" else 6
+    if n < 9:
         cov = cov.at[:6, 6:].set(0.0).at[6:, :6].set(0.0)
     r = config.meas_std**2 * jnp.eye(3, dtype=x.dtype)
     # Masked or non-finite captures never enter the arithmetic (the double-where rule).
@@ -149,12 +158,13 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
     s_inv, det = inv3_spd(s)
     nis = matmul(matmul(nu, s_inv), nu)
     accepted = use & (nis <= config.gate)
-    k = matmul(cov[:, :3], s_inv)
-    x_new = x + matmul(k, nu)
+    p = cov[:n, :n]
+    k = matmul(p[:, :3], s_inv)
+    x_new = x.at[:n].add(matmul(k, nu))
     # Joseph form (I - K H) P (I - K H)^T + K R K^T, with H = [I 0] picking the position: the products by
-    # (I - K H) are rank-3 corrections, a third of the dense 9x9 arithmetic.
-    m = cov - matmul(k, cov[:3, :])
-    cov_new = symmetrize(m - matmul(m[:, :3], k.T) + config.meas_std**2 * matmul(k, k.T))
+    # (I - K H) are rank-3 corrections, a third of the dense arithmetic.
+    m = p - matmul(k, p[:3, :])
+    cov_new = cov.at[:n, :n].set(symmetrize(m - matmul(m[:, :3], k.T) + config.meas_std**2 * matmul(k, k.T)))
     loglik = -0.5 * (nis + jnp.log(jnp.where(det > 0, det, 1.0)) + 3 * jnp.log(2 * jnp.pi))
     return (
         jnp.where(accepted, x_new, x),

@@ -40,7 +40,7 @@ def predict_hit(
     cov: Float[Array, "9 9"],
     t: Float[Array, ""],
     *,
-    branch: bool = False,
+    branch: bool | str = False,
 ):
     """Predict where and when the ball crosses the plane `n.p = d` along +n, from state `x` (covariance `cov`).
 

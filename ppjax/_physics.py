@@ -166,7 +166,7 @@ def step(
     spin: Float[Array, "3"],
     dt: Float[Array, ""],
     *,
-    branch: bool = False,
+    branch: bool | str = False,
 ) -> tuple[Float[Array, "6"], Float[Array, "3"], Bool[Array, ""]]:
     """One sample step over `dt`: flight, and the rebound at the impact instant located inside the step.
 
@@ -177,18 +177,24 @@ def step(
     term is ~1e-9 m over 5 ms, 3e-5 m over 50 ms), refined by one Newton step on the flight map, taken with
     gradients (the implicit-function derivative of the impact time).
 
-    `branch=True` runs only the path the step needs (`lax.cond`: the flight alone when the ball cannot reach the
-    table within `dt`), with the same result; for one trajectory that is cheaper (`Tracker.update` 15-20% faster,
-    README table 3). Under `vmap` a cond on a batched predicate runs both paths and selects, which costs more
-    than the bounce path alone (it handles both cases), so the batched entry points leave it off.
+    `branch` chooses how the step skips the bounce's arithmetic where no impact is possible, always with the same
+    result: `False` computes it and selects; `True` runs only the path the step needs (`lax.cond`: the flight
+    alone when the ball cannot reach the table within `dt`), for one trajectory (`Tracker.update` 15-20% faster,
+    README table 3); under `vmap` a cond on a batched predicate would run both paths and select, which costs more
+    than the bounce path alone. So a batch names its vmapped axis instead (`branch="rows"` under
+    `jax.vmap(..., axis_name="rows")`): the step then runs the flight alone for the whole batch when no ball of
+    it can reach the table (the predicate is reduced over the axis, so the cond stays a branch).
 
     **Returns:** the state and spin after `dt`, and whether it bounced.
     """
     crossing, tau0 = impact_guess(params, state, spin, dt)
-    if not branch:
+    if branch is False:
         return _step_with_impact(params, state, spin, dt, crossing, tau0)
+    # A batch (`branch` names its vmapped axis) branches on any of its balls: the reduced predicate is the same
+    # for every ball, so under vmap the cond stays a branch.
+    any_crossing = crossing if branch is True else lax.psum(crossing.astype(jnp.int32), branch) > 0
     return lax.cond(
-        crossing,
+        any_crossing,
         lambda: _step_with_impact(params, state, spin, dt, crossing, tau0),
         lambda: (flight_step(params, state, spin, dt), spin, jnp.zeros((), bool)),
     )

@@ -116,8 +116,8 @@ def _sane(x, cov) -> Bool[Array, ""]:
 def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture, branch=False):
     """Process one capture `(t, z, present)`: predict, gate, update, spin, hitting point, fusion.
 
-    `branch=True` (one trajectory, the `Tracker`) steps the ball with `lax.cond`s that skip the bounce's
-    arithmetic where no impact is possible (see `step`); the batched entry points vmap it and leave it off."""
+    `branch` (see `step`) skips the bounce's arithmetic with `lax.cond`s where no impact is possible: `True` for
+    one trajectory (the `Tracker`), the vmapped axis's name for a batch (`_run_batch`)."""
     t, z, present = capture
     dtype = z.dtype
     n_init = config.n_init
@@ -248,25 +248,39 @@ def _status(carry: _Carry) -> Int[Array, ""]:
 
 
 # Trajectories filtered together in one vmapped scan: a larger batch runs block after block, so that the scan's
-# carry and per-step temporaries stay in cache (measured, `ekf` on 10,000 x 200: ~230k updates/s in one block,
-# ~290k in blocks of 1,024).
-BLOCK_ROWS = 1024
+# carry and per-step temporaries stay in cache. Part A alone (`ekf`) has a smaller step, so smaller blocks.
+# Measured (Intel Xeon, 2 cores, 4,096 x 200 float64): `ekf` 218k updates/s in blocks of 1,024, 309k in blocks
+# of 128; `track` 50k captures/s in blocks of 1,024, 43k in blocks of 128.
+BLOCK_ROWS = {"track": 1024, "ekf": 128}
+
+# The per-capture outputs `ekf` returns: the scan does not store the others.
+_EKF_FIELDS = ("state", "state_cov", "spin", "filtered", "accepted", "loglik")
+
+
+_ROWS = "rows"  # the vmapped batch axis
 
 
 @eqx.filter_jit
-def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int = BLOCK_ROWS):
-    """Every trajectory's `(Step per capture, status, counts)`, in blocks of at most `block` trajectories."""
+def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int | None = None):
+    """Every trajectory's `(Step per capture, status, counts)`, in blocks of at most `block` trajectories
+    (default `BLOCK_ROWS`). Without the hitting point, only the `_EKF_FIELDS` of `Step` (the rest `None`)."""
+    block = BLOCK_ROWS["track" if with_hit else "ekf"] if block is None else block
+    unused = {} if with_hit else {f: None for f in Step._fields if f not in _EKF_FIELDS}
 
     def one(plane, w0, t, pos, mask):
         carry = _init_carry(config, 0.0, w0, pos.dtype)
-        step = lambda c, cap: _capture_step(config, params, plane, w0, with_hit, c, cap)
+
+        def step(c, cap):
+            c, out = _capture_step(config, params, plane, w0, with_hit, c, cap, branch=_ROWS)
+            return c, out._replace(**unused)
+
         carry, out = lax.scan(step, carry, (t, pos, mask))
         return out, _status(carry), carry.counts
 
     rows = (plane, spin0, t, pos, mask)
     n = t.shape[0]
     if n <= block:
-        return jax.vmap(one)(*rows)
+        return jax.vmap(one, axis_name=_ROWS)(*rows)
     # Equal blocks of at most `block` rows, padded by fewer rows than there are blocks (none when they divide the
     # batch: then no copy of the result is made to cut them off). Padding rows repeat the last row.
     n_blocks = -(-n // block)
@@ -274,7 +288,7 @@ def _run_batch(config, params, plane, spin0, t, pos, mask, with_hit, block: int 
     n_pad = n_blocks * block - n
     pad = lambda a: jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n_pad, *a.shape[1:]))]) if n_pad else a
     blocks = jax.tree.map(lambda a: pad(a).reshape(n_blocks, block, *a.shape[1:]), rows)
-    out = lax.map(lambda r: jax.vmap(one)(*r), blocks)
+    out = lax.map(lambda r: jax.vmap(one, axis_name=_ROWS)(*r), blocks)
     return jax.tree.map(lambda a: a.reshape(n_blocks * block, *a.shape[2:])[:n], out)
 
 

@@ -352,7 +352,8 @@ def test_step_jacobian_across_bounce_matches_finite_differences():
 
 def test_branching_step_is_the_same_step(dtype):
     """`step(branch=True)` (a `lax.cond` that skips the bounce's arithmetic when no impact is possible) gives the
-    same state, spin, bounce flag and Jacobian as the select-both form, one state at a time and under vmap."""
+    same state, spin, bounce flag and Jacobian as the select-both form, one state at a time and under vmap; so
+    does `branch="rows"` under `vmap(..., axis_name="rows")` (the batch's form)."""
     params = BallParams().astype(dtype)
     states = _arr(
         [
@@ -388,6 +389,21 @@ def test_branching_step_is_the_same_step(dtype):
         assert bool(b1) == bool(b2)
         np.testing.assert_allclose(np.asarray(x1), np.asarray(x2), **tol)
         np.testing.assert_allclose(np.asarray(j1), np.asarray(j2), **tol)
+
+    # A batch names its vmapped axis: one cond for the whole batch, on whether any of its balls can reach the
+    # table. All four rows: the bounce path for every ball; the free flight alone: the flight branch.
+    def one_of_batch(state):
+        s, w, bounced = ph.step(params, state, spin, dt, branch="rows")
+        return jnp.concatenate([s, w]), bounced
+
+    jac_of_batch = jax.jacfwd(lambda s: one_of_batch(s)[0])
+    batch = jax.vmap(lambda s: (*one_of_batch(s), jac_of_batch(s)), axis_name="rows")
+    assert "cond[" in str(jax.make_jaxpr(batch)(states))  # a branch, not a select
+    for rows in ([0, 1, 2, 3], [2]):
+        x_b, b_b, j_b = jax.jit(batch)(states[np.array(rows)])
+        np.testing.assert_array_equal(np.asarray(b_b), np.asarray(b_sel)[rows])
+        np.testing.assert_allclose(np.asarray(x_b), np.asarray(x_sel)[rows], **tol)
+        np.testing.assert_allclose(np.asarray(j_b), np.asarray(jac_sel)[rows], **tol)
 
 
 def _phase_times(offset, h, n, t_end, dtype):
