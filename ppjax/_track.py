@@ -250,14 +250,15 @@ def _status(carry: _Carry) -> Int[Array, ""]:
 # Trajectories filtered together in one vmapped scan: a larger batch runs block after block, so that the scan's
 # carry and per-step temporaries stay in cache. Part A alone (`ekf`) has a smaller step, so smaller blocks.
 # Measured (Intel Xeon, 2 cores, 4,096 x 200 float64): `ekf` 218k updates/s in blocks of 1,024, 309k in blocks
-# of 128; `track` 50k captures/s in blocks of 1,024, 43k in blocks of 128.
+# of 128; `track` 50k captures/s in blocks of 1,024, 43k in blocks of 128 (the same order with the per-block
+# branch below: 340k at 128-256 for `ekf`, 56k at 1,024 for `track`).
 BLOCK_ROWS = {"track": 1024, "ekf": 128}
+
+# The name of the vmapped batch axis: a block's steps branch on all of its balls at once (`step`'s `branch`).
+_ROWS = "rows"
 
 # The per-capture outputs `ekf` returns: the scan does not store the others.
 _EKF_FIELDS = ("state", "state_cov", "spin", "filtered", "accepted", "loglik")
-
-
-_ROWS = "rows"  # the vmapped batch axis
 
 
 @eqx.filter_jit
