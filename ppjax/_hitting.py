@@ -11,7 +11,7 @@ from ._config import FilterConfig
 from ._ekf import noise_density, rebound_noise, transition, transition_jacobian
 from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
-from ._physics import _derivative, impact_guess, solve_event_time
+from ._physics import _derivative, branch_if, impact_guess, solve_event_time
 
 
 def _net_blocks(params: BallParams, s0: Array, s1: Array) -> Bool[Array, ""]:
@@ -106,7 +106,14 @@ def predict_hit(
     jac = jnp.zeros((4, 9), x.dtype)
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
     steps = _cov_steps(config.hit_cov_steps, t_cross, t_impact)
-    c_h = _hit_covariance(config, params, x, cov, steps, jac, branch=branch)
+    # Only for a ball that reaches the plane; as a branch (`branch_if`), also so that the sweep is computed once:
+    # inlined, XLA's CPU backend recomputed it inside each of its three consumers (track +16-21%).
+    c_h = branch_if(
+        branch,
+        ok,
+        lambda: _hit_covariance(config, params, x, cov, steps, jac, branch=branch),
+        lambda: jnp.zeros((4, 4), x.dtype),
+    )
     # Onto the plane exactly (the Newton residual), so that fusing keeps the point there.
     p = p - (gap(xc) / jnp.vdot(n, n)) * n
     hit = jnp.concatenate([p, (t + t_cross)[None]])

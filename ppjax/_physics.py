@@ -188,16 +188,28 @@ def step(
     **Returns:** the state and spin after `dt`, and whether it bounced.
     """
     crossing, tau0 = impact_guess(params, state, spin, dt)
-    if branch is False:
-        return _step_with_impact(params, state, spin, dt, crossing, tau0)
-    # A batch (`branch` names its vmapped axis) branches on any of its balls: the reduced predicate is the same
-    # for every ball, so under vmap the cond stays a branch.
-    any_crossing = crossing if branch is True else lax.psum(crossing.astype(jnp.int32), branch) > 0
-    return lax.cond(
-        any_crossing,
+    return branch_if(
+        branch,
+        crossing,
         lambda: _step_with_impact(params, state, spin, dt, crossing, tau0),
         lambda: (flight_step(params, state, spin, dt), spin, jnp.zeros((), bool)),
     )
+
+
+def branch_if(branch: bool | str, pred: Bool[Array, ""], needed, otherwise):
+    """`needed()` where `pred` holds, else `otherwise()` (the same result where `pred` is False), by `branch`
+    (see `step`): `False` runs `needed` alone; `True` branches on `pred` (one trajectory); a vmapped axis's name
+    branches on `pred` for any ball of that axis (the reduced predicate is the same for every ball, so under
+    vmap the cond stays a branch).
+
+    Beyond the skipped work, a branch's result is a buffer: XLA's CPU backend does not fuse across it, where it
+    would otherwise recompute a long chain of small operations inside each of its consumers.
+    """
+    if branch is False:
+        return needed()
+    if branch is not True:
+        pred = lax.psum(pred.astype(jnp.int32), branch) > 0
+    return lax.cond(pred, needed, otherwise)
 
 
 def _step_with_impact(params, state, spin, dt, crossing, tau0):
