@@ -197,10 +197,10 @@ def step(
 
 
 def branch_if(branch: bool | str, pred: Bool[Array, ""], needed, otherwise):
-    """`needed()` where `pred` holds, else `otherwise()` (the same result where `pred` is False), by `branch`
-    (see `step`): `False` runs `needed` alone; `True` branches on `pred` (one trajectory); a vmapped axis's name
-    branches on `pred` for any ball of that axis (the reduced predicate is the same for every ball, so under
-    vmap the cond stays a branch).
+    """`needed()`, or `otherwise()` where `pred` is False: the caller makes sure that where `pred` is False its
+    own results do not depend on which of the two ran. By `branch` (see `step`): `False` runs `needed` alone;
+    `True` branches on `pred` (one trajectory); a vmapped axis's name branches on `pred` for any ball of that axis
+    (the reduced predicate is the same for every ball, so under vmap the cond stays a branch).
 
     Beyond the skipped work, a branch's result is a buffer: XLA's CPU backend does not fuse across it, where it
     would otherwise recompute a long chain of small operations inside each of its consumers.
