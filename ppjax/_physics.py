@@ -140,11 +140,13 @@ def solve_event_time(event, flow, rate, tau0, dt, active, iters=0):
 def impact_guess(
     params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
 ) -> tuple[Bool[Array, ""], Float[Array, ""]]:
-    """Whether the ball comes down to the table's height within `dt` (anywhere: `step` checks the extent at the
-    impact), and when: the root of its height to third order in time (`dt` when there is none)."""
+    """Whether the ball comes down to the table's height within `dt` over the table (give or take a margin:
+    `step` checks the extent at the located impact), and when: the root of its height to third order in time
+    (`dt` when there is none)."""
     z0, vz = state[2] - (params.table_height + params.ball_radius), state[5]
     accel = lambda v: acceleration(params, v, spin)
-    az, jz = (a[2] for a in jax.jvp(accel, (state[3:],), (accel(state[3:]),)))  # d2z/dt2, d3z/dt3
+    a0 = accel(state[3:])
+    az, jz = (a[2] for a in jax.jvp(accel, (state[3:],), (a0,)))  # d2z/dt2, d3z/dt3
     height = lambda tau: z0 + tau * (vz + tau * (az / 2 + tau * jz / 6))  # to third order in time
     # A state that starts a little below the contact height while still coming down (a filtered state can, from
     # noise, or a previous step that just missed the impact) bounces at once, rather than falling through.
@@ -157,7 +159,21 @@ def impact_guess(
     for _ in range(2):
         rate = vz + tau * (az + tau * jz / 2)
         tau = jnp.clip(tau - height(tau) / jnp.where(crossing & (rate < 0), rate, -1.0), 0.0, dt)
-    return crossing, jnp.where(crossing, jnp.where(sunk, 0.0, tau), dt)
+    tau = jnp.where(sunk, 0.0, tau)
+    # A ball that comes down beside the table falls through: its step is the flight alone. Most such steps are
+    # balls past the table's end (3 of the 4 crossings of a bench_ekf trajectory), and a batch branches on any
+    # of its balls (`step`). The margin bounds the horizontal flight's departure from a straight line over the
+    # step, 0.5 |a| dt^2, twice over (|a| by the sum of the components), plus the ball's radius.
+    xy = state[:2] + tau * state[3:5]
+    margin = params.ball_radius + (jnp.abs(a0[0]) + jnp.abs(a0[1])) * dt**2
+    over = (
+        (xy[0] >= params.table_x[0] - margin)
+        & (xy[0] <= params.table_x[1] + margin)
+        & (xy[1] >= params.table_y[0] - margin)
+        & (xy[1] <= params.table_y[1] + margin)
+    )
+    crossing = crossing & over
+    return crossing, jnp.where(crossing, tau, dt)
 
 
 def step(
