@@ -161,8 +161,8 @@ def impact_guess(
         tau = jnp.clip(tau - height(tau) / jnp.where(crossing & (rate < 0), rate, -1.0), 0.0, dt)
     tau = jnp.where(sunk, 0.0, tau)
     # A ball that comes down beside the table falls through: its step is the flight alone. Most such steps are
-    # balls past the table's end (3 of the 4 crossings of a bench_ekf trajectory), and a batch branches on any
-    # of its balls (`step`). The margin bounds the horizontal flight's departure from a straight line over the
+    # balls past the table's end (2.7 of the 3.7 per bench_ekf trajectory), and a batch branches on any of its
+    # balls (`step`). The margin bounds the horizontal flight's departure from a straight line over the
     # step, 0.5 |a| dt^2, twice over (|a| by the sum of the components), plus the ball's radius.
     xy = state[:2] + tau * state[3:5]
     margin = params.ball_radius + (jnp.abs(a0[0]) + jnp.abs(a0[1])) * dt**2
