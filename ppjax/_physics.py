@@ -166,14 +166,18 @@ def impact_guess(
     # step, 0.5 |a| dt^2, twice over (|a| by the sum of the components), plus the ball's radius.
     xy = state[:2] + tau * state[3:5]
     margin = params.ball_radius + (jnp.abs(a0[0]) + jnp.abs(a0[1])) * dt**2
-    over = (
+    crossing = crossing & _over_table(params, xy, margin)
+    return crossing, jnp.where(crossing, tau, dt)
+
+
+def _over_table(params: BallParams, xy: Float[Array, "2"], margin=0.0) -> Bool[Array, ""]:
+    """Whether the point `xy` [m] lies within the table's extent, widened by `margin` [m] on every side."""
+    return (
         (xy[0] >= params.table_x[0] - margin)
         & (xy[0] <= params.table_x[1] + margin)
         & (xy[1] >= params.table_y[0] - margin)
         & (xy[1] <= params.table_y[1] + margin)
     )
-    crossing = crossing & over
-    return crossing, jnp.where(crossing, tau, dt)
 
 
 def step(
@@ -239,14 +243,7 @@ def _step_with_impact(params, state, spin, dt, crossing, tau0):
         dt,
         crossing,
     )
-    x, y = impact[0], impact[1]
-    inside = (
-        (x >= params.table_x[0])
-        & (x <= params.table_x[1])
-        & (y >= params.table_y[0])
-        & (y <= params.table_y[1])
-    )
-    bounced = crossing & inside
+    bounced = crossing & _over_table(params, impact[:2])
     vel2, spin2 = rebound(params, impact[3:], spin)
     spin = jnp.where(bounced, spin2, spin)
     mid = jnp.where(bounced, jnp.concatenate([impact[:3], vel2]), impact)
