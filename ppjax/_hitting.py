@@ -63,26 +63,29 @@ def predict_hit(
         return jnp.vdot(s[:3], n) - d
 
     def body(carry):
-        i, xc, done, bad, start, first_bounce = carry
+        i, _, xc, g, _, _, first_bounce = carry
         x2, bounced = transition(params, xc, h, branch=branch)
-        crossing = (gap(xc) < 0) & (gap(x2) >= 0)
+        g2 = gap(x2)
+        crossing = (g < 0) & (g2 >= 0)
         blocked = (x2[2] < params.table_height) | _net_blocks(params, xc, x2)
-        bad = ~crossing & blocked
-        here = (xc, gap(x2), i * h)  # the crossing step: its start, the gap at its end, its start time
-        start = jax.tree.map(lambda a, b: jnp.where(crossing, a, b), here, start)
         first = bounced & jnp.isinf(first_bounce[1])
         first_bounce = jax.tree.map(lambda a, b: jnp.where(first, a, b), (xc, i * h), first_bounce)
-        return i + 1, x2, crossing, bad, start, first_bounce
+        return i + 1, xc, x2, g2, crossing, ~crossing & blocked, first_bounce
 
     # Step until the crossing, or until the ball is blocked (the result is then invalid), or the horizon; a ball
     # already past the plane has nothing ahead. A while loop, so that one ball stops early (the Tracker); under
-    # vmap it runs until every ball has stopped.
+    # vmap it runs until every ball has stopped. The loop stops at the crossing, so the crossing step is its last:
+    # its start is the carried previous state, nothing is selected per step (one kernel fewer each, per step).
     false = jnp.zeros((), bool)
     zero = jnp.zeros((), x.dtype)
-    keep_going = lambda c: (c[0] < config.hit_steps) & ~c[2] & ~c[3] & (gap(c[1]) < 0)
-    _, _, crossed, bad, (xs, g_end, t_start), (xb, tb) = lax.while_loop(
-        keep_going, body, (zero, x, false, false, (x, zero, zero), (x, jnp.asarray(jnp.inf, x.dtype)))
+    keep_going = lambda c: (c[0] < config.hit_steps) & ~c[4] & ~c[5] & (c[3] < 0)
+    n_taken, x_last, _, g_last, crossed, bad, (xb, tb) = lax.while_loop(
+        keep_going, body, (zero, x, x, gap(x), false, false, (x, jnp.asarray(jnp.inf, x.dtype)))
     )
+    # The crossing step: its start, the gap at its end, its start time (the initial state where none).
+    xs = jnp.where(crossed, x_last, x)
+    g_end = jnp.where(crossed, g_last, 0.0)
+    t_start = jnp.where(crossed, (n_taken - 1) * h, 0.0)
     t_impact = tb + impact_guess(params, xb[:6], xb[6:], h)[1]  # the first bounce: its step's start + inside
 
     # Locate the crossing inside its step: secant guess, then Newton on the step map (a bounce may lie inside).
