@@ -24,56 +24,27 @@ from ._params import BallParams
 
 
 @jax.custom_jvp
-def _rsqrt(x: Array) -> Array:
-    """`1 / sqrt(x)` for `x > 0` from multiplies and adds alone: a bit-level first guess refined by Newton steps
-    to the dtype's rounding (four steps in float64, three in float32: within 2 ulp). Its derivative is the exact
-    `-y^3 / 2`, not the Newton steps' (second derivatives: calibration through the EKF's Jacobians).
-
-    Why not `lax.rsqrt`: XLA's CPU backend treats square roots and divisions as expensive, so it never fuses one
-    into several consumers; each becomes a kernel of its own (in a Tracker step ~190 of its ~700), whose launch
-    costs more than its arithmetic. Multiplies fuse into their consumers.
-    """
-    wide = x.dtype == jnp.float64
-    itype, magic, steps = (jnp.int64, 0x5FE6EB50C7B537A9, 4) if wide else (jnp.int32, 0x5F375A86, 3)
-    y = lax.bitcast_convert_type(magic - (lax.bitcast_convert_type(x, itype) >> 1), x.dtype)
-    for _ in range(steps):
-        y = y * (1.5 - 0.5 * x * y * y)
-    return y
-
-
-@_rsqrt.defjvp
-def _rsqrt_jvp(primals, tangents):
-    y = _rsqrt(primals[0])
-    return y, -0.5 * y * y * y * tangents[0]
-
-
-def _norm_and_inverse(v):
-    sq = jnp.vdot(v, v)
-    positive = sq > 0
-    inv = jnp.where(positive, _rsqrt(jnp.where(positive, sq, 1.0)), 0.0)
-    return sq * inv, inv
-
-
-@jax.custom_jvp
 def safe_norm(v: Float[Array, "3"]) -> Float[Array, ""]:
     """|v|, with a finite derivative (zero) at v = 0.
 
-    `|v| = |v|^2 / |v|`, with `1 / |v|` by `_rsqrt`, which the derivative reuses. The derivative is written out
-    (`v . dv / |v|`) rather than traced through the square root: under `jacfwd` of a step that is the cheapest
-    form XLA's CPU backend gets (measured: a step's Jacobian 2.7 -> 1.5 us per trajectory, the primal step
-    unchanged), and it keeps the `where` guard out of the tangents. The tangent's dot product is unrolled: under
-    `jacfwd` a `vdot` with batched tangents is a batched matrix-vector product, which XLA's CPU backend runs as a
-    library call of its own per RK4 stage instead of fusing it (`ppjax.ekf` +10-15%).
+    Its derivative is written out (`v . dv / |v|`) rather than traced through the square root: under `jacfwd` of a
+    step that is the cheapest form XLA's CPU backend gets (measured: a step's Jacobian 2.7 -> 1.5 us per trajectory,
+    the primal step unchanged), and it keeps the `where` guard out of the tangents. The tangent's dot product is
+    unrolled: under `jacfwd` a `vdot` with batched tangents is a batched matrix-vector product, which XLA's CPU
+    backend runs as a library call of its own per RK4 stage instead of fusing it (`ppjax.ekf` +10-15%).
     """
-    return _norm_and_inverse(v)[0]
+    sq = jnp.vdot(v, v)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
 @safe_norm.defjvp
 def _safe_norm_jvp(primals, tangents):
     (v,), (dv,) = primals, tangents
-    norm, inv = _norm_and_inverse(v)
+    norm = safe_norm(v)
+    positive = norm > 0
     v_dv = v[0] * dv[0] + v[1] * dv[1] + v[2] * dv[2]
-    return norm, v_dv * inv
+    return norm, jnp.where(positive, v_dv / jnp.where(positive, norm, 1.0), 0.0)
 
 
 def _gravity(params: BallParams, like: Array) -> Float[Array, "3"]:

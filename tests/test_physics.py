@@ -515,16 +515,3 @@ def test_safe_norm_derivatives():
         assert float(safe_norm(zero)) == 0.0
         np.testing.assert_array_equal(jax.grad(safe_norm)(zero), np.zeros(3))
         assert np.all(np.isfinite(jax.hessian(safe_norm)(zero)))
-
-
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-def test_rsqrt_within_two_ulp_and_exact_derivative(dtype):
-    """The multiply-only 1/sqrt(x) (why: `_rsqrt`) against NumPy's, over the range of squared speeds and beyond."""
-    with jax.enable_x64(True):
-        x = np.exp(np.random.default_rng(0).uniform(-40, 40, 20_000)).astype(dtype)
-        ref = 1 / np.sqrt(x.astype(np.float64))
-        y = np.asarray(jax.jit(ph._rsqrt)(jnp.asarray(x)))
-        assert y.dtype == dtype
-        assert np.max(np.abs(y / ref - 1)) <= 2 * np.finfo(dtype).eps
-        dy = np.asarray(jax.vmap(jax.grad(ph._rsqrt))(jnp.asarray(x)))
-        np.testing.assert_allclose(dy, -0.5 * ref**3, rtol=8 * np.finfo(dtype).eps)
