@@ -62,6 +62,8 @@ def predict_hit(
     def gap(s):
         return jnp.vdot(s[:3], n) - d
 
+    # The carry: steps taken, the previous state, the state, its gap, crossed, blocked, and the state and time at
+    # the start of the step with the first bounce.
     def body(carry):
         i, _, xc, g, _, _, first_bounce = carry
         x2, bounced = transition(params, xc, h, branch=branch)
@@ -74,8 +76,8 @@ def predict_hit(
 
     # Step until the crossing, or until the ball is blocked (the result is then invalid), or the horizon; a ball
     # already past the plane has nothing ahead. A while loop, so that one ball stops early (the Tracker); under
-    # vmap it runs until every ball has stopped. The loop stops at the crossing, so the crossing step is its last:
-    # its start is the carried previous state, nothing is selected per step (one kernel fewer each, per step).
+    # vmap it runs until every ball has stopped. It stops at the crossing, so the crossing step is its last and
+    # starts from the carried previous state: no per-step select to keep it.
     false = jnp.zeros((), bool)
     zero = jnp.zeros((), x.dtype)
     keep_going = lambda c: (c[0] < config.hit_steps) & ~c[4] & ~c[5] & (c[3] < 0)
