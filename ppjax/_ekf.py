@@ -23,7 +23,7 @@ from jaxtyping import Array, Bool, Float
 from ._config import FilterConfig
 from ._linalg import inv3_spd, matmul, symmetrize
 from ._params import BallParams
-from ._physics import acceleration, flight_step, step, step_lengths
+from ._physics import acceleration, flight_step, joint_step, step_lengths
 
 
 def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
@@ -43,8 +43,7 @@ def transition(
     """
     if not impact:
         return jnp.concatenate([flight_step(params, x[:6], x[6:], h), x[6:]]), jnp.zeros((), bool)
-    s, w, bounced = step(params, x[:6], x[6:], h, branch=branch)
-    return jnp.concatenate([s, w]), bounced
+    return joint_step(params, x, h, branch=branch)
 
 
 def transition_jacobian(

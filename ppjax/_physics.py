@@ -207,13 +207,25 @@ def step(
 
     **Returns:** the state and spin after `dt`, and whether it bounced.
     """
-    crossing, tau0 = impact_guess(params, state, spin, dt)
-    return branch_if(
-        branch,
-        crossing,
-        lambda: _step_with_impact(params, state, spin, dt, crossing, tau0),
-        lambda: (flight_step(params, state, spin, dt), spin, jnp.zeros((), bool)),
-    )
+    x, bounced = joint_step(params, jnp.concatenate([state, spin]), dt, branch=branch)
+    return x[:6], x[6:], bounced
+
+
+def joint_step(
+    params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""], *, branch: bool | str = False
+) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
+    """`step` on the joint vector `[state, spin]`: its branch takes and returns that one buffer, so that one
+    ball's step (the Tracker's) has no kernels of their own to cut it into state and spin and to join them."""
+    crossing, tau0 = impact_guess(params, x[:6], x[6:], dt)
+
+    def needed():
+        state, spin, bounced = _step_with_impact(params, x[:6], x[6:], dt, crossing, tau0)
+        return jnp.concatenate([state, spin]), bounced
+
+    def otherwise():
+        return jnp.concatenate([flight_step(params, x[:6], x[6:], dt), x[6:]]), jnp.zeros((), bool)
+
+    return branch_if(branch, crossing, needed, otherwise)
 
 
 def branch_if(branch: bool | str, pred: Bool[Array, ""], needed, otherwise):

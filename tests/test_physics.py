@@ -379,8 +379,10 @@ def test_branching_step_is_the_same_step(dtype):
 
     (x_sel, b_sel), each_sel, jac_sel = f(False)
     (x_br, b_br), each_br, jac_br = f(True)
-    # Equal to rounding: XLA fuses the two programs differently (measured: 2e-16 relative in float64).
-    tol = dict(rtol=8 * np.finfo(dtype).eps, atol=8 * np.finfo(dtype).eps)
+    # Equal to rounding: XLA fuses the programs differently (measured: up to 1e-14 in float64 on a spin component
+    # near zero after the rebound, i.e. rounding relative to the spins of ~80 rad/s it is computed from).
+    eps = np.finfo(dtype).eps
+    tol = dict(rtol=8 * eps, atol=8 * eps * float(np.abs(np.asarray(x_sel)).max()))
     np.testing.assert_array_equal(np.asarray(b_sel), [True, False, False, True])
     np.testing.assert_array_equal(np.asarray(b_br), np.asarray(b_sel))
     np.testing.assert_allclose(np.asarray(x_br), np.asarray(x_sel), **tol)
