@@ -23,7 +23,7 @@ from jaxtyping import Array, Bool, Float
 from ._config import FilterConfig
 from ._linalg import inv3_spd, matmul, symmetrize
 from ._params import BallParams
-from ._physics import acceleration, flight_step, joint_step, step_lengths
+from ._physics import acceleration, joint_flight, joint_step, step_lengths
 
 
 def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
@@ -38,11 +38,11 @@ def transition(
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`).
 
-    `impact=False` is for a step known to hold no impact: the flight alone (`flight_step`), ~4x cheaper under
+    `impact=False` is for a step known to hold no impact: the flight alone (`joint_flight`), ~4x cheaper under
     `jacfwd` than the bounce-aware `step`, which it equals where there is no impact.
     """
     if not impact:
-        return jnp.concatenate([flight_step(params, x[:6], x[6:], h), x[6:]]), jnp.zeros((), bool)
+        return joint_flight(params, x, h), jnp.zeros((), bool)
     return joint_step(params, x, h, branch=branch)
 
 

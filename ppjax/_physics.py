@@ -222,10 +222,12 @@ def joint_step(
         state, spin, bounced = _step_with_impact(params, x[:6], x[6:], dt, crossing, tau0)
         return jnp.concatenate([state, spin]), bounced
 
-    def otherwise():
-        return jnp.concatenate([flight_step(params, x[:6], x[6:], dt), x[6:]]), jnp.zeros((), bool)
+    return branch_if(branch, crossing, needed, lambda: (joint_flight(params, x, dt), jnp.zeros((), bool)))
 
-    return branch_if(branch, crossing, needed, otherwise)
+
+def joint_flight(params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""]) -> Float[Array, "9"]:
+    """`flight_step` on the joint vector `[state, spin]` (the spin is constant in flight)."""
+    return jnp.concatenate([flight_step(params, x[:6], x[6:], dt), x[6:]])
 
 
 def branch_if(branch: bool | str, pred: Bool[Array, ""], needed, otherwise):
