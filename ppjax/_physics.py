@@ -214,8 +214,8 @@ def step(
 def joint_step(
     params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""], *, branch: bool | str = False
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
-    """`step` on the joint vector `[state, spin]`: its branch takes and returns that one buffer, so that one
-    ball's step (the Tracker's) has no kernels of their own to cut it into state and spin and to join them."""
+    """`step` on the joint vector `[state, spin]`. Its branch takes and returns that one buffer, so no kernels of
+    their own cut it into state and spin before the branch and join them after (`ekf` float64 +9-10%)."""
     crossing, tau0 = impact_guess(params, x[:6], x[6:], dt)
 
     def needed():
