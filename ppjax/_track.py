@@ -21,6 +21,7 @@ from ._config import FilterConfig
 from ._ekf import initial_state, predict, update
 from ._hitting import fuse, predict_hit
 from ._params import BallParams
+from ._physics import branch_if
 from ._spin import rls_update
 
 STATUS_NAMES = ("ok", "too_short", "no_crossing", "diverged")
@@ -173,7 +174,13 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture, b
     buf_p = jnp.where(buffer, carry.buf_p.at[slot].set(z), carry.buf_p)
     count = count + buffer.astype(jnp.int32)
     start = buffer & (count == n_init)
-    x0, cov0 = initial_state(config, params, buf_t, buf_p, w0, _spin_prior_cov(config, dtype))
+    # Used at a track's start only: a branch skips it on the other captures (a batch: where no ball starts).
+    x0, cov0 = branch_if(
+        branch,
+        start,
+        lambda: initial_state(config, params, buf_t, buf_p, w0, _spin_prior_cov(config, dtype)),
+        lambda: (x, cov),
+    )
     x = jnp.where(start, x0, x)  # a new track starts from the prior (or fixed) spin
     cov = jnp.where(start, cov0, cov)
     rejects = jnp.where(fresh, 0, rejects)
