@@ -219,7 +219,7 @@ def joint_step(
     crossing, tau0 = impact_guess(params, x[:6], x[6:], dt)
 
     def needed():
-        state, spin, bounced = _step_with_impact(params, x[:6], x[6:], dt, crossing, tau0)
+        state, spin, bounced = _step_with_impact(params, x[:6], x[6:], dt, crossing, tau0, branch)
         return jnp.concatenate([state, spin]), bounced
 
     return branch_if(branch, crossing, needed, lambda: (joint_flight(params, x, dt), jnp.zeros((), bool)))
@@ -246,8 +246,12 @@ def branch_if(branch: bool | str, pred: Bool[Array, ""], needed, otherwise):
     return lax.cond(pred, needed, otherwise)
 
 
-def _step_with_impact(params, state, spin, dt, crossing, tau0):
-    """`step` from `impact_guess`'s `(crossing, tau0)`; with no crossing, exactly one `flight_step` over `dt`."""
+def _step_with_impact(params, state, spin, dt, crossing, tau0, branch=False):
+    """`step` from `impact_guess`'s `(crossing, tau0)`; with no crossing, exactly one `flight_step` over `dt`.
+
+    The rebound is a branch of its own (`branch_if`): beyond skipping it where no ball bounced, its result is
+    then a buffer, where XLA's CPU backend otherwise recomputes the rebound (and the event's derivative) inside
+    the last RK4 stage for every element it touches."""
     contact = params.table_height + params.ball_radius
     tau, impact = solve_event_time(
         lambda s: s[2] - contact,
@@ -258,9 +262,12 @@ def _step_with_impact(params, state, spin, dt, crossing, tau0):
         crossing,
     )
     bounced = crossing & _over_table(params, impact[:2])
-    vel2, spin2 = rebound(params, impact[3:], spin)
-    spin = jnp.where(bounced, spin2, spin)
-    mid = jnp.where(bounced, jnp.concatenate([impact[:3], vel2]), impact)
+
+    def rebounded():
+        vel2, spin2 = rebound(params, impact[3:], spin)
+        return jnp.where(bounced, jnp.concatenate([impact[:3], vel2]), impact), jnp.where(bounced, spin2, spin)
+
+    mid, spin = branch_if(branch, bounced, rebounded, lambda: (impact, spin))
     return flight_step(params, mid, spin, dt - tau), spin, bounced
 
 
