@@ -92,22 +92,25 @@ def run_part(args) -> list[dict]:
             lat_gc.append(time.perf_counter() - s)
             cpu_gc.append(time.process_time() - c)
     rows.append({"dtype": dname, "what": "Tracker.update, gc on", **stats(lat_gc, cpu_gc)})
-    # The compiled step alone: inputs already on the device, the (packed) carry threaded through.
+    # The compiled step alone: inputs already on the device, the (packed) carry threaded through each shot and
+    # reset between shots, as `update` does (every shot's clock starts at 0: without the reset, every capture
+    # after the first shot would be dropped as out of order, the step's cheapest path).
     step = tracker._step
     tracker.reset()
-    carry = tracker._carry_vec
-    caps = [
-        jnp.asarray([d["t"][i, k], *d["pos"][i, k], 1.0], dtype)
+    fresh = tracker._carry_vec
+    shots = [
+        [jnp.asarray([d["t"][i, k], *d["pos"][i, k], 1.0], dtype) for k in range(length)]
         for i in range(min(n_shots, 5))
-        for k in range(length)
     ]
     lat_step, cpu_step = [], []
-    for cap in caps:
-        c, s = time.process_time(), time.perf_counter()
-        carry, out = step(tracker._model, carry, cap)
-        out.block_until_ready()
-        lat_step.append(time.perf_counter() - s)
-        cpu_step.append(time.process_time() - c)
+    for shot in shots:
+        carry = fresh
+        for cap in shot:
+            c, s = time.process_time(), time.perf_counter()
+            carry, out = step(tracker._model, carry, cap)
+            out.block_until_ready()
+            lat_step.append(time.perf_counter() - s)
+            cpu_step.append(time.process_time() - c)
     rows.append({"dtype": dname, "what": "jitted step alone (device inputs)", **stats(lat_step, cpu_step)})
     dispatch = "async (default)" if jax.config.read("jax_cpu_enable_async_dispatch") else "inline"
     for r in rows:
