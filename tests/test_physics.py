@@ -361,10 +361,14 @@ def test_branching_step_is_the_same_step(dtype):
             [0.3, 0.9, 0.045, 4.0, 0.5, -5.0],  # beside the table: falls through
             [0.3, 0.1, 0.5, 4.0, 0.5, 1.0],  # free flight, far above the table
             [0.3, 0.1, 0.019, 4.0, 0.5, -1.0],  # a little below the contact height, coming down
+            # Over the table's edge within the guess's margin, the located impact just beyond it: the step takes
+            # the impact branch, whose rebound branch (no ball bounced) must then leave the flight alone.
+            [0.3, 0.762, 0.045, 4.0, 0.5, -5.0],
         ],
         dtype,
     )
     spin, dt = _arr([150.0, -300.0, 80.0], dtype), jnp.asarray(0.01, dtype)
+    assert bool(ph.impact_guess(params, states[4], spin, dt)[0])
 
     def f(branch):
         def one(state):
@@ -383,7 +387,7 @@ def test_branching_step_is_the_same_step(dtype):
     # near zero after the rebound, i.e. rounding relative to the spins of ~80 rad/s it is computed from).
     eps = np.finfo(dtype).eps
     tol = dict(rtol=8 * eps, atol=8 * eps * float(np.abs(np.asarray(x_sel)).max()))
-    np.testing.assert_array_equal(np.asarray(b_sel), [True, False, False, True])
+    np.testing.assert_array_equal(np.asarray(b_sel), [True, False, False, True, False])
     np.testing.assert_array_equal(np.asarray(b_br), np.asarray(b_sel))
     np.testing.assert_allclose(np.asarray(x_br), np.asarray(x_sel), **tol)
     np.testing.assert_allclose(np.asarray(jac_br), np.asarray(jac_sel), **tol)
@@ -393,7 +397,8 @@ def test_branching_step_is_the_same_step(dtype):
         np.testing.assert_allclose(np.asarray(j1), np.asarray(j2), **tol)
 
     # A batch names its vmapped axis: one cond for the whole batch, on whether any of its balls can reach the
-    # table. All four rows: the bounce path for every ball; the free flight alone: the flight branch.
+    # table. All five rows: the bounce path for every ball; the free flight alone: the flight branch; the edge row
+    # alone: the bounce path, its rebound branch not taken.
     def one_of_batch(state):
         s, w, bounced = ph.step(params, state, spin, dt, branch="rows")
         return jnp.concatenate([s, w]), bounced
@@ -401,7 +406,7 @@ def test_branching_step_is_the_same_step(dtype):
     jac_of_batch = jax.jacfwd(lambda s: one_of_batch(s)[0])
     batch = jax.vmap(lambda s: (*one_of_batch(s), jac_of_batch(s)), axis_name="rows")
     assert "cond[" in str(jax.make_jaxpr(batch)(states))  # a branch, not a select
-    for rows in ([0, 1, 2, 3], [2]):
+    for rows in ([0, 1, 2, 3, 4], [2], [4]):
         x_b, b_b, j_b = jax.jit(batch)(states[np.array(rows)])
         np.testing.assert_array_equal(np.asarray(b_b), np.asarray(b_sel)[rows])
         np.testing.assert_allclose(np.asarray(x_b), np.asarray(x_sel)[rows], **tol)
