@@ -265,7 +265,8 @@ def _step_with_impact(params, state, spin, dt, crossing, tau0, branch=False):
 
     def rebounded():
         vel2, spin2 = rebound(params, impact[3:], spin)
-        return jnp.where(bounced, jnp.concatenate([impact[:3], vel2]), impact), jnp.where(bounced, spin2, spin)
+        mid = jnp.where(bounced, jnp.concatenate([impact[:3], vel2]), impact)
+        return mid, jnp.where(bounced, spin2, spin)
 
     mid, spin = branch_if(branch, bounced, rebounded, lambda: (impact, spin))
     return flight_step(params, mid, spin, dt - tau), spin, bounced
