@@ -72,9 +72,17 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the numbers here")
-    ap.add_argument("--accel-std", type=float, default=None, help="FilterConfig.accel_std (default: its default)")
-    ap.add_argument("--rebound-std", type=float, nargs=2, default=None, metavar=("VEL", "SPIN"),
-                    help="FilterConfig.rebound_vel_std and rebound_spin_std")
+    ap.add_argument(
+        "--accel-std", type=float, default=None, help="FilterConfig.accel_std (default: its default)"
+    )
+    ap.add_argument(
+        "--rebound-std",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("VEL", "SPIN"),
+        help="FilterConfig.rebound_vel_std and rebound_spin_std",
+    )
     ap.add_argument("--forget", type=float, default=None, help="FilterConfig.fusion_forget")
     args = ap.parse_args(argv)
 

@@ -115,6 +115,13 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     f.add_argument("--folds", type=int, default=5, help="k of the k-fold check (default 5)")
     f.add_argument(
+        "--fusion",
+        choices=("fit", "keep"),
+        default="fit",
+        help="the fusion's memory (fusion_forget, fusion_lag): chosen on the fitting trajectories by the fused "
+        "against the unfiltered hitting-point error (fit, default), or the starting file's (keep)",
+    )
+    f.add_argument(
         "--force",
         action="store_true",
         help="write the fitted file even where the held-out check finds it worse than the starting one",
@@ -152,6 +159,7 @@ def _cmd_fit(args) -> int:
         args.inputs,
         validate=args.validate,
         folds=args.folds,
+        fusion=args.fusion,
         say=lambda line: print(line, flush=True),
         prior_weight=_prior_weight(args.prior_weight),
         noise=args.noise,

@@ -127,6 +127,7 @@ class FitResult:
     filter_config: ppjax.FilterConfig | None = None
     noise: dict = dataclasses.field(default_factory=dict)  # level -> (start, fitted); see `_noise.fit_noise`
     validation: object = None  # a `_validate.Validation` where the fit was checked on held-out trajectories
+    fusion: object = None  # a `_fusion.FusionChoice` where the fusion's memory was chosen on the fitting set
 
     @property
     def free(self) -> tuple[str, ...]:

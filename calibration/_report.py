@@ -97,6 +97,8 @@ def format_report(res) -> str:
         )
     for label, (before, after) in res.evaluations.items():
         lines.extend(_holdout_lines(label, before, after))
+    if getattr(res, "fusion", None) is not None:
+        lines.extend(res.fusion.lines())
     if res.validation is not None:
         lines.extend(res.validation.lines())
     for note in res.notes:
@@ -140,6 +142,8 @@ def to_json(res) -> dict:
         out["filter"] = config_to_dict(res.filter_config)
     if res.noise:
         out["noise"] = {k: v for k, v in res.noise.items()}
+    if getattr(res, "fusion", None) is not None:
+        out["fusion"] = res.fusion.to_json()
     if res.validation is not None:
         out["validation"] = res.validation.to_json()
     if res.evaluations:

@@ -187,9 +187,27 @@ def _fit_width(traj, kw) -> int:
     return prepare(traj, kw.get("spin_source", "auto"), max_interval=interval).t.shape[1]
 
 
-def calibrate(data, *, validate: str = "auto", folds: int = FOLDS, say=None, **fit_kwargs):
+def _with_fusion(res, traj, plane, fusion: str, say):
+    """`res` with its filter's fusion memory chosen on its fitting trajectories `traj` (`_fusion`), unless
+    `fusion` is `"keep"`."""
+    if fusion == "keep" or res.filter_config is None:
+        return res
+    from ._fusion import choose_fusion
+
+    res.filter_config, res.fusion = choose_fusion(res.params, res.filter_config, traj, plane)
+    for line in res.fusion.lines():
+        say(line)
+    return res
+
+
+def calibrate(
+    data, *, validate: str = "auto", folds: int = FOLDS, fusion: str = "fit", say=None, **fit_kwargs
+):
     """`fit`, checked on held-out trajectories (see the module docstring); the result's `validation` holds the
     check, and `FitResult.save` then writes the better of the starting and the fitted files.
+
+    After each fit the fusion's memory is chosen on the fitting trajectories (`fusion="fit"`, see `_fusion`;
+    `"keep"`: the starting file's), so the held-out check scores the fitted file as it will be used.
 
     **Arguments:** `data` and `fit_kwargs` as for `fit` (`holdout` is the fraction held out in `"holdout"`
     mode, default 0.2); `validate`: `"auto"` (k-fold below `KFOLD_BELOW` trajectories, else holdout),
@@ -198,9 +216,12 @@ def calibrate(data, *, validate: str = "auto", folds: int = FOLDS, say=None, **f
     **Returns:** a `FitResult`.
     """
     from ._fit import _as_trajectories, fit
+    from ._fusion import FUSION
 
     if validate not in VALIDATE:
         raise ValueError(f"validate must be one of {VALIDATE}, got {validate!r}")
+    if fusion not in FUSION:
+        raise ValueError(f"fusion must be one of {FUSION}, got {fusion!r}")
     if fit_kwargs.get("free") is not None:
         parse_free(fit_kwargs["free"])  # a bad name is an error before the data is looked at
     say = say or (lambda line: None)
@@ -210,13 +231,15 @@ def calibrate(data, *, validate: str = "auto", folds: int = FOLDS, say=None, **f
     if validate == "auto":
         validate = "kfold" if n < KFOLD_BELOW else "holdout"
     if validate == "none":
-        return fit(traj, **fit_kwargs)
+        res = fit(traj, **fit_kwargs)
+        return _with_fusion(res, traj.select(res.train), _held_plane(plane, res.train), fusion, say)
     if validate == "holdout":
         kw = dict(fit_kwargs)
         kw.setdefault("holdout", 0.2)
         if kw["holdout"] <= 0:
             raise ValueError("validate='holdout' needs holdout > 0 (or validate='kfold' / 'none')")
         res = fit(traj, **kw)
+        res = _with_fusion(res, traj.select(res.train), _held_plane(plane, res.train), fusion, say)
         held = traj.select(res.holdout)
         say(f"held-out check on {len(held)} trajectories: the starting and the fitted model files")
         lead, e0 = capture_errors(res.init_params, res.filter_config0, held, _held_plane(plane, res.holdout))
@@ -238,6 +261,7 @@ def calibrate(data, *, validate: str = "auto", folds: int = FOLDS, say=None, **f
         train_rows = np.setdiff1d(np.arange(n), held_rows)
         say(f"fold {k + 1}/{folds}: fitting {train_rows.size} trajectories, scoring {held_rows.size}")
         res_k = fit(traj.select(train_rows), holdout=0.0, **quiet)
+        res_k = _with_fusion(res_k, traj.select(train_rows), _held_plane(plane, train_rows), fusion, say)
         held = traj.select(held_rows)
         p = _held_plane(plane, held_rows)
         lead, e0 = capture_errors(res_k.init_params, res_k.filter_config0, held, p, min_length=width)
@@ -249,6 +273,7 @@ def calibrate(data, *, validate: str = "auto", folds: int = FOLDS, say=None, **f
         errs2.append(_pad(e2, width, np.nan))
     say(f"fitting all {n} trajectories")
     res = fit(traj, holdout=0.0, **kw)
+    res = _with_fusion(res, traj, plane, fusion, say)
     res.validation = summarise(
         f"{folds}-fold",
         np.concatenate(leads),

@@ -367,6 +367,9 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     assert not v.worse and v.choice in ("fitted", "coefficients")
     assert set(res.noise) >= {"meas_std", "accel_std", "rebound_vel_std"}
     assert abs(float(res.filter_config.meas_std) - 0.002) < 0.0005  # the camera noise, from the likelihood
+    # The fusion's memory was chosen on the fitting trajectories and is the one written.
+    assert res.fusion is not None and res.fusion.n_trajectories == 15
+    assert float(res.filter_config.fusion_lag) == res.fusion.lag
     path = tmp_path / "fitted.json"
     assert res.save(path, force=True) == "fitted"
     assert float(ppjax.load_params(path).e_z) == pytest.approx(res.coefficients["e_z"].after)

@@ -212,3 +212,36 @@ def test_tracker_reanchoring_keeps_the_lagged_fusion():
     assert sum(x.valid for x in a) > 50
     for x, y in zip(a, b):
         np.testing.assert_allclose(y.hit, x.hit, rtol=0, atol=1e-9)
+
+
+def test_fusion_score_counts_a_loss_more_than_a_gain():
+    from calibration._fusion import LOSS_WEIGHT, fusion_score
+
+    assert fusion_score([1.0, 1.0, float("nan")]) == 0.0
+    assert fusion_score([0.8, 0.9]) == pytest.approx(np.mean(np.log([0.8, 0.9])))
+    # A 10 % gain at one lead does not pay for a 10 % loss at another.
+    mixed = fusion_score([1 / 1.1, 1.1])
+    assert mixed == pytest.approx(LOSS_WEIGHT * np.log(1.1) / 2)
+    assert mixed > 0.0
+    assert fusion_score([float("nan")]) == float("inf")
+
+
+@pytest.mark.slow
+def test_fusion_choice_on_a_synthetic_set():
+    """On simulated shots the per-capture predictions scatter around the crossing, so averaging them helps: the
+    chosen memory beats the unfiltered prediction; the lag-driven memory follows the predictions (ratio 1)."""
+    from calibration._fusion import choose_fusion
+
+    shots = ppjax.load_trajectories(Path(__file__).resolve().parents[1] / "data" / "synthetic_200hz.npz")
+    shots = shots.select(range(24))
+    params = ppjax.load_params(Path(__file__).resolve().parents[1] / "data" / "params_synthetic_truth.json")
+    start = ppjax.FilterConfig(fusion_forget=1.0)
+    config, choice = choose_fusion(params, start, shots, candidates=((0.9, 0.0), (0.9, 10.0)))
+    assert choice.candidates == ((1.0, 0.0), (0.9, 0.0), (0.9, 10.0))
+    assert choice.chosen == int(np.argmin(choice.scores))
+    assert (float(config.fusion_forget), float(config.fusion_lag)) == choice.candidates[choice.chosen]
+    assert choice.scores[choice.chosen] < 0.0  # fused beats unfiltered on this set
+    following = np.array(choice.ratios[2])
+    np.testing.assert_allclose(following[np.isfinite(following)], 1.0, atol=0.02)
+    assert len(choice.lines()) == 2 + len(choice.candidates)
+    assert choice.to_json()["fusion_lag"] == float(config.fusion_lag)

@@ -1,0 +1,135 @@
+"""The fusion's memory chosen on the fitting trajectories: the `FilterConfig.fusion_forget` and `fusion_lag` whose
+fused hitting point predicts best, compared with the per-capture prediction it fuses.
+
+Eq. 15 averages the successive predictions `H_k`. That helps where they scatter around one value, and hurts
+where they drift: on recorded data `H_k` moves like a random walk (model error, not noise), and any memory of
+the older, worse predictions makes the fused point lag behind. Which case a setup is in is a property of its
+data, so the calibration measures it: each candidate memory tracks the fitting trajectories once, and per lead
+bin (0.05 to 0.4 s, `ppjax evaluate`'s bins) the median error of the fused point is divided by the median error
+of the unfiltered `H_k` on the same captures. The score of a candidate is
+
+    mean_b log r_b + LOSS_WEIGHT * mean_b max(log r_b, 0)
+
+so a gain at one lead does not buy a loss at another. The lowest score wins; ties go to the earlier candidate,
+the starting file's own settings first. A large `fusion_lag` makes the fused point follow `H_k` (ratio 1 at
+every lead): the candidates always hold a memory that cannot lose much.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+LEAD_MIN, LEAD_MAX = 0.05, 0.4  # [s]: the bins the score averages
+LOSS_WEIGHT = 2.0  # how much more a loss against H_k counts than a gain
+# (fusion_forget, fusion_lag): the paper's filter, fading memories, lag-driven memories.
+CANDIDATES = ((1.0, 0.0), (0.9, 0.0), (0.7, 0.0), (0.9, 1.0), (0.9, 3.0), (0.9, 10.0))
+FUSION = ("fit", "keep")
+
+
+@dataclasses.dataclass(frozen=True)
+class FusionChoice:
+    """The fusion settings tried on the fitting trajectories and the one chosen (see the module docstring)."""
+
+    candidates: tuple  # ((forget, lag), ...); the first is the starting file's
+    lead_times: tuple  # bin centres [s] of the score
+    ratios: tuple  # per candidate, per bin: median fused error / median unfiltered error (NaN: no capture)
+    scores: tuple  # per candidate
+    chosen: int  # index into candidates
+    n_trajectories: int
+
+    @property
+    def forget(self) -> float:
+        return float(self.candidates[self.chosen][0])
+
+    @property
+    def lag(self) -> float:
+        return float(self.candidates[self.chosen][1])
+
+    def lines(self) -> list[str]:
+        leads = "  ".join(f"{c:5.2f}" for c in self.lead_times)
+        out = [
+            f"fusion memory on the {self.n_trajectories} fitting trajectories: median fused / unfiltered "
+            "hitting-point error",
+            f"  forget   lag   lead [s] {leads}   score",
+        ]
+        for i, ((f, k), r, s) in enumerate(zip(self.candidates, self.ratios, self.scores)):
+            mark = "  <- chosen" if i == self.chosen else ""
+            cells = "  ".join("  nan" if not math.isfinite(x) else f"{x:5.3f}" for x in r)
+            out.append(f"  {f:6.3g} {k:5.3g}            {cells}  {s:+.4f}{mark}")
+        return out
+
+    def to_json(self) -> dict:
+        clean = lambda x: x if math.isfinite(x) else None  # noqa: E731
+        return {
+            "candidates": [list(c) for c in self.candidates],
+            "lead_times": list(self.lead_times),
+            "ratios": [[clean(x) for x in r] for r in self.ratios],
+            "scores": [clean(s) for s in self.scores],
+            "chosen": self.chosen,
+            "fusion_forget": self.forget,
+            "fusion_lag": self.lag,
+            "n_trajectories": self.n_trajectories,
+        }
+
+
+def _errors(params, config, traj, plane):
+    """`(lead, fused error, unfiltered error)` per capture before the crossing [s, m, m]; NaN where a capture
+    does not count or either prediction is missing."""
+    from ppjax._evaluate import evaluate_set
+
+    arrays = evaluate_set(traj, params, plane=plane, config=config, baselines=(), chunk=len(traj))["arrays"]
+    truth = arrays["truth"][:, None, :3]
+    (fused, f_ok), (raw, r_ok) = arrays["methods"]["fused"], arrays["methods"]["unfiltered"]
+    ok = arrays["use"] & f_ok & r_ok
+    nan = lambda x: np.where(ok, x, np.nan)  # noqa: E731
+    return (
+        nan(arrays["lead"]),
+        nan(np.linalg.norm(fused[..., :3] - truth, axis=-1)),
+        nan(np.linalg.norm(raw[..., :3] - truth, axis=-1)),
+    )
+
+
+def _ratios(lead, fused, raw) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    from ppjax._evaluate import LEAD_TIMES, LEAD_WIDTH
+
+    centres = tuple(float(c) for c in LEAD_TIMES if LEAD_MIN - 1e-9 <= c <= LEAD_MAX + 1e-9)
+    out = []
+    for c in centres:
+        b = np.isfinite(lead) & (np.abs(lead - c) <= LEAD_WIDTH / 2)
+        ok = b & (raw > 0)
+        out.append(float(np.median(fused[ok]) / np.median(raw[ok])) if ok.any() else math.nan)
+    return centres, tuple(out)
+
+
+def fusion_score(ratios) -> float:
+    """The module docstring's score of one candidate's per-bin ratios (NaN bins left out; inf: none)."""
+    logs = np.log([r for r in ratios if math.isfinite(r) and r > 0])
+    if logs.size == 0:
+        return math.inf
+    return float(np.mean(logs) + LOSS_WEIGHT * np.mean(np.maximum(logs, 0.0)))
+
+
+def choose_fusion(params, config, traj, plane=None, candidates=CANDIDATES):
+    """The fusion memory that predicts best on `traj` (see the module docstring).
+
+    **Arguments:** `params` (`BallParams`) and `config` (`FilterConfig`) of the fitted model, `traj` the
+    fitting trajectories, `plane` as for `ppjax evaluate` (None: the set's own, else the rule), `candidates`
+    `(fusion_forget, fusion_lag)` pairs tried after the config's own.
+
+    **Returns:** `(config, FusionChoice)`: `config` with the chosen `fusion_forget` and `fusion_lag`.
+    """
+    own = (float(config.fusion_forget), float(config.fusion_lag))
+    tried = (own,) + tuple(c for c in candidates if not np.allclose(c, own))
+    ratios, scores, centres = [], [], ()
+    for forget, lag in tried:
+        cfg = dataclasses.replace(config, fusion_forget=forget, fusion_lag=lag)
+        centres, r = _ratios(*_errors(params, cfg, traj, plane))
+        ratios.append(r)
+        scores.append(fusion_score(r))
+    best = min(range(len(tried)), key=lambda i: (scores[i], i))
+    forget, lag = tried[best]
+    choice = FusionChoice(tried, centres, tuple(ratios), tuple(scores), best, len(traj))
+    return dataclasses.replace(config, fusion_forget=forget, fusion_lag=lag), choice
