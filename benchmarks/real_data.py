@@ -6,14 +6,15 @@ folds (public API, modest steps) and `ppjax._evaluate.evaluate_set` scores the f
 
 - the set's frame file alone (the sourced default coefficients),
 - the coefficients fitted with eq. 5 (`rebound="linear"`), also with other fusion settings (`--forget`,
-  `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`),
+  `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the fusion memory that `calibration fit`
+  chooses on the fitting folds (`calibration._fusion.choose_fusion`, "fitted fusion"),
 - the coefficients fitted with the friction rebound (a column that appears only when `BallParams` accepts
   `rebound=--friction-name`; otherwise the report says it is absent),
 
 each with the default `FilterConfig` (fused and unfiltered hitting point), and the polynomial baseline on the
 same captures. Every capture of every fold is pooled: per lead bin the median position error over the captures
-where every column has a valid prediction, and Table I (the per-trajectory std of the error, mean over the
-held-out trajectories). The numbers go to stdout and to `--out` (JSON).
+where every column has a valid prediction, Table I (the per-trajectory std of the error, mean over the
+held-out trajectories), and the fraction of captures whose hit NEES lies in its 95% chi-square band (3 dof). The numbers go to stdout and to `--out` (JSON).
 
     python benchmarks/real_data.py --data ../shared/data
 """
@@ -38,6 +39,7 @@ jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is
 
 import calibration  # noqa: E402
 import ppjax  # noqa: E402
+from calibration._fusion import choose_fusion  # noqa: E402
 from ppjax._evaluate import lead_bins, to_json  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._evaluate.LEAD_WIDTH`
@@ -95,7 +97,9 @@ def _score(test, params, plane, chunk, length, poly: bool, config=None):
         min_length=length,
         baselines=("poly",) if poly else (),
     )
-    return res["arrays"]
+    arrays = dict(res["arrays"])
+    arrays["nees"] = {k: res["summary"]["consistency"][f"hit_nees_{k}"] for k in ("fused", "unfiltered")}
+    return arrays
 
 
 def _pool(folds_out: list[dict], columns: list[str]) -> dict:
@@ -104,6 +108,7 @@ def _pool(folds_out: list[dict], columns: list[str]) -> dict:
     errs = {c: [[] for _ in LEADS] for c in columns}
     t_errs = {c: [[] for _ in LEADS] for c in columns}
     table = {c: [] for c in columns}
+    nees = {c: [] for c in columns}
     for out in folds_out:
         first = out[columns[0]]
         truth, lead = first["truth"], first["lead"]
@@ -124,6 +129,8 @@ def _pool(folds_out: list[dict], columns: list[str]) -> dict:
                 t_errs[c][b].append(te[bins[..., b]])
             if out[c]["std"] is not None:
                 table[c].append(out[c]["std"][used])
+            if out[c].get("nees") is not None:
+                nees[c].append(out[c]["nees"])
     result = {"lead_times": list(LEADS), "columns": {}}
     for c in columns:
         e = [np.concatenate(x) for x in errs[c]]
@@ -138,6 +145,11 @@ def _pool(folds_out: list[dict], columns: list[str]) -> dict:
             rows = np.concatenate(table[c])
             rec["table1_mean_std"] = dict(zip(AXES, np.nanmean(rows, axis=0).tolist()))
             rec["table1_n_trajectories"] = int(np.isfinite(rows[:, 3]).sum())
+        if nees[c]:  # pooled over the folds, weighted by their counts (each fold's own captures)
+            n_all = sum(x["n"] for x in nees[c])
+            inside = sum(x["n"] * (x["inside"] or 0.0) for x in nees[c])
+            rec["hit_nees_inside"] = inside / n_all if n_all else None
+            rec["hit_nees_n"] = n_all
         result["columns"][c] = rec
     return result
 
@@ -148,10 +160,18 @@ def _columns_of(arrays: dict, tag: str, with_poly: bool, unfiltered: bool = True
     methods = arrays["methods"]
     cols = {
         f"{tag} fused": dict(
-            base, hit=methods["fused"][0], valid=methods["fused"][1], std=arrays["table_fused"]
+            base,
+            hit=methods["fused"][0],
+            valid=methods["fused"][1],
+            std=arrays["table_fused"],
+            nees=arrays["nees"]["fused"],
         ),
         f"{tag} unfiltered": dict(
-            base, hit=methods["unfiltered"][0], valid=methods["unfiltered"][1], std=arrays["table_unfiltered"]
+            base,
+            hit=methods["unfiltered"][0],
+            valid=methods["unfiltered"][1],
+            std=arrays["table_unfiltered"],
+            nees=arrays["nees"]["unfiltered"],
         ),
     }
     if not unfiltered:
@@ -189,6 +209,12 @@ def run_set(key: str, args, say) -> dict | None:
         out = {}
         out.update(_columns_of(_score(test, frame, plane, chunk, length, True), "defaults", True))
         out.update(_columns_of(_score(test, linear, plane, chunk, length, False), "fitted eq. 5", False))
+        # The fusion memory chosen on the fitting folds, as `calibration fit` writes it to the model file.
+        fused_cfg, choice = choose_fusion(linear, ppjax.FilterConfig(), train, plane)
+        entry["fusion"] = choice.to_json()
+        say(f"    fusion chosen on the fitting folds: forget {choice.forget:g}, lag {choice.lag:g}")
+        arrays = _score(test, linear, plane, chunk, length, False, fused_cfg)
+        out.update(_columns_of(arrays, "fitted eq. 5, fitted fusion", False))
         variants = [(f"forget {f:g}", {"fusion_forget": f}) for f in args.forget]
         variants += [(f"lag {k:g}", {"fusion_lag": k}) for k in args.lag]
         for label, fields in variants:
@@ -225,6 +251,10 @@ def format_set(res: dict) -> str:
             s = rec["table1_mean_std"]
             cells = [f"{100 * s[a]:.2f} cm" for a in AXES[:3]] + [f"{1e3 * s['t']:.1f} ms"]
             lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    lines += ["", "| hit NEES in its 95% band | fraction | captures |", "|---|---|---|"]
+    for c, rec in cols.items():
+        if rec.get("hit_nees_inside") is not None:
+            lines.append(f"| {c} | {rec['hit_nees_inside']:.2f} | {rec['hit_nees_n']} |")
     return "\n".join(lines)
 
 

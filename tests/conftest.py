@@ -11,9 +11,14 @@ import os
 import sys
 from pathlib import Path
 
-import jax
-import numpy as np
-import pytest
+# Compiling dominates the tests' time (one filter program: ~10 s of tracing, ~20 s of XLA), their shapes are tiny,
+# and the arithmetic is the same: the tests compile with XLA's CPU back-end optimisations off (about 40% less
+# compile time). Set XLA_FLAGS yourself to test with other flags.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 # Float64 must exist for the float64 half of the `dtype` fixture. The library follows the dtype of its inputs,
 # so float32 tests pass float32 arrays explicitly.
