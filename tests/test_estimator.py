@@ -26,22 +26,36 @@ def _run(shots, mode, dtype, **kw):
     return ppjax.track(ppjax.BallParams(), f(shots.t), f(shots.pos), shots.mask, shots.plane, config=cfg)
 
 
+class _Runs(dict):
+    """`track` runs keyed by `(spin_mode, dtype name)`, each made on first use: a case whose tests are not
+    selected costs no compile."""
+
+    def __init__(self, make):
+        super().__init__()
+        self._make = make
+
+    def __missing__(self, case):
+        self[case] = run = self._make(case)
+        return run
+
+
 @pytest.fixture(scope="module")
 def results(shots):
-    return {
-        ("rls", "float64"): _run(shots, "rls", np.float64),
-        ("state", "float64"): _run(shots, "state", np.float64),
-        ("state", "float32"): _run(shots, "state", np.float32),
-    }
+    return _Runs(lambda case: _run(shots, case[0], np.dtype(case[1])))
 
 
 @pytest.fixture(scope="module")
 def paper_fusion(shots):
     """The same runs with the paper's fusion (eq. 15 without fading memory): a traced leaf, so no recompile."""
-    return {case: _run(shots, case[0], np.dtype(case[1]), fusion_forget=1.0) for case in CASES}
+    return _Runs(lambda case: _run(shots, case[0], np.dtype(case[1]), fusion_forget=1.0))
 
 
-CASES = [("rls", "float64"), ("state", "float64"), ("state", "float32")]
+# The RLS spin mode is another compile of the whole filter: its cases run in the slow set.
+CASES = [
+    pytest.param(("rls", "float64"), marks=pytest.mark.slow, id="rls-float64"),
+    pytest.param(("state", "float64"), id="state-float64"),
+    pytest.param(("state", "float32"), id="state-float32"),
+]
 
 
 def _settled(shots):
@@ -113,26 +127,28 @@ def test_late_fused_prediction_is_accurate(shots, results):
     assert np.median(np.abs(err[..., 3][pick])) < 0.003
 
 
-def test_spin_is_recovered_where_observable(shots, results):
+@pytest.mark.parametrize(
+    "mode, tol", [("state", 0.5), pytest.param("rls", 0.8, marks=pytest.mark.slow)], ids=["state", "rls"]
+)
+def test_spin_is_recovered_where_observable(shots, results, mode, tol):
     """After the bounce, the component of the spin perpendicular to the velocity is estimated."""
     # The true spin after the bounce: every shot re-simulated with the model over its row of timestamps (in one
     # compiled program: the padding after the last capture repeats its time), read at the last capture.
     sim = jax.jit(jax.vmap(lambda s, w, t: ppjax.simulate(ppjax.BallParams(), s, w, t)[1]))
     true_spins = np.asarray(sim(shots.true_state[:, 0], shots.true_spin, shots.t))
-    for mode, tol in (("state", 0.5), ("rls", 0.8)):
-        s = results[(mode, "float64")].steps
-        errs, mags = [], []
-        for i in range(N):
-            last = np.flatnonzero(shots.mask[i])[-1]
-            assert np.all(shots.t[i, last:] == shots.t[i, last])
-            w_true = true_spins[i, last]
-            v = shots.true_state[i, last, 3:]
-            u = v / np.linalg.norm(v)
-            perp = lambda w: w - (w @ u) * u
-            errs.append(np.linalg.norm(perp(np.asarray(s.spin[i, last])) - perp(w_true)))
-            mags.append(np.linalg.norm(perp(w_true)))
-        rel = np.median(np.array(errs) / np.maximum(mags, 1.0))
-        assert rel < tol, f"{mode}: median relative error of the perpendicular spin {rel:.2f}"
+    s = results[(mode, "float64")].steps
+    errs, mags = [], []
+    for i in range(N):
+        last = np.flatnonzero(shots.mask[i])[-1]
+        assert np.all(shots.t[i, last:] == shots.t[i, last])
+        w_true = true_spins[i, last]
+        v = shots.true_state[i, last, 3:]
+        u = v / np.linalg.norm(v)
+        perp = lambda w: w - (w @ u) * u  # noqa: E731
+        errs.append(np.linalg.norm(perp(np.asarray(s.spin[i, last])) - perp(w_true)))
+        mags.append(np.linalg.norm(perp(w_true)))
+    rel = np.median(np.array(errs) / np.maximum(mags, 1.0))
+    assert rel < tol, f"{mode}: median relative error of the perpendicular spin {rel:.2f}"
 
 
 def test_invalid_predictions_are_flagged_never_numbers(shots):
@@ -154,6 +170,7 @@ def test_invalid_predictions_are_flagged_never_numbers(shots):
     assert np.all(np.asarray(res.status)[2:] == 1)  # the empty rows: too_short
 
 
+@pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_hit_lies_on_the_plane_and_matches_the_truth_without_noise():
     """From exact states the crossing is located inside the step (not on the step grid): sub-mm, sub-0.1 ms."""
     tr = generate(4, seed=3, noise_m=0.0)
@@ -168,6 +185,7 @@ def test_hit_lies_on_the_plane_and_matches_the_truth_without_noise():
     assert np.max(np.abs(hits[:, 3] - truth[:, 3])) < 1e-4
 
 
+@pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_hit_covariance_matches_monte_carlo():
     """c_h (eq. 13-14 through the linearised crossing) against sampling the state and re-predicting."""
     jax.config.update("jax_enable_x64", True)
@@ -205,7 +223,8 @@ _STATES = np.array(
 )
 
 
-@pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)  # float32 (another heavy compile): slow
+@pytest.mark.slow  # compile-bound: another program of the whole filter
+@pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)
 def test_transition_jacobian_equals_full_jacfwd(dtype):
     """The x and y columns set as unit vectors (not traced) equal what `jacfwd` over all 9 components gives."""
     from ppjax._ekf import transition, transition_jacobian
@@ -223,7 +242,8 @@ def test_transition_jacobian_equals_full_jacfwd(dtype):
         np.testing.assert_allclose(np.asarray(a), np.asarray(full[..., :n_free]), rtol=tol, atol=tol)
 
 
-@pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)  # float32 (another heavy compile): slow
+@pytest.mark.slow  # compile-bound: another program of the whole filter
+@pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)
 @pytest.mark.parametrize("mode", ["state", "fixed"])  # "rls" shares the 9-column path of "state"
 def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
     """Part B's backward sweep (`jac` through the steps) against eq. 13 carried forwards, `C = A C A^T + Q`, with
@@ -335,6 +355,7 @@ def test_missing_capture_is_a_pure_predict_and_outliers_are_gated(shots, results
     jax.tree.map(same, res, results[("state", "float64")])
 
 
+@pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_covariances_stay_positive_definite_in_float32_over_long_tracks():
     """A 2 s track at 500 Hz in float32: every state covariance is symmetric positive definite."""
     params = ppjax.BallParams(table_height=-100.0)  # no table: 2 s of flight

@@ -204,6 +204,7 @@ def test_grad_of_predict_hit_and_fuse_matches_finite_differences(part_b):
     )
 
 
+@pytest.mark.slow  # compile-bound: the whole filter compiled again under an outer jit
 def test_jit_of_track_equals_track():
     """`track` under `jax.jit` (its inputs traced: the checks see shapes only) computes what it computes
     eagerly, hitting times in the input's clock included."""

@@ -99,6 +99,7 @@ def test_tracker_update_does_not_retrace(shots):
     assert names == [], names
 
 
+@pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_blocked_batch_equals_one_block(shots, reference, monkeypatch):
     """A batch larger than `BLOCK_ROWS` runs block after block (10 rows in blocks of 4: the last padded)."""
     from ppjax import _track
@@ -108,6 +109,7 @@ def test_blocked_batch_equals_one_block(shots, reference, monkeypatch):
     jax.tree.map(assert_close, res, reference)
 
 
+@pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_chunked_track_equals_one_call_and_compiles_once(shots, reference, tmp_path):
     out = tmp_path / "chunked.npz"
     rows = _chunks._rows_of_arrays({"t": shots.t, "pos": shots.pos, "mask": shots.mask, "plane": shots.plane})
@@ -125,6 +127,7 @@ def test_chunked_track_equals_one_call_and_compiles_once(shots, reference, tmp_p
     assert not [p for p in tmp_path.iterdir() if p.name != "chunked.npz"]  # no temporary files left
 
 
+@pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_cli_track_chunked_keeps_its_keys_and_shapes(shots, reference, set_path, tmp_path, capsys):
     out = tmp_path / "out.npz"
     assert cli_main(["track", str(set_path), "--out", str(out), "--chunk", str(CHUNK)]) == 0
@@ -280,6 +283,7 @@ def test_sharded_equals_one_device_on_two_host_devices(shots, reference, set_pat
     assert proc.returncode == 0 and "SHARDED OK" in proc.stdout, proc.stdout + proc.stderr
 
 
+@pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_sharded_on_one_device_matches_track(shots, reference):
     from ppjax._sharding import batch_mesh, sharded_track
 

@@ -350,6 +350,7 @@ def test_step_jacobian_across_bounce_matches_finite_differences():
         np.testing.assert_allclose(np.asarray(jac[k]).reshape(fd.shape), fd, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow  # compile-bound: the step with and without its branches
 @pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)  # float32 (another heavy compile): slow
 def test_branching_step_is_the_same_step(dtype):
     """`step(branch=True)` (a `lax.cond` that skips the bounce's arithmetic when no impact is possible) gives the

@@ -936,6 +936,7 @@ def clean_batch32(clean_batch):
     return run(t, pos, mask, np.float32)
 
 
+@pytest.mark.slow  # compile-bound: the float32 filter (test_estimator runs it in the default set)
 def test_float32_agrees_with_float64(clean_batch, clean_batch32):
     """On realistic shots (100 Hz, 2 mm noise), within F32_TOL: the same decisions, micrometres apart."""
     _, a = clean_batch
@@ -953,6 +954,7 @@ def test_float32_agrees_with_float64(clean_batch, clean_batch32):
     assert np.max(np.abs(sd(b.steps.state_cov[f]) / sd(a.steps.state_cov[f]) - 1)) < F32_TOL["std_rel"]
 
 
+@pytest.mark.slow  # compile-bound: the float32 filter (test_estimator runs it in the default set)
 def test_float32_faulted_batch(pool):
     """The float32 program on a batch of faults (one of each row of FAULT_TABLE): every invariant holds."""
     rows = [FAULT_TABLE[name][0](pool) for name in list(FAULT_TABLE)[: N_ROWS * 2]]
@@ -970,6 +972,7 @@ def test_float32_faulted_batch(pool):
 NOISE_LEAVES = ("meas_std", "accel_std", "spin_std", "spin_prior_std", "rebound_vel_std", "rebound_spin_std")
 
 
+@pytest.mark.slow  # compile-bound: the reverse mode through the filter
 def test_gradients_finite_with_a_bad_trajectory(pool):
     """The reverse-mode gradient (`jax.vjp`, as `jax.grad` takes it) of the summed log-likelihood w.r.t. BallParams
     and the noise levels, under jit with traced inputs, on 7 clean shots and one with NaN, inf and 1 m outliers: finite; the good rows are unchanged."""
