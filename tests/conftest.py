@@ -14,7 +14,9 @@ from pathlib import Path
 # Compiling dominates the tests' time (one filter program: ~10 s of tracing, ~20 s of XLA), their shapes are tiny,
 # and the arithmetic is the same: the tests compile with XLA's CPU back-end optimisations off (about 40% less
 # compile time). Set XLA_FLAGS yourself to test with other flags.
-os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+os.environ.setdefault(
+    "XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
