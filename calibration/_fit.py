@@ -292,48 +292,15 @@ def _eval_configs(eval_spin, eval_config, known, measured):
     return [default]
 
 
-def fit(
-    data,
-    *,
-    init: ppjax.BallParams | str | os.PathLike | None = None,
-    free: Sequence[str] | str | None = None,
-    loss: str = "fit",
-    steps: int = 300,
-    lr: float = 0.02,
-    polish: int = 20,
-    profile: int = 6,
-    robust: str = "huber",
-    delta: float = 3.0,
-    meas_std: float = 0.002,
-    spin_mode: str | None = None,
-    spin_std: float = 30.0,
-    spin_source: str = "auto",
-    config: ppjax.FilterConfig | None = None,
-    holdout: float = 0.0,
-    seed: int = 0,
-    plane=None,
-    trim: float = 10.0,
-    rel_tol: float = 0.1,
-    max_interval: float = 0.01,
-    eval_config: ppjax.FilterConfig | None = None,
-    eval_spin: str = "auto",
-    prior_weight: float | str = "auto",
-    filter_config: ppjax.FilterConfig | None = None,
-    noise: Sequence[str] | str | None = NOISE_FITTED,
-    min_width: int = 0,
-    progress: Callable[[str], None] | bool | None = None,
-) -> FitResult:
-    """Fit the free coefficients of `init` to trajectories; every other coefficient (and the table) stays
-    frozen.
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """The settings of a fit: `fit`'s keyword arguments, in one immutable object.
 
-    **Arguments:**
-
-    - `data`: a `ppjax.Trajectories`, a path `ppjax.load_trajectories` reads, or a list of them
-      (concatenated).
     - `init`: the starting `BallParams` (or a JSON path); it also carries the frame: table height and extent.
     - `free`: names to fit (tuple or "k_d,k_m,..."); default `k_d, k_m, a1, a2, b1, b2, e_z` (with
-      `init.rebound="friction"`: `k_d, k_m, e_z, mu`; `"speed"`: the linear default and `e_zv, a_angle`). The noise levels
-      `meas_std, accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be free with `loss="nll"`.
+      `init.rebound="friction"`: `k_d, k_m, e_z, mu`; `"speed"`: the linear default and `e_zv, a_angle`). The
+      noise levels `meas_std, accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be free with
+      `loss="nll"`.
     - `loss`: `"fit"` (trajectory fit, robust) or `"nll"` (EKF innovation likelihood).
     - `steps`, `lr`: Adam steps and peak learning rate (unconstrained units; 0.02 = about 2% per step).
     - `polish`: Levenberg-Marquardt (fit) or Newton (nll) iterations after Adam; `profile`: nuisance-only
@@ -368,257 +335,411 @@ def fit(
       `filter_config` is what `save` writes.
     - `min_width`: pad the fitted arrays to at least this many samples per trajectory, so that fits of
       different subsets of one set (cross-validation folds) share one compilation.
+    """
+
+    init: ppjax.BallParams | str | os.PathLike | None = None
+    free: Sequence[str] | str | None = None
+    loss: str = "fit"
+    steps: int = 300
+    lr: float = 0.02
+    polish: int = 20
+    profile: int = 6
+    robust: str = "huber"
+    delta: float = 3.0
+    meas_std: float = 0.002
+    spin_mode: str | None = None
+    spin_std: float = 30.0
+    spin_source: str = "auto"
+    config: ppjax.FilterConfig | None = None
+    holdout: float = 0.0
+    seed: int = 0
+    plane: object = None
+    trim: float = 10.0
+    rel_tol: float = 0.1
+    max_interval: float = 0.01
+    eval_config: ppjax.FilterConfig | None = None
+    eval_spin: str = "auto"
+    prior_weight: float | str = "auto"
+    filter_config: ppjax.FilterConfig | None = None
+    noise: Sequence[str] | str | None = NOISE_FITTED
+    min_width: int = 0
+
+    def checked(self) -> FitOptions:
+        """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.robust not in ("huber", "cauchy", "l2"):
+            raise ValueError(f"robust must be 'huber', 'cauchy' or 'l2', got {self.robust!r}")
+        w = self.prior_weight
+        if not (w == "auto" or (isinstance(w, (int, float)) and w >= 0)):
+            raise ValueError(f"prior_weight must be 'auto' or a number >= 0, got {w!r}")
+        ints = ("steps", "polish", "profile", "seed", "min_width")
+        floats = ("lr", "delta", "meas_std", "spin_std", "holdout", "trim", "rel_tol", "max_interval")
+        return dataclasses.replace(
+            self,
+            # the default `free` depends on init's rebound model: parsed (names checked) here, defaulted later
+            free=None if self.free is None else parse_free(self.free),
+            noise=parse_noise(self.noise),
+            **{k: int(getattr(self, k)) for k in ints},
+            **{k: float(getattr(self, k)) for k in floats},
+        )
+
+
+def fit(
+    data, options: FitOptions | None = None, *, progress: Callable[[str], None] | bool | None = None, **kwargs
+) -> FitResult:
+    """Fit the free coefficients of `init` to trajectories; every other coefficient (and the table) stays
+    frozen.
+
+    **Arguments:**
+
+    - `data`: a `ppjax.Trajectories`, a path `ppjax.load_trajectories` reads, or a list of them
+      (concatenated).
+    - `options`: a `FitOptions` (default: its defaults); `kwargs`: any of its fields, which override it.
     - `progress`: a callable taking a line of text (or True: print) for progress.
 
     **Returns:** a `FitResult`. The work runs in float64.
     """
-    if loss not in LOSSES:
-        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    opts = dataclasses.replace(options or FitOptions(), **kwargs).checked()
     if progress is True:
         progress = lambda line: print(line, flush=True)  # noqa: E731
     say = progress or (lambda line: None)
     with jax.enable_x64(True):
-        return _fit(
-            _as_trajectories(data),
-            init=init,
-            free=None if free is None else parse_free(free),  # the default depends on init's rebound model
-            loss=loss,
-            steps=int(steps),
-            lr=float(lr),
-            polish=int(polish),
-            profile=int(profile),
-            robust=robust,
-            delta=float(delta),
-            meas_std=float(meas_std),
-            spin_mode=spin_mode,
-            spin_std=float(spin_std),
-            spin_source=spin_source,
-            config=config,
-            holdout=float(holdout),
-            seed=int(seed),
-            plane=plane,
-            trim=float(trim),
-            rel_tol=float(rel_tol),
-            max_interval=float(max_interval),
-            eval_config=eval_config,
-            eval_spin=eval_spin,
-            prior_weight=prior_weight,
-            filter_config=filter_config,
-            noise=noise,
-            min_width=int(min_width),
-            say=say,
-            progress=progress,
-        )
+        return _fit(_as_trajectories(data), opts, say, progress)
 
 
-def _fit(
-    traj,
-    *,
-    init,
-    free,
-    loss,
-    steps,
-    lr,
-    polish,
-    profile,
-    robust,
-    delta,
-    meas_std,
-    spin_mode,
-    spin_std,
-    spin_source,
-    config,
-    holdout,
-    seed,
-    plane,
-    trim,
-    rel_tol,
-    max_interval,
-    eval_config,
-    eval_spin,
-    prior_weight,
-    filter_config,
-    noise,
-    min_width,
-    say,
-    progress,
-):
+@dataclasses.dataclass(eq=False)
+class _Problem:
+    """What every stage of a fit shares: the data, the starting model, the free coefficients and their
+    priors, and the history and notes the stages add to."""
+
+    fit_set: ppjax.Trajectories  # the train trajectories
+    fd: object  # `_data.FitData` of `fit_set`
+    train: np.ndarray
+    held: np.ndarray
+    params0: ppjax.BallParams
+    filter_config: ppjax.FilterConfig  # the tracker's starting settings (the model file's)
+    base_config: ppjax.FilterConfig  # the EKF likelihood's
+    free: tuple[str, ...]
+    coefs: tuple
+    start_values: dict
+    u0: jax.Array
+    spin_mode: str
+    prior_std: jax.Array
+    prior: dict  # prior_mean, prior_scale of the losses
+    weight0: float  # the prior's weight (updated by the trajectory fit's "auto")
+    t_start: float
+    history: list = dataclasses.field(default_factory=list)
+    notes: list = dataclasses.field(default_factory=list)
+
+    @property
+    def specs(self) -> tuple:
+        return tuple(c.spec for c in self.coefs)
+
+    @property
+    def scales(self) -> jax.Array:
+        return jnp.asarray([c.scale for c in self.coefs], jnp.float64)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t_start
+
+
+@dataclasses.dataclass(eq=False)
+class _Optimum:
+    """A loss's optimum: the unconstrained coefficients `u`, the curvature there and what the result
+    reports. `evaluate(u) -> (params, config, loss_after)` re-scores another `u` (a coefficient held at its
+    prior)."""
+
+    u: jax.Array
+    info: np.ndarray
+    scores: np.ndarray  # (N, k) per trajectory
+    scale: float
+    used: np.ndarray  # (N,) trajectories in the final fit
+    loss_before: float
+    loss_after: float
+    n_bounced: int
+    params: ppjax.BallParams
+    config: ppjax.FilterConfig | None
+    evaluate: Callable
+    states0: np.ndarray | None = None
+    spins0: np.ndarray | None = None
+
+
+def _fit(traj, o: FitOptions, say, progress) -> FitResult:
+    p = _prepare_problem(traj, o)
+    say(
+        f"fitting {len(p.fd)} trajectories ({p.fd.n_obs // 3} captures), free: {', '.join(p.free)}; loss "
+        f"{o.loss}, spin {o.spin_source if p.fd.spin_source == 'none' else p.fd.spin_source} ({p.spin_mode})"
+    )
+    optimise = {"fit": _fit_trajectories, "nll": _fit_likelihood}[o.loss]
+    opt = optimise(p, o, say, progress)
+    coefficients, corr = _coefficient_results(p, o, opt)
+    result = _assemble(p, o, opt, coefficients, corr)
+    _fit_filter_noise(result, p, o, opt.used, say)
+    result.elapsed_s = p.elapsed()
+    say(f"fit done in {result.elapsed_s:.1f} s")
+    if p.held.size:
+        _score_holdout(result, traj, p, o, say)
+    return result
+
+
+def _prepare_problem(traj, o: FitOptions) -> _Problem:
+    """The starting model, the train/held-out split, the data for the losses and the free coefficients."""
     t_start = time.perf_counter()
+    init, filter_config = o.init, o.filter_config
     if isinstance(init, (str, os.PathLike)):
         if filter_config is None:
             filter_config = ppjax.load_config(init)
         init = ppjax.load_params(init)
     filter_config = (ppjax.FilterConfig() if filter_config is None else filter_config).astype(jnp.float64)
-    noise = parse_noise(noise)
     params0 = (ppjax.BallParams() if init is None else init).astype(jnp.float64)
-    free = parse_free(free, params0.rebound)
+    free = parse_free(o.free, params0.rebound)
     check_rebound_names(free, params0.rebound)
-    if loss == "fit" and any(n in NOISE_BOUNDS for n in free):
+    if o.loss == "fit" and any(n in NOISE_BOUNDS for n in free):
         raise ValueError(
             f"the noise levels {[n for n in free if n in NOISE_BOUNDS]} can only be fitted with "
             "loss='nll' (the trajectory fit has no filter)"
         )
-    if robust not in ("huber", "cauchy", "l2"):
-        raise ValueError(f"robust must be 'huber', 'cauchy' or 'l2', got {robust!r}")
-    train, held = split(len(traj), holdout, seed)
+    train, held = split(len(traj), o.holdout, o.seed)
     fit_set = traj.select(train)
-    fd = prepare(
-        fit_set, spin_source, max_interval=max_interval if loss == "fit" else math.inf, min_width=min_width
-    )
+    interval = o.max_interval if o.loss == "fit" else math.inf
+    fd = prepare(fit_set, o.spin_source, max_interval=interval, min_width=o.min_width)
     any_known = bool(fd.spin_known.any())
-    if spin_mode is None:
-        spin_mode = "prior" if any_known else "free"
+    spin_mode = o.spin_mode if o.spin_mode is not None else ("prior" if any_known else "free")
     if spin_mode not in ("prior", "fixed", "free"):
         raise ValueError(f"spin_mode must be 'prior', 'fixed' or 'free', got {spin_mode!r}")
-
-    base_config = (
-        config
-        if config is not None
-        else ppjax.FilterConfig(gate=math.inf, spin_mode="fixed" if any_known else "rls")
-    )
+    base_config = o.config
+    if base_config is None:
+        base_config = ppjax.FilterConfig(gate=math.inf, spin_mode="fixed" if any_known else "rls")
     base_config = base_config.astype(jnp.float64)
     start_values = {n: float(getattr(base_config if n in NOISE_BOUNDS else params0, n)) for n in free}
     coefs = make_coefficients(free, start_values)
-    u0 = jnp.asarray(u_from_values(coefs, start_values))
-    specs = tuple(c.spec for c in coefs)
-    scales = jnp.asarray([c.scale for c in coefs], jnp.float64)
-    if not (prior_weight == "auto" or (isinstance(prior_weight, (int, float)) and prior_weight >= 0)):
-        raise ValueError(f"prior_weight must be 'auto' or a number >= 0, got {prior_weight!r}")
     prior_mean, prior_std = (jnp.asarray(x, jnp.float64) for x in prior_arrays(free))
-    weight0 = 1.0 if prior_weight == "auto" else float(prior_weight)
-    prior = dict(prior_mean=prior_mean, prior_scale=math.sqrt(weight0) / prior_std)
-    history = []
-    notes = []
-    say(
-        f"fitting {len(fd)} trajectories ({fd.n_obs // 3} captures), free: {', '.join(free)}; loss {loss}, "
-        f"spin {spin_source if fd.spin_source == 'none' else fd.spin_source} ({spin_mode})"
+    weight0 = 1.0 if o.prior_weight == "auto" else float(o.prior_weight)
+    return _Problem(
+        fit_set=fit_set,
+        fd=fd,
+        train=train,
+        held=held,
+        params0=params0,
+        filter_config=filter_config,
+        base_config=base_config,
+        free=free,
+        coefs=coefs,
+        start_values=start_values,
+        u0=jnp.asarray(u_from_values(coefs, start_values)),
+        spin_mode=spin_mode,
+        prior_std=prior_std,
+        prior=dict(prior_mean=prior_mean, prior_scale=math.sqrt(weight0) / prior_std),
+        weight0=weight0,
+        t_start=t_start,
     )
 
-    if loss == "fit":
-        prob = TrajectoryFit(
-            base=params0,
-            scales=scales,
-            specs=specs,
-            robust=robust,
-            delta=delta,
-            meas_std=meas_std,
-            spin_mode=spin_mode,
-            spin_std=spin_std,
-            **prior,
-        )
-        s0 = np.zeros((len(fd), 9))
-        s0[:, :6] = initial_states(fd)
-        s0[:, 6:] = fd.spin
-        weight = np.ones(len(fd))
-        arrays = lambda w: tuple(
-            jnp.asarray(x) for x in (s0, fd.t, fd.pos, fd.mask, fd.spin, fd.spin_known, w)
-        )
-        batch = arrays(weight)
-        n_obs = fd.n_obs
-        nu = jnp.zeros((len(fd), prob.n_nuisance))
-        if profile > 0:  # the flight before the bounce first (see `_data.before_first_low`)
-            early = batch[:3] + (jnp.asarray(before_first_low(fd)),) + batch[4:]
-            nu, _ = _solve.profile_nuisance(
-                prob,
-                u0,
-                nu,
-                early,
-                profile,
-                progress=progress,
-                n_obs=n_obs,
-                label="nuisance (before the bounce)",
-            )
-        nu, loss0 = _solve.profile_nuisance(prob, u0, nu, batch, profile, progress=progress, n_obs=n_obs)
-        history.append(("profile", profile, loss0 / n_obs, time.perf_counter() - t_start))
-        if prior_weight == "auto":
-            # The data term as the likelihood at the noise the residuals show (their variance factor).
-            weight0 = max(1.0, 2.0 * loss0 / n_obs)
-            prob = eqx.tree_at(lambda p: p.prior_scale, prob, math.sqrt(weight0) / prior_std)
-        per_b = np.asarray(_solve._per_traj_loss(prob, u0, nu, batch))
-        u = u0
-        if steps > 0:
-            vg = lambda x: _solve._fit_value_and_grad(prob, x[0], x[1], batch)  # noqa: E731
-            (u, nu), hist = _solve.adam(
-                vg, (u, nu), steps, lr, progress=progress, n_obs=n_obs, factors=(1.0, NUISANCE_LR)
-            )
-            history += [("adam",) + h for h in hist]
-        if polish > 0:  # a first pass, to tell the trajectories the model cannot follow from the others
-            u, nu, _, hist = _solve.levenberg_marquardt(
-                prob, u, nu, batch, polish, progress=progress, n_obs=n_obs, tol=1e-4 if trim > 0 else 1e-10
-            )
-            history += [("polish",) + h for h in hist]
-        if trim > 0:
-            # Each trajectory's nuisances once more on their own (own damping), at the fitted coefficients: one
-            # stuck while the others pulled the shared step is not mistaken for one the model cannot follow.
-            nu, _ = _solve.profile_nuisance(prob, u, nu, batch, profile)
-            per = np.asarray(_solve._per_traj_loss(prob, u, nu, batch)) / (3 * fd.mask.sum(axis=1))
-            weight = (per <= trim * np.median(per)).astype(np.float64)
-            if weight.sum() < len(weight):
-                say(
-                    f"left out {int(len(weight) - weight.sum())} trajectories the model cannot follow "
-                    f"(loss per residual > {trim:g} x median {np.median(per):.3g})"
-                )
-                batch = arrays(weight)
-                n_out = int(len(weight) - weight.sum())
-                history.append(("trim", n_out, float("nan"), time.perf_counter() - t_start))
-        reweighted = False
-        if prior_weight == "auto" and polish > 0 and len(free):
-            weight0 = _effective_prior_weight(prob, u, nu, batch, int(3 * fd.mask[weight > 0].sum()))
-            prob = eqx.tree_at(lambda p: p.prior_scale, prob, math.sqrt(weight0) / prior_std)
-            reweighted = True
-            say(f"prior weight {weight0:.3g} (residual variance x correlation inflation)")
-        if polish > 0 and (trim > 0 or reweighted):
-            n_used = int(3 * fd.mask[weight > 0].sum())
-            u, nu, _, hist = _solve.levenberg_marquardt(
-                prob, u, nu, batch, polish, progress=progress, n_obs=n_used
-            )
-            history += [("polish",) + h for h in hist]
-        used = weight > 0
-        n_obs_used = int(3 * fd.mask[used].sum())
-        info, scores, scale, bounced = _solve.fit_curvature(prob, u, nu, batch, n_obs_used)
-        per = np.asarray(_solve._per_traj_loss(prob, u, nu, batch))
-        loss_after = float(per[used].sum()) / n_obs_used
-        # Loss before on the same trajectories as after (nuisances profiled at the initial coefficients).
-        loss_before = float(per_b[used].sum()) / n_obs_used
-        n_bounced = int(np.asarray(bounced)[used].sum())
-        states0, spins0 = jax.vmap(prob.nuisance)(nu, batch[0])
-        states0, spins0 = np.asarray(states0), np.asarray(spins0)
-        excluded = fd.names[~used]
-        params, fitted_config = prob.params(u), None
-        if scale > 4:
-            notes.append(
-                f"residuals are {math.sqrt(scale):.1f}x the assumed noise ({1e3 * meas_std:g} mm): the "
-                "model does not follow the data to the noise (sigma_laplace scaled by it)"
-            )
-    else:
-        prob = EKFLikelihood(base=params0, config=base_config, scales=scales, specs=specs, **prior)
-        spin = np.where(fd.spin_known[:, None], fd.spin, 0.0)
-        batch = tuple(jnp.asarray(x) for x in (fd.t, fd.pos, fd.mask, spin))
-        n_obs = fd.n_obs
-        loss_before = float(_solve._nll_loss(prob, u0, batch)) / n_obs
-        u = u0
-        if steps > 0:
-            vg = lambda x: _solve._nll_value_and_grad(prob, x, batch)  # noqa: E731
-            u, hist = _solve.adam(vg, u, steps, lr, progress=progress, n_obs=n_obs)
-            history += [("adam",) + h for h in hist]
-        if polish > 0:
-            u, _, hist = _solve.newton(prob, u, batch, polish, progress=progress, n_obs=n_obs)
-            history += [("polish",) + h for h in hist]
-        info, scores = _solve.nll_curvature(prob, u, batch)
-        scale = 1.0
-        loss_after = float(_solve._nll_loss(prob, u, batch)) / n_obs
-        params, fitted_config = prob.apply(u)
-        n_bounced = -1
-        excluded = np.array([], dtype=str)
-        states0 = spins0 = None
-        used = np.ones(len(fd), bool)
 
-    values = {k: float(v) for k, v in values_from_u(specs, scales, u).items()}
-    dvdu = jacobian_diag(coefs, np.asarray(u))
-    sig_l, sig_r, corr, loading = _uncertainty(np.asarray(info), np.asarray(scores)[used], scale, dvdu)
+# ---------------------------------------------------------------------------------------------------------------
+# The trajectory fit: profile the nuisances, Adam, trim, Levenberg-Marquardt polish, curvature
+
+
+@dataclasses.dataclass(eq=False)
+class _TrajectoryState:
+    """The trajectory fit's moving parts: the loss, the iterate `(u, nu)`, the batch and trajectory
+    weights."""
+
+    prob: TrajectoryFit
+    fd: object
+    u: jax.Array
+    nu: jax.Array
+    s0: np.ndarray
+    weight: np.ndarray
+    batch: tuple = ()
+
+    def __post_init__(self):
+        self.set_weight(self.weight)
+
+    def set_weight(self, weight: np.ndarray) -> None:
+        self.weight, self.batch = weight, self.arrays(weight)
+
+    def arrays(self, weight) -> tuple:
+        fd = self.fd
+        return tuple(jnp.asarray(x) for x in (self.s0, fd.t, fd.pos, fd.mask, fd.spin, fd.spin_known, weight))
+
+    def set_prior_weight(self, p: _Problem, weight0: float) -> None:
+        p.weight0 = weight0
+        self.prob = eqx.tree_at(lambda q: q.prior_scale, self.prob, math.sqrt(weight0) / p.prior_std)
+
+    def n_used(self) -> int:
+        return int(3 * self.fd.mask[self.weight > 0].sum())
+
+    def per_traj_loss(self, u=None) -> np.ndarray:
+        return np.asarray(_solve._per_traj_loss(self.prob, self.u if u is None else u, self.nu, self.batch))
+
+    def polish(self, iters: int, progress, n_obs: int, tol: float = 1e-10) -> list:
+        self.u, self.nu, _, hist = _solve.levenberg_marquardt(
+            self.prob, self.u, self.nu, self.batch, iters, progress=progress, n_obs=n_obs, tol=tol
+        )
+        return [("polish",) + h for h in hist]
+
+
+def _fit_trajectories(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
+    st, per_before = _trajectory_start(p, o, progress)
+    if o.steps > 0:
+        vg = lambda x: _solve._fit_value_and_grad(st.prob, x[0], x[1], st.batch)  # noqa: E731
+        (st.u, st.nu), hist = _solve.adam(
+            vg, (st.u, st.nu), o.steps, o.lr, progress=progress, n_obs=p.fd.n_obs, factors=(1.0, NUISANCE_LR)
+        )
+        p.history += [("adam",) + h for h in hist]
+    if o.polish > 0:  # a first pass, to tell the trajectories the model cannot follow from the others
+        p.history += st.polish(o.polish, progress, p.fd.n_obs, tol=1e-4 if o.trim > 0 else 1e-10)
+    if o.trim > 0:
+        _trim(st, p, o, say)
+    reweighted = False
+    if o.prior_weight == "auto" and o.polish > 0 and len(p.free):
+        st.set_prior_weight(p, _effective_prior_weight(st.prob, st.u, st.nu, st.batch, st.n_used()))
+        reweighted = True
+        say(f"prior weight {p.weight0:.3g} (residual variance x correlation inflation)")
+    if o.polish > 0 and (o.trim > 0 or reweighted):
+        p.history += st.polish(o.polish, progress, st.n_used())
+    return _trajectory_optimum(st, p, o, per_before)
+
+
+def _trajectory_start(p: _Problem, o: FitOptions, progress) -> tuple[_TrajectoryState, np.ndarray]:
+    """The loss, the initial states, and the nuisances profiled at the starting coefficients (first on the
+    flight before the bounce, see `_data.before_first_low`); with `prior_weight="auto"` the prior's weight
+    from the residuals there. **Returns:** the state and the per-trajectory loss there ("loss before")."""
+    fd = p.fd
+    prob = TrajectoryFit(
+        base=p.params0,
+        scales=p.scales,
+        specs=p.specs,
+        robust=o.robust,
+        delta=o.delta,
+        meas_std=o.meas_std,
+        spin_mode=p.spin_mode,
+        spin_std=o.spin_std,
+        **p.prior,
+    )
+    s0 = np.zeros((len(fd), 9))
+    s0[:, :6] = initial_states(fd)
+    s0[:, 6:] = fd.spin
+    st = _TrajectoryState(prob, fd, p.u0, jnp.zeros((len(fd), prob.n_nuisance)), s0, np.ones(len(fd)))
+    prof = dict(progress=progress, n_obs=fd.n_obs)
+    if o.profile > 0:
+        early = st.batch[:3] + (jnp.asarray(before_first_low(fd)),) + st.batch[4:]
+        st.nu, _ = _solve.profile_nuisance(
+            prob, st.u, st.nu, early, o.profile, label="nuisance (before the bounce)", **prof
+        )
+    st.nu, loss0 = _solve.profile_nuisance(prob, st.u, st.nu, st.batch, o.profile, **prof)
+    p.history.append(("profile", o.profile, loss0 / fd.n_obs, p.elapsed()))
+    if o.prior_weight == "auto":
+        # The data term as the likelihood at the noise the residuals show (their variance factor).
+        st.set_prior_weight(p, max(1.0, 2.0 * loss0 / fd.n_obs))
+    return st, st.per_traj_loss()
+
+
+def _trim(st: _TrajectoryState, p: _Problem, o: FitOptions, say) -> None:
+    """Leave out the trajectories the model cannot follow (loss per residual over `trim` x the median)."""
+    # Each trajectory's nuisances once more on their own (own damping), at the fitted coefficients: one stuck
+    # while the others pulled the shared step is not mistaken for one the model cannot follow.
+    st.nu, _ = _solve.profile_nuisance(st.prob, st.u, st.nu, st.batch, o.profile)
+    per = st.per_traj_loss() / (3 * p.fd.mask.sum(axis=1))
+    weight = (per <= o.trim * np.median(per)).astype(np.float64)
+    if weight.sum() < len(weight):
+        n_out = int(len(weight) - weight.sum())
+        say(
+            f"left out {n_out} trajectories the model cannot follow "
+            f"(loss per residual > {o.trim:g} x median {np.median(per):.3g})"
+        )
+        st.set_weight(weight)
+        p.history.append(("trim", n_out, float("nan"), p.elapsed()))
+
+
+def _trajectory_optimum(st: _TrajectoryState, p: _Problem, o: FitOptions, per_before) -> _Optimum:
+    used = st.weight > 0
+    n_obs_used = st.n_used()
+    info, scores, scale, bounced = _solve.fit_curvature(st.prob, st.u, st.nu, st.batch, n_obs_used)
+    states0, spins0 = jax.vmap(st.prob.nuisance)(st.nu, st.batch[0])
+    if scale > 4:
+        p.notes.append(
+            f"residuals are {math.sqrt(scale):.1f}x the assumed noise ({1e3 * o.meas_std:g} mm): the "
+            "model does not follow the data to the noise (sigma_laplace scaled by it)"
+        )
+
+    def evaluate(u):
+        return st.prob.params(u), None, float(st.per_traj_loss(u)[used].sum()) / n_obs_used
+
+    params, _, loss_after = evaluate(st.u)
+    return _Optimum(
+        u=st.u,
+        info=np.asarray(info),
+        scores=np.asarray(scores),
+        scale=scale,
+        used=used,
+        # Loss before on the same trajectories as after (nuisances profiled at the initial coefficients).
+        loss_before=float(per_before[used].sum()) / n_obs_used,
+        loss_after=loss_after,
+        n_bounced=int(np.asarray(bounced)[used].sum()),
+        params=params,
+        config=None,
+        evaluate=evaluate,
+        states0=np.asarray(states0),
+        spins0=np.asarray(spins0),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The EKF likelihood: Adam, damped Newton polish, curvature
+
+
+def _fit_likelihood(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
+    fd = p.fd
+    prob = EKFLikelihood(base=p.params0, config=p.base_config, scales=p.scales, specs=p.specs, **p.prior)
+    spin = np.where(fd.spin_known[:, None], fd.spin, 0.0)
+    batch = tuple(jnp.asarray(x) for x in (fd.t, fd.pos, fd.mask, spin))
+    n_obs = fd.n_obs
+    loss_before = float(_solve._nll_loss(prob, p.u0, batch)) / n_obs
+    u = p.u0
+    if o.steps > 0:
+        vg = lambda x: _solve._nll_value_and_grad(prob, x, batch)  # noqa: E731
+        u, hist = _solve.adam(vg, u, o.steps, o.lr, progress=progress, n_obs=n_obs)
+        p.history += [("adam",) + h for h in hist]
+    if o.polish > 0:
+        u, _, hist = _solve.newton(prob, u, batch, o.polish, progress=progress, n_obs=n_obs)
+        p.history += [("polish",) + h for h in hist]
+    info, scores = _solve.nll_curvature(prob, u, batch)
+
+    def evaluate(u):
+        params, config = prob.apply(u)
+        return params, config, float(_solve._nll_loss(prob, u, batch)) / n_obs
+
+    params, config, loss_after = evaluate(u)
+    return _Optimum(
+        u=u,
+        info=info,
+        scores=scores,
+        scale=1.0,
+        used=np.ones(len(fd), bool),
+        loss_before=loss_before,
+        loss_after=loss_after,
+        n_bounced=-1,
+        params=params,
+        config=config,
+        evaluate=evaluate,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Uncertainty, flags and the result
+
+
+def _coefficient_results(p: _Problem, o: FitOptions, opt: _Optimum) -> tuple[dict, np.ndarray]:
+    """Each free coefficient's value, uncertainties and flag, and their correlation; a coefficient the data
+    does not determine at all is held at its prior (`opt` is updated then)."""
+    coefs = p.coefs
+    values = {k: float(v) for k, v in values_from_u(p.specs, p.scales, opt.u).items()}
+    dvdu = jacobian_diag(coefs, np.asarray(opt.u))
+    sig_l, sig_r, corr, loading = _uncertainty(opt.info, opt.scores[opt.used], opt.scale, dvdu)
     sigma = np.maximum(sig_l, sig_r)
     names = [c.name for c in coefs]
-    n_b = n_bounced if n_bounced >= 0 else 1
     flags = _flags(
         names,
         [values[n] for n in names],
@@ -626,114 +747,125 @@ def _fit(
         loading,
         corr,
         coefs,
-        n_bounced=n_b,
-        spin_known_any=any_known,
-        spin_mode=spin_mode,
-        rel_tol=rel_tol,
+        n_bounced=opt.n_bounced if opt.n_bounced >= 0 else 1,
+        spin_known_any=bool(p.fd.spin_known.any()),
+        spin_mode=p.spin_mode,
+        rel_tol=o.rel_tol,
     )
-    # A coefficient the data does not determine at all is held at its prior mean (the MAP value of a flat
-    # likelihood; without a prior, its starting value): wherever the optimiser left it (a stray gradient, the
-    # edge of its range), that value is not a measurement.
-    undetermined = [i for i, n in enumerate(names) if flags[n].startswith("not determined")]
-    if undetermined:
-        held_at = {
-            names[i]: PRIORS[names[i]].mean if weight0 > 0 else start_values[names[i]] for i in undetermined
-        }
-        u_held = u_from_values([coefs[i] for i in undetermined], held_at)
-        u = jnp.asarray(u).at[jnp.asarray(undetermined)].set(jnp.asarray(u_held))
-        for i in undetermined:
-            values[names[i]] = held_at[names[i]]
-            flags[names[i]] += "; held at its prior" if weight0 > 0 else "; kept at its starting value"
-        if loss == "fit":
-            params = prob.params(u)
-            per = np.asarray(_solve._per_traj_loss(prob, u, nu, batch))
-            loss_after = float(per[used].sum()) / n_obs_used
-        else:
-            params, fitted_config = prob.apply(u)
-            loss_after = float(_solve._nll_loss(prob, u, batch)) / n_obs
+    _hold_undetermined(p, opt, names, values, flags)
+    prior = p.weight0 > 0
     coefficients = {
         n: CoefficientFit(
             n,
-            start_values[n],
+            p.start_values[n],
             values[n],
             float(sigma[i]),
             float(sig_l[i]),
             float(sig_r[i]),
             flags[n],
-            PRIORS[n].mean if weight0 > 0 else math.nan,
-            PRIORS[n].std if weight0 > 0 else math.nan,
+            PRIORS[n].mean if prior else math.nan,
+            PRIORS[n].std if prior else math.nan,
         )
         for i, n in enumerate(names)
     }
-    params = params.astype(jnp.float64)
-    result = FitResult(
-        params=params,
-        init_params=params0,
-        config=fitted_config,
-        loss=loss,
+    return coefficients, corr
+
+
+def _hold_undetermined(p: _Problem, opt: _Optimum, names, values: dict, flags: dict) -> None:
+    """A coefficient the data does not determine at all is held at its prior mean (the MAP value of a flat
+    likelihood; without a prior, its starting value): wherever the optimiser left it (a stray gradient, the
+    edge of its range), that value is not a measurement."""
+    undetermined = [i for i, n in enumerate(names) if flags[n].startswith("not determined")]
+    if not undetermined:
+        return
+    prior = p.weight0 > 0
+    held_at = {names[i]: PRIORS[names[i]].mean if prior else p.start_values[names[i]] for i in undetermined}
+    u_held = u_from_values([p.coefs[i] for i in undetermined], held_at)
+    opt.u = jnp.asarray(opt.u).at[jnp.asarray(undetermined)].set(jnp.asarray(u_held))
+    for i in undetermined:
+        values[names[i]] = held_at[names[i]]
+        flags[names[i]] += "; held at its prior" if prior else "; kept at its starting value"
+    opt.params, opt.config, opt.loss_after = opt.evaluate(opt.u)
+
+
+def _assemble(p: _Problem, o: FitOptions, opt: _Optimum, coefficients: dict, corr) -> FitResult:
+    settings = {k: getattr(o, k) for k in SETTINGS}
+    settings.update(free=p.free, spin_mode=p.spin_mode, prior_weight=p.weight0)
+    settings.update(n_fit=len(p.fd), n_used=int(opt.used.sum()))
+    return FitResult(
+        params=opt.params.astype(jnp.float64),
+        init_params=p.params0,
+        config=opt.config,
+        loss=o.loss,
         coefficients=coefficients,
-        loss_before=loss_before,
-        loss_after=loss_after,
+        loss_before=opt.loss_before,
+        loss_after=opt.loss_after,
         correlation=corr,
-        history=history,
-        train=train,
-        holdout=held,
-        names=fd.names,
-        excluded=np.asarray(excluded),
-        n_bounced=n_bounced,
-        spin_source=fd.spin_source,
+        history=p.history,
+        train=p.train,
+        holdout=p.held,
+        names=p.fd.names,
+        excluded=np.asarray(p.fd.names[~opt.used]),
+        n_bounced=opt.n_bounced,
+        spin_source=p.fd.spin_source,
         elapsed_s=0.0,
-        states0=states0,
-        spins0=spins0,
-        notes=notes,
-        settings=dict(
-            free=free,
-            loss=loss,
-            steps=steps,
-            lr=lr,
-            polish=polish,
-            robust=robust,
-            delta=delta,
-            meas_std=meas_std,
-            spin_mode=spin_mode,
-            spin_std=spin_std,
-            holdout=holdout,
-            seed=seed,
-            trim=trim,
-            prior_weight=weight0,
-            n_fit=len(fd),
-            n_used=int(used.sum()),
-        ),
+        states0=opt.states0,
+        spins0=opt.spins0,
+        notes=p.notes,
+        settings=settings,
     )
-    # The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, then the others.
-    fitted_filter = filter_config
-    if fitted_config is not None:
-        fitted_filter = dataclasses.replace(
-            fitted_filter, **{n: getattr(fitted_config, n) for n in free if n in NOISE_BOUNDS}
-        )
-    search = tuple(n for n in noise if not (loss == "nll" and n in free))
+
+
+# The options the result's `settings` repeats (in this order, with the resolved free, spin_mode and weight).
+SETTINGS = (
+    "free",
+    "loss",
+    "steps",
+    "lr",
+    "polish",
+    "robust",
+    "delta",
+    "meas_std",
+    "spin_mode",
+    "spin_std",
+    "holdout",
+    "seed",
+    "trim",
+    "prior_weight",
+)
+
+
+def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
+    """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, then the others
+    (`_noise.fit_noise` on the trajectories the fit used)."""
+    fitted_filter = p.filter_config
+    if result.config is not None:
+        fitted = {n: getattr(result.config, n) for n in p.free if n in NOISE_BOUNDS}
+        fitted_filter = dataclasses.replace(fitted_filter, **fitted)
+    search = tuple(n for n in o.noise if not (o.loss == "nll" and n in p.free))
     if search:
         # The trajectories left out by `trim` are masked rather than dropped: one shape, one compile.
-        fit_set_used = dataclasses.replace(fit_set, mask=fit_set.mask & used[:, None])
-        fitted_filter, result.noise = fit_noise(params, fitted_filter, fit_set_used, search, say=say)
-    result.filter_config0, result.filter_config = filter_config, fitted_filter
-    result.elapsed_s = time.perf_counter() - t_start
-    say(f"fit done in {result.elapsed_s:.1f} s")
+        fit_set_used = dataclasses.replace(p.fit_set, mask=p.fit_set.mask & used[:, None])
+        fitted_filter, result.noise = fit_noise(result.params, fitted_filter, fit_set_used, search, say=say)
+    result.filter_config0, result.filter_config = p.filter_config, fitted_filter
 
-    if held.size:
-        held_set = traj.select(held)
-        plane_held = None
-        if plane is not None:
-            plane_arr = np.asarray(plane, np.float64)
-            plane_held = plane_arr[held] if plane_arr.ndim == 2 else plane_arr
-        spin_held, _ = known_spin(held_set, spin_source)
-        for label, ec, spin_ec in _eval_configs(eval_spin, eval_config, spin_held, held_set.spin):
-            changed = set(result.noise) - {"nll_before", "nll_after"}
-            changed |= {n for n in free if n in NOISE_BOUNDS}
-            ec_fit = dataclasses.replace(ec, **{n: getattr(fitted_filter, n) for n in changed})
-            say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")
-            before = hit_errors(params0, held_set, plane_held, config=ec, spin=spin_ec)
-            after = hit_errors(params, held_set, plane_held, config=ec_fit, spin=spin_ec)
-            result.evaluations[label] = (before, after)
-        result.hit_before, result.hit_after = next(iter(result.evaluations.values()))
-    return result
+
+def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> None:
+    """The hitting-point error on the held-out trajectories, initial and fitted model, per tracker
+    setting."""
+    held = p.held
+    held_set = traj.select(held)
+    plane_held = None
+    if o.plane is not None:
+        plane_arr = np.asarray(o.plane, np.float64)
+        plane_held = plane_arr[held] if plane_arr.ndim == 2 else plane_arr
+    spin_held, _ = known_spin(held_set, o.spin_source)
+    changed = set(result.noise) - {"nll_before", "nll_after"}
+    changed |= {n for n in p.free if n in NOISE_BOUNDS}
+    for label, ec, spin_ec in _eval_configs(o.eval_spin, o.eval_config, spin_held, held_set.spin):
+        ec_fit = dataclasses.replace(ec, **{n: getattr(result.filter_config, n) for n in changed})
+        say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")
+        before = hit_errors(p.params0, held_set, plane_held, config=ec, spin=spin_ec)
+        after = hit_errors(result.params, held_set, plane_held, config=ec_fit, spin=spin_ec)
+        result.evaluations[label] = (before, after)
+    result.hit_before, result.hit_after = next(iter(result.evaluations.values()))
