@@ -29,6 +29,47 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# The numeric options of a fit: (flag, type, default, help); the help gets the default appended.
+_NUMBERS = (
+    ("--steps", int, 300, "Adam steps (trajectory fit, nll)"),
+    ("--lr", float, 0.02, "Adam peak learning rate"),
+    ("--polish", int, 20, "Gauss-Newton (fit, hit) / Newton (nll) iterations, after Adam where it runs"),
+    ("--holdout", float, 0.2, "fraction of trajectories held out for the hitting-point error"),
+    ("--seed", int, 0, "seed of the held-out split"),
+    ("--delta", float, 3.0, "robust threshold in noise units (hit: in cm)"),
+    ("--meas-std", float, 0.002, "camera noise the residuals are scaled by [m]"),
+    ("--spin-std", float, 30.0, "std of the spin prior [rad/s]"),
+    ("--trim", float, 10.0, "leave out trajectories with loss over TRIM x the median (0: keep all)"),
+    ("--folds", int, 5, "k of the k-fold check"),
+)
+# `fit` keyword -> argparse destination, for the options passed through unchanged.
+_PASSED = dict(
+    init="init",
+    free="free",
+    loss="loss",
+    leads="leads",
+    steps="steps",
+    lr="lr",
+    polish="polish",
+    holdout="holdout",
+    seed="seed",
+    plane="plane",
+    robust="robust",
+    delta="delta",
+    meas_std="meas_std",
+    spin_source="spin",
+    spin_mode="spin_mode",
+    spin_std="spin_std",
+    trim="trim",
+    eval_spin="eval_spin",
+    noise="noise",
+)
+
+
+def _choice(f: argparse.ArgumentParser, flag: str, choices: tuple, default, text: str) -> None:
+    f.add_argument(flag, choices=choices, default=default, help=text)
+
+
 def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The options of a fit (`python -m calibration fit`, `ppjax calibrate`): defined here only.
 
@@ -48,72 +89,63 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
     f.add_argument(
         "--free", default=None, help="comma-separated coefficients to fit (default k_d,k_m,a1,a2,b1,b2,e_z)"
     )
-    f.add_argument(
+    _choice(
+        f,
         "--loss",
-        choices=("fit", "nll"),
-        default="fit",
-        help="fit: robust trajectory fit (default); nll: EKF innovation likelihood",
-    )
-    f.add_argument("--steps", type=int, default=300, help="Adam steps (default 300)")
-    f.add_argument("--lr", type=float, default=0.02, help="Adam peak learning rate (default 0.02)")
-    f.add_argument(
-        "--polish",
-        type=int,
-        default=20,
-        help="Gauss-Newton (fit) / Newton (nll) iterations after Adam (default 20)",
+        ("fit", "nll", "hit"),
+        "fit",
+        "fit: robust trajectory fit (default); nll: EKF innovation likelihood; hit: error of the fused "
+        "hitting point at --leads through the tracker",
     )
     f.add_argument(
-        "--holdout",
-        type=float,
-        default=0.2,
-        help="fraction of trajectories held out for the hitting-point error (default 0.2)",
+        "--leads", default="0.1,0.2,0.3", help="leads [s] the hit loss scores (default 0.1,0.2,0.3)"
     )
-    f.add_argument("--seed", type=int, default=0, help="seed of the held-out split")
+    for flag, kind, default, text in _NUMBERS:
+        f.add_argument(flag, type=kind, default=default, help=f"{text} (default {default:g})")
     f.add_argument(
         "--plane",
         type=_plane,
         help="hitting plane nx,ny,nz,d (default: the set's own, else one per trajectory by the rule of "
         "ppjax evaluate: 0.15 s after the first bounce)",
     )
-    f.add_argument(
+    _choice(
+        f,
         "--eval-spin",
-        choices=("auto", "fixed", "default", "both"),
-        default="auto",
-        help="tracker spin for the held-out error: fixed at the known spin, the default tracker "
+        ("auto", "fixed", "default", "both"),
+        "auto",
+        "tracker spin for the held-out error: fixed at the known spin, the default tracker "
         "(spin estimated), both, or auto (fixed where a spin is known)",
     )
     f.add_argument("--robust", choices=("huber", "cauchy", "l2"), default="huber")
-    f.add_argument("--delta", type=float, default=3.0, help="robust threshold in noise units (default 3)")
-    f.add_argument(
-        "--meas-std", type=float, default=0.002, help="camera noise the residuals are scaled by [m]"
-    )
-    f.add_argument(
+    _choice(
+        f,
         "--spin",
-        choices=("auto", "measured", "truth", "none"),
-        default="auto",
-        help="known spin: the set's measured one, a synthetic set's truth, or none (default auto)",
+        ("auto", "measured", "truth", "none"),
+        "auto",
+        "known spin: the set's measured one, a synthetic set's truth, or none (default auto)",
     )
-    f.add_argument(
+    _choice(
+        f,
         "--spin-mode",
-        choices=("prior", "fixed", "free"),
-        default=None,
-        help="how the known spin enters the fit (default prior if known, else free)",
+        ("prior", "fixed", "free"),
+        None,
+        "how the known spin enters the fit (default prior if known, else free)",
     )
-    f.add_argument("--spin-std", type=float, default=30.0, help="std of the spin prior [rad/s]")
-    f.add_argument(
-        "--trim",
-        type=float,
-        default=10.0,
-        help="leave out trajectories with loss over TRIM x the median (0: keep all)",
-    )
-    f.add_argument(
+    _add_check_arguments(f)
+    f.set_defaults(func=_cmd_fit)
+    return f
+
+
+def _add_check_arguments(f: argparse.ArgumentParser) -> None:
+    """The held-out check, the priors, the filter's noise levels and the report."""
+    _choice(
+        f,
         "--validate",
-        choices=("auto", "kfold", "holdout", "none"),
-        default="auto",
-        help="held-out check of the fitted file against the starting one: k-fold below 60 trajectories, "
+        ("auto", "kfold", "holdout", "none"),
+        "auto",
+        "held-out check of the fitted file against the starting one: k-fold below 60 trajectories, "
         "else the --holdout split (auto, default), or none",
     )
-    f.add_argument("--folds", type=int, default=5, help="k of the k-fold check (default 5)")
     f.add_argument(
         "--fusion",
         choices=("fit", "keep"),
@@ -139,8 +171,6 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "the starting file's)",
     )
     f.add_argument("--json", help="also write the whole report as JSON here")
-    f.set_defaults(func=_cmd_fit)
-    return f
 
 
 def _prior_weight(text: str):
@@ -162,25 +192,8 @@ def _cmd_fit(args) -> int:
         fusion=args.fusion,
         say=lambda line: print(line, flush=True),
         prior_weight=_prior_weight(args.prior_weight),
-        noise=args.noise,
-        init=args.init,
-        free=args.free,
-        loss=args.loss,
-        steps=args.steps,
-        lr=args.lr,
-        polish=args.polish,
-        holdout=args.holdout,
-        seed=args.seed,
-        plane=args.plane,
-        robust=args.robust,
-        delta=args.delta,
-        meas_std=args.meas_std,
-        spin_source=args.spin,
-        spin_mode=args.spin_mode,
-        spin_std=args.spin_std,
-        trim=args.trim,
-        eval_spin=args.eval_spin,
         progress=True,
+        **{kw: getattr(args, dest) for kw, dest in _PASSED.items()},
     )
     written = res.save(args.out, force=args.force)
     print()

@@ -26,6 +26,12 @@ Pipeline of the trajectory-fit loss (`loss="fit"`):
    holds when residuals within a trajectory are correlated, i.e. when the model is imperfect, as on real
    data). The reported sigma is the larger one.
 
+With `loss="hit"` the loss is the error of the tracker's fused hitting point at chosen leads before each
+trajectory's reference crossing (`_losses.HitLoss`: the set's truth, else the crossing interpolated from the
+captures), through `ppjax.track_prepared` with the model file's filter settings; Levenberg-Marquardt on the
+coefficients (and any free noise level) with the Jacobian by forward mode, one tangent per coefficient (reverse
+mode through the whole tracker takes minutes longer to compile), the same two uncertainties.
+
 With `loss="nll"` the loss is the EKF's innovation negative log-likelihood (no nuisances; the filter's noise
 levels can be free too), Adam then damped Newton (Hessian by central differences of the gradient), the same two
 uncertainties.
@@ -64,12 +70,12 @@ from ._coeffs import (
     values_from_u,
 )
 from ._data import before_first_low, initial_states, known_spin, prepare, split
-from ._evaluate import HitErrors, hit_errors
-from ._losses import EKFLikelihood, TrajectoryFit
+from ._evaluate import HitErrors, hit_errors, planes_for, reference_crossings
+from ._losses import EKFLikelihood, HitLoss, TrajectoryFit
 from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
 
-LOSSES = ("fit", "nll")
+LOSSES = ("fit", "nll", "hit")
 # Adam's learning rate of the nuisances relative to the coefficients' (see `_solve.adam`).
 NUISANCE_LR = 0.1
 
@@ -195,6 +201,19 @@ def parse_noise(noise) -> tuple[str, ...]:
     return tuple(noise)
 
 
+def parse_leads(leads) -> tuple[float, ...]:
+    """The leads of the hit loss [s] (a sequence or a comma-separated string), each > 0."""
+    if isinstance(leads, str):
+        try:
+            leads = [float(x) for x in leads.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(f"leads must be comma-separated numbers [s], got {leads!r}") from None
+    leads = tuple(float(x) for x in leads)
+    if not leads or not all(math.isfinite(x) and x > 0 for x in leads):
+        raise ValueError(f"leads must be positive numbers [s], got {leads}")
+    return leads
+
+
 def _effective_prior_weight(prob, u, nu, batch, n_obs: int) -> float:
     """The weight of the prior against the trajectory fit's data term, from the data at `(u, nu)`.
 
@@ -300,8 +319,11 @@ class FitOptions:
     - `free`: names to fit (tuple or "k_d,k_m,..."); default `k_d, k_m, a1, a2, b1, b2, e_z` (with
       `init.rebound="friction"`: `k_d, k_m, e_z, mu`; `"speed"`: the linear default and `e_zv, a_angle`). The
       noise levels `meas_std, accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be free with
-      `loss="nll"`.
-    - `loss`: `"fit"` (trajectory fit, robust) or `"nll"` (EKF innovation likelihood).
+      `loss="nll"` or `"hit"`.
+    - `loss`: `"fit"` (trajectory fit, robust), `"nll"` (EKF innovation likelihood) or `"hit"` (the error of
+      the fused hitting point at `leads` [s] before each reference crossing, through the tracker with the
+      model file's filter settings; Gauss-Newton only, `polish` iterations, `robust`/`delta` in units of 1
+      cm).
     - `steps`, `lr`: Adam steps and peak learning rate (unconstrained units; 0.02 = about 2% per step).
     - `polish`: Levenberg-Marquardt (fit) or Newton (nll) iterations after Adam; `profile`: nuisance-only
       iterations before Adam (fit).
@@ -363,6 +385,7 @@ class FitOptions:
     filter_config: ppjax.FilterConfig | None = None
     noise: Sequence[str] | str | None = NOISE_FITTED
     min_width: int = 0
+    leads: Sequence[float] = (0.1, 0.2, 0.3)
 
     def checked(self) -> FitOptions:
         """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""
@@ -380,6 +403,7 @@ class FitOptions:
             # the default `free` depends on init's rebound model: parsed (names checked) here, defaulted later
             free=None if self.free is None else parse_free(self.free),
             noise=parse_noise(self.noise),
+            leads=parse_leads(self.leads),
             **{k: int(getattr(self, k)) for k in ints},
             **{k: float(getattr(self, k)) for k in floats},
         )
@@ -471,7 +495,7 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
         f"fitting {len(p.fd)} trajectories ({p.fd.n_obs // 3} captures), free: {', '.join(p.free)}; loss "
         f"{o.loss}, spin {o.spin_source if p.fd.spin_source == 'none' else p.fd.spin_source} ({p.spin_mode})"
     )
-    optimise = {"fit": _fit_trajectories, "nll": _fit_likelihood}[o.loss]
+    optimise = {"fit": _fit_trajectories, "nll": _fit_likelihood, "hit": _fit_hits}[o.loss]
     opt = optimise(p, o, say, progress)
     coefficients, corr = _coefficient_results(p, o, opt)
     result = _assemble(p, o, opt, coefficients, corr)
@@ -498,7 +522,7 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
     if o.loss == "fit" and any(n in NOISE_BOUNDS for n in free):
         raise ValueError(
             f"the noise levels {[n for n in free if n in NOISE_BOUNDS]} can only be fitted with "
-            "loss='nll' (the trajectory fit has no filter)"
+            "loss='nll' or 'hit' (the trajectory fit has no filter)"
         )
     train, held = split(len(traj), o.holdout, o.seed)
     fit_set = traj.select(train)
@@ -512,7 +536,9 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
     if base_config is None:
         base_config = ppjax.FilterConfig(gate=math.inf, spin_mode="fixed" if any_known else "rls")
     base_config = base_config.astype(jnp.float64)
-    start_values = {n: float(getattr(base_config if n in NOISE_BOUNDS else params0, n)) for n in free}
+    # Free noise levels start from the likelihood's settings (nll) or the tracker's (hit).
+    noise_from = filter_config if o.loss == "hit" else base_config
+    start_values = {n: float(getattr(noise_from if n in NOISE_BOUNDS else params0, n)) for n in free}
     coefs = make_coefficients(free, start_values)
     prior_mean, prior_std = (jnp.asarray(x, jnp.float64) for x in prior_arrays(free))
     weight0 = 1.0 if o.prior_weight == "auto" else float(o.prior_weight)
@@ -583,9 +609,15 @@ class _TrajectoryState:
 def _fit_trajectories(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
     st, per_before = _trajectory_start(p, o, progress)
     if o.steps > 0:
-        vg = lambda x: _solve._fit_value_and_grad(st.prob, x[0], x[1], st.batch)  # noqa: E731
         (st.u, st.nu), hist = _solve.adam(
-            vg, (st.u, st.nu), o.steps, o.lr, progress=progress, n_obs=p.fd.n_obs, factors=(1.0, NUISANCE_LR)
+            _solve.fit_total,
+            (st.prob, st.batch),
+            (st.u, st.nu),
+            o.steps,
+            o.lr,
+            progress=progress,
+            n_obs=p.fd.n_obs,
+            factors=(1.0, NUISANCE_LR),
         )
         p.history += [("adam",) + h for h in hist]
     if o.polish > 0:  # a first pass, to tell the trajectories the model cannot follow from the others
@@ -696,11 +728,12 @@ def _fit_likelihood(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
     spin = np.where(fd.spin_known[:, None], fd.spin, 0.0)
     batch = tuple(jnp.asarray(x) for x in (fd.t, fd.pos, fd.mask, spin))
     n_obs = fd.n_obs
-    loss_before = float(_solve._nll_loss(prob, p.u0, batch)) / n_obs
+    loss_before = float(_solve._loss_u(prob, p.u0, batch)) / n_obs
     u = p.u0
     if o.steps > 0:
-        vg = lambda x: _solve._nll_value_and_grad(prob, x, batch)  # noqa: E731
-        u, hist = _solve.adam(vg, u, o.steps, o.lr, progress=progress, n_obs=n_obs)
+        u, hist = _solve.adam(
+            _solve.nll_total, (prob, batch), u, o.steps, o.lr, progress=progress, n_obs=n_obs
+        )
         p.history += [("adam",) + h for h in hist]
     if o.polish > 0:
         u, _, hist = _solve.newton(prob, u, batch, o.polish, progress=progress, n_obs=n_obs)
@@ -709,7 +742,7 @@ def _fit_likelihood(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
 
     def evaluate(u):
         params, config = prob.apply(u)
-        return params, config, float(_solve._nll_loss(prob, u, batch)) / n_obs
+        return params, config, float(_solve._loss_u(prob, u, batch)) / n_obs
 
     params, config, loss_after = evaluate(u)
     return _Optimum(
@@ -720,6 +753,76 @@ def _fit_likelihood(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
         used=np.ones(len(fd), bool),
         loss_before=loss_before,
         loss_after=loss_after,
+        n_bounced=-1,
+        params=params,
+        config=config,
+        evaluate=evaluate,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The hitting-point loss: Gauss-Newton through the tracker, curvature
+
+
+def hit_batch(traj: ppjax.Trajectories, params: ppjax.BallParams, leads, plane=None, spin=None) -> tuple:
+    """The hit loss's batch (`_losses.HitLoss`): the captures up to each reference crossing (prepared, on the
+    plane of `planes_for`), at each lead the capture nearest that lead before the crossing (within half a lead
+    bin, `LEAD_TOL`), and the crossing. A trajectory without a crossing keeps its row, with nothing scored."""
+    planes, reason = planes_for(traj, params, plane)
+    ref, last = reference_crossings(traj, planes)
+    last = np.where(reason == "", last, -1)
+    cols = np.arange(traj.t.shape[1])
+    mask = traj.mask & (cols[None, :] <= last[:, None])
+    lead = np.where(mask, np.nan_to_num(ref[:, 3:4]) - traj.t, np.inf)  # (N, T) lead of each capture
+    dist = np.abs(lead[:, :, None] - np.asarray(leads, np.float64)[None, None, :])  # (N, T, L)
+    index = np.argmin(dist, axis=1)
+    use = np.take_along_axis(dist, index[:, None, :], axis=1)[:, 0] <= LEAD_TOL
+    spin = np.zeros((len(traj), 3)) if spin is None else np.nan_to_num(np.asarray(spin, np.float64))
+    prepared = ppjax.prepare(traj.t, np.where(mask[..., None], traj.pos, 0.0), mask, planes, spin=spin)
+    return prepared, jnp.asarray(index), jnp.asarray(np.nan_to_num(ref[:, :3])), jnp.asarray(use)
+
+
+LEAD_TOL = 0.025  # [s]: half the 0.05 s lead bins of `ppjax evaluate`
+
+
+def _fit_hits(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
+    """Coefficients (and noise levels) fitted to the fused hitting point's error at `o.leads` through the
+    tracker with the model file's settings and the set's measured spin: Gauss-Newton, forward-mode Jacobian."""
+    config = p.filter_config
+    batch = hit_batch(p.fit_set, p.params0, o.leads, o.plane, p.fit_set.spin)
+    n_scored = int(np.asarray(batch[3]).sum())
+    if n_scored == 0:
+        raise ValueError(f"loss='hit': no capture at the leads {o.leads} s before a crossing of the plane")
+    say(f"hit loss: {n_scored} predictions at leads {', '.join(f'{x:g}' for x in o.leads)} s")
+    prob = HitLoss(
+        base=p.params0,
+        config=config,
+        scales=p.scales,
+        specs=p.specs,
+        robust=o.robust,
+        delta=o.delta,
+        **p.prior,
+    )
+    n_obs = 3 * n_scored
+    u, (loss0, loss1), hist, (info, scores, scale) = _solve.hit_gauss_newton(
+        prob, p.u0, batch, o.polish, progress=progress, n_obs=n_obs
+    )
+    p.history += [("polish",) + h for h in hist]
+    data_term = lambda u, loss: loss - float(prob.prior_loss(u))  # noqa: E731  (the data part, as reported)
+
+    def evaluate(u):
+        params, config = prob.apply(u)
+        return params, config, data_term(u, float(_solve._loss_u(prob, u, batch))) / n_obs
+
+    params, config = prob.apply(u)
+    return _Optimum(
+        u=u,
+        info=info,
+        scores=scores,
+        scale=max(scale, 1.0),
+        used=np.ones(len(p.fd), bool),
+        loss_before=data_term(p.u0, loss0) / n_obs,
+        loss_after=data_term(u, loss1) / n_obs,
         n_bounced=-1,
         params=params,
         config=config,
@@ -842,7 +945,7 @@ def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.nd
     if result.config is not None:
         fitted = {n: getattr(result.config, n) for n in p.free if n in NOISE_BOUNDS}
         fitted_filter = dataclasses.replace(fitted_filter, **fitted)
-    search = tuple(n for n in o.noise if not (o.loss == "nll" and n in p.free))
+    search = tuple(n for n in o.noise if not (o.loss != "fit" and n in p.free))
     if search:
         # The trajectories left out by `trim` are masked rather than dropped: one shape, one compile.
         fit_set_used = dataclasses.replace(p.fit_set, mask=p.fit_set.mask & used[:, None])

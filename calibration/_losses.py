@@ -193,3 +193,60 @@ class EKFLikelihood(_Prior):
 
     def total_loss(self, u, batch):
         return jnp.sum(self.per_traj_loss(u, batch)) + self.prior_loss(u)
+
+
+class HitLoss(_Prior):
+    """The hitting-point loss: the fused prediction `H_bar` of the tracker (`ppjax.track_prepared`, the
+    model's coefficients and filter settings) at chosen leads before each trajectory's reference crossing,
+    against that crossing:
+
+        F = sum_i sum_{leads} rho(|H_bar_i(lead) - x_ref_i| / hit_std)  +  the coefficients' prior
+
+    with `rho` per axis (x, y, z) as in the trajectory fit. The filter's noise levels may be free too. No
+    nuisance: the filter estimates the states itself. `batch` = `(prepared, index, ref, use)`: the
+    `ppjax.Batch` of the captures up to the crossing, (N, L) the capture at each lead, (N, 3) the reference
+    crossing, (N, L) where a lead has a capture.
+    """
+
+    base: ppjax.BallParams = None
+    config: ppjax.FilterConfig = None
+    hit_std: float = eqx.field(static=True, default=0.01)  # [m]: the residuals' unit
+    robust: str = eqx.field(static=True, default="huber")
+    delta: float = eqx.field(static=True, default=3.0)
+
+    def apply(self, u):
+        return apply_values(self.base, self.config, values_from_u(self.specs, self.scales, u))
+
+    def residuals(self, u, batch):
+        """`(z (N, 3 L), valid (N, L))`: the error at each lead in units of `hit_std`, 0 where not scored."""
+        prepared, index, ref, use = batch
+        params, config = self.apply(u)
+        steps = ppjax.track_prepared(params, prepared, config=config).steps
+        hit = jnp.take_along_axis(steps.hit[..., :3], index[..., None], axis=1)  # (N, L, 3)
+        valid = jnp.take_along_axis(steps.hit_valid, index, axis=1) & use
+        hit = jnp.where(valid[..., None], hit, ref[:, None, :])  # an invalid prediction may be NaN
+        z = (hit - ref[:, None, :]) / self.hit_std
+        return z.reshape(z.shape[0], -1), valid
+
+    def per_traj_loss(self, u, batch):
+        z, _ = self.residuals(u, batch)
+        return jnp.sum(rho(z, self.robust, self.delta), axis=-1)
+
+    def total_loss(self, u, batch):
+        return jnp.sum(self.per_traj_loss(u, batch)) + self.prior_loss(u)
+
+    def blocks(self, u, batch):
+        """Per-trajectory Gauss-Newton blocks, the Jacobian by forward mode (one tangent per coefficient: far
+        cheaper to compile than reverse mode through the filter). **Returns:** `(A (N, k, k), g (N, k), loss
+        (N,), z (N, 3 L))`, IRLS-weighted."""
+
+        def res(x):
+            z = self.residuals(x, batch)[0]
+            return z, z
+
+        jac, z = jax.jacfwd(res, has_aux=True)(u)  # (N, 3 L, k), (N, 3 L)
+        w = irls_weight(z, self.robust, self.delta)
+        jw = jac * w[..., None]  # (N, 3 L, k)
+        a = jnp.einsum("nrk,nrl->nkl", jac, jw)
+        g = jnp.einsum("nrk,nr->nk", jw, z)
+        return a, g, jnp.sum(rho(z, self.robust, self.delta), axis=-1), z

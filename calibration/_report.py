@@ -84,7 +84,9 @@ def format_report(res) -> str:
             f"{rel_s:>8}  {_num(c.sigma_laplace):>9} {_num(c.sigma_robust):>9} {prior:>17}  {flag}"
         )
     lines.append("")
-    unit = "per residual (noise units)" if res.loss == "fit" else "per capture coordinate (-loglik)"
+    unit = {"fit": "per residual (noise units)", "hit": "per hitting-point coordinate (cm units)"}.get(
+        res.loss, "per capture coordinate (-loglik)"
+    )
     lines.append(f"loss {unit}: before {res.loss_before:.6g} -> after {res.loss_after:.6g}")
     if res.noise:
         levels = ", ".join(

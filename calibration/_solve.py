@@ -2,7 +2,9 @@
 optimum.
 
 The jitted pieces take the loss object (an `eqx.Module`: arrays traced, settings static) as an argument, so
-one compilation serves every fit with the same shapes and settings.
+one compilation serves every fit with the same shapes and settings. Adam runs as `lax.fori_loop` (in chunks, so
+that the progress shows between them) and Levenberg-Marquardt as one `lax.while_loop`, its damping retries
+inside: no host round trip per step.
 """
 
 from __future__ import annotations
@@ -32,9 +34,16 @@ def schedule(steps: int, lr: float, warmup_frac: float = 0.05, end_frac: float =
     )
 
 
-@eqx.filter_jit
-def _fit_value_and_grad(prob, u, nu, batch):
-    return jax.value_and_grad(lambda x: prob.total_loss(x[0], x[1], batch))((u, nu))
+def fit_total(x, args):
+    """The trajectory fit's loss of `x = (u, nu)`, `args = (prob, batch)` (a function of arrays, for `adam`)."""
+    prob, batch = args
+    return prob.total_loss(x[0], x[1], batch)
+
+
+def nll_total(u, args):
+    """The EKF likelihood's loss of `u`, `args = (prob, batch)`."""
+    prob, batch = args
+    return prob.total_loss(u, batch)
 
 
 @eqx.filter_jit
@@ -48,12 +57,36 @@ def _nll_value_and_grad(prob, u, batch):
 
 
 @eqx.filter_jit
-def _nll_loss(prob, u, batch):
+def _loss_u(prob, u, batch):
     return prob.total_loss(u, batch)
 
 
+@eqx.filter_jit
+def _adam_chunk(loss, args, carry, n, size: int, steps: int, lr: float, factors):
+    """`n` (traced, at most `size`) Adam steps compiled as one loop: `carry = (x, opt_state, best_loss,
+    best_x)`; **returns** the carry and the (size,) losses, each at the iterate before its update (NaN past
+    `n`). `n` is traced so that every chunk, and the last evaluation, share one compilation."""
+    opt = optax.adam(schedule(steps, lr))
+    value_and_grad = jax.value_and_grad(loss)
+
+    def one(i, c):
+        (x, state, best, best_x), values = c
+        value, grad = value_and_grad(x, args)
+        better = jnp.isfinite(value) & (value < best)
+        best = jnp.where(better, value, best)
+        best_x = jax.tree.map(lambda a, b: jnp.where(better, a, b), x, best_x)
+        updates, state = opt.update(grad, state, x)
+        if factors is not None:
+            updates = jax.tree.map(lambda u, f: u * f, updates, factors)
+        return (optax.apply_updates(x, updates), state, best, best_x), values.at[i].set(value)
+
+    values = jnp.full((size,), jnp.nan, carry[2].dtype)
+    return jax.lax.fori_loop(0, n, one, (carry, values))
+
+
 def adam(
-    value_and_grad,
+    loss,
+    args,
     x0,
     steps: int,
     lr: float,
@@ -63,7 +96,11 @@ def adam(
     label: str = "adam",
     factors=None,
 ):
-    """`steps` Adam updates of the pytree `x0` on `value_and_grad(x) -> (loss, grad)`.
+    """`steps` Adam updates of the pytree `x0` on `loss(x, args) -> scalar`, compiled.
+
+    `loss` is a module-level function and `args` a pytree of arrays and modules (the loss object and the
+    batch), so one compilation serves every fit with the same shapes and settings. The steps run as a
+    `lax.fori_loop` in chunks of 5% of them, the progress printed between chunks.
 
     `factors`: a pytree like `x0` of numbers that scale each leaf's learning rate (None: all 1). The
     trajectory fit moves its nuisances at a tenth of the coefficients' rate: Adam's normalised steps have
@@ -71,39 +108,36 @@ def adam(
     where full-size steps would only add jitter.
 
     **Returns:** `(x, history)`: the iterate with the lowest loss seen (Adam does not decrease monotonically)
-    and `[(step, loss / n_obs, elapsed_s), ...]`.
+    and `[(step, loss / n_obs, elapsed_s), ...]` every 5% of the steps.
     """
-    opt = optax.adam(schedule(steps, lr))
-    state = opt.init(x0)
-
-    @jax.jit
-    def update(x, state, grad):
-        updates, state = opt.update(grad, state, x)
-        if factors is not None:
-            updates = jax.tree.map(lambda u, f: u * f, updates, factors)
-        return optax.apply_updates(x, updates), state
-
-    x = x0
-    best, best_x = np.inf, x0
+    state = optax.adam(schedule(steps, lr)).init(x0)
+    x0 = jax.tree.map(jnp.asarray, x0)
+    carry = (x0, state, jnp.asarray(jnp.inf, jax.tree.leaves(x0)[0].dtype), x0)
     history = []
     start = time.perf_counter()
     every = max(1, steps // 20)
-    for i in range(steps + 1):
-        value, grad = value_and_grad(x)
-        value = float(value)
-        if np.isfinite(value) and value < best:
-            best, best_x = value, x
-        if i % every == 0 or i == steps:
-            elapsed = time.perf_counter() - start
-            history.append((i, value / n_obs, elapsed))
-            if progress:
-                progress(f"{label} {i:5d}/{steps}  loss {value / n_obs:.6g}  {elapsed:7.1f} s")
-        if i == steps:
-            break
-        if not np.isfinite(value):
-            raise FloatingPointError(f"{label}: the loss became {value} at step {i}; lower the learning rate")
-        x, state = update(x, state, grad)
-    return best_x, history
+
+    def record(i, value):
+        elapsed = time.perf_counter() - start
+        history.append((i, value / n_obs, elapsed))
+        if progress:
+            progress(f"{label} {i:5d}/{steps}  loss {value / n_obs:.6g}  {elapsed:7.1f} s")
+
+    for i in range(0, steps, every):
+        n = min(every, steps - i)
+        carry, values = _adam_chunk(loss, args, carry, jnp.asarray(n), every, steps, lr, factors)
+        values = np.asarray(values)[:n]
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raise FloatingPointError(
+                f"{label}: the loss became {values[bad[0]]} at step {i + bad[0]}; lower the learning rate"
+            )
+        record(i, float(values[0]))
+    x, _, best, best_x = carry
+    last = _adam_chunk(loss, args, carry, jnp.asarray(1), every, steps, lr, factors)  # the value at x
+    value = float(last[1][0])
+    record(steps, value)
+    return (x if np.isfinite(value) and value < float(best) else best_x), history
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -127,6 +161,17 @@ def _prior_blocks(prob, u):
     return prob.prior_blocks(u)
 
 
+def _damped_solve(s, r, diag_a, lam):
+    """The damped Gauss-Newton step `-(s + diag(lam diag_a + floor))^-1 r` of the coefficients.
+
+    Marquardt damping, and a floor relative to the best-determined direction: a coefficient the data (nearly)
+    cannot see must not be thrown to the edge of its range by a stray gradient (a trial step that makes a
+    trajectory bounce, say); in the unconstrained coordinates every coefficient is O(1), so one floor fits all.
+    """
+    floor = 1e-6 * jnp.max(jnp.abs(jnp.diagonal(s))) + 1e-12
+    return -jnp.linalg.solve(s + jnp.diag(lam * diag_a + floor), r)
+
+
 @jax.jit
 def _lm_direction(blocks, lam, prior_a, prior_g):
     """The damped Gauss-Newton step `(du, dnu)` from the per-trajectory blocks (Schur complement on `nu`) and
@@ -139,20 +184,15 @@ def _lm_direction(blocks, lam, prior_a, prior_g):
     if k == 0:
         return jnp.zeros((0,), gu.dtype), -cinv_g
     s = jnp.sum(a - b @ cinv_bt, axis=0) + prior_a
-    # Marquardt damping, and a floor relative to the best-determined direction: a coefficient the data (nearly)
-    # cannot see must not be thrown to the edge of its range by a stray gradient (a trial step that makes a
-    # trajectory bounce, say); in the unconstrained coordinates every coefficient is O(1), so one floor fits all.
-    diag_a = jnp.diagonal(jnp.sum(a, axis=0) + prior_a)
-    floor = 1e-6 * jnp.max(jnp.abs(jnp.diagonal(s))) + 1e-12
-    s = s + jnp.diag(lam * diag_a + floor)
     r = jnp.sum(gu - jnp.einsum("nkd,nd->nk", b, cinv_g), axis=0) + prior_g
-    du = -jnp.linalg.solve(s, r)
+    du = _damped_solve(s, r, jnp.diagonal(jnp.sum(a, axis=0) + prior_a), lam)
     dnu = -(cinv_g + jnp.einsum("ndk,k->nd", cinv_bt, du))
     return du, dnu
 
 
 def _damped_descent(x, loss_of, linearise, iters: int, *, progress, n_obs, tol: float, label: str):
-    """The damping loop both polishes share: `linearise(x)` gives `propose(lam)`, the trial point for damping
+    """The damping loop of the Newton polish (host-side: its Hessian comes from differences of the jitted
+    gradient, see `FD_STEP`): `linearise(x)` gives `propose(lam)`, the trial point for damping
     `lam` (None where its system is singular); `lam` grows 10x until a trial does not raise the loss (12 tries)
     and shrinks 10x after each accepted step; stops on a relative decrease below `tol`.
 
@@ -187,6 +227,85 @@ def _damped_descent(x, loss_of, linearise, iters: int, *, progress, n_obs, tol: 
     return x, loss, history
 
 
+# The damping of Levenberg-Marquardt: it starts at LAM0, grows 10x after a rejected trial (MAX_TRIES per
+# step) and shrinks 10x, down to LAM_MIN, after an accepted one.
+LAM0, LAM_MIN, MAX_TRIES = 1e-3, 1e-9, 12
+
+
+def _damped_loop(loss_of, linearise, propose, x, iters: int, tol: float):
+    """Levenberg-Marquardt's damping as one `lax.while_loop` (a JAX function, for use under `jit`): at each step
+    `lin = linearise(x)`, then trials `propose(x, lin, lam)` with the damping growing 10x until one does not
+    raise `loss_of` (`MAX_TRIES`, an inner loop); it shrinks 10x after an accepted step. Stops when no trial is
+    accepted or on a relative decrease below `tol`.
+
+    **Returns:** `(x, loss, losses)`: `losses` (iters,) the loss after each accepted step, NaN after the last.
+    """
+
+    def step(carry):
+        i, x, loss, lam, _, losses = carry
+        lin = linearise(x)
+
+        def trial(c):
+            tries, lam, _, _, _ = c
+            tx = propose(x, lin, lam)
+            new = loss_of(tx)
+            ok = jnp.isfinite(new) & (new <= loss)
+            return tries + 1, jnp.where(ok, lam, 10.0 * lam), ok, tx, new
+
+        first = (0, lam, jnp.asarray(False), x, loss)
+        _, lam, ok, tx, new = jax.lax.while_loop(lambda c: (c[0] < MAX_TRIES) & ~c[2], trial, first)
+        decrease = (loss - new) / jnp.maximum(jnp.abs(loss), 1e-300)
+        keep = lambda a, b: jax.tree.map(lambda p, q: jnp.where(ok, p, q), a, b)  # noqa: E731
+        losses = losses.at[i].set(keep(new, jnp.nan))
+        lam = keep(jnp.maximum(lam / 10.0, LAM_MIN), lam)
+        return i + 1, keep(tx, x), keep(new, loss), lam, ~ok | (decrease < tol), losses
+
+    loss = loss_of(x)
+    init = (
+        0,
+        x,
+        loss,
+        jnp.asarray(LAM0, loss.dtype),
+        jnp.asarray(False),
+        jnp.full((iters,), jnp.nan, loss.dtype),
+    )
+    _, x, loss, _, _, losses = jax.lax.while_loop(lambda c: (c[0] < iters) & ~c[4], step, init)
+    return x, loss, losses
+
+
+def _history(losses, iters: int, start: float, n_obs, progress, label: str) -> list:
+    """A compiled loop's `[(step, loss / n_obs, elapsed_s), ...]` (the elapsed time of the whole loop: it ran
+    as one program), printed to `progress`."""
+    losses = np.asarray(losses)
+    elapsed = time.perf_counter() - start
+    history = []
+    for i, value in enumerate(losses[np.isfinite(losses)]):
+        history.append((i + 1, float(value) / n_obs, elapsed))
+        if progress:
+            progress(f"{label} {i + 1:3d}/{iters}  loss {value / n_obs:.6g}  {elapsed:7.1f} s")
+    return history
+
+
+@eqx.filter_jit
+def _lm_loop(prob, u, nu, batch, iters: int, fix_u: bool, tol):
+    """Levenberg-Marquardt on the trajectory fit, compiled (`_damped_loop`); **returns** `((u, nu), loss,
+    losses)`."""
+
+    def linearise(x):
+        blocks = prob.blocks(x[0], x[1], batch)[:5]
+        prior_a, prior_g = prob.prior_blocks(x[0])
+        if fix_u:
+            blocks = (blocks[0][:, :0, :0], blocks[1][:, :0, :], blocks[2], blocks[3][:, :0], blocks[4])
+            prior_a, prior_g = prior_a[:0, :0], prior_g[:0]
+        return blocks, prior_a, prior_g
+
+    def propose(x, lin, lam):
+        du, dnu = _lm_direction(lin[0], lam, *lin[1:])
+        return (x[0] if fix_u else x[0] + du, x[1] + dnu)
+
+    return _damped_loop(lambda x: prob.total_loss(x[0], x[1], batch), linearise, propose, (u, nu), iters, tol)
+
+
 def levenberg_marquardt(
     prob,
     u,
@@ -200,34 +319,57 @@ def levenberg_marquardt(
     tol: float = 1e-10,
     label: str = "gauss-newton",
 ):
-    """Up to `iters` Levenberg-Marquardt steps on (u, nu) (nu only with `fix_u`); stops on a relative decrease
-    below `tol`. **Returns:** `(u, nu, loss, history)`."""
+    """Up to `iters` Levenberg-Marquardt steps on (u, nu) (nu only with `fix_u`), compiled (`_lm_loop`): the
+    damping `lam` grows 10x until a trial does not raise the loss (12 tries) and shrinks 10x after each accepted
+    step; stops when no trial is accepted or on a relative decrease below `tol`.
 
-    def linearise(x):
-        u, nu = x
-        blocks = _blocks(prob, u, nu, batch)
-        prior_a, prior_g = _prior_blocks(prob, u)
-        if fix_u:
-            blocks = (blocks[0][:, :0, :0], blocks[1][:, :0, :], blocks[2], blocks[3][:, :0], blocks[4])
-            prior_a, prior_g = prior_a[:0, :0], prior_g[:0]
+    **Returns:** `(u, nu, loss, history)`, the history `[(step, loss / n_obs, elapsed_s), ...]` (the elapsed
+    time of the whole loop: it runs as one program)."""
+    start = time.perf_counter()
+    tol = jnp.asarray(tol, jnp.result_type(float))  # traced: the two polishes share one compilation
+    (u, nu), loss, losses = _lm_loop(prob, u, nu, batch, int(iters), bool(fix_u), tol)
+    return u, nu, float(loss), _history(losses, iters, start, n_obs, progress, label)
 
-        def propose(lam):
-            du, dnu = _lm_direction(blocks[:5], lam, prior_a, prior_g)
-            return (u if fix_u else u + du, nu + dnu)
 
-        return propose
+# ---------------------------------------------------------------------------------------------------------------
+# Gauss-Newton on the hitting-point loss (no nuisances: the filter estimates the states)
 
-    (u, nu), loss, history = _damped_descent(
-        (u, nu),
-        lambda x: _fit_loss(prob, x[0], x[1], batch),
-        linearise,
-        iters,
-        progress=progress,
-        n_obs=n_obs,
-        tol=tol,
-        label=label,
-    )
-    return u, nu, loss, history
+
+@eqx.filter_jit
+def _hit_loop(prob, u, batch, iters: int, tol):
+    """Levenberg-Marquardt on the hit loss, compiled, and its Gauss-Newton blocks at the result (one program:
+    the forward-mode Jacobian through the filter compiles once). **Returns:** `(u, loss_start, loss, losses,
+    blocks)`."""
+
+    def linearise(u):
+        a, g, _, _ = prob.blocks(u, batch)
+        prior_a, prior_g = prob.prior_blocks(u)
+        return jnp.sum(a, axis=0) + prior_a, jnp.sum(g, axis=0) + prior_g
+
+    def propose(u, lin, lam):
+        return u + _damped_solve(lin[0], lin[1], jnp.diagonal(lin[0]), lam)
+
+    loss_of = lambda u: prob.total_loss(u, batch)  # noqa: E731
+    loss0 = loss_of(u)
+    u, loss, losses = _damped_loop(loss_of, linearise, propose, u, iters, tol)
+    return u, loss0, loss, losses, prob.blocks(u, batch)
+
+
+def hit_gauss_newton(prob, u, batch, iters: int, *, progress=None, n_obs=1, tol=1e-10, label="gauss-newton"):
+    """Up to `iters` Levenberg-Marquardt steps on the hit loss (`_hit_loop`).
+
+    **Returns:** `(u, (loss_start, loss), history, (info (k, k), scores (N, k), scale))`: the losses (prior
+    included) at the start and the end, the Gauss-Newton information of the data term at `u`, the
+    per-trajectory scores and the residual variance factor (as `fit_curvature`'s)."""
+    start = time.perf_counter()
+    tol = jnp.asarray(tol, u.dtype)
+    u, loss0, loss, losses, (a, g, _, z) = _hit_loop(prob, u, batch, int(iters), tol)
+    a, g, z = np.asarray(a), np.asarray(g), np.asarray(z)
+    w = np.asarray(_irls(prob, jnp.asarray(z)))
+    n_res = int(np.asarray(batch[3]).sum()) * 3
+    scale = float(np.sum(w * z**2)) / max(n_res - u.shape[0], 1)
+    history = _history(losses, iters, start, n_obs, progress, label)
+    return u, (float(loss0), float(loss)), history, (a.sum(axis=0), g, scale)
 
 
 @eqx.filter_jit
@@ -350,7 +492,7 @@ def newton(prob, u, batch, iters: int, *, progress=None, n_obs=1, tol=1e-10, lab
 
     return _damped_descent(
         u,
-        lambda u: _nll_loss(prob, u, batch),
+        lambda u: _loss_u(prob, u, batch),
         linearise,
         iters,
         progress=progress,

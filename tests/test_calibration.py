@@ -12,6 +12,7 @@ import json
 import math
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -406,3 +407,99 @@ def test_worse_fit_writes_the_starting_file(recovery, tmp_path):
     assert mixed.save(tmp_path / "c.json") == "coefficients"
     assert float(ppjax.load_params(tmp_path / "c.json").k_d) == pytest.approx(float(recovery.params.k_d))
     assert float(ppjax.load_config(tmp_path / "c.json").meas_std) == pytest.approx(0.001)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The hitting-point loss
+
+HIT_TRUTH = params_from_dict(TRUTH)
+HIT_LEADS = (0.1, 0.2, 0.3)
+
+
+@pytest.fixture(scope="module")
+def hit_set(synthetic):
+    return synthetic.select(np.arange(4))  # the tracker estimates the spin: no measured spin in the set
+
+
+def test_hit_batch_scores_the_capture_nearest_each_lead(hit_set):
+    from calibration._fit import LEAD_TOL, hit_batch
+
+    prepared, index, ref, use = hit_batch(hit_set, HIT_TRUTH, HIT_LEADS)
+    index, ref, use = np.asarray(index), np.asarray(ref), np.asarray(use)
+    np.testing.assert_array_equal(ref, hit_set.true_hit[:, :3])  # a synthetic set's truth is the reference
+    assert use.all()
+    for i in range(len(hit_set)):
+        lead = hit_set.true_hit[i, 3] - hit_set.t[i, index[i]]
+        assert np.all(np.abs(lead - np.asarray(HIT_LEADS)) <= LEAD_TOL)
+        after = hit_set.t[i] >= hit_set.true_hit[i, 3]
+        assert not np.asarray(prepared.mask)[i][
+            after
+        ].any()  # the tracker sees the captures before the crossing
+    with pytest.raises(ValueError, match="leads"):
+        calibration.fit(hit_set, loss="hit", leads="0.1,-0.2")
+
+
+def _hit_problem(hit_set, free=("k_d", "e_z")):
+    from calibration._fit import hit_batch
+    from calibration._losses import HitLoss
+
+    params = HIT_TRUTH.astype(jnp.float64)
+    start = {n: float(getattr(params, n)) for n in free}
+    coefs = _coeffs.make_coefficients(free, start)
+    prob = HitLoss(
+        base=params,
+        config=ppjax.FilterConfig().astype(jnp.float64),
+        scales=jnp.asarray([c.scale for c in coefs]),
+        specs=tuple(c.spec for c in coefs),
+    )
+    u = jnp.asarray(_coeffs.u_from_values(coefs, start)) + jnp.asarray([0.1, -0.05])
+    return prob, u, hit_batch(hit_set, params, HIT_LEADS)
+
+
+@pytest.mark.slow  # forward mode through the whole tracker: minutes to compile on two cores
+def test_hit_loss_gradient_matches_central_differences(hit_set):
+    from calibration import _solve
+
+    with jax.enable_x64(True):
+        prob, u, batch = _hit_problem(hit_set)
+        # J^T psi(z): the data term's gradient, forward mode (no prior in this problem)
+        _, g, _, _ = eqx.filter_jit(lambda p, u, b: p.blocks(u, b))(prob, u, batch)
+        grad = np.asarray(g).sum(axis=0)
+        h = 1e-5
+        fd = []
+        for j in range(u.shape[0]):
+            e = jnp.zeros_like(u).at[j].set(h)
+            lp, lm = (float(_solve._loss_u(prob, u + s * e, batch)) for s in (1, -1))
+            fd.append((lp - lm) / (2 * h))
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+    assert np.abs(grad).min() > 0  # both coefficients move the prediction
+
+
+@pytest.mark.slow  # a full fit through the tracker
+def test_hit_loss_recovers_drag_and_restitution(hit_set):
+    init = dataclasses.replace(HIT_TRUTH, k_d=HIT_TRUTH.k_d * 1.2, e_z=HIT_TRUTH.e_z * 0.95)
+    res = calibration.fit(hit_set, init=init, loss="hit", free="k_d,e_z", noise=None, polish=8)
+    for name in ("k_d", "e_z"):
+        c = res.coefficients[name]
+        truth = float(getattr(HIT_TRUTH, name))
+        assert abs(c.after - truth) < 0.5 * abs(c.before - truth), (name, c.before, c.after)
+    assert res.loss_after < res.loss_before
+    before = calibration.hit_errors(init, hit_set)
+    after = calibration.hit_errors(res.params, hit_set)
+    assert np.nanmedian(after.pos_pre) < np.nanmedian(before.pos_pre)
+
+
+def test_cli_options_are_the_fit_options():
+    from calibration.__main__ import _PASSED, build_parser
+    from calibration._fit import FitOptions
+
+    args = build_parser().parse_args(
+        ["fit", "in.npz", "--out", "p.json", "--loss", "hit", "--leads", "0.1,0.25"]
+    )
+    opts = FitOptions(**{kw: getattr(args, dest) for kw, dest in _PASSED.items()}).checked()
+    assert opts.loss == "hit" and opts.leads == (0.1, 0.25)
+    assert (
+        opts.steps == 300 and opts.polish == 20 and opts.noise == ("meas_std", "accel_std", "rebound_vel_std")
+    )
+    with pytest.raises(ValueError, match="loss must be one of"):
+        FitOptions(loss="hitting").checked()
