@@ -63,6 +63,9 @@ def run_set(key: str, args, say) -> dict | None:
     for k, test_idx in enumerate(folds):
         train, test = traj.select(np.setdiff1d(np.arange(n), test_idx)), traj.select(test_idx)
         common = dict(init=frame, free=free, noise=None, holdout=0.0, plane=plane, polish=args.polish)
+        common["prior_weight"] = (
+            args.prior_weight if args.prior_weight == "auto" else float(args.prior_weight)
+        )
         models = {"initial": params0}
         for loss in ("fit", "hit"):
             tic = time.perf_counter()
@@ -78,15 +81,15 @@ def run_set(key: str, args, say) -> dict | None:
             errs[label].append(_pad(e, width, np.nan))
         leads.append(_pad(lead, width, np.nan))
     lead = np.concatenate(leads)
-    v = summarise(
-        f"{args.folds}-fold", lead, *(np.concatenate(errs[c]) for c in ("initial", "fit", "hit")), n
-    )
+    e0, e1, e2 = (np.concatenate(errs[c]) for c in ("initial", "fit", "hit"))
+    v = summarise(f"{args.folds}-fold", lead, e0, e1, n, e2)  # its "coefficients" column: the hit loss
     return {
         "set": key,
         "n": n,
         "folds": args.folds,
         "free": free,
         "leads_fitted": list(args.leads),
+        "prior_weight": args.prior_weight,
         "lead_times": list(v.lead_times),
         "n_captures": list(v.n_captures),
         "median_error_m": {"initial": list(v.initial), "fit": list(v.fitted), "hit": list(v.coefficients)},
@@ -118,6 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--polish", type=int, default=20)
     ap.add_argument("--leads", type=lambda s: tuple(float(x) for x in s.split(",")), default=(0.1, 0.2, 0.3))
+    ap.add_argument("--prior-weight", default="auto", help="the fits' prior weight (default auto)")
     ap.add_argument("--out", help="JSON of the results")
     args = ap.parse_args(argv)
     say = lambda line: print(line, flush=True)  # noqa: E731

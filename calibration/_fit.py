@@ -215,7 +215,16 @@ def parse_leads(leads) -> tuple[float, ...]:
 
 
 def _effective_prior_weight(prob, u, nu, batch, n_obs: int) -> float:
-    """The weight of the prior against the trajectory fit's data term, from the data at `(u, nu)`.
+    """The weight of the prior against the trajectory fit's data term, from the data at `(u, nu)`
+    (`_prior_weight_of` of its curvature)."""
+    info, scores, scale, _ = _solve.fit_curvature(prob, u, nu, batch, n_obs)
+    used = np.asarray(batch[6]) > 0
+    return _prior_weight_of(np.asarray(info), np.asarray(scores)[used], scale)
+
+
+def _prior_weight_of(info: np.ndarray, scores: np.ndarray, scale: float) -> float:
+    """The weight of the prior against a data term of curvature `info`, per-trajectory scores `scores` and
+    residual variance factor `scale`.
 
     The data term counts every residual as independent at the assumed noise. On real data the residuals are
     larger (the variance factor `scale`) and correlated within a trajectory (the model is imperfect), so the
@@ -223,10 +232,8 @@ def _effective_prior_weight(prob, u, nu, batch, n_obs: int) -> float:
     measures by how much. The weight is `scale` times the median of that ratio over the coefficients (at
     least 1): the prior then weighs against the information the data actually carry.
     """
-    info, scores, scale, _ = _solve.fit_curvature(prob, u, nu, batch, n_obs)
-    used = np.asarray(batch[6]) > 0
-    k = np.asarray(info).shape[0]
-    sig_l, sig_r, _, _ = _uncertainty(np.asarray(info), np.asarray(scores)[used], scale, np.ones(k))
+    k = info.shape[0]
+    sig_l, sig_r, _, _ = _uncertainty(info, scores, scale, np.ones(k))
     ok = np.isfinite(sig_l) & np.isfinite(sig_r) & (sig_l > 0)
     ratio = float(np.median((sig_r[ok] / sig_l[ok]) ** 2)) if ok.any() else 1.0
     return max(1.0, scale * max(1.0, ratio))
@@ -804,10 +811,21 @@ def _fit_hits(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
         **p.prior,
     )
     n_obs = 3 * n_scored
-    u, (loss0, loss1), hist, (info, scores, scale) = _solve.hit_gauss_newton(
-        prob, p.u0, batch, o.polish, progress=progress, n_obs=n_obs
-    )
+
+    def polish(prob, u):
+        return _solve.hit_gauss_newton(prob, u, batch, o.polish, progress=progress, n_obs=n_obs)
+
+    u, (loss0, loss1), hist, (info, scores, scale) = polish(prob, p.u0)
+    loss_before = (loss0 - float(prob.prior_loss(p.u0))) / n_obs
     p.history += [("polish",) + h for h in hist]
+    if o.prior_weight == "auto" and len(p.free):
+        # As the trajectory fit's: the residuals' variance and their correlation within a trajectory (three
+        # leads of one track share its errors) at the fit, then the polish again under that weight.
+        p.weight0 = _prior_weight_of(info, scores, scale)
+        prob = eqx.tree_at(lambda q: q.prior_scale, prob, math.sqrt(p.weight0) / p.prior_std)
+        say(f"prior weight {p.weight0:.3g} (residual variance x correlation inflation)")
+        u, (_, loss1), hist, (info, scores, scale) = polish(prob, u)
+        p.history += [("polish",) + h for h in hist]
     data_term = lambda u, loss: loss - float(prob.prior_loss(u))  # noqa: E731  (the data part, as reported)
 
     def evaluate(u):
@@ -821,7 +839,7 @@ def _fit_hits(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
         scores=scores,
         scale=max(scale, 1.0),
         used=np.ones(len(p.fd), bool),
-        loss_before=data_term(p.u0, loss0) / n_obs,
+        loss_before=loss_before,
         loss_after=data_term(u, loss1) / n_obs,
         n_bounced=-1,
         params=params,
