@@ -146,11 +146,12 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "held-out check of the fitted file against the starting one: k-fold below 60 trajectories, "
         "else the --holdout split (auto, default), or none",
     )
-    f.add_argument(
+    _choice(
+        f,
         "--fusion",
-        choices=("fit", "keep"),
-        default="fit",
-        help="the fusion's memory (fusion_forget, fusion_lag): chosen on the fitting trajectories by the fused "
+        ("fit", "keep"),
+        "fit",
+        "the fusion's memory (fusion_forget, fusion_lag): chosen on the fitting trajectories by the fused "
         "against the unfiltered hitting-point error (fit, default), or the starting file's (keep)",
     )
     f.add_argument(
