@@ -141,6 +141,7 @@ def test_holdout_error_improves_and_report_is_complete(recovery, tmp_path):
     assert float(loaded.a3) == pytest.approx(0.008)  # frozen coefficients stay as they were
 
 
+@pytest.mark.slow  # two fits
 def test_flags_rebound_terms_without_bounces_and_spin_terms_without_spin(synthetic):
     # Only the flight before the bounce, and no spin known or fitted: the rebound coefficients cannot be seen,
     # and with the spin held at zero k_m has nothing to act on.
@@ -334,6 +335,7 @@ def no_spin():
     return generate(10, seed=4, noise_m=0.002, spin_max=0.0)
 
 
+@pytest.mark.slow  # a full MAP fit
 def test_prior_holds_an_unidentifiable_coefficient(no_spin):
     init = params_from_dict({"b1": -0.6, "b2": 0.9})
     kw = dict(
@@ -379,28 +381,40 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     assert "held-out check (5-fold, 15 trajectories)" in text and "not worse" in text
 
 
-def test_worse_fit_writes_the_starting_file(recovery, tmp_path):
-    # The rule: a fitted score above the starting one is worse; then the starting file is written (--force: the
-    # fitted one).
+def _scored(**errors):
+    """A held-out check from per-capture errors at five leads (the 0.45 s bin is outside the rule)."""
     from calibration._validate import summarise
 
     lead = np.array([[0.05, 0.1, 0.2, 0.3, 0.45]])
-    good, bad = np.array([[0.01, 0.02, 0.03, 0.04, 0.5]]), np.array([[0.01, 0.02, 0.03, 0.05, 0.01]])
-    v = summarise("holdout", lead, good, bad, 1)
-    assert v.worse and v.score_fitted > v.score_initial  # the 0.45 s bin is outside the rule
-    assert not summarise("holdout", lead, bad, good, 1).worse
-    worse = dataclasses.replace(recovery, validation=v)
+    rows = {k: np.array([v]) for k, v in errors.items()}
+    return summarise("holdout", lead, rows["initial"], rows["fitted"], 1, rows.get("coefficients"))
+
+
+GOOD, BAD = [0.01, 0.02, 0.03, 0.04, 0.5], [0.01, 0.02, 0.03, 0.05, 0.01]
+BEST = [0.01, 0.02, 0.02, 0.03, 0.5]
+
+
+def test_held_out_rule_finds_the_worse_file_and_the_best():
+    # The rule: a fitted score above the starting one is worse, whatever the bins outside 0.05-0.4 s say.
+    v = _scored(initial=GOOD, fitted=BAD)
+    assert v.worse and v.score_fitted > v.score_initial and v.choice == "initial"
+    assert not _scored(initial=BAD, fitted=GOOD).worse
+    # The fitted coefficients with the starting filter settings predict best: that file is the choice.
+    v3 = _scored(initial=GOOD, fitted=BAD, coefficients=BEST)
+    assert v3.choice == "coefficients" and v3.score_coefficients < v3.score_initial
+
+
+@pytest.mark.slow  # a full fit (the `recovery` fixture)
+def test_worse_fit_writes_the_starting_file(recovery, tmp_path):
+    # The file the rule chooses is the one written (--force: the fitted one).
+    worse = dataclasses.replace(recovery, validation=_scored(initial=GOOD, fitted=BAD))
     assert worse.save(tmp_path / "a.json") == "initial"
     assert float(ppjax.load_params(tmp_path / "a.json").k_d) == pytest.approx(float(recovery.init_params.k_d))
     assert worse.save(tmp_path / "b.json", force=True) == "fitted"
     assert float(ppjax.load_params(tmp_path / "b.json").k_d) == pytest.approx(float(recovery.params.k_d))
-    # The fitted coefficients with the starting filter settings predict best: that file is written.
-    best = np.array([[0.01, 0.02, 0.02, 0.03, 0.5]])
-    v3 = summarise("holdout", lead, good, bad, 1, best)
-    assert v3.choice == "coefficients" and v3.score_coefficients < v3.score_initial
     mixed = dataclasses.replace(
         recovery,
-        validation=v3,
+        validation=_scored(initial=GOOD, fitted=BAD, coefficients=BEST),
         filter_config=ppjax.FilterConfig(meas_std=0.004),
         filter_config0=ppjax.FilterConfig(meas_std=0.001),
     )

@@ -155,6 +155,7 @@ def test_cli_track_chunked_keeps_its_keys_and_shapes(shots, reference, set_path,
             assert_close(got[key], getattr(reference.steps, key))
 
 
+@pytest.mark.slow  # compile-bound: the chunked program (test_npz_rows_streams_row_blocks checks the reader)
 def test_streamed_input_equals_loaded_input(set_path, tmp_path):
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
     with _chunks.open_rows(set_path) as rows:  # small: through load_trajectories

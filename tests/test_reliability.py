@@ -831,6 +831,7 @@ def reference_stream(pool, tracker32):
     return row, preds
 
 
+@pytest.mark.slow  # compile-bound: the float32 Tracker (test_estimator streams in the default set)
 @settings(
     max_examples=STREAM_EXAMPLES,
     deadline=None,
@@ -861,6 +862,7 @@ def test_tracker_survives_faults_and_recovers(pool, tracker32, reference_stream,
     assert abs(hit[3] - offset - ref[-1][0][3]) < 1e-3
 
 
+@pytest.mark.slow  # compile-bound: the float32 Tracker (test_estimator streams in the default set)
 def test_tracker_bad_call_changes_nothing(pool, tracker32, reference_stream):
     """A malformed capture is a ValueError, and the tracker goes on as if it had never been called."""
     ref_row, ref = reference_stream
@@ -874,6 +876,7 @@ def test_tracker_bad_call_changes_nothing(pool, tracker32, reference_stream):
     np.testing.assert_array_equal(np.asarray(pred.hit), ref[-1][0])
 
 
+@pytest.mark.slow  # compile-bound: the float32 Tracker (test_estimator streams in the default set)
 def test_tracker_any_clock_and_long_idle(tracker32, reference_stream):
     """Unix timestamps in float32, and a next ball an hour later without `reset`: nothing lost to rounding."""
     ref_row, ref = reference_stream
@@ -903,6 +906,7 @@ def long_track32():
     return jax.tree.map(lambda *a: np.stack(a), *steps), np.array([p.hit for p in preds])
 
 
+@pytest.mark.slow  # compile-bound: the float32 Tracker (test_estimator streams in the default set)
 def test_tracker_long_track_float32_state_covariances(long_track32):
     """Every capture of the long track is used; the state and spin covariances stay symmetric PD."""
     s, _ = long_track32
@@ -916,6 +920,7 @@ def test_tracker_long_track_float32_state_covariances(long_track32):
     assert np.all(eig[:, 0] >= -1e-5 * eig[:, -1])
 
 
+@pytest.mark.slow  # compile-bound: the float32 Tracker (test_estimator streams in the default set)
 def test_tracker_long_track_float32_fused_covariance(long_track32):
     s, hit = long_track32
     v = s.hit_valid
