@@ -59,6 +59,11 @@ class FusionChoice:
             mark = "  <- chosen" if i == self.chosen else ""
             cells = "  ".join("  nan" if not math.isfinite(x) else f"{x:5.3f}" for x in r)
             out.append(f"  {f:6.3g} {k:5.3g}            {cells}  {s:+.4f}{mark}")
+        if not any(math.isfinite(s) for s in self.scores):
+            out.append(
+                "  nothing could be scored (no fitting trajectory's captures reach past the plane): the starting "
+                "memory is kept"
+            )
         return out
 
     def to_json(self) -> dict:

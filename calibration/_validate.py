@@ -76,6 +76,11 @@ class Validation:
             if self.worse
             else "the fitted file is not worse held-out than the starting one"
         )
+        if not math.isfinite(self.score_initial):
+            verdict = (
+                "NOTHING COULD BE SCORED (no held-out trajectory's captures reach past the plane, so there is no "
+                "crossing to compare with: check --plane); the fitted file is written unchecked"
+            )
         names = {
             "fitted": "fitted",
             "coefficients": "fitted coefficients, starting filter",
