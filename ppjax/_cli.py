@@ -140,7 +140,8 @@ def _cmd_evaluate(args) -> int:
 
     from ._atomic import write_text_atomic
     from ._data import load_trajectories
-    from ._evaluate import evaluate_set, format_report
+    from ._evaluate import evaluate_set
+    from ._report import format_report
 
     params, config = _params(args.params), _config(args.params)
     baselines = _baselines(args.baselines)

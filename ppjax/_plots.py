@@ -1,4 +1,4 @@
-"""Figures of an evaluation (`_evaluate.evaluate_set`'s result): the paper's Fig. 3 and Fig. 4, and the error
+"""Figures of an evaluation (`evaluate_set`'s result): the paper's Fig. 3 and Fig. 4, and the error
 against lead time. Needs matplotlib (the `plot` extra); imported only when figures are asked for.
 """
 

@@ -19,6 +19,7 @@ from jax import lax
 from ._data import Trajectories
 from ._params import BallParams
 from ._physics import flight_step, simulate
+from ._truth import first_up_crossing
 
 __all__ = ["default_plane", "generate"]
 
@@ -155,8 +156,8 @@ def _cross_plane(params, states, spins, dts, plane):
 
 def _first_crossing(signed: np.ndarray):
     """Per row: whether `signed` goes from < 0 to >= 0 between two samples, and the first such interval."""
-    up = (signed[:, :-1] < 0) & (signed[:, 1:] >= 0)
-    return up.any(axis=1), np.argmax(up, axis=1)
+    crosses, k = first_up_crossing(signed)
+    return crosses, np.maximum(k - 1, 0)
 
 
 def _draw_shots(n, params, plane, spin_max, rng, spacing, n_steps):

@@ -171,7 +171,7 @@ def test_options_are_checked_before_any_work(capsys, tmp_path, no_work, argv, me
 
 def test_evaluate_json_keeps_the_sets_done_when_a_later_one_fails(capsys, tmp_path, monkeypatch):
     """Two sets; the second fails: the JSON holds the first, marked incomplete, and is never half-written."""
-    from ppjax import _data, _evaluate
+    from ppjax import _data, _evaluate, _report
 
     calls = []
 
@@ -183,7 +183,7 @@ def test_evaluate_json_keeps_the_sets_done_when_a_later_one_fails(capsys, tmp_pa
 
     monkeypatch.setattr(_data, "load_trajectories", lambda path: None)
     monkeypatch.setattr(_evaluate, "evaluate_set", fake_evaluate)
-    monkeypatch.setattr(_evaluate, "format_report", lambda summary, rows: f"report of {summary['name']}")
+    monkeypatch.setattr(_report, "format_report", lambda summary, rows: f"report of {summary['name']}")
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
     a.write_bytes(b"")
     b.write_bytes(b"")

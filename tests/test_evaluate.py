@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import _evaluate as ev
+from ppjax import _baselines, _evaluate, _metrics, _report, _truth
 
 # ------------------------------------------------------------------------------------------------------------
 # Chi-square band and NEES
@@ -28,14 +28,14 @@ from ppjax import _evaluate as ev
     ],
 )
 def test_chi2_quantile(p, dof, want):
-    assert ev.chi2_quantile(p, dof) == pytest.approx(want, rel=1e-8)
+    assert _metrics.chi2_quantile(p, dof) == pytest.approx(want, rel=1e-8)
 
 
 def test_nees_and_band():
-    assert ev.nees(np.array([1.0, 2.0]), np.diag([1.0, 4.0])) == pytest.approx(2.0)
+    assert _metrics.nees(np.array([1.0, 2.0]), np.diag([1.0, 4.0])) == pytest.approx(2.0)
     # A singular covariance gives NaN, not an exception.
-    assert np.isnan(ev.nees(np.array([1.0, 2.0]), np.zeros((2, 2))))
-    band = ev.nees_band(np.array([0.1, 1.0, 5.0, 20.0, np.nan]), 3)
+    assert np.isnan(_metrics.nees(np.array([1.0, 2.0]), np.zeros((2, 2))))
+    band = _metrics.nees_band(np.array([0.1, 1.0, 5.0, 20.0, np.nan]), 3)
     assert band["band"] == pytest.approx([0.215795283, 9.348403604])
     assert band["n"] == 4
     assert (band["inside"], band["above"], band["below"]) == (0.5, 0.25, 0.25)
@@ -47,7 +47,7 @@ def test_hit_nees_in_plane_coordinates():
     hit = np.array([[[1.0, 0.2, 0.0, 0.51]]])
     truth = np.array([[1.0, 0.0, 0.0, 0.50]])
     cov = np.diag([0.0, 0.01, 0.04, 1e-4])[None, None]
-    got = ev.hit_nees(hit, cov, truth, np.array([1.0, 0.0, 0.0, 1.0]))
+    got = _metrics.hit_nees(hit, cov, truth, np.array([1.0, 0.0, 0.0, 1.0]))
     assert got[0, 0] == pytest.approx(0.2**2 / 0.01 + 0.01**2 / 1e-4)
 
 
@@ -66,23 +66,23 @@ def test_table_one_by_hand():
     fused[0, :, 1] = 2.0  # a constant error: std 0, RMSE 2
     valid = np.array([[True, True, True, False]])
     use = np.ones((1, 4), bool)
-    out = ev.table_one(raw, valid, fused, truth, use)
+    out = _metrics.table_one(raw, valid, fused, truth, use)
     assert out["n"][0] == 3 and out["ok"][0]
     np.testing.assert_allclose(out["unfiltered"][0], [0.0, math.sqrt(8 / 3), 0.0, math.sqrt(8e-6 / 3)])
     np.testing.assert_allclose(out["fused"][0], 0.0, atol=1e-15)
     np.testing.assert_allclose(out["rmse_fused"][0], [0.0, 2.0, 0.0, 0.0])
     np.testing.assert_allclose(out["rmse_unfiltered"][0, 1], math.sqrt(35 / 3))
     # Fewer than 2 captures: NaN and not ok.
-    one = ev.table_one(raw, np.array([[True, False, False, False]]), fused, truth, use)
+    one = _metrics.table_one(raw, np.array([[True, False, False, False]]), fused, truth, use)
     assert not one["ok"][0] and np.all(np.isnan(one["unfiltered"][0]))
 
 
 def test_lead_bins():
     lead = np.array([0.05, 0.074, 0.075, 0.0249, 0.525, 0.5249, 0.3, -0.1])
-    bins = ev.lead_bins(lead)
+    bins = _metrics.lead_bins(lead)
     got = [np.flatnonzero(b).tolist() for b in bins]
     assert got == [[0], [0], [1], [], [], [9], [5], []]
-    assert ev.LEAD_TIMES.tolist() == pytest.approx([0.05 * k for k in range(1, 11)])
+    assert _metrics.LEAD_TIMES.tolist() == pytest.approx([0.05 * k for k in range(1, 11)])
 
 
 def test_lead_time_stats_on_common_captures():
@@ -96,7 +96,7 @@ def test_lead_time_stats_on_common_captures():
     b[0, :, 1] *= 10
     va = np.ones((1, 5), bool)
     vb = np.array([[True, True, False, True, True]])  # b has no prediction at capture 2
-    out = ev.lead_time_stats(lead, np.ones((1, 5), bool), {"a": (a, va), "b": (b, vb)}, truth)
+    out = _metrics.lead_time_stats(lead, np.ones((1, 5), bool), {"a": (a, va), "b": (b, vb)}, truth)
     k = 1  # the 0.10 s bin holds captures 1, 2, 3; common to both: 1 and 3
     assert out["n_captures"][k] == 3 and out["n_common"][k] == 2
     assert out["methods"]["a"]["pos_median"][k] == pytest.approx(2.0)  # median of 1, 3
@@ -120,10 +120,10 @@ def _row(t, pos):
 def test_crossing_from_captures_interpolates():
     t = np.linspace(0.0, 1.0, 11)
     pos = np.stack([t, 0.5 * t, np.ones_like(t)], axis=1)
-    hit, after, ok, reason = ev.crossing_from_captures(*_row(t, pos), np.array([1.0, 0.0, 0.0, 0.55]))
+    hit, after, ok, reason = _truth.crossing_from_captures(*_row(t, pos), np.array([1.0, 0.0, 0.0, 0.55]))
     assert ok[0] and after[0] == 6 and reason[0] == ""
     np.testing.assert_allclose(hit[0], [0.55, 0.275, 1.0, 0.55])
-    hit, after, ok, reason = ev.crossing_from_captures(*_row(t, pos), np.array([1.0, 0.0, 0.0, 5.0]))
+    hit, after, ok, reason = _truth.crossing_from_captures(*_row(t, pos), np.array([1.0, 0.0, 0.0, 5.0]))
     assert not ok[0] and after[0] == -1 and "never reach" in reason[0] and np.all(np.isnan(hit[0]))
 
 
@@ -139,17 +139,17 @@ def test_find_bounce_and_plane_rule():
     params = ppjax.BallParams(table_height=-0.02, table_x=(-0.7625, 0.7625), table_y=(-1.37, 1.37))
     t, pos = _bounce_row(params)
     tt, pp, mm = _row(t, pos)
-    assert ev.find_bounce(params, tt, pp, mm).tolist() == [15]
-    plane, ok, reason = ev.plane_rule(params, tt, pp, mm)
+    assert _truth.find_bounce(params, tt, pp, mm).tolist() == [15]
+    plane, ok, reason = _truth.plane_rule(params, tt, pp, mm)
     assert ok[0] and reason[0] == ""
     y_plane = 1.0 - 3.0 * (t[15] + 0.15)
     np.testing.assert_allclose(plane[0], [0.0, -1.0, 0.0, -y_plane], atol=1e-12)  # facing the travel (-y)
     # Too short after the bounce, and no bounce at all.
-    plane, ok, reason = ev.plane_rule(params, tt[:, :25], pp[:, :25], mm[:, :25])
+    plane, ok, reason = _truth.plane_rule(params, tt[:, :25], pp[:, :25], mm[:, :25])
     assert not ok[0] and "end before" in reason[0]
     flat = pos.copy()
     flat[:, 2] = 0.3
-    plane, ok, reason = ev.plane_rule(params, *_row(t, flat))
+    plane, ok, reason = _truth.plane_rule(params, *_row(t, flat))
     assert not ok[0] and "no bounce" in reason[0]
 
 
@@ -189,16 +189,16 @@ def test_polynomial_baseline_exact_parabola():
     keep = t < true_hit[3]
     t, pos = t[keep], pos[keep]
     plane = np.array([1.0, 0.0, 0.0, 1.67])
-    hit, valid = ev.polynomial_baseline(params, *_row(t, pos), plane)
+    hit, valid = _baselines.polynomial_baseline(params, *_row(t, pos), plane)
     hit, valid = hit[0], valid[0]
-    pre = (np.arange(t.size) >= ev.POLY_MIN - 1) & (t < t_i)
+    pre = (np.arange(t.size) >= _baselines.POLY_MIN - 1) & (t < t_i)
     assert valid[pre].all()
     np.testing.assert_allclose(hit[pre], np.tile(true_hit, (pre.sum(), 1)), atol=1e-6)  # through the rebound
     k_b = int(np.flatnonzero(t >= t_i)[0])  # the bounce capture is the z minimum: k_b - 1 or k_b
-    post = np.arange(t.size) >= k_b + 1 + ev.POLY_MIN
+    post = np.arange(t.size) >= k_b + 1 + _baselines.POLY_MIN
     assert valid[post].all()
     np.testing.assert_allclose(hit[post], np.tile(true_hit, (post.sum(), 1)), atol=1e-6)
-    assert not valid[: ev.POLY_MIN - 1].any()  # too few captures
+    assert not valid[: _baselines.POLY_MIN - 1].any()  # too few captures
 
 
 def test_polynomial_baseline_no_bounce_and_missing_captures():
@@ -212,11 +212,11 @@ def test_polynomial_baseline_no_bounce_and_missing_captures():
     pos_in = pos.copy()
     pos_in[30] = np.nan
     plane = np.array([1.0, 0.0, 0.0, 1.5])
-    hit, valid = ev.polynomial_baseline(params, t[None], pos_in[None], mask, plane)
+    hit, valid = _baselines.polynomial_baseline(params, t[None], pos_in[None], mask, plane)
     t_hit = 0.5
     want = [1.5, 0.0, 1.0 + t_hit - 0.5 * g * t_hit**2, t_hit]
     sel = valid[0]
-    assert sel.sum() == t.size - 1 - (ev.POLY_MIN - 1) and not sel[30]
+    assert sel.sum() == t.size - 1 - (_baselines.POLY_MIN - 1) and not sel[30]
     np.testing.assert_allclose(hit[0, sel], np.tile(want, (sel.sum(), 1)), atol=1e-8)
 
 
@@ -228,7 +228,7 @@ def test_spin_errors_bins_and_implausible():
     true = np.array([[50.0, 0, 0], [150.0, 0, 0], [250.0, 0, 0], [1500.0, 0, 0]])
     est = true + np.array([[0, 10.0, 0], [0, 0, 20.0], [30.0, 0, 0], [0, 500.0, 0]])
     vel = np.tile([1.0, 0, 0], (4, 1))  # along x: the x error of the third is unobservable
-    out = ev.spin_errors(est, true, vel)
+    out = _metrics.spin_errors(est, true, vel)
     b = {tuple(r["range"]): r for r in out["bins"]}
     assert b[(0.0, 100.0)]["n"] == 1 and b[(0.0, 100.0)]["err_median"] == pytest.approx(10.0)
     assert b[(200.0, 400.0)]["perp_err_median"] == pytest.approx(0.0)
@@ -250,7 +250,7 @@ def test_run_chunks_pads_to_one_shape(monkeypatch):
     monkeypatch.setattr(trk, "track_concrete", fake_track)
     n, length = 7, 4
     t = np.arange(n * length, dtype=float).reshape(n, length)
-    out = ev.run_chunks(
+    out = _evaluate.run_chunks(
         None,
         t,
         np.zeros((n, length, 3)),
@@ -272,7 +272,7 @@ def test_run_chunks_pads_to_one_shape(monkeypatch):
 
 
 def test_to_json_replaces_non_finite():
-    got = ev.to_json(
+    got = _report.to_json(
         {"a": np.float64("nan"), "b": [np.int64(3), np.inf], "c": np.array([1.5, 2.5]), "d": np.bool_(1)}
     )
     assert got == {"a": None, "b": [3, None], "c": [1.5, 2.5], "d": True}
@@ -350,7 +350,7 @@ def test_cli_evaluate_json(evaluated, capsys):
 def test_report_names_its_reference_and_prints_positions_in_cm(evaluated):
     _, out, _ = evaluated
     s = out["sets"][0]
-    text = ev.format_report(s, rows=0)
+    text = _report.format_report(s, rows=0)
     assert "scored against: true crossing" in text and "[cm, ms]" in text and "[mm" not in text
     mean = next(line for line in text.splitlines() if line.strip().startswith("mean "))
     cells = [float(v) for v in mean.split()[1:]]  # x unf, x fus, y unf, ..., t fus
@@ -360,7 +360,7 @@ def test_report_names_its_reference_and_prints_positions_in_cm(evaluated):
     assert cells[7] == pytest.approx(1000 * fus["t"], abs=1e-2)  # ms
     # A real set is scored against the crossing interpolated from its captures, and says so.
     real = {**s, "reference": "interpolated crossing", "reference_source": "the captures either side"}
-    assert "scored against: interpolated crossing" in ev.format_report(real, rows=0)
+    assert "scored against: interpolated crossing" in _report.format_report(real, rows=0)
 
 
 def test_fig4_leaves_out_the_axis_the_plane_is_perpendicular_to():
