@@ -17,14 +17,18 @@ _EXPORTS = {
     "Batch": "._boundary",
     "prepare": "._boundary",
     "FilterConfig": "._config",
+    "config_to_dict": "._config",
     "load_config": "._config",
     "LoadReport": "._data",
     "Trajectories": "._data",
     "load_trajectories": "._data",
     "save_trajectories": "._data",
     "stack_trajectories": "._data",
+    "evaluate_set": "._evaluate",
     "fuse": "._hitting",
     "predict_hit": "._hitting",
+    "LEAD_TIMES": "._metrics",
+    "lead_bins": "._metrics",
     "BallParams": "._params",
     "load_params": "._params",
     "save_params": "._params",
@@ -37,14 +41,17 @@ _EXPORTS = {
     "step": "._physics",
     "sharded_ekf": "._sharding",
     "sharded_track": "._sharding",
+    "crossing_from_captures": "._truth",
+    "find_bounce": "._truth",
+    "plane_rule": "._truth",
     "STATUS_NAMES": "._track",
-    "EKFResult": "._track",
+    "EKFResult": "._ekf",
     "Prediction": "._track",
     "Step": "._track",
     "Tracker": "._track",
     "TrackResult": "._track",
-    "ekf": "._track",
-    "ekf_prepared": "._track",
+    "ekf": "._ekf",
+    "ekf_prepared": "._ekf",
     "track": "._track",
     "track_prepared": "._track",
     "enable_compilation_cache": "._cache",
@@ -72,14 +79,21 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._boundary import prepare as prepare
     from ._cache import enable_compilation_cache as enable_compilation_cache
     from ._config import FilterConfig as FilterConfig
+    from ._config import config_to_dict as config_to_dict
     from ._config import load_config as load_config
     from ._data import LoadReport as LoadReport
     from ._data import Trajectories as Trajectories
     from ._data import load_trajectories as load_trajectories
     from ._data import save_trajectories as save_trajectories
     from ._data import stack_trajectories as stack_trajectories
+    from ._ekf import EKFResult as EKFResult
+    from ._ekf import ekf as ekf
+    from ._ekf import ekf_prepared as ekf_prepared
+    from ._evaluate import evaluate_set as evaluate_set
     from ._hitting import fuse as fuse
     from ._hitting import predict_hit as predict_hit
+    from ._metrics import LEAD_TIMES as LEAD_TIMES
+    from ._metrics import lead_bins as lead_bins
     from ._params import BallParams as BallParams
     from ._params import load_params as load_params
     from ._params import save_params as save_params
@@ -93,12 +107,12 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._sharding import sharded_ekf as sharded_ekf
     from ._sharding import sharded_track as sharded_track
     from ._track import STATUS_NAMES as STATUS_NAMES
-    from ._track import EKFResult as EKFResult
     from ._track import Prediction as Prediction
     from ._track import Step as Step
     from ._track import Tracker as Tracker
     from ._track import TrackResult as TrackResult
-    from ._track import ekf as ekf
-    from ._track import ekf_prepared as ekf_prepared
     from ._track import track as track
     from ._track import track_prepared as track_prepared
+    from ._truth import crossing_from_captures as crossing_from_captures
+    from ._truth import find_bounce as find_bounce
+    from ._truth import plane_rule as plane_rule

@@ -1,205 +1,66 @@
-"""Part A: the EKF's pieces — propagation with covariance (eq. 9-13), the measurement update, initialisation.
+"""Part A alone over a batch: `ekf`, the filtered states and covariances at every capture.
 
-The filter carries one joint state `x = [x, y, z, vx, vy, vz, wx, wy, wz]` (m, m/s, rad/s) and its 9x9
-covariance in every spin mode; the modes differ only in who updates the spin:
-
-- `"state"`: the Kalman update, through the position-spin cross-covariance (spin in the EKF state, beyond the
-  paper);
-- `"rls"`: the paper's recursive least squares (`_spin.py`); the EKF treats the spin as known in its update (the
-  cross-covariance is cleared before it), but the spin's uncertainty still propagates into the position and
-  velocity covariance, coherently over the interval, so the filter is not over-confident while the spin is poor;
-- `"fixed"`: nobody (zero spin covariance): the spin is known, or ignored.
-
-Spin is constant in flight and maps through the rebound (eq. 6) at a bounce, covariance included (jacfwd).
+The same per-capture step as `track` (`_track._run_batch`, without the hitting point); the filter's math is in
+`_kalman`.
 """
 
 from __future__ import annotations
 
-import jax
+from typing import NamedTuple
+
 import jax.numpy as jnp
-from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
+from ._boundary import Batch, prepare, validate_model
 from ._config import FilterConfig
-from ._linalg import inv3_spd, matmul, symmetrize
 from ._params import BallParams
-from ._physics import acceleration, joint_flight, joint_step, step_lengths
+from ._track import OK, TOO_SHORT, Step, _core_args, _run_batch
 
 
-def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
-    """`M_w(v)` of eq. 7: `M_w(v) w = w x v` (rank 2: spin along `v` is unobservable from one sample)."""
-    vx, vy, vz = v
-    zero = jnp.zeros_like(vx)
-    return jnp.stack([jnp.stack([zero, vz, -vy]), jnp.stack([-vz, zero, vx]), jnp.stack([vy, -vx, zero])])
+class EKFResult(NamedTuple):
+    """`ekf`'s output."""
+
+    state: Float[Array, "N T 6"]
+    cov: Float[Array, "N T 6 6"]
+    spin: Float[Array, "N T 3"]
+    filtered: Bool[Array, "N T"]
+    accepted: Bool[Array, "N T"]
+    loglik: Float[Array, " N"]  # sum of the innovations' log-likelihoods
+    status: Int[Array, " N"]
 
 
-def transition(
-    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool | str = False, impact: bool = True
-) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
-    """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`).
-
-    `impact=False` is for a step known to hold no impact: the flight alone (`joint_flight`), ~4x cheaper under
-    `jacfwd` than the bounce-aware `step`, which it equals where there is no impact.
-    """
-    if not impact:
-        return joint_flight(params, x, h), jnp.zeros((), bool)
-    return joint_step(params, x, h, branch=branch)
-
-
-def transition_jacobian(
+def ekf(
     params: BallParams,
-    x: Array,
-    h: Array,
-    n_free: int = 9,
+    t: Float[Array, "N T"],
+    pos: Float[Array, "N T 3"],
+    mask: Bool[Array, "N T"] | None = None,
     *,
-    branch: bool | str = False,
-    impact: bool = True,
-):
-    """`(x', bounced, A)` with `A = d x' / d x[:n_free]` (9 x n_free) by `jax.jacfwd`: exact, bounce included
-    (`branch`, `impact`: see `transition`).
+    config: FilterConfig = FilterConfig(),
+    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
+) -> EKFResult:
+    """Part A alone over a batch: filtered states and covariances at every capture (spin as in `config`).
 
-    `n_free=6` leaves the spin out (a known spin: its tangents would only multiply a zero covariance). The flight
-    and the rebound do not depend on the horizontal position (the table's edges decide only whether the ball
-    bounces, which has no derivative), so A's x and y columns are unit vectors: only the other columns are traced,
-    7 tangents instead of 9 (tests/test_estimator.py checks them against the full `jacfwd`).
+    Arguments as for `track`, without the plane; `prepare` then `ekf_prepared`, as `track` is (differentiable
+    with respect to `params`, `config`'s noise levels and `pos`). `status` is `"ok"` once the filter started,
+    `"too_short"` otherwise.
     """
-
-    def f(free):
-        x2, bounced = transition(
-            params, jnp.concatenate([x[:2], free, x[n_free:]]), h, branch=branch, impact=impact
-        )
-        return x2, (x2, bounced)
-
-    a, (x2, bounced) = jax.jacfwd(f, has_aux=True)(x[2:n_free])
-    return x2, bounced, jnp.concatenate([jnp.eye(9, 2, dtype=a.dtype), a], axis=1)
+    validate_model(params, config)
+    return ekf_prepared(params, prepare(t, pos, mask, spin=spin), config=config)
 
 
-def noise_density(config: FilterConfig, dtype) -> Float[Array, "9"]:
-    """The diagonal of the continuous-time noise density: `accel_std^2` on the velocity (white acceleration
-    noise), `spin_std^2` on the spin in `"state"` mode (a random walk), zero on the position."""
-    walk = config.spin_std**2 if config.spin_mode == "state" else jnp.zeros((), dtype)
-    zero, one = jnp.zeros(3, dtype), jnp.ones(3, dtype)
-    return jnp.concatenate([zero, config.accel_std**2 * one, walk * one])
+def ekf_prepared(params: BallParams, batch: Batch, *, config: FilterConfig = FilterConfig()) -> EKFResult:
+    """`ekf`'s computation on a prepared batch (`prepare`): the pure core, as `track_prepared` is for `track`."""
+    out, status, _ = _run_batch(*_core_args(params, config, batch), False)
+    return _ekf_result(out, status)
 
 
-def process_noise(config: FilterConfig, h: Array) -> Array:
-    """The per-step noise `c_c` of eq. 13: `noise_density` integrated over a free flight of length `h`, so that
-    steps of any length get the noise they should."""
-    density = noise_density(config, h.dtype)
-    q, walk = density[3], density[6]
-    blk = jnp.stack([jnp.stack([h**3 / 3, h**2 / 2]), jnp.stack([h**2 / 2, h])]) * q
-    eye3 = jnp.eye(3, dtype=h.dtype)
-    return jax.scipy.linalg.block_diag(jnp.kron(blk, eye3), walk * h * eye3)
-
-
-def rebound_noise(config: FilterConfig, dtype) -> Array:
-    """Covariance added at a bounce: the rebound model's error in velocity and (unless fixed) spin."""
-    vel = config.rebound_vel_std**2 * jnp.ones(3, dtype)
-    spin = (
-        jnp.zeros(3, dtype)
-        if config.spin_mode == "fixed"
-        else config.rebound_spin_std**2 * jnp.ones(3, dtype)
+def _ekf_result(out: Step, status) -> EKFResult:
+    return EKFResult(
+        state=out.state,
+        cov=out.state_cov,
+        spin=out.spin,
+        filtered=out.filtered,
+        accepted=out.accepted,
+        loglik=out.loglik.sum(axis=1),
+        status=jnp.where(status == TOO_SHORT, TOO_SHORT, OK),
     )
-    return jnp.diag(jnp.concatenate([jnp.zeros(3, dtype), vel, spin]))
-
-
-def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool | str = False):
-    """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise).
-
-    With `spin_mode="fixed"` the spin is known (zero covariance, kept so across bounces): only the 6 position
-    and velocity columns of A are computed, 2/3 of the tangents and a 6x6 product.
-
-    **Returns:** `(x', cov', bounced)`.
-    """
-    n_free = 6 if config.spin_mode == "fixed" else 9
-    x2, bounced, a = transition_jacobian(params, x, h, n_free, branch=branch)
-    a = a[:n_free]
-    cov2 = jnp.zeros_like(cov).at[:n_free, :n_free].set(matmul(matmul(a, cov[:n_free, :n_free]), a.T))
-    cov2 = cov2 + process_noise(config, h) + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x.dtype)
-    return x2, symmetrize(cov2), bounced
-
-
-def predict(config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool | str = False):
-    """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step (`branch`: see
-    `step`).
-
-    **Returns:** `(x, cov, bounced)`: whether the ball bounced on the way.
-    """
-
-    def body(carry, h):
-        x, cov, bounced = carry
-        x, cov, b = covariance_step(config, params, x, cov, h, branch=branch)
-        return (x, cov, bounced | b), None
-
-    lengths = step_lengths(dt, config.max_step, config.n_substeps)
-    # Unrolled: a few steps, and a loop's per-iteration overhead would dominate one trajectory's step.
-    (x, cov, bounced), _ = lax.scan(body, (x, cov, jnp.zeros((), bool)), lengths, unroll=True)
-    return x, cov, bounced
-
-
-def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, ""]):
-    """Measurement update with a position capture `z`, gated by chi-square; Joseph form.
-
-    **Returns:** `(x, cov, accepted, nis, loglik, dv_cov)`: `nis` is the innovation's squared Mahalanobis
-    distance, `loglik` the Gaussian log-likelihood of the innovation (0 where not accepted), `dv_cov` the
-    covariance of the velocity correction `K_v S K_v^T` (the noise of a filtered velocity change, for the RLS).
-    """
-    # Outside `"state"` mode the spin is not the Kalman update's to change: the position-spin cross-covariance
-    # is cleared, and the update works on the 6 x 6 position-velocity block alone (the spin's block is kept).
-    n = 9 if config.spin_mode == "state" else 6
-    if n < 9:
-        cov = cov.at[:6, 6:].set(0.0).at[6:, :6].set(0.0)
-    r = config.meas_std**2 * jnp.eye(3, dtype=x.dtype)
-    # Masked or non-finite captures never enter the arithmetic (the double-where rule).
-    z = jnp.where(use, z, x[:3])
-    nu = z - x[:3]
-    s = symmetrize(cov[:3, :3] + r)
-    s_inv, det = inv3_spd(s)
-    nis = matmul(matmul(nu, s_inv), nu)
-    accepted = use & (nis <= config.gate)
-    p = cov[:n, :n]
-    k = matmul(p[:, :3], s_inv)
-    x_new = x.at[:n].add(matmul(k, nu))
-    # Joseph form (I - K H) P (I - K H)^T + K R K^T, with H = [I 0] picking the position: the products by
-    # (I - K H) are rank-3 corrections, a third of the dense arithmetic.
-    m = p - matmul(k, p[:3, :])
-    cov_new = cov.at[:n, :n].set(symmetrize(m - matmul(m[:, :3], k.T) + config.meas_std**2 * matmul(k, k.T)))
-    loglik = -0.5 * (nis + jnp.log(jnp.where(det > 0, det, 1.0)) + 3 * jnp.log(2 * jnp.pi))
-    return (
-        jnp.where(accepted, x_new, x),
-        jnp.where(accepted, cov_new, cov),
-        accepted,
-        nis,
-        jnp.where(accepted, loglik, 0.0),
-        matmul(matmul(k[3:6], s), k[3:6].T),
-    )
-
-
-def initial_state(config: FilterConfig, params: BallParams, times, points, spin, spin_cov):
-    """Joint state and covariance at the last of `n_init` captures, by least squares on them (spin: the prior).
-
-    Each axis is fitted as `p(tau) = p + v tau + a tau^2 / 2` (tau relative to the last capture), with `a` the
-    model's acceleration at a first-pass velocity (gravity, drag and Magnus with the prior spin), so the fit is
-    linear in `(p, v)`. Its covariance is the exact least-squares one, `meas_std^2 (H^T H)^-1`: with the filter
-    starting after these captures (never re-using them), the initial covariance is the posterior given them.
-    """
-    dtype = points.dtype
-    tau = times - times[-1]
-    design = jnp.stack([jnp.ones_like(tau), tau], axis=1)  # (n, 2)
-    info = matmul(design.T, design)
-    det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
-    # A half-filled buffer (its result unused) must not put NaN in the gradient.
-    det = jnp.where(det > 0, det, 1.0)
-    info_inv = jnp.stack([jnp.stack([info[1, 1], -info[0, 1]]), jnp.stack([-info[0, 1], info[0, 0]])]) / det
-
-    def fit(accel):
-        target = points - 0.5 * tau[:, None] ** 2 * accel[None, :]
-        return matmul(matmul(info_inv, design.T), target)  # (2, 3): rows p, v
-
-    first = fit(acceleration(params, jnp.zeros(3, dtype), spin))
-    coef = fit(acceleration(params, first[1], spin))
-    c = config.meas_std**2 * info_inv
-    eye3 = jnp.eye(3, dtype=dtype)
-    cov6 = jnp.kron(c, eye3)
-    x = jnp.concatenate([coef[0], coef[1], spin])
-    return x, jax.scipy.linalg.block_diag(cov6, spin_cov)

@@ -9,7 +9,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._branch import branch_if
 from ._config import FilterConfig
-from ._ekf import noise_density, rebound_noise, transition, transition_jacobian
+from ._kalman import noise_density, rebound_noise, transition, transition_jacobian
 from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
 from ._physics import _derivative, impact_guess, solve_event_time

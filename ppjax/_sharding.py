@@ -40,9 +40,10 @@ from jax.sharding import PartitionSpec as P
 
 from ._boundary import prepare, validate_batch, validate_model
 from ._config import FilterConfig
+from ._ekf import EKFResult, _ekf_result
 from ._params import BallParams
 from ._rows import pad_rows
-from ._track import EKFResult, TrackResult, _ekf_result, _on_input_clock, _result, _run_batch
+from ._track import TrackResult, _on_input_clock, _result, _run_batch
 
 __all__ = ["batch_mesh", "sharded_ekf", "sharded_track"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._ekf import cross_matrix
+from ._kalman import cross_matrix
 from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
 from ._physics import safe_norm

@@ -1,7 +1,8 @@
-"""The whole algorithm (the paper's Fig. 2), one capture at a time: batched `track`/`ekf` and streaming `Tracker`.
+"""The whole algorithm (the paper's Fig. 2), one capture at a time: batched `track` and streaming `Tracker`.
 
-Both run the same jitted per-capture step, `_capture_step`; the batched entry points `vmap` a `lax.scan` of it
-over trajectories, the `Tracker` calls it once per capture. So their numbers agree by construction.
+Both run the same jitted per-capture step, `_capture_step`; the batched entry points (`track`, and `ekf` in
+`_ekf`) `vmap` a `lax.scan` of it over trajectories, the `Tracker` calls it once per capture. So their numbers
+agree by construction.
 """
 
 from __future__ import annotations
@@ -28,8 +29,8 @@ from ._boundary import (
 )
 from ._branch import branch_if
 from ._config import FilterConfig
-from ._ekf import initial_state, predict, update
 from ._hitting import fuse, predict_hit
+from ._kalman import initial_state, predict, update
 from ._params import BallParams
 from ._rows import pad_rows
 from ._spin import rls_update
@@ -508,55 +509,6 @@ def track_concrete(
     batch = prepare(t, pos, mask, plane, spin=spin)
     out, status, counts = _stored_batch(*_core_args(params, config, batch))
     return _result(_on_input_clock(out, batch.t0, np), status, counts)
-
-
-class EKFResult(NamedTuple):
-    """`ekf`'s output."""
-
-    state: Float[Array, "N T 6"]
-    cov: Float[Array, "N T 6 6"]
-    spin: Float[Array, "N T 3"]
-    filtered: Bool[Array, "N T"]
-    accepted: Bool[Array, "N T"]
-    loglik: Float[Array, " N"]  # sum of the innovations' log-likelihoods
-    status: Int[Array, " N"]
-
-
-def ekf(
-    params: BallParams,
-    t: Float[Array, "N T"],
-    pos: Float[Array, "N T 3"],
-    mask: Bool[Array, "N T"] | None = None,
-    *,
-    config: FilterConfig = FilterConfig(),
-    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
-) -> EKFResult:
-    """Part A alone over a batch: filtered states and covariances at every capture (spin as in `config`).
-
-    Arguments as for `track`, without the plane; `prepare` then `ekf_prepared`, as `track` is (differentiable
-    with respect to `params`, `config`'s noise levels and `pos`). `status` is `"ok"` once the filter started,
-    `"too_short"` otherwise.
-    """
-    validate_model(params, config)
-    return ekf_prepared(params, prepare(t, pos, mask, spin=spin), config=config)
-
-
-def ekf_prepared(params: BallParams, batch: Batch, *, config: FilterConfig = FilterConfig()) -> EKFResult:
-    """`ekf`'s computation on a prepared batch (`prepare`): the pure core, as `track_prepared` is for `track`."""
-    out, status, _ = _run_batch(*_core_args(params, config, batch), False)
-    return _ekf_result(out, status)
-
-
-def _ekf_result(out: Step, status) -> EKFResult:
-    return EKFResult(
-        state=out.state,
-        cov=out.state_cov,
-        spin=out.spin,
-        filtered=out.filtered,
-        accepted=out.accepted,
-        loglik=out.loglik.sum(axis=1),
-        status=jnp.where(status == TOO_SHORT, TOO_SHORT, OK),
-    )
 
 
 class Prediction(NamedTuple):

@@ -227,7 +227,7 @@ _STATES = np.array(
 @pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)
 def test_transition_jacobian_equals_full_jacfwd(dtype):
     """The x and y columns set as unit vectors (not traced) equal what `jacfwd` over all 9 components gives."""
-    from ppjax._ekf import transition, transition_jacobian
+    from ppjax._kalman import transition, transition_jacobian
 
     params = ppjax.BallParams().astype(dtype)
     h = jnp.asarray(0.05, dtype)
@@ -248,8 +248,8 @@ def test_transition_jacobian_equals_full_jacfwd(dtype):
 def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
     """Part B's backward sweep (`jac` through the steps) against eq. 13 carried forwards, `C = A C A^T + Q`, with
     the same step noise (`noise_density` through the interpolated flow, see `_hit_covariance`), a bounce included."""
-    from ppjax._ekf import noise_density, rebound_noise, transition_jacobian
     from ppjax._hitting import _cov_steps, _hit_covariance
+    from ppjax._kalman import noise_density, rebound_noise, transition_jacobian
 
     cfg = ppjax.FilterConfig(spin_mode=mode).astype(dtype)
     params = ppjax.BallParams().astype(dtype)
@@ -434,8 +434,8 @@ def test_hit_covariance_through_a_bounce_against_fine_steps(dtype, x0, t_cross, 
     """Part B's few long covariance steps against eq. 13 carried forwards in 1 ms steps (`covariance_step`, the
     EKF's recursion) through a bounce: 2 steps and the short one across the impact within 3% in std, where as
     many equal steps (one of them spanning the impact) are further off."""
-    from ppjax._ekf import covariance_step
     from ppjax._hitting import _cov_steps, _hit_covariance
+    from ppjax._kalman import covariance_step
 
     cfg = ppjax.FilterConfig().astype(dtype)
     params = ppjax.BallParams().astype(dtype)
