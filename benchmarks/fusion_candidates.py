@@ -46,7 +46,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import ppjax  # noqa: E402
-from ppjax import _evaluate as E  # noqa: E402
+from ppjax import _metrics, _report, _truth  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)
 SETS = {  # name: (path under --data or in the repository, params file, plane or None for the rule)
@@ -68,14 +68,14 @@ def track_set(traj, params, plane) -> dict:
         mask = mask & (t <= truth[:, 3:4])
     else:
         if plane is None:
-            planes, ok, _ = E.plane_rule(params, t, pos, mask)
+            planes, ok, _ = _truth.plane_rule(params, t, pos, mask)
         else:
             planes, ok = np.broadcast_to(np.asarray(plane, float), (n, 4)), np.ones(n, bool)
         planes = np.broadcast_to(planes, (n, 4)).copy()
-        truth, after, have, _ = E.crossing_from_captures(t, pos, mask, planes)
+        truth, after, have, _ = _truth.crossing_from_captures(t, pos, mask, planes)
         have &= ok
-        planes[~have] = np.concatenate([E._long_axis(params), [E.FAR]])
-        bounce = E.find_bounce(params, t, pos, mask)
+        planes[~have] = np.concatenate([_truth.long_axis(params), [_truth.FAR]])
+        bounce = _truth.find_bounce(params, t, pos, mask)
         last = np.where(mask.any(1), length - 1 - np.argmax(mask[:, ::-1], 1), 0)
         need = np.where(after >= 0, after, np.where(have | (bounce < 0), last, bounce))
         cut = int(need.max()) + 1
@@ -230,11 +230,11 @@ def score(d, hit, valid, rows) -> dict:
     sel[rows] = True
     used = d["have"] & (d["status"] == 0) & sel
     use = before & used[:, None]
-    tab = E.table_one(d["hit_raw"], d["raw_valid"], hit, d["truth"], use)
+    tab = _metrics.table_one(d["hit_raw"], d["raw_valid"], hit, d["truth"], use)
     ok = tab["ok"] & used
     use &= ok[:, None]
     methods = {"fused": (hit, valid), "unfiltered": (d["hit_raw"], d["raw_valid"])}
-    st = E.lead_time_stats(d["lead"], use, methods, d["truth"], centres=LEADS)
+    st = _metrics.lead_time_stats(d["lead"], use, methods, d["truth"], centres=LEADS)
     fused = np.array(st["methods"]["fused"]["pos_median"], float)
     raw = np.array(st["methods"]["unfiltered"]["pos_median"], float)
     std_f, std_u = np.nanmean(tab["fused"][ok], 0), np.nanmean(tab["unfiltered"][ok], 0)
@@ -330,7 +330,7 @@ def main(argv=None) -> int:
         results[name] = rec
     meta = {"command": " ".join(sys.argv), "elapsed_s": time.perf_counter() - tic}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(E.to_json({"meta": meta, "sets": results}), indent=1) + "\n")
+    Path(args.out).write_text(json.dumps(_report.to_json({"meta": meta, "sets": results}), indent=1) + "\n")
     print(f"\nwrote {args.out} ({meta['elapsed_s']:.0f} s)", file=sys.stderr)
     return 0
 

@@ -2,7 +2,7 @@
 
 For each recorded set found under `--data` (a set that is absent is skipped, with a message), the trajectories
 are split into `--folds` folds (seeded). For each fold, `calibration.fit` fits the coefficients on the other
-folds (public API, modest steps) and `ppjax._evaluate.evaluate_set` scores the fold with
+folds (public API, modest steps) and `ppjax.evaluate_set` scores the fold with
 
 - the set's frame file alone (the sourced default coefficients),
 - the coefficients fitted with eq. 5 (`rebound="linear"`), also with other fusion settings (`--forget`,
@@ -40,9 +40,9 @@ jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is
 import calibration  # noqa: E402
 import ppjax  # noqa: E402
 from calibration._fusion import choose_fusion  # noqa: E402
-from ppjax._evaluate import lead_bins, to_json  # noqa: E402
+from ppjax._report import to_json  # noqa: E402
 
-LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._evaluate.LEAD_WIDTH`
+LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._metrics.LEAD_WIDTH`
 AXES = ("x", "y", "z", "t")
 
 # The recorded sets: folder under --data, frame file, plane (None: the rule of `ppjax evaluate`), free
@@ -88,7 +88,7 @@ def _fit(traj, frame, free, args, say):
 def _score(test, params, plane, chunk, length, poly: bool, config=None):
     """`evaluate_set` on the held-out fold: arrays of every capture, one compile per set shape (the noise
     levels and `fusion_forget` are array leaves: another value is no new compile)."""
-    res = ppjax._evaluate.evaluate_set(
+    res = ppjax.evaluate_set(
         test,
         params,
         plane=plane,
@@ -119,7 +119,7 @@ def _pool(folds_out: list[dict], columns: list[str]) -> dict:
             used &= out[c]["used"]
             use &= out[c]["valid"]
         use &= used[:, None]
-        bins = lead_bins(np.where(np.isfinite(lead), lead, -1.0), LEADS) & use[..., None]
+        bins = ppjax.lead_bins(np.where(np.isfinite(lead), lead, -1.0), LEADS) & use[..., None]
         for c in columns:
             hit = out[c]["hit"]
             pe = np.linalg.norm(hit[..., :3] - truth[:, None, :3], axis=-1)

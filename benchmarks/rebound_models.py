@@ -3,7 +3,7 @@
 For each real set (SpinDOE, MPI; `../shared/data` or `$PPJAX_DATA`) and each rebound model of
 `BallParams.rebound` ("linear" = eq. 5-6, "friction", "speed"):
 
-1. **The bounces.** For every trajectory with a bounce capture (`ppjax._evaluate.find_bounce`):
+1. **The bounces.** For every trajectory with a bounce capture (`ppjax.find_bounce`):
    - *before*: `ppjax.track` (default `FilterConfig`: spin in the EKF state, zero spin prior) on the captures
      before the bounce capture; its state, spin and their covariances at the last one are flown to the contact
      height (the impact time located by Newton, the flight's Jacobian carrying the covariance): the impact
@@ -60,7 +60,7 @@ import ppjax  # noqa: E402
 from calibration import _coeffs  # noqa: E402
 from calibration._evaluate import planes_for, pre_bounce_index, reference_crossings  # noqa: E402
 from ppjax import _physics as ph  # noqa: E402
-from ppjax._evaluate import find_bounce, find_bounce_all  # noqa: E402
+from ppjax._truth import find_bounce, find_bounce_all  # noqa: E402
 
 DATA = Path(os.environ.get("PPJAX_DATA", ROOT.parent / "shared" / "data"))
 SETS = {

@@ -3,14 +3,15 @@
 For each trajectory the reference crossing of the hitting plane is the set's `true_hit` (synthetic) or, for
 recorded data, the crossing interpolated linearly between the two captures on either side of the plane (the
 paper's rule). Without a plane, each trajectory gets one by the rule of `ppjax evaluate`
-(`ppjax._evaluate.plane_rule`: perpendicular to the table's long axis, facing the travel, through the captured
+(`ppjax.plane_rule`: perpendicular to the table's long axis, facing the travel, through the captured
 ball 0.15 s after its first bounce). `ppjax.track` runs on the captures up to that crossing, and its fused
 prediction `H_bar` is scored at two moments:
 
 - `pre_bounce`: at the last capture before the bounce (the prediction relies on the rebound model: the
-  calibration of e_z, a_i, b_i shows here). The bounce is where the true height (synthetic) has its first
-  local minimum within 5 cm of the contact height, or for recorded data the bounce capture of `ppjax evaluate`
-  (`ppjax._evaluate.find_bounce`); the capture before it counts as the last one before the bounce.
+  calibration of e_z, a_i, b_i shows here). The bounce is the bounce capture of `ppjax evaluate`
+  (`ppjax.find_bounce`: a local minimum of the height within 5 cm of the contact height, over the table), on
+  the true positions where the set has them (synthetic); the capture before it counts as the last one before
+  the bounce.
 - `final`: at the last capture before the crossing (little left to predict: a check on the flight model).
 
 Errors are the 3-D distance [m] between the predicted and reference (x, y, z), and |dt| [s].
@@ -23,8 +24,6 @@ import dataclasses
 import numpy as np
 
 import ppjax
-
-BOUNCE_WINDOW = 0.05  # [m] above the contact height: a local minimum of the height there is a bounce
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,67 +61,46 @@ class HitErrors:
 def reference_crossings(traj: ppjax.Trajectories, plane) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4) reference crossing (x, y, z, t) and (N,) the index of the last capture before it (-1: none).
 
-    With `true_hit` (synthetic) the reference is the truth; else the first crossing of the captures along +n.
+    With a finite `true_hit` (synthetic) the reference is the truth; else the first crossing of the captures
+    along +n (`ppjax.crossing_from_captures`).
     """
     plane = np.broadcast_to(np.asarray(plane, np.float64), (len(traj), 4))
-    out = np.full((len(traj), 4), np.nan)
-    last = np.full(len(traj), -1)
-    for i in range(len(traj)):
-        n, d = plane[i, :3] / np.linalg.norm(plane[i, :3]), plane[i, 3] / np.linalg.norm(plane[i, :3])
-        idx = np.flatnonzero(traj.mask[i])
-        if traj.true_hit is not None and np.all(np.isfinite(traj.true_hit[i])):
-            before = idx[traj.t[i, idx] < traj.true_hit[i, 3]]
-            if before.size:
-                out[i], last[i] = traj.true_hit[i], before[-1]
-            continue
-        gap = traj.pos[i, idx] @ n - d
-        up = np.flatnonzero((gap[:-1] < 0) & (gap[1:] >= 0))
-        if up.size == 0:
-            continue
-        j = up[0]
-        last[i] = idx[j]
-        f = -gap[j] / (gap[j + 1] - gap[j])
-        p0, p1 = traj.pos[i, idx[j]], traj.pos[i, idx[j + 1]]
-        t0, t1 = traj.t[i, idx[j]], traj.t[i, idx[j + 1]]
-        out[i, :3] = p0 + f * (p1 - p0)
-        out[i, 3] = t0 + f * (t1 - t0)
+    plane = plane / np.linalg.norm(plane[:, :3], axis=1, keepdims=True)
+    mask = np.asarray(traj.mask, bool)
+    cols = np.arange(mask.shape[1])
+    last_where = lambda sel: np.where(sel, cols, -1).max(axis=1)  # noqa: E731 (the last column of `sel`, -1)
+    out, after, ok, _ = ppjax.crossing_from_captures(traj.t, traj.pos, mask, plane)
+    last = np.where(ok, last_where(mask & (cols < after[:, None])), -1)
+    if traj.true_hit is not None:
+        truth = np.asarray(traj.true_hit, np.float64)
+        known = np.all(np.isfinite(truth), axis=1)
+        last_true = last_where(mask & (np.asarray(traj.t) < truth[:, 3:4]))
+        out = np.where(known[:, None], np.where(last_true[:, None] >= 0, truth, np.nan), out)
+        last = np.where(known, last_true, last)
     return out, last
 
 
 def pre_bounce_index(traj: ppjax.Trajectories, params: ppjax.BallParams, last: np.ndarray) -> np.ndarray:
-    """(N,) index of the last capture before the first bounce that comes before `last` (-1: none)."""
-    from ppjax._evaluate import find_bounce
-
-    contact = float(params.table_height) + float(params.ball_radius)
+    """(N,) index of the last capture before the first bounce that comes before `last` (-1: none): the bounce
+    of `ppjax.find_bounce`, on the true positions where the set has them, with at least 2 captures before it.
+    """
+    pos = traj.pos if traj.true_state is None else traj.true_state[..., :3]
+    bounce = ppjax.find_bounce(params, traj.t, pos, traj.mask)
     out = np.full(len(traj), -1)
-    bounce = None if traj.true_state is not None else find_bounce(params, traj.t, traj.pos, traj.mask)
-    for i in range(len(traj)):
-        if last[i] < 0:
-            continue
-        idx = np.flatnonzero(traj.mask[i])
-        idx = idx[idx <= last[i]]
-        if bounce is not None:
-            before = idx[idx < bounce[i]]
-            if bounce[i] >= 0 and bounce[i] <= last[i] and before.size >= 2:
-                out[i] = before[-1]
-            continue
-        z = traj.true_state[i, idx, 2]
-        low = z < contact + BOUNCE_WINDOW
-        minima = np.flatnonzero((z[1:-1] < z[:-2]) & (z[1:-1] <= z[2:]) & low[1:-1]) + 1
-        if minima.size and minima[0] >= 2:
-            out[i] = idx[minima[0] - 1]
+    for i in np.flatnonzero((last >= 0) & (bounce >= 0) & (bounce <= last)):
+        before = np.flatnonzero(traj.mask[i, : bounce[i]])
+        if before.size >= 2:
+            out[i] = before[-1]
     return out
 
 
 def planes_for(traj: ppjax.Trajectories, params: ppjax.BallParams, plane=None):
     """`(planes (N, 4), reason (N,))`: `plane` (or the set's own) for every trajectory, else the plane
     rule."""
-    from ppjax._evaluate import plane_rule
-
     plane = traj.plane if plane is None else plane
     if plane is not None:
         return np.broadcast_to(np.asarray(plane, np.float64), (len(traj), 4)).copy(), np.full(len(traj), "")
-    planes, ok, reason = plane_rule(params, traj.t, traj.pos, traj.mask)
+    planes, ok, reason = ppjax.plane_rule(params, traj.t, traj.pos, traj.mask)
     return planes, np.asarray(reason, dtype=str)
 
 

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+import ppjax
+
 
 def _num(x: float) -> str:
     if not math.isfinite(x):
@@ -137,9 +139,7 @@ def to_json(res) -> dict:
         "notes": list(res.notes),
     }
     if res.filter_config is not None:
-        from ppjax._config import config_to_dict
-
-        out["filter"] = config_to_dict(res.filter_config)
+        out["filter"] = ppjax.config_to_dict(res.filter_config)
     if res.noise:
         out["noise"] = {k: v for k, v in res.noise.items()}
     if getattr(res, "fusion", None) is not None:

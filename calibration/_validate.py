@@ -3,7 +3,7 @@ starting one on trajectories it was not fitted to?
 
 The error is the one `ppjax evaluate` reports: at each capture before the crossing, the distance between the
 fused hitting point and the crossing (the truth of a synthetic set, else interpolated from the captures at the
-plane), in lead-time bins (`ppjax._evaluate.LEAD_TIMES`, 0.05 s wide). Each file runs the tracker with its own
+plane), in lead-time bins (`ppjax.LEAD_TIMES`, 0.05 s wide). Each file runs the tracker with its own
 filter settings. Three files are scored: the starting one, the fitted one (coefficients and filter noise
 levels), and the fitted coefficients with the starting filter settings (the likelihood's noise levels need not
 be the best for prediction).
@@ -25,6 +25,8 @@ import dataclasses
 import math
 
 import numpy as np
+
+import ppjax
 
 from ._coeffs import parse_free
 
@@ -118,10 +120,8 @@ class Validation:
 
 def capture_errors(params, config, traj, plane=None, min_length: int = 0):
     """`(lead (N, T), error (N, T))` of the fused hitting point at every capture before the crossing, NaN
-    where the capture does not count or has no prediction (the rules of `ppjax._evaluate.evaluate_set`)."""
-    from ppjax._evaluate import evaluate_set
-
-    arrays = evaluate_set(
+    where the capture does not count or has no prediction (the rules of `ppjax.evaluate_set`)."""
+    arrays = ppjax.evaluate_set(
         traj, params, plane=plane, config=config, baselines=(), min_length=min_length, chunk=len(traj)
     )["arrays"]
     hit, valid = arrays["methods"]["fused"]
@@ -132,29 +132,28 @@ def capture_errors(params, config, traj, plane=None, min_length: int = 0):
 
 def summarise(mode, lead, err_initial, err_fitted, n_held, err_coefficients=None) -> Validation:
     """The per-bin medians and the rule's scores from pooled per-capture errors (NaN: not counted)."""
-    from ppjax._evaluate import LEAD_TIMES, LEAD_WIDTH, lead_bins
-
+    centres = ppjax.LEAD_TIMES
     both = np.isfinite(err_initial) & np.isfinite(err_fitted) & np.isfinite(lead)
     if err_coefficients is not None:
         both &= np.isfinite(err_coefficients)
-    bins = lead_bins(np.where(both, lead, -1.0), LEAD_TIMES, LEAD_WIDTH) & both[..., None]
+    bins = ppjax.lead_bins(np.where(both, lead, -1.0)) & both[..., None]
     med = lambda e, b: float(np.median(e[b])) if b.any() else math.nan  # noqa: E731
-    ini = tuple(med(err_initial, bins[..., b]) for b in range(len(LEAD_TIMES)))
-    fit = tuple(med(err_fitted, bins[..., b]) for b in range(len(LEAD_TIMES)))
+    ini = tuple(med(err_initial, bins[..., b]) for b in range(len(centres)))
+    fit = tuple(med(err_fitted, bins[..., b]) for b in range(len(centres)))
     rule = [
         b
-        for b, c in enumerate(LEAD_TIMES)
+        for b, c in enumerate(centres)
         if LEAD_MIN - 1e-9 <= c <= LEAD_MAX + 1e-9 and math.isfinite(ini[b]) and math.isfinite(fit[b])
     ]
     score = lambda xs: float(np.mean([xs[b] for b in rule])) if rule else math.nan  # noqa: E731
     coef = ()
     if err_coefficients is not None:
-        coef = tuple(med(err_coefficients, bins[..., b]) for b in range(len(LEAD_TIMES)))
+        coef = tuple(med(err_coefficients, bins[..., b]) for b in range(len(centres)))
     return Validation(
         mode=mode,
         n_held=int(n_held),
-        lead_times=tuple(float(c) for c in LEAD_TIMES),
-        n_captures=tuple(int(bins[..., b].sum()) for b in range(len(LEAD_TIMES))),
+        lead_times=tuple(float(c) for c in centres),
+        n_captures=tuple(int(bins[..., b].sum()) for b in range(len(centres))),
         initial=ini,
         fitted=fit,
         score_initial=score(ini),
