@@ -1,16 +1,15 @@
 """The simulation the trajectory fit runs: one `ppjax.step` per sample interval, on a grid without long gaps.
 
-This is `ppjax.simulate(..., n_steps=1)` (the same RK4 step with the impact located inside it), written as one
-`lax.scan` so that its reverse-mode gradient is about 40% cheaper on CPU than the nested scans of `simulate`.
-Intervals longer than `max_interval` (dropped frames) are split beforehand by `refine_grid`, which inserts
-masked sample times, so no single RK4 step is long (RK4 at 10 ms is accurate to ~1e-6 m over a trajectory).
+This is `ppjax.simulate(..., n_steps=1)`: the same RK4 step with the impact located inside it, in one `lax.scan`
+(whose reverse-mode gradient is about 40% cheaper on CPU than nested scans). Intervals longer than
+`max_interval` (dropped frames) are split beforehand by `refine_grid`, which inserts masked sample times, so no
+single RK4 step is long (RK4 at 10 ms is accurate to ~1e-6 m over a trajectory).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 import ppjax
 
@@ -18,15 +17,7 @@ import ppjax
 def simulate_grid(params, state0, spin0, times):
     """States (T, 6) and spins (T, 3) at `times` from `state0`, `spin0` at `times[0]`, and whether it
     bounced."""
-
-    def body(carry, dt):
-        s, w = carry
-        s, w, bounced = ppjax.step(params, s, w, dt)
-        return (s, w), (s, w, bounced)
-
-    _, (states, spins, bounced) = lax.scan(body, (state0, spin0), jnp.diff(times))
-    states = jnp.concatenate([state0[None], states])
-    spins = jnp.concatenate([spin0[None], spins])
+    states, spins, bounced = ppjax.simulate(params, state0, spin0, times, n_steps=1, bounces=True)
     return states, spins, jnp.any(bounced)
 
 

@@ -354,6 +354,8 @@ def propagate(
 
     **Returns:** state and spin after `dt`, and whether the ball bounced on the way.
     """
+    if n_steps == 1:  # one step: no inner scan (a nested scan makes `simulate`'s reverse mode ~40% dearer)
+        return step(params, state, spin, step_lengths(dt, max_step, 1)[0])
 
     def body(carry, h):
         s, w, b = carry
@@ -374,6 +376,7 @@ def simulate(
     *,
     max_step: float = 0.005,
     n_steps: int = 2,
+    bounces: bool = False,
 ) -> tuple[Float[Array, "T 6"], Float[Array, "T 3"]]:
     """Simulate a ball from `state0`, `spin0` at `times[0]` and sample it at every time in `times`.
 
@@ -383,9 +386,12 @@ def simulate(
     - `state0`: (6,) initial x, y, z [m], vx, vy, vz [m/s] at `times[0]`.
     - `spin0`: (3,) initial spin [rad/s].
     - `times`: (T,) ascending sample times [s].
-    - `max_step`, `n_steps`: each interval is integrated in `n_steps` RK4 steps of at most `max_step` [s].
+    - `max_step`, `n_steps`: each interval is integrated in `n_steps` RK4 steps of at most `max_step` [s]
+      (`n_steps=1`: one `step` per interval, however long).
+    - `bounces`: also return (T - 1,) bool, whether the ball bounced in each interval.
 
-    **Returns:** `(states, spins)`, (T, 6) and (T, 3), with `states[0] = state0`. jit- and vmap-compatible.
+    **Returns:** `(states, spins)`, (T, 6) and (T, 3), with `states[0] = state0` (and the bounces, with
+    `bounces=True`). jit- and vmap-compatible.
     """
     state0 = jnp.asarray(state0)
     params = params.astype(state0.dtype)
@@ -394,8 +400,9 @@ def simulate(
 
     def body(carry, dt):
         s, w = carry
-        s, w, _ = propagate(params, s, w, dt, max_step=max_step, n_steps=n_steps)
-        return (s, w), (s, w)
+        s, w, bounced = propagate(params, s, w, dt, max_step=max_step, n_steps=n_steps)
+        return (s, w), (s, w, bounced)
 
-    _, (states, spins) = lax.scan(body, (state0, spin0), jnp.diff(times))
-    return jnp.concatenate([state0[None], states]), jnp.concatenate([spin0[None], spins])
+    _, (states, spins, bounced) = lax.scan(body, (state0, spin0), jnp.diff(times))
+    out = jnp.concatenate([state0[None], states]), jnp.concatenate([spin0[None], spins])
+    return (*out, bounced) if bounces else out
