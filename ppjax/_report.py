@@ -54,17 +54,25 @@ def _common_folder(names) -> str:
 
 def format_report(summary: dict, rows: int = 11) -> str:
     """The text report of one set: Table I (its first `rows` rows, mean, median), the lead-time table,
-    consistency,
-    spin error, and the account of trajectories and captures."""
-    s, out = summary, []
-    tr, t1, lt = s["trajectories"], s["table1"], s["lead_time"]
+    consistency, spin error, and the account of trajectories and captures."""
+    s = summary
+    tr = s["trajectories"]
     plane = s["plane"].get("plane") or s["plane"]["source"]
-    out.append(f"== {s['name'] or 'set'}: {tr['used']} of {tr['total']} trajectories used")
+    out = [f"== {s['name'] or 'set'}: {tr['used']} of {tr['total']} trajectories used"]
     out.append(f"   scored against: {s['reference']} ({s['reference_source']}); plane: {plane}")
     if s["plane"]["source"] == "rule":
         out.append(f"   plane rule: {s['plane']['rule']}")
+    out += ["", *_table_one_lines(s["table1"], rows)]
+    out += ["", *_lead_time_lines(s["lead_time"], s["reference"])]
+    out += ["", *_consistency_lines(s["consistency"])]
+    if s.get("spin") is not None:
+        out += ["", *_spin_lines(s["spin"])]
+    out += ["", *_account_lines(s["captures"], tr)]
+    return "\n".join(out)
 
-    out += ["", "Table I: std of the predicted hitting point per trajectory, unfiltered | fused [cm, ms]"]
+
+def _table_one_lines(t1: dict, rows: int) -> list[str]:
+    out = ["Table I: std of the predicted hitting point per trajectory, unfiltered | fused [cm, ms]"]
     out.append(f"{'trajectory':>14} {'n':>4} " + " ".join(f"{a + ' unf':>7} {a + ' fus':>7}" for a in AXES))
 
     def line(label, n, unf, fus):
@@ -90,12 +98,12 @@ def format_report(summary: dict, rows: int = 11) -> str:
             + ", ".join(f"{a} {100 * fs[a]:.0f}%" for a in AXES if fs[a] is not None)
             + " of the trajectories ('after bounce': mean over the captures after the first bounce only)"
         )
+    return out
 
+
+def _lead_time_lines(lt: dict, reference: str) -> list[str]:
     names = list(lt["methods"])
-    out += [
-        "",
-        f"Error against lead time, from the {s['reference']}, on the captures where every method is valid:",
-    ]
+    out = [f"Error against lead time, from the {reference}, on the captures where every method is valid:"]
     out.append("  each cell: |position error| median/p90 [cm], |time error| median [ms]")
     out.append(f"{'lead [s]':>8} {'n':>6} " + " ".join(f"{m[:20]:>20}" for m in names))
     for b, lead in enumerate(lt["lead_times"]):
@@ -113,11 +121,11 @@ def format_report(summary: dict, rows: int = 11) -> str:
     out.append(
         "  coverage (valid / all captures, mean over bins): " + ", ".join(f"{m} {mean_cov(m)}" for m in names)
     )
+    return out
 
-    out += [
-        "",
-        "Consistency: fraction inside the two-sided 95% chi-square band (ideal 0.95), mean (ideal dof)",
-    ]
+
+def _consistency_lines(consistency: dict) -> list[str]:
+    out = ["Consistency: fraction inside the two-sided 95% chi-square band (ideal 0.95), mean (ideal dof)"]
     labels = (
         ("state_nees", "state NEES (6 dof)"),
         ("nis", "innovation NIS (3 dof)"),
@@ -125,36 +133,34 @@ def format_report(summary: dict, rows: int = 11) -> str:
         ("hit_nees_fused", "hit NEES fused (3)"),
     )
     for key, label in labels:
-        r = s["consistency"].get(key)
+        r = consistency.get(key)
         if r and r["n"]:
             out.append(
                 f"  {label:<24} n={r['n']:>7} inside {r['inside']:.3f} above {r['above']:.3f} "
                 f"below {r['below']:.3f} mean {r['mean']:7.2f} median {r['median']:6.2f}"
             )
+    return out
 
-    sp = s.get("spin")
-    if sp is not None:
-        out += ["", f"Spin error [rad/s] against the {sp['source']}, at {sp['where']}:"]
-        cols = ("n", "median", "p90", "rel", "angle", "perp", "|w|true", "|w|est")
-        out.append(f"  {'|w| range':>14} " + " ".join(f"{c:>7}" for c in cols))
-        for r in sp["bins"] + [sp["all"], sp["implausible"]]:
-            lo, hi = r["range"]
-            rng = ("all " if r is sp["all"] else "") + (
-                f"{lo:.0f}-{hi:.0f}" if hi is not None else f">{lo:.0f}"
-            )
-            vals = [r[k] for k in ("err_median", "err_p90", "rel_median", "angle_median", "perp_err_median")]
-            vals += [r["true_mag_median"], r["est_mag_median"]]
-            specs = ("7.0f", "7.0f", "7.2f", "7.0f", "7.0f", "7.0f", "7.0f")
-            out.append(f"  {rng:>14} {r['n']:>7} " + " ".join(_fmt(v, 1, f) for v, f in zip(vals, specs)))
-        out.append(
-            "  (rel: |error| / |w|; angle between the vectors [deg]; perp: the error across the velocity)"
-        )
 
-    cap = s["captures"]
-    out += [
-        "",
+def _spin_lines(sp: dict) -> list[str]:
+    out = [f"Spin error [rad/s] against the {sp['source']}, at {sp['where']}:"]
+    cols = ("n", "median", "p90", "rel", "angle", "perp", "|w|true", "|w|est")
+    out.append(f"  {'|w| range':>14} " + " ".join(f"{c:>7}" for c in cols))
+    for r in sp["bins"] + [sp["all"], sp["implausible"]]:
+        lo, hi = r["range"]
+        rng = ("all " if r is sp["all"] else "") + (f"{lo:.0f}-{hi:.0f}" if hi is not None else f">{lo:.0f}")
+        vals = [r[k] for k in ("err_median", "err_p90", "rel_median", "angle_median", "perp_err_median")]
+        vals += [r["true_mag_median"], r["est_mag_median"]]
+        specs = ("7.0f", "7.0f", "7.2f", "7.0f", "7.0f", "7.0f", "7.0f")
+        out.append(f"  {rng:>14} {r['n']:>7} " + " ".join(_fmt(v, 1, f) for v, f in zip(vals, specs)))
+    out.append("  (rel: |error| / |w|; angle between the vectors [deg]; perp: the error across the velocity)")
+    return out
+
+
+def _account_lines(cap: dict, tr: dict) -> list[str]:
+    out = [
         f"Captures: {cap['total']} in the set, {cap['in_used_trajectories']} in used trajectories, "
-        f"{cap['before_crossing']} before the crossing, {cap['table1']} with a valid prediction (Table I)",
+        f"{cap['before_crossing']} before the crossing, {cap['table1']} with a valid prediction (Table I)"
     ]
     out.append("  not in Table I: " + "; ".join(f"{k} {v}" for k, v in cap["left_out"].items()))
     if tr["left_out"]:
@@ -164,4 +170,4 @@ def format_report(summary: dict, rows: int = 11) -> str:
         shown = ", ".join(e["name"][len(prefix) :] for e in tr["left_out"][:20])
         more = " ..." if len(tr["left_out"]) > 20 else ""
         out.append(f"  {prefix}{{{shown}{more}}} (each with its reason in --json)")
-    return "\n".join(out)
+    return out
