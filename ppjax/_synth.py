@@ -14,11 +14,10 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from ._data import Trajectories
 from ._params import BallParams
-from ._physics import flight_step, simulate
+from ._physics import _derivative, flight_step, simulate, solve_event_time
 from ._truth import first_up_crossing
 
 __all__ = ["default_plane", "generate"]
@@ -33,8 +32,9 @@ HORIZON = 1.5
 BATCH = 1024
 # Rounds of the rejection sampler before `generate` gives up.
 MAX_ROUNDS = 50
-# Bisection iterations that locate a crossing inside one sample interval: 5 ms / 2^50 ~ 4e-18 s.
-BISECTION_ITERS = 50
+# Newton iterations that locate a crossing inside one sample interval (from the secant guess; each one squares
+# the relative error, ~1e-3 after the guess over 5 ms).
+NEWTON_ITERS = 4
 
 # The launch distribution, in the table frame of `BallParams` (x along the long side, z up).
 SPEED_RANGE = (4.0, 12.0)  # [m/s]
@@ -132,24 +132,24 @@ _simulate_many_jit = jax.jit(_simulate_many, static_argnames=("max_step", "n_ste
 
 @jax.jit
 def _cross_plane(params, states, spins, dts, plane):
-    """Where free flight from each state crosses the plane within `dt`, by bisection: `(tau, state at tau)`.
+    """Where free flight from each state crosses the plane within `dt`: `(tau, state at tau)`, by Newton on the
+    flight map from the secant guess (`solve_event_time`, as Part B locates its crossing).
 
     Only for intervals without a bounce (the callers check): one RK4 `flight_step` over `tau` is the flight.
     """
 
     def one(state, spin, dt):
-        def below(tau):
-            return jnp.dot(plane[:3], flight_step(params, state, spin, tau)[:3]) < plane[3]
+        def flow(tau):
+            return flight_step(params, state, spin, tau)
 
-        def body(_, bracket):
-            lo, hi = bracket
-            mid = 0.5 * (lo + hi)
-            b = below(mid)
-            return jnp.where(b, mid, lo), jnp.where(b, hi, mid)
+        def gap(s):
+            return jnp.dot(plane[:3], s[:3]) - plane[3]
 
-        lo, hi = lax.fori_loop(0, BISECTION_ITERS, body, (jnp.zeros_like(dt), dt))
-        tau = 0.5 * (lo + hi)
-        return tau, flight_step(params, state, spin, tau)
+        g0, g1 = gap(state), gap(flow(dt))
+        tau0 = jnp.clip(dt * g0 / jnp.where(g0 != g1, g0 - g1, 1.0), 0.0, dt)
+        rate = lambda s: _derivative(params, s, spin)  # noqa: E731
+        tau, _ = solve_event_time(gap, flow, rate, tau0, dt, jnp.ones((), bool), iters=NEWTON_ITERS)
+        return tau, flow(tau)
 
     return jax.vmap(one)(states, spins, dts)
 
@@ -242,7 +242,7 @@ def generate(
     once, on the far half, and it then crosses the hitting plane (along +n) higher than the contact height
     `table_height + ball_radius`, within 1.5 s. The kept speeds, angles and spins are therefore not uniform:
     they are those of the launches that make such a shot. Flight: RK4 steps of at most 1 ms, the impact
-    located inside its step; the net and plane crossings are located by bisection.
+    located inside its step; the net and plane crossings are located by Newton on the flight map.
 
     Captures run from t = 0 (the launch) to the crossing time, every `1 / rate_hz` s, with Gaussian timestamp
     jitter (then sorted; captures outside [0, crossing time] are left out). Positions: the true ones plus
