@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+import ppjax
+
 LEAD_MIN, LEAD_MAX = 0.05, 0.4  # [s]: the bins the score averages
 LOSS_WEIGHT = 2.0  # how much more a loss against H_k counts than a gain
 # (fusion_forget, fusion_lag): the paper's filter, fading memories, lag-driven memories.
@@ -78,9 +80,9 @@ class FusionChoice:
 def _errors(params, config, traj, plane):
     """`(lead, fused error, unfiltered error)` per capture before the crossing [s, m, m]; NaN where a capture
     does not count or either prediction is missing."""
-    from ppjax._evaluate import evaluate_set
-
-    arrays = evaluate_set(traj, params, plane=plane, config=config, baselines=(), chunk=len(traj))["arrays"]
+    arrays = ppjax.evaluate_set(traj, params, plane=plane, config=config, baselines=(), chunk=len(traj))[
+        "arrays"
+    ]
     truth = arrays["truth"][:, None, :3]
     (fused, f_ok), (raw, r_ok) = arrays["methods"]["fused"], arrays["methods"]["unfiltered"]
     ok = arrays["use"] & f_ok & r_ok
@@ -93,12 +95,10 @@ def _errors(params, config, traj, plane):
 
 
 def _ratios(lead, fused, raw) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    from ppjax._evaluate import LEAD_TIMES, LEAD_WIDTH
-
-    centres = tuple(float(c) for c in LEAD_TIMES if LEAD_MIN - 1e-9 <= c <= LEAD_MAX + 1e-9)
+    centres = tuple(float(c) for c in ppjax.LEAD_TIMES if LEAD_MIN - 1e-9 <= c <= LEAD_MAX + 1e-9)
     out = []
     for c in centres:
-        b = np.isfinite(lead) & (np.abs(lead - c) <= LEAD_WIDTH / 2)
+        b = np.isfinite(lead) & (np.abs(lead - c) <= ppjax.LEAD_WIDTH / 2)
         ok = b & (raw > 0)
         out.append(float(np.median(fused[ok]) / np.median(raw[ok])) if ok.any() else math.nan)
     return centres, tuple(out)

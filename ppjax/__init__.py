@@ -28,6 +28,7 @@ _EXPORTS = {
     "fuse": "._hitting",
     "predict_hit": "._hitting",
     "LEAD_TIMES": "._metrics",
+    "LEAD_WIDTH": "._metrics",
     "lead_bins": "._metrics",
     "BallParams": "._params",
     "load_params": "._params",
@@ -93,6 +94,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._hitting import fuse as fuse
     from ._hitting import predict_hit as predict_hit
     from ._metrics import LEAD_TIMES as LEAD_TIMES
+    from ._metrics import LEAD_WIDTH as LEAD_WIDTH
     from ._metrics import lead_bins as lead_bins
     from ._params import BallParams as BallParams
     from ._params import load_params as load_params
