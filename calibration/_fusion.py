@@ -10,8 +10,12 @@ of the unfiltered `H_k` on the same captures. The score of a candidate is
 
     mean_b log r_b + LOSS_WEIGHT * mean_b max(log r_b, 0)
 
-so a gain at one lead does not buy a loss at another. The lowest score wins; ties go to the earlier candidate,
-the starting file's own settings first. A large `fusion_lag` makes the fused point follow `H_k` (ratio 1 at
+so a gain at one lead does not buy a loss at another. The lowest score wins (ties: the earlier candidate, the
+starting file's own settings first), but only where the data supports it: resampling the fitting trajectories
+(`RESAMPLES` bootstrap draws, paired across the candidates), the winner must score below the starting
+memory in at least `CONFIDENCE` of the draws; otherwise the starting memory stays. On a dozen trajectories
+the per-lead medians move by several percent from one draw to the next, and a choice made on that noise
+would make held-out prediction worse. A large `fusion_lag` makes the fused point follow `H_k` (ratio 1 at
 every lead): the candidates always hold a memory that cannot lose much.
 """
 
@@ -29,6 +33,8 @@ LOSS_WEIGHT = 2.0  # how much more a loss against H_k counts than a gain
 # (fusion_forget, fusion_lag): the paper's filter, fading memories, lag-driven memories.
 CANDIDATES = ((1.0, 0.0), (0.9, 0.0), (0.7, 0.0), (0.9, 1.0), (0.9, 3.0), (0.9, 10.0))
 FUSION = ("fit", "keep")
+RESAMPLES = 200  # bootstrap draws of the fitting trajectories
+CONFIDENCE = 0.9  # the fraction of draws in which the winner must beat the starting memory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +47,8 @@ class FusionChoice:
     scores: tuple  # per candidate
     chosen: int  # index into candidates
     n_trajectories: int
+    best: int = 0  # the lowest score's candidate
+    support: float = math.nan  # fraction of bootstrap draws in which `best` beats the starting memory
 
     @property
     def forget(self) -> float:
@@ -61,6 +69,12 @@ class FusionChoice:
             mark = "  <- chosen" if i == self.chosen else ""
             cells = "  ".join("  nan" if not math.isfinite(x) else f"{x:5.3f}" for x in r)
             out.append(f"  {f:6.3g} {k:5.3g}            {cells}  {s:+.4f}{mark}")
+        if self.best != self.chosen:
+            out.append(
+                f"  the best ({self.candidates[self.best][0]:g}, {self.candidates[self.best][1]:g}) beats the "
+                f"starting memory in only {self.support:.0%} of {RESAMPLES} resamples of the trajectories (needs "
+                f"{CONFIDENCE:.0%}): the starting memory is kept"
+            )
         if not any(math.isfinite(s) for s in self.scores):
             out.append(
                 "  nothing could be scored (no fitting trajectory's captures reach past the plane): the starting "
@@ -79,6 +93,8 @@ class FusionChoice:
             "fusion_forget": self.forget,
             "fusion_lag": self.lag,
             "n_trajectories": self.n_trajectories,
+            "best": self.best,
+            "support": None if not math.isfinite(self.support) else self.support,
         }
 
 
@@ -99,14 +115,30 @@ def _errors(params, config, traj, plane):
     )
 
 
-def _ratios(lead, fused, raw) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    centres = tuple(float(c) for c in ppjax.LEAD_TIMES if LEAD_MIN - 1e-9 <= c <= LEAD_MAX + 1e-9)
+def _centres() -> tuple[float, ...]:
+    return tuple(float(c) for c in ppjax.LEAD_TIMES if LEAD_MIN - 1e-9 <= c <= LEAD_MAX + 1e-9)
+
+
+def _ratios(lead, fused, raw) -> tuple[float, ...]:
+    """Per lead bin: the median fused error over the median unfiltered error (NaN: no capture)."""
     out = []
-    for c in centres:
-        b = np.isfinite(lead) & (np.abs(lead - c) <= ppjax.LEAD_WIDTH / 2)
-        ok = b & (raw > 0)
+    for c in _centres():
+        ok = np.isfinite(lead) & (np.abs(lead - c) <= ppjax.LEAD_WIDTH / 2) & (raw > 0)
         out.append(float(np.median(fused[ok]) / np.median(raw[ok])) if ok.any() else math.nan)
-    return centres, tuple(out)
+    return tuple(out)
+
+
+def _support(errors, best: int, seed: int = 0) -> float:
+    """The fraction of bootstrap draws of the trajectories (rows) in which candidate `best` scores below the
+    starting memory (candidate 0); `errors` holds each candidate's `(lead, fused, raw)` of shape (N, T)."""
+    n = errors[0][0].shape[0]
+    rows = np.random.default_rng(seed).integers(0, n, (RESAMPLES, n))
+    wins = [
+        fusion_score(_ratios(*(a[r] for a in errors[best])))
+        < fusion_score(_ratios(*(a[r] for a in errors[0])))
+        for r in rows
+    ]
+    return float(np.mean(wins))
 
 
 def fusion_score(ratios) -> float:
@@ -128,13 +160,15 @@ def choose_fusion(params, config, traj, plane=None, candidates=CANDIDATES):
     """
     own = (float(config.fusion_forget), float(config.fusion_lag))
     tried = (own,) + tuple(c for c in candidates if not np.allclose(c, own))
-    ratios, scores, centres = [], [], ()
-    for forget, lag in tried:
-        cfg = dataclasses.replace(config, fusion_forget=forget, fusion_lag=lag)
-        centres, r = _ratios(*_errors(params, cfg, traj, plane))
-        ratios.append(r)
-        scores.append(fusion_score(r))
+    errors = [
+        _errors(params, dataclasses.replace(config, fusion_forget=f, fusion_lag=k), traj, plane)
+        for f, k in tried
+    ]
+    ratios = tuple(_ratios(*e) for e in errors)
+    scores = tuple(fusion_score(r) for r in ratios)
     best = min(range(len(tried)), key=lambda i: (scores[i], i))
-    forget, lag = tried[best]
-    choice = FusionChoice(tried, centres, tuple(ratios), tuple(scores), best, len(traj))
+    support = _support(errors, best) if best else math.nan
+    chosen = best if best and support >= CONFIDENCE else 0
+    forget, lag = tried[chosen]
+    choice = FusionChoice(tried, _centres(), ratios, scores, chosen, len(traj), best, support)
     return dataclasses.replace(config, fusion_forget=forget, fusion_lag=lag), choice

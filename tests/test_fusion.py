@@ -238,10 +238,29 @@ def test_fusion_choice_on_a_synthetic_set():
     start = ppjax.FilterConfig(fusion_forget=1.0)
     config, choice = choose_fusion(params, start, shots, candidates=((0.9, 0.0), (0.9, 10.0)))
     assert choice.candidates == ((1.0, 0.0), (0.9, 0.0), (0.9, 10.0))
-    assert choice.chosen == int(np.argmin(choice.scores))
+    assert choice.best == int(np.argmin(choice.scores))
     assert (float(config.fusion_forget), float(config.fusion_lag)) == choice.candidates[choice.chosen]
-    assert choice.scores[choice.chosen] < 0.0  # fused beats unfiltered on this set
+    assert choice.scores[choice.best] < 0.0  # fused beats unfiltered on this set
+    # The best replaces the starting memory only where resampling the trajectories supports it.
+    assert choice.chosen == (choice.best if choice.support >= 0.9 else 0)
     following = np.array(choice.ratios[2])
     np.testing.assert_allclose(following[np.isfinite(following)], 1.0, atol=0.02)
     assert len(choice.lines()) == 2 + len(choice.candidates)
     assert choice.to_json()["fusion_lag"] == float(config.fusion_lag)
+
+
+def test_fusion_choice_needs_support_from_resampled_trajectories():
+    """A memory that wins on every trajectory is supported; one that wins by noise is not."""
+    from calibration._fusion import RESAMPLES, _support
+
+    rng = np.random.default_rng(0)
+    n, t = 20, 40
+    lead = np.tile(np.linspace(0.02, 0.45, t), (n, 1))
+    raw = rng.lognormal(-4.0, 0.5, (n, t))
+    start = (lead, raw * rng.lognormal(0.0, 0.05, (n, t)), raw)
+    better = (lead, start[1] * 0.8, raw)  # 20% closer at every capture
+    # 1% closer on average, but better on some trajectories and worse on others (a factor per trajectory).
+    noisy = (lead, start[1] * rng.lognormal(-0.01, 0.2, (n, 1)), raw)
+    assert _support([start, better], 1) == 1.0
+    assert _support([start, noisy], 1) < 0.9
+    assert RESAMPLES >= 100
