@@ -190,7 +190,7 @@ def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
         # The step's noise, int_0^h Phi(s) W Phi(s)^T ds with the flow's Jacobian from time s to the step's end
         # interpolated linearly between A (s = 0) and I (s = h): exact for a free particle (it is then
         # `process_noise`), and it follows the drag and the rebound, which over Part B's long steps matter.
-        sw, ew = rows_start * density, rows * density
+        sw, ew = rows_start * density[None, :], rows * density[None, :]
         noise = h * (
             (matmul(sw, rows_start.T) + matmul(ew, rows.T)) / 3
             + (matmul(sw, rows.T) + matmul(ew, rows_start.T)) / 6

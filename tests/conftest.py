@@ -25,6 +25,9 @@ import pytest  # noqa: E402
 # Float64 must exist for the float64 half of the `dtype` fixture. The library follows the dtype of its inputs,
 # so float32 tests pass float32 arrays explicitly.
 jax.config.update("jax_enable_x64", True)
+# No implicit rank promotion: a broadcast the code means is written out (`x[None, :]`), so a shape slip is an
+# error in the tests rather than a silent broadcast.
+jax.config.update("jax_numpy_rank_promotion", "raise")
 # The CLI's persistent compilation cache stays off in tests (run in-process, it would persist programs across
 # runs and write to the user's cache folder); tests of the cache turn it on in a temporary folder.
 os.environ.setdefault("PPJAX_NO_CACHE", "1")
