@@ -157,3 +157,18 @@ def hit_errors(
             elif pre[i] < 0:
                 reason[i] = "no bounce before the crossing (final error only)"
     return HitErrors(pos_pre, t_pre, pos_fin, t_fin, reason.astype(str))
+
+
+def capture_errors(params, config, traj, plane=None, min_length: int = 0, methods=("fused",)):
+    """`(lead (N, T), error (N, T) per method)`: the lead [s] and the position error [m] of each of `methods`'
+    predictions (`"fused"` `H_bar`, `"unfiltered"` `H_k`) at every capture before the crossing, NaN where the
+    capture does not count or any of them has no prediction (the rules of `ppjax.evaluate_set`)."""
+    arrays = ppjax.evaluate_set(
+        traj, params, plane=plane, config=config, baselines=(), min_length=min_length, chunk=len(traj)
+    )["arrays"]
+    truth = arrays["truth"][:, None, :3]
+    ok = arrays["use"]
+    for m in methods:
+        ok = ok & arrays["methods"][m][1]
+    errors = [np.linalg.norm(arrays["methods"][m][0][..., :3] - truth, axis=-1) for m in methods]
+    return (np.where(ok, arrays["lead"], np.nan), *(np.where(ok, e, np.nan) for e in errors))

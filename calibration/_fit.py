@@ -392,7 +392,7 @@ class FitOptions:
     filter_config: ppjax.FilterConfig | None = None
     noise: Sequence[str] | str | None = NOISE_FITTED
     min_width: int = 0
-    leads: Sequence[float] = (0.1, 0.2, 0.3)
+    leads: Sequence[float] | str = (0.1, 0.2, 0.3)
 
     def checked(self) -> FitOptions:
         """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""

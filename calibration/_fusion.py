@@ -28,6 +28,8 @@ import numpy as np
 
 import ppjax
 
+from ._evaluate import capture_errors
+
 LEAD_MIN, LEAD_MAX = 0.05, 0.4  # [s]: the bins the score averages
 LOSS_WEIGHT = 2.0  # how much more a loss against H_k counts than a gain
 # (fusion_forget, fusion_lag): the paper's filter, fading memories, lag-driven memories.
@@ -98,23 +100,6 @@ class FusionChoice:
         }
 
 
-def _errors(params, config, traj, plane):
-    """`(lead, fused error, unfiltered error)` per capture before the crossing [s, m, m]; NaN where a capture
-    does not count or either prediction is missing."""
-    arrays = ppjax.evaluate_set(traj, params, plane=plane, config=config, baselines=(), chunk=len(traj))[
-        "arrays"
-    ]
-    truth = arrays["truth"][:, None, :3]
-    (fused, f_ok), (raw, r_ok) = arrays["methods"]["fused"], arrays["methods"]["unfiltered"]
-    ok = arrays["use"] & f_ok & r_ok
-    nan = lambda x: np.where(ok, x, np.nan)  # noqa: E731
-    return (
-        nan(arrays["lead"]),
-        nan(np.linalg.norm(fused[..., :3] - truth, axis=-1)),
-        nan(np.linalg.norm(raw[..., :3] - truth, axis=-1)),
-    )
-
-
 def _centres() -> tuple[float, ...]:
     return tuple(float(c) for c in ppjax.LEAD_TIMES if LEAD_MIN - 1e-9 <= c <= LEAD_MAX + 1e-9)
 
@@ -161,7 +146,13 @@ def choose_fusion(params, config, traj, plane=None, candidates=CANDIDATES):
     own = (float(config.fusion_forget), float(config.fusion_lag))
     tried = (own,) + tuple(c for c in candidates if not np.allclose(c, own))
     errors = [
-        _errors(params, dataclasses.replace(config, fusion_forget=f, fusion_lag=k), traj, plane)
+        capture_errors(
+            params,
+            dataclasses.replace(config, fusion_forget=f, fusion_lag=k),
+            traj,
+            plane,
+            methods=("fused", "unfiltered"),
+        )
         for f, k in tried
     ]
     ratios = tuple(_ratios(*e) for e in errors)

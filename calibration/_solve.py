@@ -150,10 +150,11 @@ def _blocks(prob, u, nu, batch):
 
 
 def _damped(c, lam):
-    d = c.shape[-1]
+    """`c` (..., d, d) with `lam diag(c) + floor` added to its diagonal."""
+    on_diag = jnp.arange(c.shape[-1])
     diag = jnp.diagonal(c, axis1=-2, axis2=-1)
     floor = 1e-9 * jnp.max(diag, axis=-1, keepdims=True) + 1e-12
-    return c + (lam * diag + floor)[..., None] * jnp.eye(d, dtype=c.dtype)
+    return c.at[..., on_diag, on_diag].add(lam * diag + floor)
 
 
 @eqx.filter_jit

@@ -29,6 +29,7 @@ import numpy as np
 import ppjax
 
 from ._coeffs import parse_free
+from ._evaluate import capture_errors
 
 LEAD_MIN, LEAD_MAX = 0.05, 0.4  # [s]: the bins the rule averages
 KFOLD_BELOW = 60  # trajectories: fewer -> k-fold cross-validation
@@ -121,18 +122,6 @@ class Validation:
             "worse": self.worse,
             "choice": self.choice,
         }
-
-
-def capture_errors(params, config, traj, plane=None, min_length: int = 0):
-    """`(lead (N, T), error (N, T))` of the fused hitting point at every capture before the crossing, NaN
-    where the capture does not count or has no prediction (the rules of `ppjax.evaluate_set`)."""
-    arrays = ppjax.evaluate_set(
-        traj, params, plane=plane, config=config, baselines=(), min_length=min_length, chunk=len(traj)
-    )["arrays"]
-    hit, valid = arrays["methods"]["fused"]
-    err = np.linalg.norm(hit[..., :3] - arrays["truth"][:, None, :3], axis=-1)
-    ok = arrays["use"] & valid
-    return np.where(ok, arrays["lead"], np.nan), np.where(ok, err, np.nan)
 
 
 def summarise(mode, lead, err_initial, err_fitted, n_held, err_coefficients=None) -> Validation:

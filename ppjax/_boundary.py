@@ -19,6 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float
 
 from ._config import FilterConfig
@@ -49,12 +50,12 @@ def _concrete(x) -> bool:
 
 
 def prepare(
-    t: Float[Array, "N T"],
-    pos: Float[Array, "N T 3"],
-    mask: Bool[Array, "N T"] | None = None,
-    plane: Float[Array, "4"] | Float[Array, "N 4"] | None = None,
+    t: ArrayLike,  # (N, T) capture times [s]
+    pos: ArrayLike,  # (N, T, 3) captured positions [m]
+    mask: ArrayLike | None = None,  # (N, T) bool
+    plane: ArrayLike | None = None,  # (4,) or (N, 4)
     *,
-    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
+    spin: ArrayLike | None = None,  # (3,) or (N, 3) [rad/s]
 ) -> Batch:
     """Check a batch and move each trajectory to its own clock: the inputs of `track_prepared`/`ekf_prepared`.
 

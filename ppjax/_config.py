@@ -158,7 +158,7 @@ def _check_field(name: str, value, where: str):
     return v
 
 
-def config_from_dict(values: dict, source: str = "") -> FilterConfig:
+def config_from_dict(values: object, source: str = "") -> FilterConfig:
     """`FilterConfig` from a mapping of field names (the model file's `"filter"` object); defaults where
     absent.
 

@@ -143,7 +143,7 @@ class Trajectories:
     t: np.ndarray
     pos: np.ndarray
     mask: np.ndarray
-    names: np.ndarray
+    names: np.ndarray | Sequence[str]
     spin: np.ndarray | None = None
     plane: np.ndarray | None = None
     true_state: np.ndarray | None = None

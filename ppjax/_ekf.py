@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float, Int
 
 from ._boundary import Batch, prepare, validate_model
@@ -31,12 +32,12 @@ class EKFResult(NamedTuple):
 
 def ekf(
     params: BallParams,
-    t: Float[Array, "N T"],
-    pos: Float[Array, "N T 3"],
-    mask: Bool[Array, "N T"] | None = None,
+    t: ArrayLike,  # (N, T) capture times [s]
+    pos: ArrayLike,  # (N, T, 3) captured positions [m]
+    mask: ArrayLike | None = None,  # (N, T) bool
     *,
     config: FilterConfig = FilterConfig(),
-    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
+    spin: ArrayLike | None = None,  # (3,) or (N, 3) [rad/s]
 ) -> EKFResult:
     """Part A alone over a batch: filtered states and covariances at every capture (spin as in `config`).
 

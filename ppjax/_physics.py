@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float
 
 from ._branch import branch_if
@@ -305,7 +306,7 @@ def joint_flight(params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""])
 
 
 def _step_with_impact(params, state, spin, dt, crossing, tau0, branch=False):
-    """`step` from `impact_guess`'s `(crossing, tau0)`; with no crossing, exactly one `flight_step` over `dt`.
+    """`step` from `impact_guess`'s `(crossing, tau0)`; with no bounce, exactly one `flight_step` over `dt`.
 
     The rebound is a branch of its own (`branch_if`): beyond skipping it where no ball bounced, its result is
     then a buffer, where XLA's CPU backend otherwise recomputes the rebound (and the event's derivative) inside
@@ -327,7 +328,11 @@ def _step_with_impact(params, state, spin, dt, crossing, tau0, branch=False):
         return mid, jnp.where(bounced, spin2, spin)
 
     mid, spin = branch_if(branch, bounced, rebounded, lambda: (impact, spin))
-    return flight_step(params, mid, spin, dt - tau), spin, bounced
+    # An impact guessed over the table's margin but located beside it is none: the step is then the flight over
+    # `dt` from its start, as `joint_flight` computes it, so that neither its value nor its derivatives depend on
+    # the located time (split at it, a long step's RK4 error would, and Part B's covariance steps are long).
+    start = jnp.where(bounced, mid, state)
+    return flight_step(params, start, spin, jnp.where(bounced, dt - tau, dt)), spin, bounced
 
 
 def step_lengths(dt: Float[Array, ""], max_step: float, n_steps: int) -> Float[Array, " n_steps"]:
@@ -370,14 +375,17 @@ def propagate(
 
 def simulate(
     params: BallParams,
-    state0: Float[Array, "6"],
-    spin0: Float[Array, "3"],
-    times: Float[Array, " T"],
+    state0: Float[ArrayLike, "6"],
+    spin0: Float[ArrayLike, "3"],
+    times: Float[ArrayLike, " T"],
     *,
     max_step: float = 0.005,
     n_steps: int = 2,
     bounces: bool = False,
-) -> tuple[Float[Array, "T 6"], Float[Array, "T 3"]]:
+) -> (
+    tuple[Float[Array, "T 6"], Float[Array, "T 3"]]
+    | tuple[Float[Array, "T 6"], Float[Array, "T 3"], Bool[Array, " T-1"]]
+):
     """Simulate a ball from `state0`, `spin0` at `times[0]` and sample it at every time in `times`.
 
     **Arguments:**

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float, Int
 
 from . import _aot
@@ -461,13 +462,13 @@ def track_prepared(params: BallParams, batch: Batch, *, config: FilterConfig = F
 
 def track(
     params: BallParams,
-    t: Float[Array, "N T"],
-    pos: Float[Array, "N T 3"],
-    mask: Bool[Array, "N T"] | None = None,
-    plane: Float[Array, "4"] | Float[Array, "N 4"] | None = None,
+    t: ArrayLike,  # (N, T) capture times [s]
+    pos: ArrayLike,  # (N, T, 3) captured positions [m]
+    mask: ArrayLike | None = None,  # (N, T) bool
+    plane: ArrayLike | None = None,  # (4,) or (N, 4)
     *,
     config: FilterConfig = FilterConfig(),
-    spin: Float[Array, "3"] | Float[Array, "N 3"] | None = None,
+    spin: ArrayLike | None = None,  # (3,) or (N, 3) [rad/s]
 ) -> TrackResult:
     """Run the whole algorithm over a batch of trajectories: EKF, spin, hitting point and its fusion.
 
@@ -514,9 +515,11 @@ def track_concrete(
 class Prediction(NamedTuple):
     """What `Tracker.update` returns: the fused hitting point and the filter's view of the ball."""
 
-    hit: Float[Array, "4"]  # fused x, y, z [m], t [s] (the input's clock): float64 NumPy, whatever the dtype
-    hit_cov: Float[Array, "4 4"]
-    valid: Bool[Array, ""]
+    hit: Float[
+        np.ndarray, "4"
+    ]  # fused x, y, z [m], t [s] (the input's clock): float64 NumPy, whatever the dtype
+    hit_cov: Float[np.ndarray, "4 4"]
+    valid: Bool[np.ndarray, ""]
     step: Step  # everything else about this capture (hit times in the tracker's own clock)
 
 

@@ -5,6 +5,7 @@ How to keep the default run fast (share compiled programs and fixtures, small sh
 end-to-end runs): tests/README.md.
 """
 
+import contextlib
 import gc
 import importlib.util
 import os
@@ -32,14 +33,32 @@ os.environ.setdefault("PPJAX_NO_CACHE", "1")
 if importlib.util.find_spec("ppjax") is None:  # a checkout that is not pip-installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+# The jaxtyping annotations are checked at run time in the tests: every annotated function and module of ppjax
+# and calibration, imported after this line, checks its arguments' types and shapes (consistent named axes
+# within a call) with beartype, so an annotation that lies fails a test.
+from jaxtyping import install_import_hook  # noqa: E402
+
+install_import_hook(["ppjax", "calibration"], "beartype.beartype")
+
+
+@contextlib.contextmanager
+def types_unchecked():
+    """Run-time type checks off, for tests that pass what the annotations exclude on purpose (a string for a
+    plane, a ragged list): they check the boundary's own messages, which a user sees."""
+    import jaxtyping
+
+    before = jaxtyping.config.jaxtyping_disable
+    jaxtyping.config.update("jaxtyping_disable", True)
+    try:
+        yield
+    finally:
+        jaxtyping.config.update("jaxtyping_disable", before)
+
 
 def pytest_configure(config):
-    """No implicit rank promotion in the default set: a broadcast the code means is written out (`x[None, :]`),
-    so a shape slip is an error rather than a silent broadcast. A run that selects the slow set allows it:
-    calibration's solver still broadcasts implicitly (`_solve._damped`, at least)."""
-    expr = (config.option.markexpr or "").strip()
-    selects_slow = "slow" in expr and expr != "not slow"
-    jax.config.update("jax_numpy_rank_promotion", "allow" if selects_slow else "raise")
+    """No implicit rank promotion anywhere in the tests: a broadcast the code means is written out (`x[None, :]`),
+    so a shape slip is an error rather than a silent broadcast."""
+    jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -12,7 +12,6 @@ gradient group, not to rounding (drag coefficient on the full track: 1.4e-4 rela
 is off by far more.
 """
 
-import os
 from pathlib import Path
 
 import equinox as eqx
@@ -158,21 +157,17 @@ def part_b():
     w_hit, w_cov = jnp.asarray(rng.normal(size=4)), jnp.asarray(rng.normal(size=(4, 4)) * 1e3)
 
     def loss(params, config, x):
-        hits = [ppjax.predict_hit(config, params, plane, x[i], cov[i], tk[i]) for i in range(2)]
-        zero = jnp.zeros((), bool)
-        h, c, fused = ppjax.fuse(config.fusion_forget, plane, jnp.zeros(4), jnp.zeros((4, 4)), zero, *hits[0])
-        h, c, fused = ppjax.fuse(config.fusion_forget, plane, h, c, fused, *hits[1])
+        # One Part B for both states (vmapped: one copy of its reverse mode to compile), then fused in order.
+        hits = jax.vmap(lambda xi, ci, ti: ppjax.predict_hit(config, params, plane, xi, ci, ti))(x, cov, tk)
+        h, c, fused = jnp.zeros(4), jnp.zeros((4, 4)), jnp.zeros((), bool)
+        for i in range(2):
+            h, c, fused = ppjax.fuse(config.fusion_forget, plane, h, c, fused, *(a[i] for a in hits))
         return jnp.sum(w_hit * h) + jnp.sum(w_cov * c)
 
     return jax.jit(loss), jax.jit(jax.grad(loss, argnums=(0, 1, 2))), params, config, x
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(
-    not os.environ.get("PPJAX_LONG_TESTS"),
-    reason="the reverse-mode compile of Part B's search and covariance sweep alone takes over 10 minutes on two "
-    "cores; PPJAX_LONG_TESTS=1 runs it (the full-track gradient test covers Part B too)",
-)
 def test_grad_of_predict_hit_and_fuse_matches_finite_differences(part_b):
     """The crossing search (a bounded scan), the bounce inside a step, the covariance sweep and the fusion:
     reverse mode through them against central differences."""

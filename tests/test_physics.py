@@ -273,6 +273,33 @@ def test_ball_outside_table_falls_through(dtype, xy):
     assert np.any(np.asarray(states_in)[:, 5] > 0) and np.any(np.asarray(spins_in) != np.asarray(spins_in)[0])
 
 
+def test_impact_guessed_over_the_margin_but_located_beside_the_table_is_plain_flight():
+    """A long step (Part B's covariance sweep takes ~0.2 s ones) of a ball that comes down just past the table's
+    end: the guess, over the table widened by its margin, says it may bounce; the located impact is beside the
+    table. The step is then exactly the flight over the whole step, value and derivatives (split at the located
+    time, the RK4 error of the two halves would depend on that time and put it into the derivatives)."""
+    params = BallParams().astype(jnp.float64)
+    x = jnp.asarray([0.3488, 0.1557, 0.2403, 7.4755, 0.7812, -0.5864, 1.18, -2.74, -5.99])
+    dt = jnp.asarray(0.194)
+    crossing, tau = ph.impact_guess(params, x[:6], x[6:], dt)
+    assert bool(crossing) and float(x[0] + tau * x[3]) > float(params.table_x[1])  # guessed, yet past the end
+    stepped, bounced = ph.joint_step(params, x, dt)
+    assert not bool(bounced)
+    np.testing.assert_array_equal(np.asarray(stepped), np.asarray(ph.joint_flight(params, x, dt)))
+
+    def jac(f, k_d):  # the state Jacobian, as Part B uses it, as a function of the drag coefficient
+        return jax.jacfwd(lambda x: f(eqx.tree_at(lambda p: p.k_d, params, k_d), x))(x)
+
+    step = lambda p, x: ph.joint_step(p, x, dt)[0]  # noqa: E731
+    flight = lambda p, x: ph.joint_flight(p, x, dt)  # noqa: E731
+    k_d = jnp.asarray(params.k_d)
+    d_step, d_flight = jax.jacfwd(lambda k: jac(step, k))(k_d), jax.jacfwd(lambda k: jac(flight, k))(k_d)
+    np.testing.assert_allclose(np.asarray(d_step), np.asarray(d_flight), rtol=0, atol=1e-12)
+    eps = 1e-6
+    fd = (jac(step, k_d + eps) - jac(step, k_d - eps)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(d_step), np.asarray(fd), rtol=0, atol=1e-7)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Jacobians
 # ----------------------------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import types_unchecked
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -306,13 +307,13 @@ def test_track_rejects_malformed_input(case):
     """Before anything is traced (no compile): a ValueError that names what is wrong and where."""
     args, message = MALFORMED[case]
     params, t, pos, mask, plane = (args[k] for k in ("params", "t", "pos", "mask", "plane"))
-    with pytest.raises(ValueError, match=message):
+    with types_unchecked(), pytest.raises(ValueError, match=message):
         ppjax.track(params, t, pos, mask, plane, config=args["config"], spin=args["spin"])
     if case.startswith(("t ", "pos", "mask")):
-        with pytest.raises(ValueError, match=message):
+        with types_unchecked(), pytest.raises(ValueError, match=message):
             validate_batch(t, pos, mask)
     if not case.startswith("plane"):
-        with pytest.raises(ValueError, match=message):
+        with types_unchecked(), pytest.raises(ValueError, match=message):
             ppjax.ekf(params, t, pos, mask, config=args["config"], spin=args["spin"])
 
 
