@@ -7,7 +7,8 @@ folds (public API, modest steps) and `ppjax.evaluate_set` scores the fold with
 - the set's frame file alone (the sourced default coefficients),
 - the coefficients fitted with eq. 5 (`rebound="linear"`), also with other fusion settings (`--forget`,
   `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the fusion memory that `calibration fit`
-  chooses on the fitting folds (`calibration._fusion.choose_fusion`, "fitted fusion"),
+  chooses on the fitting folds with its hitting-point covariance scale (`calibration._fusion.choose_fusion`,
+  `calibration._consistency.choose_hit_scale`: "fitted fusion"),
 - the coefficients fitted with the friction rebound (a column that appears only when `BallParams` accepts
   `rebound=--friction-name`; otherwise the report says it is absent),
 
@@ -39,6 +40,7 @@ jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is
 
 import calibration  # noqa: E402
 import ppjax  # noqa: E402
+from calibration._consistency import choose_hit_scale  # noqa: E402
 from calibration._fusion import choose_fusion  # noqa: E402
 from ppjax._report import to_json  # noqa: E402
 
@@ -210,9 +212,14 @@ def run_set(key: str, args, say) -> dict | None:
         out.update(_columns_of(_score(test, frame, plane, chunk, length, True), "defaults", True))
         out.update(_columns_of(_score(test, linear, plane, chunk, length, False), "fitted eq. 5", False))
         # The fusion memory chosen on the fitting folds, as `calibration fit` writes it to the model file.
+        # The fusion memory, then the hitting point's covariance scale, chosen on the fitting folds, as
+        # `calibration fit` writes them to the model file.
         fused_cfg, choice = choose_fusion(linear, ppjax.FilterConfig(), train, plane)
         entry["fusion"] = choice.to_json()
         say(f"    fusion chosen on the fitting folds: forget {choice.forget:g}, lag {choice.lag:g}")
+        fused_cfg, scale = choose_hit_scale(linear, fused_cfg, train, plane)
+        entry["hit_cov_scale"] = scale.to_json()
+        say("    " + scale.lines()[0])
         arrays = _score(test, linear, plane, chunk, length, False, fused_cfg)
         out.update(_columns_of(arrays, "fitted eq. 5, fitted fusion", False))
         variants = [(f"forget {f:g}", {"fusion_forget": f}) for f in args.forget]

@@ -151,8 +151,9 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "--fusion",
         ("fit", "keep"),
         "fit",
-        "the fusion's memory (fusion_forget, fusion_lag): chosen on the fitting trajectories by the fused "
-        "against the unfiltered hitting-point error (fit, default), or the starting file's (keep)",
+        "the fusion's memory (fusion_forget, fusion_lag) and the hitting point's covariance scale "
+        "(hit_cov_scale): chosen on the fitting trajectories, by the fused against the unfiltered "
+        "hitting-point error and by the hit NEES (fit, default), or the starting file's (keep)",
     )
     f.add_argument(
         "--force",

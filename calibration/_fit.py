@@ -134,6 +134,7 @@ class FitResult:
     noise: dict = dataclasses.field(default_factory=dict)  # level -> (start, fitted); see `_noise.fit_noise`
     validation: object = None  # a `_validate.Validation` where the fit was checked on held-out trajectories
     fusion: object = None  # a `_fusion.FusionChoice` where the fusion's memory was chosen on the fitting set
+    hit_scale: object = None  # a `_consistency.ScaleChoice`, chosen with the fusion
 
     @property
     def free(self) -> tuple[str, ...]:

@@ -103,6 +103,8 @@ def format_report(res) -> str:
         lines.extend(_holdout_lines(label, before, after))
     if getattr(res, "fusion", None) is not None:
         lines.extend(res.fusion.lines())
+    if getattr(res, "hit_scale", None) is not None:
+        lines.extend(res.hit_scale.lines())
     if res.validation is not None:
         lines.extend(res.validation.lines())
     for note in res.notes:
@@ -146,6 +148,8 @@ def to_json(res) -> dict:
         out["noise"] = {k: v for k, v in res.noise.items()}
     if getattr(res, "fusion", None) is not None:
         out["fusion"] = res.fusion.to_json()
+    if getattr(res, "hit_scale", None) is not None:
+        out["hit_cov_scale"] = res.hit_scale.to_json()
     if res.validation is not None:
         out["validation"] = res.validation.to_json()
     if res.evaluations:

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jaxtyping import Array
 
 # ---------------------------------------------------------------------------------------------------------------
 # Adam
@@ -233,7 +234,7 @@ def _damped_descent(x, loss_of, linearise, iters: int, *, progress, n_obs, tol: 
 LAM0, LAM_MIN, MAX_TRIES = 1e-3, 1e-9, 12
 
 
-def _damped_loop(loss_of, linearise, propose, x, iters: int, tol: float):
+def _damped_loop(loss_of, linearise, propose, x, iters: int, tol: float | Array):
     """Levenberg-Marquardt's damping as one `lax.while_loop` (a JAX function, for use under `jit`): at each step
     `lin = linearise(x)`, then trials `propose(x, lin, lam)` with the damping growing 10x until one does not
     raise `loss_of` (`MAX_TRIES`, an inner loop); it shrinks 10x after an accepted step. Stops when no trial is

@@ -181,14 +181,18 @@ def _fit_width(traj, kw) -> int:
 
 
 def _with_fusion(res, traj, plane, fusion: str, say):
-    """`res` with its filter's fusion memory chosen on its fitting trajectories `traj` (`_fusion`), unless
-    `fusion` is `"keep"`."""
+    """`res` with its filter's fusion memory (`_fusion`), then its hitting point's covariance scale
+    (`_consistency`), chosen on its fitting trajectories `traj`, unless `fusion` is `"keep"`."""
     if fusion == "keep" or res.filter_config is None:
         return res
+    from ._consistency import choose_hit_scale
     from ._fusion import choose_fusion
 
     res.filter_config, res.fusion = choose_fusion(res.params, res.filter_config, traj, plane)
     for line in res.fusion.lines():
+        say(line)
+    res.filter_config, res.hit_scale = choose_hit_scale(res.params, res.filter_config, traj, plane)
+    for line in res.hit_scale.lines():
         say(line)
     return res
 

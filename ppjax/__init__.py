@@ -30,6 +30,7 @@ _EXPORTS = {
     "LEAD_TIMES": "._metrics",
     "LEAD_WIDTH": "._metrics",
     "lead_bins": "._metrics",
+    "nees_band": "._metrics",
     "BallParams": "._params",
     "load_params": "._params",
     "save_params": "._params",
@@ -96,6 +97,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._metrics import LEAD_TIMES as LEAD_TIMES
     from ._metrics import LEAD_WIDTH as LEAD_WIDTH
     from ._metrics import lead_bins as lead_bins
+    from ._metrics import nees_band as nees_band
     from ._params import BallParams as BallParams
     from ._params import load_params as load_params
     from ._params import save_params as save_params

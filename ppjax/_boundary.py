@@ -206,7 +206,8 @@ def _as_array(x, name: str) -> np.ndarray:
         raise ValueError(f"{name} is not a rectangular numeric array: {err}") from None
 
 
-# FilterConfig leaves that must be finite and >= 0 (meas_std > 0); `gate` and `reset_gap` > 0, inf allowed.
+# FilterConfig leaves that must be finite and >= 0 (`_CONFIG_POSITIVE` > 0); `gate` and `reset_gap` > 0, inf
+# allowed.
 _CONFIG_NONNEGATIVE = (
     "accel_std",
     "spin_std",
@@ -216,6 +217,7 @@ _CONFIG_NONNEGATIVE = (
     "fusion_lag",
 )
 _CONFIG_MAY_BE_INF = ("gate", "reset_gap")
+_CONFIG_POSITIVE = ("meas_std", "hit_cov_scale")
 
 
 def validate_model(params: BallParams, config: FilterConfig) -> None:
@@ -233,7 +235,7 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
             raise ValueError(f"params.{name} must have shape {want}, got {arr.shape}")
         if not np.issubdtype(arr.dtype, np.number) or not np.all(np.isfinite(arr)):
             raise ValueError(f"params.{name} is not finite: {value}")
-    for name in _CONFIG_NONNEGATIVE + ("meas_std",) + _CONFIG_MAY_BE_INF:
+    for name in _CONFIG_NONNEGATIVE + _CONFIG_POSITIVE + _CONFIG_MAY_BE_INF:
         value = getattr(config, name)
         if not _concrete(value):
             continue
@@ -243,7 +245,7 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
         v = float(arr)
         if name in _CONFIG_MAY_BE_INF:
             ok, what = v > 0, "> 0 (inf allowed)"  # NaN fails
-        elif name == "meas_std":
+        elif name in _CONFIG_POSITIVE:
             ok, what = math.isfinite(v) and v > 0, "finite and > 0"
         else:
             ok, what = math.isfinite(v) and v >= 0, "finite and >= 0"

@@ -46,6 +46,11 @@ class FilterConfig(eqx.Module):
       they drift it follows the newest. Default 0 (off). On the recorded sets 10 keeps the fused median error
       at the unfiltered one (within 0.01%) at every lead from 0.05 to 0.4 s with a Table I std at or below it;
       on the synthetic set it gives up most of `fusion_forget`'s gain near the plane.
+    - `hit_cov_scale`: multiplies Part B's covariance `c_h` (dimensionless, > 0), and so the fused `C_h`: the
+      fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
+      covariance the noise levels give); `calibration fit` sets it from the hitting-point errors on the
+      fitting trajectories (on recorded data the noise levels fitted to the captures give a `c_h` several times
+      too large at the plane: docs/calibration.md).
 
     **Static options:**
 
@@ -74,6 +79,7 @@ class FilterConfig(eqx.Module):
     reset_gap: Float[Array, ""] = _leaf(0.25)
     fusion_forget: Float[Array, ""] = _leaf(0.9)
     fusion_lag: Float[Array, ""] = _leaf(0.0)
+    hit_cov_scale: Float[Array, ""] = _leaf(1.0)
     spin_mode: str = eqx.field(static=True, default="state")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)
@@ -113,6 +119,7 @@ CONFIG_NAMES: tuple[str, ...] = tuple(FilterConfig.__dataclass_fields__)
 _DEFAULTS = FilterConfig()
 # Levels that may be infinite (`inf` turns the gate or the reset off), and the one that must be positive.
 _MAY_BE_INF = ("gate", "reset_gap")
+_POSITIVE = ("meas_std", "hit_cov_scale")
 
 
 def _is_leaf(name: str) -> bool:
@@ -135,7 +142,7 @@ def _check_field(name: str, value, where: str):
             raise ValueError(f'{where}"filter"."{name}" must be a number, got {value!r}')
         if name in _MAY_BE_INF:
             ok, what = v > 0, '> 0 (or "inf")'
-        elif name == "meas_std":
+        elif name in _POSITIVE:
             ok, what = math.isfinite(v) and v > 0, "finite and > 0"
         elif name == "fusion_forget":
             ok, what = 0 < v <= 1, "in (0, 1]"

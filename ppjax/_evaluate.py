@@ -459,6 +459,11 @@ def _figure_arrays(s: _Scope, main: dict, table: dict, methods: dict, use: np.nd
         **{k: main[k] for k in ("state", "filtered", "accepted", "spin", "status")},
         "bounce": s.bounce,
         "methods": methods,
+        # per capture (NaN where none): the hit NEES (3 dof) of H_k and of the fused point, over Table I's captures
+        "nees": {
+            "unfiltered": np.where(use, main["nees_raw"], np.nan),
+            "fused": np.where(use, main["nees_fused"], np.nan),
+        },
         "table_unfiltered": table["unfiltered"],
         "table_fused": table["fused"],
         "true_state": s.true_state,

@@ -51,7 +51,8 @@ def predict_hit(
     `hit_cov_steps` steps to exactly the crossing time, and a short one across the first bounce (`_cov_steps`):
     the covariance needs far less integration accuracy than the point. With `v` the velocity at the crossing, a
     state error moves the crossing by `dt = -n.dp / n.v` and `dp_hit = dp + v dt`, which gives the (4, 4)
-    covariance `c_h` of `(x, y, z, t)` (rank 3: the point stays on the plane). `branch`: see `step`.
+    covariance `c_h` of `(x, y, z, t)` (rank 3: the point stays on the plane), times `config.hit_cov_scale`.
+    `branch`: see `step`.
 
     **Returns:** `(hit, c_h, valid)`: `hit` = x, y, z [m], t [s] (`t` plus the time to the plane); invalid (and
     zeroed) when the ball does not reach the plane within the horizon, hits the net, or drops below the table
@@ -120,7 +121,7 @@ def predict_hit(
     steps = _cov_steps(config.hit_cov_steps, t_cross, t_impact)
     # Only for a ball that reaches the plane; as a branch (`branch_if`), also so that the sweep is computed once:
     # inlined, XLA's CPU backend recomputed it inside each of its three consumers (track +16-21%).
-    c_h = branch_if(
+    c_h = config.hit_cov_scale * branch_if(
         branch,
         ok,
         lambda: _hit_covariance(config, params, x, cov, steps, jac, branch=branch),

@@ -35,10 +35,13 @@ if importlib.util.find_spec("ppjax") is None:  # a checkout that is not pip-inst
 
 # The jaxtyping annotations are checked at run time in the tests: every annotated function and module of ppjax
 # and calibration, imported after this line, checks its arguments' types and shapes (consistent named axes
-# within a call) with beartype, so an annotation that lies fails a test.
+# within a call) with beartype, so an annotation that lies fails a test. An int where a float is annotated is
+# accepted (PEP 484's numeric tower), as static checkers accept it.
 from jaxtyping import install_import_hook  # noqa: E402
 
-install_import_hook(["ppjax", "calibration"], "beartype.beartype")
+install_import_hook(
+    ["ppjax", "calibration"], "beartype.beartype(conf=beartype.BeartypeConf(is_pep484_tower=True))"
+)
 
 
 @contextlib.contextmanager

@@ -115,6 +115,18 @@ def test_fused_prediction_is_steadier_than_unfiltered(shots, paper_fusion, case)
         assert np.mean(std_fused[:, k] < std_raw[:, k]) >= 0.5
 
 
+def test_hit_covariance_scale_scales_the_covariances_and_moves_no_point(shots, results):
+    """`hit_cov_scale` (a traced leaf: the same compiled program) multiplies c_h and the fused C_h and leaves
+    every predicted point, fused or not, where it was: the fusion is unchanged by a common scale."""
+    base = results[("state", "float64")].steps
+    scaled = _run(shots, "state", np.dtype("float64"), hit_cov_scale=3.0).steps
+    for a, b in ((base.hit_raw, scaled.hit_raw), (base.hit, scaled.hit)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-9, atol=1e-12)
+    for a, b in ((base.hit_raw_cov, scaled.hit_raw_cov), (base.hit_cov, scaled.hit_cov)):
+        np.testing.assert_allclose(np.asarray(b), 3.0 * np.asarray(a), rtol=1e-9, atol=1e-18)
+    np.testing.assert_array_equal(np.asarray(scaled.hit_valid), np.asarray(base.hit_valid))
+
+
 def test_late_fused_prediction_is_accurate(shots, results):
     """0.1 s before the crossing the fused hit is within a few mm and ms of the truth (9-D spin, float64)."""
     s = results[("state", "float64")].steps

@@ -188,7 +188,14 @@ def test_fuse_gradient_matches_finite_differences():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("fusion_forget", 0.0), ("fusion_forget", 1.5), ("fusion_forget", float("nan")), ("fusion_lag", -1.0)],
+    [
+        ("fusion_forget", 0.0),
+        ("fusion_forget", 1.5),
+        ("fusion_forget", float("nan")),
+        ("fusion_lag", -1.0),
+        ("hit_cov_scale", 0.0),
+        ("hit_cov_scale", float("inf")),
+    ],
 )
 def test_fusion_settings_outside_their_range_are_refused(field, value):
     with pytest.raises(ValueError, match=field):
@@ -264,3 +271,17 @@ def test_fusion_choice_needs_support_from_resampled_trajectories():
     assert _support([start, better], 1) == 1.0
     assert _support([start, noisy], 1) < 0.9
     assert RESAMPLES >= 100
+
+
+def test_hit_covariance_scale_recovers_the_factor_of_a_misscaled_covariance():
+    """Hit NEES of a covariance `f` times too small are `f` chi2(3) draws: the scale found is `f` (to the
+    sampling: 4,000 draws), and puts ~95% of them back inside the band; a consistent one keeps ~1."""
+    from calibration._consistency import best_factor
+
+    band = tuple(ppjax.nees_band(np.ones(1), 3)["band"])
+    draws = np.random.default_rng(0).chisquare(3, 4000)
+    for f in (0.3, 1.0, 4.0):
+        factor, before, after = best_factor(f * draws, band)
+        assert abs(np.log(factor / f)) < 0.05, (f, factor)
+        assert after >= before and 0.93 <= after <= 0.97
+    assert best_factor(np.full(3, np.nan), band)[0] == 1.0  # nothing to score: no change
