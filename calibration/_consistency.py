@@ -4,11 +4,15 @@ Part B's covariance `c_h` comes from the filter's state covariance and the noise
 disagree with the errors at the plane (model error is not white noise: the noise levels fitted to the captures
 give, on the public recordings, a `c_h` whose hit NEES has a median of 0.3-1.1 where a consistent one has 2.37).
 The fusion is unchanged by a common scale of its covariances, so a scale `s` moves no predicted point and
-divides every hit NEES by `s`: over the captures before the crossing of the fitting trajectories (those
-`ppjax evaluate` scores), the scale chosen brings the median of the fused point's NEES to the median of the
-chi-square distribution with 3 degrees of freedom (the two in-plane axes and the time), clipped to
-`[1e-2, 1e2]` times the starting scale. The median, not the mean: a few captures far off (a bounce the model
-misses) would set the mean. Fewer than `MIN_CAPTURES` scored captures keep the starting scale.
+divides every hit NEES by `s`. Over the captures before the crossing of the fitting trajectories (those
+`ppjax evaluate` scores), the scale chosen puts the most of the fused point's NEES inside the two-sided 95%
+chi-square band (3 dof: the two in-plane axes and the time), on a log grid of factors from 1e-2 to 1e2 on the
+starting scale. The fraction inside is flat near its best, so of the factors within `PLATEAU` of the best
+the one nearest the median match is taken (the factor that brings the median NEES to chi2(3)'s, 2.37): on
+NEES that are chi-square shaped but mis-scaled that recovers the scale to ~10%, and on heavy-tailed ones
+(SpinDOE's: the median match alone puts the tail above the band, 79% inside -> 74% on a fitting fold) the
+fraction inside stays the best. Fewer than
+`MIN_CAPTURES` scored captures keep the starting scale.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ import ppjax
 
 MIN_CAPTURES = 30
 CHI2_3_MEDIAN = 2.365973884375338  # the median of the chi-square distribution with 3 degrees of freedom
-FACTOR_RANGE = (1e-2, 1e2)  # the change of scale allowed in one choice
+GRID = 10.0 ** np.arange(-2.0, 2.0 + 1e-9, 0.005)  # candidate factors on the starting scale
+PLATEAU = 0.005  # fractions inside the band within this of the best count as the best
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,17 +63,20 @@ class ScaleChoice:
 
 
 def best_factor(nees: np.ndarray, band: tuple[float, float]) -> tuple[float, float, float]:
-    """`(factor, inside at 1, inside at factor)`: the factor `f` that brings the median of `nees / f` to
-    `CHI2_3_MEDIAN` (within `FACTOR_RANGE`; 1 where nothing is finite), and the fractions of `nees / f` inside
-    `band` before and after."""
+    """`(factor, inside at 1, inside at factor)`: the factor `f` of `GRID` that puts (within `PLATEAU`) the most
+    of `nees / f` inside `band`, the nearest to the median match (see the module docstring); 1 where nothing is
+    finite."""
     lo, hi = band
     values = np.asarray(nees, np.float64)
     values = values[np.isfinite(values)]
     if not values.size:
         return 1.0, math.nan, math.nan
-    factor = float(np.clip(np.median(values) / CHI2_3_MEDIAN, *FACTOR_RANGE))
-    inside = lambda v: float(((v >= lo) & (v <= hi)).mean())  # noqa: E731
-    return factor, inside(values), inside(values / factor)
+    inside = ((values[None, :] >= lo * GRID[:, None]) & (values[None, :] <= hi * GRID[:, None])).mean(axis=1)
+    best = np.flatnonzero(inside >= inside.max() - PLATEAU)
+    median_match = max(np.median(values), 1e-300) / CHI2_3_MEDIAN
+    pick = best[np.argmin(np.abs(np.log(GRID[best] / median_match)))]
+    at_one = float(((values >= lo) & (values <= hi)).mean())
+    return float(GRID[pick]), at_one, float(inside[pick])
 
 
 def choose_hit_scale(params, config, traj, plane=None) -> tuple[ppjax.FilterConfig, ScaleChoice]:

@@ -3,7 +3,7 @@
 The loss is a fixed random weighting of the fused hitting point and its covariance at each trajectory's last
 valid step. Reverse mode (`jax.grad`, one jitted `value_and_grad`) is compared with central differences of
 the same jitted loss, with respect to every `BallParams` coefficient, every `FilterConfig` noise level (and
-the fusion's forgetting factor) and the captures.
+the fusion's forgetting factor, the hit covariance's scale) and the captures.
 
 Where an event is located (the bounce inside its step, the crossing of the plane), the derivative is the
 implicit-function one at the located time (`solve_event_time`): exact at convergence, while the located time
@@ -24,7 +24,7 @@ import ppjax
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_200hz.npz"
 NOISE = ("meas_std", "accel_std", "spin_std", "spin_prior_std", "rebound_vel_std", "rebound_spin_std")
-FUSION = ("fusion_forget",)
+FUSION = ("fusion_forget", "hit_cov_scale")  # the fusion's memory, the hit covariance's scale
 # Agreement with central differences, relative to the largest component of a gradient group (module notes).
 RTOL = 2e-3
 
