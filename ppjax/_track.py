@@ -693,7 +693,7 @@ class Tracker:
         )
         self._t0 = t
 
-    def update(self, t: float, pos, present: bool = True) -> Prediction:
+    def update(self, t: ArrayLike, pos: ArrayLike, present: bool = True) -> Prediction:
         """Process one capture at time `t` [s] (any clock) at position `pos` (3,) [m].
 
         A NaN position or `present=False` is a missing capture (pure predict); a capture older than the last

@@ -871,7 +871,7 @@ def test_tracker_bad_call_changes_nothing(pool, tracker32, reference_stream):
     for j, (t, p, m) in enumerate(zip(*ref_row)):
         if j == 20:
             for bad in ((np.nan, p), (np.inf, p), (t, p[:2]), (t, "here"), (None, p)):
-                with pytest.raises(ValueError):
+                with types_unchecked(), pytest.raises(ValueError):
                     tracker32.update(*bad)
         pred = tracker32.update(t, p, present=bool(m))
     np.testing.assert_array_equal(np.asarray(pred.hit), ref[-1][0])
