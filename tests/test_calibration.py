@@ -273,6 +273,11 @@ def test_shipped_fitted_files_are_physical(name):
     assert 0 < float(p.k_m) < 5e-3
     assert 0.6 < float(p.e_z) < 1.0
     assert 0 < float(p.a1) < 1 and 0 < float(p.a2) < 1
+    # The filter section `calibration fit` writes: read back whole, a covariance scale below 1 at most (on both
+    # recordings the noise levels make the hitting point's covariance too large, never too small).
+    assert "filter" in json.loads(path.read_text())
+    config = ppjax.load_config(path)
+    assert 0 < float(config.hit_cov_scale) <= 1 and float(config.fusion_lag) >= 0
 
 
 @pytest.mark.skipif(not (SHARED / "spindoe").exists(), reason="../shared/data/spindoe is not present")
