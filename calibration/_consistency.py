@@ -1,8 +1,8 @@
 """The hitting point's covariance scaled to its errors on the fitting trajectories: `FilterConfig.hit_cov_scale`.
 
-Part B's covariance `c_h` comes from the filter's state covariance and the noise levels. On recorded data the two
-disagree with the errors at the plane (model error is not white noise: the noise levels fitted to the captures
-give, on the public recordings, a `c_h` whose hit NEES has a median of 0.3-1.1 where a consistent one has 2.37).
+Part B's covariance `c_h` comes from the filter's state covariance and the noise levels. On recorded data it is
+the wrong size at the plane (model error is not white noise: on the public recordings, with the default noise
+levels, the fused point's hit NEES has a median of 0.3-1.1 where a consistent one has 2.37).
 The fusion is unchanged by a common scale of its covariances, so a scale `s` moves no predicted point and
 divides every hit NEES by `s`. Over the captures before the crossing of the fitting trajectories (those
 `ppjax evaluate` scores), the scale chosen puts the most of the fused point's NEES inside the two-sided 95%
@@ -11,8 +11,7 @@ starting scale. The fraction inside is flat near its best, so of the factors wit
 the one nearest the median match is taken (the factor that brings the median NEES to chi2(3)'s, 2.37): on
 NEES that are chi-square shaped but mis-scaled that recovers the scale to ~10%, and on heavy-tailed ones
 (SpinDOE's: the median match alone puts the tail above the band, 79% inside -> 74% on a fitting fold) the
-fraction inside stays the best. Fewer than
-`MIN_CAPTURES` scored captures keep the starting scale.
+fraction inside stays the best. Fewer than `MIN_CAPTURES` scored captures keep the starting scale.
 """
 
 from __future__ import annotations

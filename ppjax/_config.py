@@ -48,9 +48,8 @@ class FilterConfig(eqx.Module):
       on the synthetic set it gives up most of `fusion_forget`'s gain near the plane.
     - `hit_cov_scale`: multiplies Part B's covariance `c_h` (dimensionless, > 0), and so the fused `C_h`: the
       fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
-      covariance the noise levels give); `calibration fit` sets it from the hitting-point errors on the
-      fitting trajectories (on recorded data the noise levels fitted to the captures give a `c_h` several times
-      too large at the plane: docs/calibration.md).
+      covariance the noise levels give); `calibration fit` sets it from the hit NEES on the fitting
+      trajectories (on the public recordings it chose 0.16-1.3: docs/calibration.md).
 
     **Static options:**
 

@@ -515,9 +515,8 @@ def track_concrete(
 class Prediction(NamedTuple):
     """What `Tracker.update` returns: the fused hitting point and the filter's view of the ball."""
 
-    hit: Float[
-        np.ndarray, "4"
-    ]  # fused x, y, z [m], t [s] (the input's clock): float64 NumPy, whatever the dtype
+    # fused x, y, z [m], t [s] (the input's clock): float64 NumPy, whatever the dtype
+    hit: Float[np.ndarray, "4"]
     hit_cov: Float[np.ndarray, "4 4"]
     valid: Bool[np.ndarray, ""]
     step: Step  # everything else about this capture (hit times in the tracker's own clock)
