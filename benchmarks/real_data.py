@@ -2,7 +2,8 @@
 
 For each recorded set found under `--data` (a set that is absent is skipped, with a message), the trajectories
 are split into `--folds` folds (seeded). For each fold, `calibration.fit` fits the coefficients on the other
-folds (public API, modest steps) and `ppjax.evaluate_set` scores the fold with
+folds (public API, modest steps; the rebound refitted to the bounces, `--bounces`) and `ppjax.evaluate_set`
+scores the fold with
 
 - the set's frame file alone (the sourced default coefficients),
 - the coefficients fitted with eq. 5 (`rebound="linear"`), also with other fusion settings (`--forget`,
@@ -12,7 +13,9 @@ folds (public API, modest steps) and `ppjax.evaluate_set` scores the fold with
 - the coefficients fitted with the friction rebound (a column that appears only when `BallParams` accepts
   `rebound=--friction-name`; otherwise the report says it is absent),
 
-each with the default `FilterConfig` (fused and unfiltered hitting point), and the polynomial baseline on the
+each fitted column with the default `FilterConfig` but for the rebound's model error the fit measured on the
+bounces (`FitResult.coefficients_config`; the frame file's column: the default `FilterConfig`), fused and
+unfiltered hitting point, and the polynomial baseline on the
 same captures. Every capture of every fold is pooled: per lead bin the median position error over the captures
 where every column has a valid prediction, Table I (the per-trajectory std of the error, mean over the
 held-out trajectories), and the fraction of captures whose hit NEES lies in its 95% chi-square band (3 dof). The numbers go to stdout and to `--out` (JSON).
@@ -29,6 +32,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,13 +82,18 @@ def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
 
 
 def _fit(traj, frame, free, args, say):
+    """`calibration.fit` on the fitting folds: the fitted coefficients and the filter settings that come with
+    them (the starting ones with the rebound's model error measured on the bounces, `coefficients_config`)."""
     tic = time.perf_counter()
-    res = calibration.fit(traj, init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0)
+    res = calibration.fit(
+        traj, init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0, bounces=args.bounces
+    )
     say(
         f"    fit on {len(traj)} trajectories in {time.perf_counter() - tic:.0f} s: "
         + ", ".join(f"{c.name} {c.before:.4g} -> {c.after:.4g}" for c in res.coefficients.values())
+        + f"; rebound_vel_std {float(res.coefficients_config.rebound_vel_std):.3g}"
     )
-    return res.params
+    return res.params, res.coefficients_config
 
 
 def _score(test, params, plane, chunk, length, poly: bool, config=None):
@@ -206,15 +215,16 @@ def run_set(key: str, args, say) -> dict | None:
         train_idx = np.setdiff1d(np.arange(n), test_idx)
         train, test = traj.select(train_idx), traj.select(test_idx)
         say(f"  fold {i + 1}/{args.folds}: fit on {train_idx.size}, score {test_idx.size}")
-        linear = _fit(train, frame, free, args, say)
-        entry = {"linear": ppjax._params.params_to_dict(linear)}
+        linear, linear_cfg = _fit(train, frame, free, args, say)
+        entry = {"linear": ppjax._params.params_to_dict(linear), "filter": ppjax.config_to_dict(linear_cfg)}
         out = {}
         out.update(_columns_of(_score(test, frame, plane, chunk, length, True), "defaults", True))
-        out.update(_columns_of(_score(test, linear, plane, chunk, length, False), "fitted eq. 5", False))
+        arrays = _score(test, linear, plane, chunk, length, False, linear_cfg)
+        out.update(_columns_of(arrays, "fitted eq. 5", False))
         # The fusion memory chosen on the fitting folds, as `calibration fit` writes it to the model file.
         # The fusion memory, then the hitting point's covariance scale, chosen on the fitting folds, as
         # `calibration fit` writes them to the model file.
-        fused_cfg, choice = choose_fusion(linear, ppjax.FilterConfig(), train, plane)
+        fused_cfg, choice = choose_fusion(linear, linear_cfg, train, plane)
         entry["fusion"] = choice.to_json()
         say(f"    fusion chosen on the fitting folds: forget {choice.forget:g}, lag {choice.lag:g}")
         fused_cfg, scale = choose_hit_scale(linear, fused_cfg, train, plane)
@@ -225,13 +235,15 @@ def run_set(key: str, args, say) -> dict | None:
         variants = [(f"forget {f:g}", {"fusion_forget": f}) for f in args.forget]
         variants += [(f"lag {k:g}", {"fusion_lag": k}) for k in args.lag]
         for label, fields in variants:
-            arrays = _score(test, linear, plane, chunk, length, False, ppjax.FilterConfig(**fields))
+            cfg = dataclasses.replace(linear_cfg, **{k: jnp.asarray(v) for k, v in fields.items()})
+            arrays = _score(test, linear, plane, chunk, length, False, cfg)
             out.update(_columns_of(arrays, f"fitted eq. 5, {label}", False, unfiltered=False))
         # The friction rebound (a BallParams option of its own): a column only where the option exists.
         if friction is not None:
-            fr = _fit(train, friction, free_friction, args, say)
+            fr, fr_cfg = _fit(train, friction, free_friction, args, say)
             entry["friction"] = ppjax._params.params_to_dict(fr)
-            out.update(_columns_of(_score(test, fr, plane, chunk, length, False), "fitted friction", False))
+            arrays = _score(test, fr, plane, chunk, length, False, fr_cfg)
+            out.update(_columns_of(arrays, "fitted friction", False))
         per_fold.append(out)
         fitted.append(entry)
     columns = list(per_fold[0])
@@ -293,6 +305,12 @@ def main(argv=None) -> int:
     )
     parser.add_argument(
         "--friction-name", default="friction", help="BallParams(rebound=...) of the friction model"
+    )
+    parser.add_argument(
+        "--bounces",
+        choices=("auto", "off"),
+        default="auto",
+        help="calibration.fit's rebound fit to the bounces (auto, its default) or the trajectory fit alone",
     )
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "real_data.json"))
     args = parser.parse_args(argv)

@@ -3,7 +3,8 @@
 For each real set (SpinDOE, MPI; `../shared/data` or `$PPJAX_DATA`) and each rebound model of
 `BallParams.rebound` ("linear" = eq. 5-6, "friction", "speed"):
 
-1. **The bounces.** For every trajectory with a bounce capture (`ppjax.find_bounce`):
+1. **The bounces**, measured as `calibration fit` measures them (`calibration._bounces`), for every trajectory
+   with a bounce capture (`ppjax.find_bounce`):
    - *before*: `ppjax.track` (default `FilterConfig`: spin in the EKF state, zero spin prior) on the captures
      before the bounce capture; its state, spin and their covariances at the last one are flown to the contact
      height (the impact time located by Newton, the flight's Jacobian carrying the covariance): the impact
@@ -17,8 +18,8 @@ For each real set (SpinDOE, MPI; `../shared/data` or `$PPJAX_DATA`) and each reb
      in (v, w), `q` a fitted isotropic model error [m/s]).
 2. **Calibration on folds.** Each model's velocity coefficients (linear: a1-a4, e_z; friction: e_z, mu; speed:
    the same as linear and e_zv, a_angle) and `q` are fitted by the Gaussian negative log-likelihood of the
-   residuals on the training folds (L-BFGS on the coefficients' unconstrained variables of `calibration`),
-   and the held-out bounces are scored: rms residual per axis and mean NLL per bounce.
+   residuals on the training folds (`calibration._bounces.fit_rebound` without the priors: damped Newton on the
+   coefficients' unconstrained variables), and the held-out bounces are scored: rms residual per axis and mean NLL per bounce.
 3. **Held-out hitting error.** The fold's fitted model runs `ppjax.track` on the held-out trajectories
    (default `FilterConfig`, plane per trajectory by the rule of `ppjax evaluate`: 0.15 s after the first
    bounce), scored as `calibration.hit_errors` does: the fused prediction's 3-D error at the last capture
@@ -50,37 +51,22 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import scipy.optimize  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import calibration  # noqa: E402
 import ppjax  # noqa: E402
-from calibration import _coeffs  # noqa: E402
+from calibration import _bounces  # noqa: E402
 from calibration._evaluate import planes_for, pre_bounce_index, reference_crossings  # noqa: E402
-from ppjax import _physics as ph  # noqa: E402
-from ppjax._truth import find_bounce, find_bounce_all  # noqa: E402
 
 DATA = Path(os.environ.get("PPJAX_DATA", ROOT.parent / "shared" / "data"))
 SETS = {
     "spindoe": (DATA / "spindoe" / "trajectories", ROOT / "data" / "params_spindoe.json"),
     "mpi": (DATA / "mpi_ball_prediction", ROOT / "data" / "params_mpi.json"),
 }
-MODELS = {
-    "linear": ("a1", "a2", "a3", "a4", "e_z"),
-    "friction": ("e_z", "mu"),
-    "speed": ("a1", "a2", "a3", "a4", "e_z", "e_zv", "a_angle"),
-}
-POST_WINDOW = 0.15  # [s] of captures after the bounce fitted by the flight
-POST_MIN = 6  # captures needed after the bounce
-PRE_MIN = 8  # captures needed before it
-SPIN_PRIOR_POST = 300.0  # [rad/s], the flight fit's weak spin prior
+MODELS = _bounces.VELOCITY_NAMES
 LABEL_STD = 30.0  # [rad/s], SpinDOE's measured spin as a prior
-CLEAR = 0.015  # [m] above the contact height: the captures used on either side of the bounce
-POST_RMS_MAX = (
-    0.004  # [m]: a flight fit after the bounce worse than this is left out (a second contact, a hit)
-)
 LEADS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
 
 
@@ -98,155 +84,15 @@ def base_params(set_name: str) -> ppjax.BallParams:
 # The bounces: before (the filter) and after (a flight fit)
 
 
-def _present(traj, i):
-    return np.flatnonzero(traj.mask[i])
-
-
-def bounce_windows(params, traj):
-    """Per trajectory with a usable bounce: (row, pre indices, post indices)."""
-    bounce = find_bounce(params, traj.t, traj.pos, traj.mask)
-    out = []
-    for i in range(len(traj)):
-        if bounce[i] < 0:
-            continue
-        idx = _present(traj, i)
-        # Clear of the contact height: else the filter's own step may bounce just before its last capture.
-        high = traj.pos[i, idx, 2] > float(params.table_height + params.ball_radius) + CLEAR
-        pre = idx[(idx < bounce[i]) & high]
-        post = idx[(idx > bounce[i]) & high]
-        if pre.size < PRE_MIN or post.size < POST_MIN:
-            continue
-        # Up to the next low point (a second bounce) or POST_WINDOW after the bounce capture.
-        flags = find_bounce_all(params, traj.pos[i, post][None], np.ones((1, post.size), bool))[0]
-        if flags.any():
-            post = post[: int(np.argmax(flags))]
-        post = post[traj.t[i, post] <= traj.t[i, bounce[i]] + POST_WINDOW]
-        if post.size >= POST_MIN:
-            out.append((i, pre, post))
-    return out
-
-
-def _no_table(params):
-    return ppjax.BallParams(
-        **{k: getattr(params, k) for k in ("k_d", "k_m", "g", "ball_radius", "table_height")},
-        table_x=(1e3, 1e3 + 1.0),
-        table_y=(1e3, 1e3 + 1.0),
-    ).astype(jnp.float64)
-
-
-def _to_contact(params, state, spin, direction):
-    """The state where the flight from `state` (forward, direction +1, or back, -1) meets the contact height."""
-    contact = params.table_height + params.ball_radius
-    z0, vz = state[2] - contact, state[5]
-    tau0 = jnp.clip(jnp.abs(z0 / jnp.where(jnp.abs(vz) > 0.05, vz, -0.05)), 0.0, 0.05)
-    _, s = ph.solve_event_time(
-        lambda s: s[2] - contact,
-        lambda tau: ph.flight_step(params, state, spin, direction * tau),
-        lambda s: direction * jnp.concatenate([s[3:], ph.acceleration(params, s[3:], spin)]),
-        tau0,
-        jnp.asarray(0.1),
-        jnp.asarray(True),
-        iters=4,
-    )
-    return s
-
-
 def impact_before(params, traj, windows):
-    """The filter's impact velocity and spin (M, 6) and covariance (M, 6, 6), by spin source."""
-    rows = np.array([w[0] for w in windows])
-    sub = traj.select(rows)
-    mask = np.zeros_like(sub.mask)
-    last = np.zeros(len(rows), int)
-    for k, (_, pre, _) in enumerate(windows):
-        mask[k, pre] = True
-        last[k] = pre[-1]
-    width = int(last.max()) + 1
-    res = ppjax.track(
-        params,
-        sub.t[:, :width],
-        sub.pos[:, :width],
-        mask[:, :width],
-        np.array([1.0, 0.0, 0.0, 1e3]),
-        config=ppjax.FilterConfig(),
-    )
-    k = np.arange(len(rows))
-    st = res.steps
-    state, state_cov = np.asarray(st.state)[k, last], np.asarray(st.state_cov)[k, last]
-    spin_f, spin_cov = np.asarray(st.spin)[k, last], np.asarray(st.spin_cov)[k, last]
-    flight = _no_table(params)
-
-    def one(x):
-        s = _to_contact(flight, x[:6], x[6:], 1.0)
-        return jnp.concatenate([s[3:], x[6:]])
-
-    fly = jax.jit(jax.vmap(lambda x: (one(x), jax.jacfwd(one)(x))))
+    """The filter's impact velocity and spin (M, 6) and covariance (M, 6, 6), by spin source: the filter's
+    estimate, zero, and the measured label where the set has one."""
+    state, state_cov, spin_f, spin_cov = _bounces.filter_before(params, ppjax.FilterConfig(), traj, windows)
     sources = {"filter": (spin_f, spin_cov), "zero": (np.zeros_like(spin_f), np.zeros_like(spin_cov))}
-    if sub.spin is not None and np.isfinite(sub.spin).all():
-        sources["measured"] = (sub.spin, np.broadcast_to(LABEL_STD**2 * np.eye(3), spin_cov.shape))
-    out = {}
-    for name, (w, wc) in sources.items():
-        x = np.concatenate([state, w], axis=1)
-        cov = np.zeros((len(rows), 9, 9))
-        cov[:, :6, :6], cov[:, 6:, 6:] = state_cov, wc
-        vw, jac = (np.asarray(a) for a in fly(jnp.asarray(x)))
-        out[name] = (vw, np.einsum("nij,njk,nlk->nil", jac, cov, jac))
-    return out
-
-
-def impact_after(params, traj, windows, iters=12):
-    """Post-bounce velocity at the contact height (M, 3) and its covariance (M, 3, 3), from a flight fit."""
-    m = len(windows)
-    width = max(w[2].size for w in windows)
-    t = np.zeros((m, width))
-    pos = np.zeros((m, width, 3))
-    msk = np.zeros((m, width), bool)
-    x0 = np.zeros((m, 9))
-    for k, (i, _, post) in enumerate(windows):
-        n = post.size
-        t[k, :n], pos[k, :n], msk[k, :n] = traj.t[i, post], traj.pos[i, post], True
-        t[k, n:] = t[k, n - 1]
-        p = np.polyfit(t[k, :n] - t[k, 0], pos[k, :n], 2)  # (3, 3): a quadratic per axis
-        x0[k, :3], x0[k, 3:6] = p[2], p[1]
-    flight = _no_table(params)
-
-    def residuals(x, tk, pk, mk):
-        states, _ = ph.simulate(flight, x[:6], x[6:], tk, max_step=0.01, n_steps=1)
-        r = jnp.where(mk[:, None], states[:, :3] - pk, 0.0).reshape(-1)
-        return jnp.concatenate([r, x[6:] / SPIN_PRIOR_POST * 0.002])  # prior in units of a 2 mm residual
-
-    @jax.jit
-    @jax.vmap
-    def gn_step(x, tk, pk, mk, lam):
-        r = residuals(x, tk, pk, mk)
-        jac = jax.jacfwd(residuals)(x, tk, pk, mk)
-        h = jac.T @ jac
-        dx = -jnp.linalg.solve(h + lam * jnp.diag(jnp.diag(h)), jac.T @ r)
-        return dx, jnp.sum(r**2), h
-
-    @jax.jit
-    @jax.vmap
-    def cost(x, tk, pk, mk):
-        return jnp.sum(residuals(x, tk, pk, mk) ** 2)
-
-    x, lam = jnp.asarray(x0), jnp.full(m, 1e-3)
-    args = tuple(jnp.asarray(a) for a in (t, pos, msk))
-    for _ in range(iters):
-        dx, c, _ = gn_step(x, *args, lam)
-        c_new = cost(x + dx, *args)
-        better = c_new < c
-        x = jnp.where(better[:, None], x + dx, x)
-        lam = jnp.where(better, lam / 3, lam * 4)
-    _, c, h = gn_step(x, *args, lam)
-    n_obs = 3 * msk.sum(axis=1)
-    sigma2 = np.asarray(c) / np.maximum(n_obs - 9, 1)
-    cov_x = np.linalg.inv(np.asarray(h)) * sigma2[:, None, None]
-
-    def back(x):
-        return _to_contact(flight, x[:6], x[6:], -1.0)[3:]
-
-    v2, jac = jax.jit(jax.vmap(lambda x: (back(x), jax.jacfwd(back)(x))))(x)
-    v2, jac = np.asarray(v2), np.asarray(jac)
-    return v2, np.einsum("nij,njk,nlk->nil", jac, cov_x, jac), np.sqrt(sigma2)
+    rows = np.array([w[0] for w in windows])
+    if traj.spin is not None and np.isfinite(traj.spin[rows]).all():
+        sources["measured"] = (traj.spin[rows], np.broadcast_to(LABEL_STD**2 * np.eye(3), spin_cov.shape))
+    return {name: _bounces.impact_from(params, state, state_cov, w, wc) for name, (w, wc) in sources.items()}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -260,67 +106,22 @@ def _model_params(base, model, values):
     )
 
 
+def _arrays(vw, p_cov, v2, c_post):
+    return tuple(jnp.asarray(a) for a in (vw, p_cov, v2, c_post))
+
+
 def nll_terms(base, model, values, log_q, vw, p_cov, v2, c_post):
     """Per bounce: negative log-likelihood and the residual (M, 3)."""
-    params = _model_params(base, model, values)
-
-    def one(vw_i, p_i, v2_i, c_i):
-        f = lambda y: ph.rebound(params, y[:3], y[3:])[0]  # noqa: E731
-        pred, jac = f(vw_i), jax.jacfwd(f)(vw_i)
-        r = v2_i - pred
-        s = jac @ p_i @ jac.T + c_i + jnp.exp(2 * log_q) * jnp.eye(3)
-        chol = jnp.linalg.cholesky(s)
-        z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
-        return 0.5 * z @ z + jnp.sum(jnp.log(jnp.diag(chol))) + 1.5 * math.log(2 * math.pi), r
-
-    return jax.vmap(one)(vw, p_cov, v2, c_post)
+    params = _model_params(base, model, {k: jnp.asarray(v) for k, v in values.items()})
+    return _bounces.residual_nll(params, jnp.asarray(log_q), _arrays(vw, p_cov, v2, c_post))
 
 
-@jax.jit
-def _loss_and_grad(x, data, base, specs_scales):
-    return jax.value_and_grad(_loss)(x, data, base, specs_scales)
-
-
-def _loss(x, data, base, specs_scales):
-    specs, scales = specs_scales
-    values = _coeffs.values_from_u(specs.value, scales, x[:-1])
-    nll, _ = nll_terms(base, base.rebound, values, x[-1], *data[:4])
-    return jnp.sum(data[4] * nll)  # weights: 1 for the training bounces (every fold one shape, one compile)
-
-
-class _Static:
-    """A hashable wrapper, so that the coefficient specs travel as a static part of a pytree."""
-
-    def __init__(self, value):
-        self.value = value
-
-    def __hash__(self):
-        return hash(self.value)
-
-    def __eq__(self, other):
-        return isinstance(other, _Static) and other.value == self.value
-
-
-jax.tree_util.register_pytree_node(_Static, lambda s: ((), s.value), lambda v, _: _Static(v))
-
-
-def fit_model(base, model, vw, p_cov, v2, c_post, weight):
-    """The model's coefficients and log q by maximum likelihood on the bounces of weight 1."""
-    names = MODELS[model]
-    start = {n: float(getattr(base, n)) for n in names}
-    coefs = _coeffs.make_coefficients(names, start)
-    specs, scales = tuple(c.spec for c in coefs), jnp.asarray([c.scale for c in coefs])
-    data = tuple(jnp.asarray(a) for a in (vw, p_cov, v2, c_post, weight))
-    mp = _model_params(base, model, {})
-    x0 = np.append(_coeffs.u_from_values(coefs, start), math.log(0.1))
-
-    def vg(x):
-        v, g = _loss_and_grad(jnp.asarray(x), data, mp, (_Static(specs), scales))
-        return float(v), np.asarray(g)
-
-    res = scipy.optimize.minimize(vg, x0, jac=True, method="L-BFGS-B")
-    values = {k: float(v) for k, v in _coeffs.values_from_u(specs, scales, jnp.asarray(res.x[:-1])).items()}
-    return values, float(res.x[-1])
+def fit_model(base, model, vw, p_cov, v2, c_post, train):
+    """The model's coefficients and log q by maximum likelihood on the training bounces (`_bounces.fit_rebound`
+    without the priors: the comparison asks what each model can do)."""
+    b = _bounces.Bounces(np.flatnonzero(train), vw[train], p_cov[train], v2[train], c_post[train])
+    _, fit = _bounces.fit_rebound(_model_params(base, model, {}), b, MODELS[model], prior_weight=0.0)
+    return fit.values, math.log(max(fit.q, 1e-12))
 
 
 def _residual_summary(nll, r, axes):
@@ -335,7 +136,7 @@ def _residual_summary(nll, r, axes):
 
 def residual_scores(base, model, values, log_q, vw, p_cov, v2, c_post, axes):
     values = {k: jnp.asarray(v) for k, v in values.items()}
-    nll, r = nll_terms(base, model, values, log_q, *(jnp.asarray(a) for a in (vw, p_cov, v2, c_post)))
+    nll, r = nll_terms(base, model, values, log_q, vw, p_cov, v2, c_post)
     return _residual_summary(np.asarray(nll), np.asarray(r), axes)
 
 
@@ -394,12 +195,13 @@ def run_set(set_name, folds, seed, calibrate, say, limit=0):
     )
     axes = {"travel": long_axis, "lateral": 1 - long_axis, "vertical": 2}
     t0 = time.perf_counter()
-    windows = bounce_windows(base, traj)
+    windows = _bounces.bounce_windows(base, traj)
     say(f"[{set_name}] {len(traj)} trajectories, {len(windows)} usable bounces; fitting before and after")
     before = impact_before(base, traj, windows)
-    v2, c_post, post_rms = impact_after(base, traj, windows)
-    # Left out: a flight fit after the bounce that does not follow the captures, a filter already past it.
-    good = (post_rms <= POST_RMS_MAX) & np.all(before["filter"][0][:, 2:3] < 0, axis=1)
+    v2, c_post, post_rms = _bounces.flight_after(base, traj, windows)
+    # Left out as `calibration fit` leaves them out: a flight fit after the bounce that does not follow the
+    # captures, a filter already past the bounce.
+    good = (post_rms <= _bounces.POST_RMS_MAX) & (before["filter"][0][:, 2] < 0)
     say(
         f"[{set_name}] left out {int((~good).sum())} bounces (post-bounce fit rms > 4 mm or filter past the bounce)"
     )
@@ -429,16 +231,10 @@ def run_set(set_name, folds, seed, calibrate, say, limit=0):
             held_r = []
             for k in range(folds):
                 tr, te = fold_of_bounce != k, fold_of_bounce == k
-                values, log_q = fit_model(base, model, vw, p_cov, v2, c_post, tr.astype(np.float64))
+                values, log_q = fit_model(base, model, vw, p_cov, v2, c_post, tr)
                 if source == "filter":
                     fitted[(model, k)] = values
-                s = nll_terms(
-                    base,
-                    model,
-                    {a: jnp.asarray(b) for a, b in values.items()},
-                    log_q,
-                    *(jnp.asarray(a[te]) for a in (vw, p_cov, v2, c_post)),
-                )
+                s = nll_terms(base, model, values, log_q, *(a[te] for a in (vw, p_cov, v2, c_post)))
                 held_r.append((np.asarray(s[0]), np.asarray(s[1]), values, math.exp(log_q)))
             nll = np.concatenate([h[0] for h in held_r])
             r = np.concatenate([h[1] for h in held_r])

@@ -63,6 +63,7 @@ _PASSED = dict(
     trim="trim",
     eval_spin="eval_spin",
     noise="noise",
+    bounces="bounces",
 )
 
 
@@ -154,6 +155,14 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "the fusion's memory (fusion_forget, fusion_lag) and the hitting point's covariance scale "
         "(hit_cov_scale): chosen on the fitting trajectories, by the fused against the unfiltered "
         "hitting-point error and by the hit NEES (fit, default), or the starting file's (keep)",
+    )
+    _choice(
+        f,
+        "--bounces",
+        ("auto", "off"),
+        "auto",
+        "refit the rebound's velocity coefficients to the set's bounces, each measured on its own (the "
+        "filter before it, a flight fit after it), where there are at least 10 (auto, default), or off",
     )
     f.add_argument(
         "--force",

@@ -37,8 +37,10 @@ levels can be free too), Adam then damped Newton (Hessian by central differences
 uncertainties.
 
 Both are MAP fits: every free coefficient's sourced prior (`_priors.PRIORS`) is part of the loss in Adam and in
-the polish, so a coefficient the data cannot see stays at its prior. Last, the filter's noise levels of the
-model file (`filter_config`) are fitted under the tracker's own EKF likelihood (`_noise`). `_validate.calibrate`
+the polish, so a coefficient the data cannot see stays at its prior. Then (`bounces="auto"`) the rebound's
+velocity coefficients are refitted to the set's bounces, each measured on its own (`_bounces`), and its model
+error becomes the filter's `rebound_vel_std`. Last, the filter's other noise levels of the model file
+(`filter_config`) are fitted under the tracker's own EKF likelihood (`_noise`). `_validate.calibrate`
 wraps `fit` with the held-out check of `calibration fit`.
 """
 
@@ -58,6 +60,7 @@ import numpy as np
 import ppjax
 
 from . import _solve
+from ._bounces import MIN_BOUNCES, VELOCITY_NAMES, collect_bounces, fit_rebound
 from ._coeffs import (
     NOISE_BOUNDS,
     REBOUND_NAMES,
@@ -76,6 +79,7 @@ from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
 
 LOSSES = ("fit", "nll", "hit")
+BOUNCES = ("auto", "off")
 # Adam's learning rate of the nuisances relative to the coefficients' (see `_solve.adam`).
 NUISANCE_LR = 0.1
 
@@ -135,22 +139,35 @@ class FitResult:
     validation: object = None  # a `_validate.Validation` where the fit was checked on held-out trajectories
     fusion: object = None  # a `_fusion.FusionChoice` where the fusion's memory was chosen on the fitting set
     hit_scale: object = None  # a `_consistency.ScaleChoice`, chosen with the fusion
+    rebound_fit: object = None  # a `_bounces.ReboundFit` where the rebound was fitted to the set's bounces
 
     @property
     def free(self) -> tuple[str, ...]:
         return tuple(self.coefficients)
+
+    @property
+    def coefficients_config(self) -> ppjax.FilterConfig | None:
+        """The starting filter settings with what the coefficients' fit itself measured: the rebound's model
+        error where the rebound was fitted to the bounces (`rebound_fit`). The file the held-out check calls
+        "the fitted coefficients with the starting filter settings" holds these."""
+        if self.filter_config0 is None or self.rebound_fit is None:
+            return self.filter_config0
+        return dataclasses.replace(self.filter_config0, rebound_vel_std=self.rebound_fit.filter_std)
 
     def save(self, path: str | os.PathLike, *, force: bool = False) -> str:
         """Write the model file: `BallParams` and the filter settings (`ppjax.load_params`, `ppjax.load_config`).
 
         Where the fit was checked on held-out trajectories (`validation`), the file that predicted best there
         (`Validation.choice`): the fitted one, the fitted coefficients with the starting filter settings, or
-        the starting one; with `force` (or unchecked) the fitted one. **Returns:** which was written,
+        the starting one (`coefficients_config`: with the rebound error measured on the bounces); with
+        `force` (or unchecked) the fitted one. **Returns:** which was written,
         `"fitted"`, `"coefficients"` or `"initial"`.
         """
         choice = "fitted" if self.validation is None or force else self.validation.choice
         params = self.init_params if choice == "initial" else self.params
-        config = self.filter_config if choice == "fitted" else self.filter_config0
+        config = {"fitted": self.filter_config, "coefficients": self.coefficients_config}.get(
+            choice, self.filter_config0
+        )
         ppjax.save_params(params, path, config=config)
         return choice
 
@@ -279,13 +296,9 @@ def _flags(names, values, sigmas, loading, corr, coefs, *, n_bounced, spin_known
             notes.append("not determined: the loss is flat along it")
         elif abs(values[i]) > 0 and sigmas[i] / abs(values[i]) > rel_tol:
             notes.append(f"poorly determined: sigma/value {sigmas[i] / abs(values[i]):.0%} > {rel_tol:.0%}")
-        c = coefs[i]
-        if c.kind == "interval":
-            frac = (values[i] - c.lo) / (c.hi - c.lo)
-            if frac < 1e-3 or frac > 1 - 1e-3:
-                notes.append(f"at the edge of its range ({c.lo:g}, {c.hi:g})")
-        elif abs(values[i]) < 1e-3 * c.scale:
-            notes.append(f"at the edge of its range (driven to 0 from {c.scale:g})")
+        edge = _edge_note(coefs[i], values[i])
+        if edge:
+            notes.append(edge)
         if name in SPIN_NAMES and not spin_known_any and spin_mode != "fixed":
             notes.append("spin unknown: confounded with the fitted spins")
         strong = [names[j] for j in range(len(names)) if j != i and abs(corr[i, j]) > 0.95]
@@ -293,6 +306,14 @@ def _flags(names, values, sigmas, loading, corr, coefs, *, n_bounced, spin_known
             notes.append("correlated (|r| > 0.95) with " + ", ".join(strong))
         flags[name] = "; ".join(notes)
     return flags
+
+
+def _edge_note(c, value: float) -> str:
+    """Where a fitted value sits at the edge of its coefficient's range, a note saying so; else ""."""
+    if c.kind == "interval":
+        frac = (value - c.lo) / (c.hi - c.lo)
+        return f"at the edge of its range ({c.lo:g}, {c.hi:g})" if frac < 1e-3 or frac > 1 - 1e-3 else ""
+    return f"at the edge of its range (driven to 0 from {c.scale:g})" if abs(value) < 1e-3 * c.scale else ""
 
 
 EVAL_SPIN = ("auto", "fixed", "default", "both")
@@ -361,8 +382,14 @@ class FitOptions:
     - `filter_config`: the tracker's settings the model file starts from (default: the `"filter"` object of
       `init` where it is a path, else `FilterConfig()`); `noise`: its noise levels fitted to the fitted
       trajectories after the coefficients (MAP under the EKF likelihood with the tracker's own settings, see
-      `_noise`); default `meas_std, accel_std, rebound_vel_std`; `None` or `()` fits none. The result's
-      `filter_config` is what `save` writes.
+      `_noise`); default `meas_std, accel_std, rebound_vel_std`; `None` or `()` fits none. Where the rebound
+      was fitted to the bounces (`bounces`), `rebound_vel_std` is its measured model error instead. The
+      result's `filter_config` is what `save` writes.
+    - `bounces`: `"auto"` (default): after the loss's fit, the rebound model's velocity coefficients
+      (`_bounces.VELOCITY_NAMES`: eq. 5's a1-a4 and e_z, free or not) are refitted to the fitted set's bounces,
+      each measured on its own (the filter's impact velocity, spin and covariance before it, a flight fit after
+      it; MAP with the priors), where there are at least `_bounces.MIN_BOUNCES` usable ones; `"off"`: the
+      loss's fit alone.
     - `min_width`: pad the fitted arrays to at least this many samples per trajectory, so that fits of
       different subsets of one set (cross-validation folds) share one compilation.
     """
@@ -394,11 +421,14 @@ class FitOptions:
     noise: Sequence[str] | str | None = NOISE_FITTED
     min_width: int = 0
     leads: Sequence[float] | str = (0.1, 0.2, 0.3)
+    bounces: str = "auto"
 
     def checked(self) -> FitOptions:
         """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.bounces not in BOUNCES:
+            raise ValueError(f"bounces must be one of {BOUNCES}, got {self.bounces!r}")
         if self.robust not in ("huber", "cauchy", "l2"):
             raise ValueError(f"robust must be 'huber', 'cauchy' or 'l2', got {self.robust!r}")
         w = self.prior_weight
@@ -507,6 +537,8 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
     opt = optimise(p, o, say, progress)
     coefficients, corr = _coefficient_results(p, o, opt)
     result = _assemble(p, o, opt, coefficients, corr)
+    if o.bounces == "auto":
+        _fit_rebound_to_bounces(result, p, o, opt.used, say)
     _fit_filter_noise(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
     say(f"fit done in {result.elapsed_s:.1f} s")
@@ -954,17 +986,61 @@ SETTINGS = (
     "seed",
     "trim",
     "prior_weight",
+    "bounces",
 )
 
 
+def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
+    """The rebound's velocity coefficients refitted to the bounces of the trajectories the fit used
+    (`_bounces`), with the fitted flight and the model file's starting filter settings."""
+    used_set = p.fit_set.select(np.flatnonzero(used))
+    bounces = collect_bounces(result.params, p.filter_config, used_set, min_bounces=MIN_BOUNCES)
+    if len(bounces) < MIN_BOUNCES:
+        found = len(bounces) + bounces.left_out
+        note = (
+            f"{len(bounces)} usable bounces of {found} found (at least {MIN_BOUNCES} needed): the rebound is the "
+            "loss's fit alone"
+        )
+        p.notes.append(note)
+        say(note)
+        return
+    names = VELOCITY_NAMES[result.params.rebound]
+    weight = 0.0 if o.prior_weight == 0 else 1.0  # a proper likelihood: the priors count once
+    # From the starting file's rebound (a well-posed problem of its own), with the fitted flight.
+    start = dataclasses.replace(result.params, **{n: getattr(p.params0, n) for n in names})
+    result.params, fit = fit_rebound(start, bounces, names, prior_weight=weight)
+    result.rebound_fit = fit
+    for line in fit.lines():
+        say(line)
+    coefs = make_coefficients(names, {n: float(getattr(p.params0, n)) for n in names})
+    edges = {c.name: _edge_note(c, fit.values[c.name]) for c in coefs}
+    for n in names:
+        s = fit.sigma[n]
+        result.coefficients[n] = CoefficientFit(
+            n,
+            float(getattr(p.params0, n)),
+            fit.values[n],
+            s,
+            s,
+            s,
+            "; ".join(["fitted to the bounces"] + [edges[n]] * bool(edges[n])),
+            PRIORS[n].mean if weight else math.nan,
+            PRIORS[n].std if weight else math.nan,
+        )
+
+
 def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
-    """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, then the others
-    (`_noise.fit_noise` on the trajectories the fit used)."""
+    """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, the rebound's model
+    error from the bounce fit (`rebound_vel_std`), then the others (`_noise.fit_noise` on the trajectories the
+    fit used)."""
     fitted_filter = p.filter_config
     if result.config is not None:
         fitted = {n: getattr(result.config, n) for n in p.free if n in NOISE_BOUNDS}
         fitted_filter = dataclasses.replace(fitted_filter, **fitted)
     search = tuple(n for n in o.noise if not (o.loss != "fit" and n in p.free))
+    if result.rebound_fit is not None:  # the rebound's model error, measured on the bounces themselves
+        fitted_filter = dataclasses.replace(fitted_filter, rebound_vel_std=result.rebound_fit.filter_std)
+        search = tuple(n for n in search if n != "rebound_vel_std")
     if search:
         # The trajectories left out by `trim` are masked rather than dropped: one shape, one compile.
         fit_set_used = dataclasses.replace(p.fit_set, mask=p.fit_set.mask & used[:, None])
@@ -984,6 +1060,7 @@ def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> 
     spin_held, _ = known_spin(held_set, o.spin_source)
     changed = set(result.noise) - {"nll_before", "nll_after"}
     changed |= {n for n in p.free if n in NOISE_BOUNDS}
+    changed |= {"rebound_vel_std"} if result.rebound_fit is not None else set()
     for label, ec, spin_ec in _eval_configs(o.eval_spin, o.eval_config, spin_held, held_set.spin):
         ec_fit = dataclasses.replace(ec, **{n: getattr(result.filter_config, n) for n in changed})
         say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")

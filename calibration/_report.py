@@ -99,6 +99,8 @@ def format_report(res) -> str:
             f"filter noise levels (EKF likelihood, MAP): {levels}; -log posterior per coordinate "
             f"{res.noise['nll_before']:.6g} -> {res.noise['nll_after']:.6g}"
         )
+    if getattr(res, "rebound_fit", None) is not None:
+        lines.extend(res.rebound_fit.lines())
     for label, (before, after) in res.evaluations.items():
         lines.extend(_holdout_lines(label, before, after))
     if getattr(res, "fusion", None) is not None:
@@ -146,6 +148,8 @@ def to_json(res) -> dict:
         out["filter"] = ppjax.config_to_dict(res.filter_config)
     if res.noise:
         out["noise"] = {k: v for k, v in res.noise.items()}
+    if getattr(res, "rebound_fit", None) is not None:
+        out["rebound_fit"] = res.rebound_fit.to_json()
     if getattr(res, "fusion", None) is not None:
         out["fusion"] = res.fusion.to_json()
     if getattr(res, "hit_scale", None) is not None:

@@ -6,7 +6,8 @@ fused hitting point and the crossing (the truth of a synthetic set, else interpo
 plane), in lead-time bins (`ppjax.LEAD_TIMES`, 0.05 s wide). Each file runs the tracker with its own
 filter settings. Three files are scored: the starting one, the fitted one (coefficients and filter noise
 levels), and the fitted coefficients with the starting filter settings (the likelihood's noise levels need not
-be the best for prediction).
+be the best for prediction; where the rebound was fitted to the bounces, its measured model error comes with the
+coefficients as `rebound_vel_std`: `FitResult.coefficients_config`).
 
 **The rule.** The score of a model file is the mean, over the lead bins from `LEAD_MIN` to `LEAD_MAX` (0.05 to
 0.4 s), of the median error in the bin over the held-out captures where all the files give a prediction. The
@@ -241,7 +242,7 @@ def calibrate(
         say(f"held-out check on {len(held)} trajectories: the starting and the fitted model files")
         lead, e0 = capture_errors(res.init_params, res.filter_config0, held, _held_plane(plane, res.holdout))
         _, e1 = capture_errors(res.params, res.filter_config, held, _held_plane(plane, res.holdout))
-        _, e2 = capture_errors(res.params, res.filter_config0, held, _held_plane(plane, res.holdout))
+        _, e2 = capture_errors(res.params, res.coefficients_config, held, _held_plane(plane, res.holdout))
         res.validation = summarise("holdout", lead, e0, e1, len(held), e2)
         return res
     folds = int(folds)
@@ -263,7 +264,7 @@ def calibrate(
         p = _held_plane(plane, held_rows)
         lead, e0 = capture_errors(res_k.init_params, res_k.filter_config0, held, p, min_length=width)
         _, e1 = capture_errors(res_k.params, res_k.filter_config, held, p, min_length=width)
-        _, e2 = capture_errors(res_k.params, res_k.filter_config0, held, p, min_length=width)
+        _, e2 = capture_errors(res_k.params, res_k.coefficients_config, held, p, min_length=width)
         leads.append(_pad(lead, width, np.nan))
         errs0.append(_pad(e0, width, np.nan))
         errs1.append(_pad(e1, width, np.nan))

@@ -118,7 +118,11 @@ def test_recovers_the_coefficients_from_20_percent_off(recovery):
         # The uncertainty is honest: the error is within 4 sigma and sigma is not absurdly large.
         assert abs(c.after - truth) < 4 * c.sigma, f"{name}: error {c.after - truth:.3g}, sigma {c.sigma:.3g}"
         assert c.sigma < 0.05 * abs(truth)
-        assert c.flag == "", f"{name}: {c.flag}"
+        assert c.flag in ("", "fitted to the bounces"), f"{name}: {c.flag}"
+    # The rebound's velocity coefficients come from the bounces, measured one by one.
+    fit = recovery.rebound_fit
+    assert fit is not None and fit.n_bounces >= 30 and set(fit.values) == {"a1", "a2", "a3", "a4", "e_z"}
+    assert recovery.coefficients["a1"].flag == "fitted to the bounces"
     assert recovery.loss_after < 0.6 < 5 < recovery.loss_before  # ~0.5 is the noise floor (z^2 / 2)
     assert recovery.n_bounced >= len(recovery.names) - 3
 
@@ -138,7 +142,8 @@ def test_holdout_error_improves_and_report_is_complete(recovery, tmp_path):
     recovery.save(path)
     loaded = ppjax.load_params(path)
     assert float(loaded.k_d) == pytest.approx(recovery.coefficients["k_d"].after)
-    assert float(loaded.a3) == pytest.approx(0.008)  # frozen coefficients stay as they were
+    assert float(loaded.b3) == pytest.approx(-30.0)  # frozen coefficients stay as they were
+    assert float(loaded.a3) == pytest.approx(recovery.coefficients["a3"].after)
 
 
 @pytest.mark.slow  # two fits
@@ -344,7 +349,14 @@ def no_spin():
 def test_prior_holds_an_unidentifiable_coefficient(no_spin):
     init = params_from_dict({"b1": -0.6, "b2": 0.9})
     kw = dict(
-        init=init, free="k_d,e_z,b1,b2", steps=20, polish=5, spin_source="none", spin_mode="fixed", noise=()
+        init=init,
+        free="k_d,e_z,b1,b2",
+        steps=20,
+        polish=5,
+        spin_source="none",
+        spin_mode="fixed",
+        noise=(),
+        bounces="off",  # the trajectory fit's own prior (the bounce fit's: test_bounces)
     )
     res = calibration.fit(no_spin, **kw)
     for name in ("b1", "b2"):

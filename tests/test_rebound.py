@@ -276,7 +276,7 @@ def test_calibration_recovers_the_friction_coefficient():
     truth = BallParams(rebound="friction", mu=0.18, e_z=0.92)
     data = generate(16, params=truth, seed=5, noise_m=0.002)
     init = BallParams(rebound="friction")
-    res = calibration.fit(data, init=init, free="e_z,mu", steps=40, polish=10)
+    res = calibration.fit(data, init=init, free="e_z,mu", steps=40, polish=10, bounces="off")
     assert res.params.rebound == "friction"
     assert res.coefficients["mu"].after == pytest.approx(0.18, rel=0.05)
     assert res.coefficients["e_z"].after == pytest.approx(0.92, rel=0.01)

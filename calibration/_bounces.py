@@ -1,0 +1,372 @@
+"""The rebound's coefficients fitted to the set's bounces, from what the filter knows.
+
+The trajectory fit sees a rebound only through the positions after it, mixed with the flight and the
+nuisance states of every trajectory. Here each bounce is measured on its own:
+
+- *before*: `ppjax.track` (the model file's filter settings) on the captures before the bounce capture; its
+  state, spin and their covariances at the last one are flown to the contact height (the impact located by
+  Newton, the flight's Jacobian carrying the covariance): the impact velocity and spin `(v, w)` with their
+  covariance `P` (the state-spin cross-covariance is not returned by `track` and is taken as zero);
+- *after*: a flight fit (drag + Magnus, Gauss-Newton on the positions, a weak spin prior) to the captures after
+  the bounce capture, up to the next low point or `POST_WINDOW`, flown back to the contact height: the velocity
+  after the bounce `v2` with its covariance `C`;
+- *residual*: `r = v2 - rebound(v, w)`, Gaussian with covariance `S = J P J^T + C + q^2 I` (`J` the rebound's
+  Jacobian in `(v, w)`, `q` an isotropic model error [m/s], fitted too).
+
+The rebound model's velocity coefficients (`VELOCITY_NAMES`) and `q` are fitted by
+MAP: this likelihood plus the coefficients' priors (`_priors.PRIORS`), by damped Newton on the unconstrained
+variables of `_coeffs` (exact Hessian: a handful of variables). The spin-only coefficients (b1-b4, e_w) do not
+move the velocity after the bounce and keep the trajectory fit's values. `q` is the rebound's error the filter
+should expect, its `FilterConfig.rebound_vel_std`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ppjax
+from ppjax import _physics as ph
+from ppjax._truth import find_bounce, find_bounce_all
+
+from ._coeffs import jacobian_diag, make_coefficients, u_from_values, values_from_u
+from ._priors import prior_arrays
+
+# The coefficients each rebound model's velocity after the bounce depends on.
+VELOCITY_NAMES = {
+    "linear": ("a1", "a2", "a3", "a4", "e_z"),
+    "friction": ("e_z", "mu"),
+    "speed": ("a1", "a2", "a3", "a4", "e_z", "e_zv", "a_angle"),
+}
+MIN_BOUNCES = 10  # fewer usable bounces: the trajectory fit's rebound stays
+POST_WINDOW = 0.15  # [s] of captures after the bounce fitted by the flight
+POST_MIN = 6  # captures needed after the bounce
+PRE_MIN = 8  # captures needed before it
+SPIN_PRIOR_POST = 300.0  # [rad/s], the post-bounce flight fit's weak spin prior
+CLEAR = 0.015  # [m] above the contact height: the captures used on either side of the bounce
+POST_RMS_MAX = 0.004  # [m]: a post-bounce flight fit worse than this is left out (a second contact, a hit)
+Q_START = 0.1  # [m/s], the model error's starting value
+FILTER_STD_MIN = (
+    0.01  # [m/s], the least rebound noise the filter is given (a model without error still has some)
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Bounces:
+    """The usable bounces of a set: what the filter knew just before each and what the flight after it shows.
+
+    - `rows`: (M,) the trajectory of each bounce.
+    - `impact`, `impact_cov`: (M, 6) velocity [m/s] and spin [rad/s] at the contact, and their (M, 6, 6)
+      covariance, from the filter.
+    - `after`, `after_cov`: (M, 3) velocity at the contact just after the bounce [m/s], and its (M, 3, 3)
+      covariance, from the flight fit.
+    - `left_out`: bounces found but not usable (a post-bounce fit that does not follow the captures, a filter
+      already past the bounce).
+    """
+
+    rows: np.ndarray
+    impact: np.ndarray
+    impact_cov: np.ndarray
+    after: np.ndarray
+    after_cov: np.ndarray
+    left_out: int = 0
+
+    def __len__(self) -> int:
+        return int(self.rows.size)
+
+    def select(self, keep: np.ndarray) -> Bounces:
+        return Bounces(
+            self.rows[keep],
+            self.impact[keep],
+            self.impact_cov[keep],
+            self.after[keep],
+            self.after_cov[keep],
+            self.left_out,
+        )
+
+
+def bounce_windows(params: ppjax.BallParams, traj: ppjax.Trajectories) -> list:
+    """Per trajectory with a usable first bounce: `(row, indices before, indices after)` of its captures."""
+    bounce = find_bounce(params, traj.t, traj.pos, traj.mask)
+    contact = float(params.table_height + params.ball_radius)
+    out = []
+    for i in np.flatnonzero(bounce >= 0):
+        idx = np.flatnonzero(traj.mask[i])
+        # Clear of the contact height: else the filter's own step may bounce just before its last capture.
+        high = traj.pos[i, idx, 2] > contact + CLEAR
+        pre = idx[(idx < bounce[i]) & high]
+        post = idx[(idx > bounce[i]) & high]
+        if pre.size < PRE_MIN or post.size < POST_MIN:
+            continue
+        flags = find_bounce_all(params, traj.pos[i, post][None], np.ones((1, post.size), bool))[0]
+        if flags.any():  # up to a second bounce
+            post = post[: int(np.argmax(flags))]
+        post = post[traj.t[i, post] <= traj.t[i, bounce[i]] + POST_WINDOW]
+        if post.size >= POST_MIN:
+            out.append((int(i), pre, post))
+    return out
+
+
+def flight_only(params: ppjax.BallParams) -> ppjax.BallParams:
+    """`params` with the table moved out of reach: the flight alone."""
+    return dataclasses.replace(
+        params, table_x=jnp.asarray([1e3, 1e3 + 1.0]), table_y=jnp.asarray([1e3, 1e3 + 1.0])
+    )
+
+
+def to_contact(params, state, spin, direction):
+    """The state where the flight from `state` (forward, direction +1, or back, -1) meets the contact height."""
+    contact = params.table_height + params.ball_radius
+    z0, vz = state[2] - contact, state[5]
+    tau0 = jnp.clip(jnp.abs(z0 / jnp.where(jnp.abs(vz) > 0.05, vz, -0.05)), 0.0, 0.05)
+    _, s = ph.solve_event_time(
+        lambda s: s[2] - contact,
+        lambda tau: ph.flight_step(params, state, spin, direction * tau),
+        lambda s: direction * jnp.concatenate([s[3:], ph.acceleration(params, s[3:], spin)]),
+        tau0,
+        jnp.asarray(0.1, state.dtype),
+        jnp.asarray(True),
+        iters=4,
+    )
+    return s
+
+
+def filter_before(params, config, traj, windows):
+    """The filter's state (M, 6), its covariance (M, 6, 6), spin (M, 3) and spin covariance (M, 3, 3) at the
+    last capture before each bounce."""
+    rows = np.array([w[0] for w in windows])
+    sub = traj.select(rows)
+    last = np.array([w[1][-1] for w in windows])
+    mask = np.zeros_like(sub.mask)
+    for k, (_, pre, _) in enumerate(windows):
+        mask[k, pre] = True
+    width = int(last.max()) + 1
+    far = np.array([1.0, 0.0, 0.0, 1e3])  # no crossing: the filter alone matters
+    res = ppjax.track(params, sub.t[:, :width], sub.pos[:, :width], mask[:, :width], far, config=config)
+    k, st = np.arange(len(rows)), res.steps
+    return tuple(np.asarray(a)[k, last] for a in (st.state, st.state_cov, st.spin, st.spin_cov))
+
+
+def impact_from(params, state, state_cov, spin, spin_cov):
+    """The filter's states flown to the contact height: velocity and spin (M, 6) and their covariance."""
+    flight = flight_only(params)
+
+    def one(x):
+        s = to_contact(flight, x[:6], x[6:], 1.0)
+        return jnp.concatenate([s[3:], x[6:]])
+
+    x = np.concatenate([state, spin], axis=1)
+    cov = np.zeros((len(x), 9, 9))
+    cov[:, :6, :6], cov[:, 6:, 6:] = state_cov, spin_cov
+    vw, jac = (
+        np.asarray(a) for a in jax.jit(jax.vmap(lambda x: (one(x), jax.jacfwd(one)(x))))(jnp.asarray(x))
+    )
+    return vw, np.einsum("nij,njk,nlk->nil", jac, cov, jac)
+
+
+def _post_arrays(traj, windows):
+    m, width = len(windows), max(w[2].size for w in windows)
+    t, pos, msk, x0 = (
+        np.zeros((m, width)),
+        np.zeros((m, width, 3)),
+        np.zeros((m, width), bool),
+        np.zeros((m, 9)),
+    )
+    for k, (i, _, post) in enumerate(windows):
+        n = post.size
+        t[k, :n], pos[k, :n], msk[k, :n] = traj.t[i, post], traj.pos[i, post], True
+        t[k, n:] = t[k, n - 1]
+        p = np.polyfit(t[k, :n] - t[k, 0], pos[k, :n], 2)  # (3, 3): a quadratic per axis, the start
+        x0[k, :3], x0[k, 3:6] = p[2], p[1]
+    return t, pos, msk, x0
+
+
+def flight_after(params, traj, windows, iters: int = 12):
+    """Velocity at the contact just after each bounce (M, 3), its covariance (M, 3, 3) and the fit's rms [m],
+    from a Levenberg-damped Gauss-Newton flight fit to the captures after it."""
+    flight = flight_only(params)
+    t, pos, msk, x0 = _post_arrays(traj, windows)
+
+    def residuals(x, tk, pk, mk):
+        states, _ = ph.simulate(flight, x[:6], x[6:], tk, max_step=0.01, n_steps=1)
+        r = jnp.where(mk[:, None], states[:, :3] - pk, 0.0).reshape(-1)
+        return jnp.concatenate([r, x[6:] / SPIN_PRIOR_POST * 0.002])  # prior in units of a 2 mm residual
+
+    @jax.jit
+    @jax.vmap
+    def gn_step(x, tk, pk, mk, lam):
+        r, jac = residuals(x, tk, pk, mk), jax.jacfwd(residuals)(x, tk, pk, mk)
+        h = jac.T @ jac
+        dx = -jnp.linalg.solve(h + lam * jnp.diag(jnp.diag(h)), jac.T @ r)
+        return dx, jnp.sum(r**2), jnp.sum(residuals(x + dx, tk, pk, mk) ** 2), h
+
+    x, lam = jnp.asarray(x0), jnp.full(len(windows), 1e-3)
+    args = tuple(jnp.asarray(a) for a in (t, pos, msk))
+    for _ in range(iters):
+        dx, c, c_new, _ = gn_step(x, *args, lam)
+        better = c_new < c
+        x = jnp.where(better[:, None], x + dx, x)
+        lam = jnp.where(better, lam / 3, lam * 4)
+    _, c, _, h = gn_step(x, *args, lam)
+    sigma2 = np.asarray(c) / np.maximum(3 * msk.sum(axis=1) - 9, 1)
+    cov_x = np.linalg.inv(np.asarray(h)) * sigma2[:, None, None]
+    back = lambda x: to_contact(flight, x[:6], x[6:], -1.0)[3:]  # noqa: E731
+    v2, jac = (np.asarray(a) for a in jax.jit(jax.vmap(lambda x: (back(x), jax.jacfwd(back)(x))))(x))
+    return v2, np.einsum("nij,njk,nlk->nil", jac, cov_x, jac), np.sqrt(sigma2)
+
+
+def collect_bounces(
+    params: ppjax.BallParams,
+    config: ppjax.FilterConfig,
+    traj: ppjax.Trajectories,
+    min_bounces: int = 1,
+) -> Bounces:
+    """The usable bounces of `traj` (float64 inside): see the module docstring. Where fewer than `min_bounces`
+    captured bounces are found, none is measured (an empty `Bounces`, at the cost of a search)."""
+    windows = bounce_windows(params, traj)
+    if len(windows) < max(min_bounces, 1):
+        empty = np.zeros((0,))
+        return Bounces(
+            empty.astype(int),
+            empty.reshape(0, 6),
+            empty.reshape(0, 6, 6),
+            empty.reshape(0, 3),
+            empty.reshape(0, 3, 3),
+            len(windows),
+        )
+    with jax.enable_x64(True):
+        params, config = params.astype(jnp.float64), config.astype(jnp.float64)
+        impact, impact_cov = impact_from(params, *filter_before(params, config, traj, windows))
+        after, after_cov, rms = flight_after(params, traj, windows)
+    # Left out: a flight fit after the bounce that does not follow the captures, a filter already past it.
+    good = (rms <= POST_RMS_MAX) & (impact[:, 2] < 0)
+    rows = np.array([w[0] for w in windows])
+    return Bounces(rows, impact, impact_cov, after, after_cov, int((~good).sum())).select(good)
+
+
+def residual_nll(params: ppjax.BallParams, log_q, bounces_arrays):
+    """Per bounce: the residual's Gaussian negative log-likelihood (M,) and the residual (M, 3) [m/s]."""
+
+    def one(vw, p, v2, c):
+        f = lambda y: ph.rebound(params, y[:3], y[3:])[0]  # noqa: E731
+        pred, jac = f(vw), jax.jacfwd(f)(vw)
+        r = v2 - pred
+        s = jac @ p @ jac.T + c + jnp.exp(2 * log_q) * jnp.eye(3, dtype=vw.dtype)
+        chol = jnp.linalg.cholesky(s)
+        z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
+        return 0.5 * z @ z + jnp.sum(jnp.log(jnp.diag(chol))) + 1.5 * math.log(2 * math.pi), r
+
+    return jax.vmap(one)(*bounces_arrays)
+
+
+def _arrays(bounces: Bounces) -> tuple:
+    return tuple(
+        jnp.asarray(a, jnp.float64)
+        for a in (bounces.impact, bounces.impact_cov, bounces.after, bounces.after_cov)
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class ReboundFit:
+    """The rebound coefficients fitted to the bounces: `values` and their `sigma` (name -> float), the model
+    error `q` [m/s], the mean negative log-likelihood per bounce before and after (at the starting
+    coefficients and q), the number of bounces used and left out."""
+
+    values: dict
+    sigma: dict
+    q: float
+    nll_before: float
+    nll_after: float
+    n_bounces: int
+    left_out: int
+
+    @property
+    def filter_std(self) -> float:
+        """The filter's `rebound_vel_std` [m/s]: the model error `q`, at least `FILTER_STD_MIN`."""
+        return max(self.q, FILTER_STD_MIN)
+
+    def lines(self) -> list[str]:
+        coefs = ", ".join(f"{k} {v:.4g} (+- {self.sigma[k]:.2g})" for k, v in self.values.items())
+        return [
+            f"rebound fitted to {self.n_bounces} bounces ({self.left_out} left out): {coefs}; model error "
+            f"{self.q:.3f} m/s (the filter's rebound_vel_std {self.filter_std:.3f}); NLL per bounce "
+            f"{self.nll_before:.2f} -> {self.nll_after:.2f}"
+        ]
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _objective(x, specs, scales, params, arrays, means, stds, prior_weight):
+    """The negative log-posterior: the bounces' NLL at the coefficients `x[:-1]` (unconstrained) and the model
+    error `exp(x[-1])`, plus the coefficients' priors."""
+    values = values_from_u(specs, scales, x[:-1])
+    c = jnp.stack([values[s[0]] for s in specs])
+    nll, _ = residual_nll(dataclasses.replace(params, **values), x[-1], arrays)
+    return jnp.sum(nll) + 0.5 * prior_weight * jnp.sum(((c - means) / stds) ** 2)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _value_grad_hessian(x, specs, *args):
+    f = lambda y: _objective(y, specs, *args)  # noqa: E731
+    return f(x), jax.grad(f)(x), jax.hessian(f)(x)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _value(x, specs, *args):
+    return _objective(x, specs, *args)
+
+
+@jax.jit
+def _mean_nll(params, log_q, arrays):
+    return jnp.mean(residual_nll(params, log_q, arrays)[0])
+
+
+def _damped_newton(x, specs, args, iters: int):
+    """Newton steps on `_objective` with Levenberg damping: a step that does not lower it is refused and the
+    damping raised."""
+    lam = 1e-3
+    for _ in range(iters):
+        f, g, h = _value_grad_hessian(x, specs, *args)
+        step = -jnp.linalg.solve(h + lam * jnp.diag(jnp.abs(jnp.diag(h)) + 1e-9), g)
+        f_new = _value(x + step, specs, *args) if bool(jnp.all(jnp.isfinite(step))) else jnp.inf
+        if f_new < f:
+            x, lam = x + step, max(lam / 3, 1e-9)
+            if f - f_new < 1e-10 * max(1.0, abs(float(f))):
+                break
+        else:
+            lam *= 10
+    return x, np.asarray(_value_grad_hessian(x, specs, *args)[2])
+
+
+def fit_rebound(
+    params: ppjax.BallParams, bounces: Bounces, names, *, prior_weight: float = 1.0, iters: int = 40
+) -> tuple[ppjax.BallParams, ReboundFit]:
+    """`params` with the rebound coefficients `names` fitted to `bounces` by MAP (see the module docstring),
+    from their values in `params`, and the fit's summary (sigma from the posterior's curvature)."""
+    with jax.enable_x64(True):
+        params = params.astype(jnp.float64)
+        start = {n: float(getattr(params, n)) for n in names}
+        coefs = make_coefficients(names, start)
+        specs, scales = tuple(c.spec for c in coefs), jnp.asarray([c.scale for c in coefs], jnp.float64)
+        means, stds = (jnp.asarray(a, jnp.float64) for a in prior_arrays(names))
+        arrays = _arrays(bounces)
+        args = (scales, params, arrays, means, stds, jnp.asarray(prior_weight, jnp.float64))
+        x0 = jnp.asarray(np.append(u_from_values(coefs, start), math.log(Q_START)))
+        x, hessian = _damped_newton(x0, specs, args, iters)
+        values = {k: float(v) for k, v in values_from_u(specs, scales, x[:-1]).items()}
+        fitted = dataclasses.replace(params, **{k: jnp.asarray(v) for k, v in values.items()})
+        cov_u = np.linalg.pinv(hessian)[:-1, :-1]
+        dvdu = jacobian_diag(coefs, np.asarray(x[:-1]))
+        sigma = {n: float(abs(dvdu[i]) * math.sqrt(max(cov_u[i, i], 0.0))) for i, n in enumerate(names)}
+        nll0, nll1 = float(_mean_nll(params, x0[-1], arrays)), float(_mean_nll(fitted, x[-1], arrays))
+    summary = ReboundFit(values, sigma, math.exp(float(x[-1])), nll0, nll1, len(bounces), bounces.left_out)
+    return fitted, summary
+
+
+__all__ = ["VELOCITY_NAMES", "Bounces", "ReboundFit", "collect_bounces", "fit_rebound", "residual_nll"]

@@ -1,0 +1,156 @@
+"""The rebound fitted to measured bounces (`calibration._bounces`): the residual likelihood against a NumPy
+reference and finite differences, MAP recovery of known coefficients from simulated bounces, the priors
+holding coefficients no bounce can see, and the measurement of bounces from captured trajectories."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import calibration
+import ppjax
+from calibration import _bounces
+from ppjax._params import params_from_dict
+from ppjax._synth import generate
+
+TRUTH = dict(a1=0.72, a2=0.78, a3=0.004, a4=-0.003, e_z=0.93)
+NAMES = _bounces.VELOCITY_NAMES["linear"]
+
+
+def _impacts(m, seed, spin_scale=200.0):
+    """`m` impacts: velocity (m/s, travelling +x, coming down) and spin (rad/s)."""
+    rng = np.random.default_rng(seed)
+    v = np.stack([rng.uniform(2, 6, m), rng.uniform(-1, 1, m), rng.uniform(-4, -1.5, m)], axis=1)
+    w = rng.uniform(-1, 1, (m, 3)) * spin_scale
+    return np.concatenate([v, w], axis=1)
+
+
+def _linear_numpy(c, vw):
+    """Eq. 5's velocity after the bounce and its Jacobian in (v, w), written out."""
+    jac = np.zeros((3, 6))
+    jac[0, 0], jac[0, 4] = c["a1"], c["a3"]
+    jac[1, 1], jac[1, 3] = c["a2"], c["a4"]
+    jac[2, 2] = -c["e_z"]
+    return jac @ vw, jac
+
+
+def _simulated(m, seed, q=0.05, spin_scale=200.0):
+    """Bounces as `collect_bounces` measures them, drawn from eq. 5 with `TRUTH`: the filter's impact estimate
+    and, given it, the true impact distributed as its posterior `N(estimate, P)`; the velocity after from the
+    true impact, plus the flight fit's error and the model error `q`."""
+    rng = np.random.default_rng(seed + 1)
+    impact = _impacts(m, seed, spin_scale)
+    p_cov = np.diag([0.03**2] * 3 + [(0.2 * spin_scale) ** 2] * 3)
+    c_post = 0.02**2 * np.eye(3)
+    true = impact + rng.multivariate_normal(np.zeros(6), p_cov, m)
+    after = np.stack([_linear_numpy(TRUTH, x)[0] for x in true])
+    after += rng.normal(0, 0.02, (m, 3)) + rng.normal(0, q, (m, 3))
+    return _bounces.Bounces(
+        np.arange(m),
+        impact,
+        np.broadcast_to(p_cov, (m, 6, 6)).copy(),
+        after,
+        np.broadcast_to(c_post, (m, 3, 3)).copy(),
+    )
+
+
+def test_residual_likelihood_matches_a_numpy_reference(dtype):
+    b = _simulated(12, seed=0)
+    params = params_from_dict(TRUTH).astype(dtype)
+    arrays = tuple(jnp.asarray(a, dtype) for a in (b.impact, b.impact_cov, b.after, b.after_cov))
+    nll, r = _bounces.residual_nll(params, jnp.asarray(math.log(0.05), dtype), arrays)
+    assert nll.dtype == dtype and nll.shape == (12,)
+    for k in range(12):
+        pred, jac = _linear_numpy(TRUTH, b.impact[k])
+        res = b.after[k] - pred
+        s = jac @ b.impact_cov[k] @ jac.T + b.after_cov[k] + 0.05**2 * np.eye(3)
+        ref = (
+            0.5 * res @ np.linalg.solve(s, res) + 0.5 * np.linalg.slogdet(s)[1] + 1.5 * math.log(2 * math.pi)
+        )
+        rtol = 1e-10 if dtype == np.float64 else 1e-4
+        np.testing.assert_allclose(np.asarray(r[k]), res, rtol=rtol, atol=rtol)
+        np.testing.assert_allclose(float(nll[k]), ref, rtol=rtol, atol=10 * rtol)
+
+
+def test_residual_likelihood_gradient_matches_central_differences():
+    b = _simulated(12, seed=1)
+    arrays = tuple(jnp.asarray(a) for a in (b.impact, b.impact_cov, b.after, b.after_cov))
+
+    def total(x):
+        params = dataclasses.replace(params_from_dict(TRUTH).astype(jnp.float64), a1=x[0], a4=x[1], e_z=x[2])
+        return jnp.sum(_bounces.residual_nll(params, x[3], arrays)[0])
+
+    x = jnp.asarray([0.7, -0.004, 0.9, math.log(0.08)])
+    grad = np.asarray(jax.grad(total)(x))
+    for i in range(4):
+        h = 1e-6 * max(1.0, abs(float(x[i])))
+        fd = (float(total(x.at[i].add(h))) - float(total(x.at[i].add(-h)))) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-6, abs=1e-6), (i, grad[i], fd)
+
+
+def test_map_fit_recovers_the_coefficients_of_simulated_bounces():
+    b = _simulated(60, seed=2)
+    fitted, fit = _bounces.fit_rebound(ppjax.BallParams().astype(jnp.float64), b, NAMES)
+    for name, truth in TRUTH.items():
+        value, sigma = fit.values[name], fit.sigma[name]
+        assert float(getattr(fitted, name)) == pytest.approx(value)
+        assert abs(value - truth) < 4 * sigma, (name, value, truth, sigma)
+        assert 0 < sigma < 0.1 * max(abs(truth), 0.01), (name, sigma)
+    assert fit.q == pytest.approx(0.05, rel=0.5)
+    assert fit.nll_after < fit.nll_before and fit.n_bounces == 60
+
+
+def test_prior_holds_coefficients_that_no_bounce_can_see():
+    # No spin at all (and none in the filter's covariance): a3 and a4 multiply nothing, so only the prior
+    # speaks for them; the velocity terms are still recovered. Without the prior they keep their start.
+    b = _simulated(60, seed=3, spin_scale=0.0)
+    start = ppjax.BallParams(a3=0.002, a4=-0.001).astype(jnp.float64)
+    _, fit = _bounces.fit_rebound(start, b, NAMES)
+    prior = calibration.PRIORS
+    assert fit.values["a3"] == pytest.approx(prior["a3"].mean, abs=1e-6)
+    assert fit.values["a4"] == pytest.approx(prior["a4"].mean, abs=1e-6)
+    assert fit.sigma["a3"] == pytest.approx(prior["a3"].std, rel=1e-3)
+    assert abs(fit.values["e_z"] - TRUTH["e_z"]) < 0.01 and abs(fit.values["a1"] - TRUTH["a1"]) < 0.05
+    _, ml = _bounces.fit_rebound(start, b, NAMES, prior_weight=0.0)
+    assert ml.values["a3"] == pytest.approx(0.002, abs=1e-6) and ml.values["a4"] == pytest.approx(
+        -0.001, abs=1e-6
+    )
+
+
+@pytest.mark.slow  # the tracker and the post-bounce flight fit compile
+def test_bounces_measured_from_captures_recover_the_rebound():
+    truth = params_from_dict(dict(TRUTH, k_d=0.14))
+    traj = generate(40, params=truth, seed=11, noise_m=0.001, spin_max=300.0)
+    b = _bounces.collect_bounces(truth, ppjax.FilterConfig(), traj)
+    assert len(b) >= 30 and b.left_out <= 5
+    # The velocity just after each bounce, from the flight fit, against the simulation's own: within the
+    # covariance it reports (Mahalanobis distance, 3 dof: median 2.37, 95% below 7.81).
+    r = b.after - np.stack([_true_after(truth, traj, i) for i in b.rows])
+    m2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(b.after_cov), r)
+    assert 1.0 < np.median(m2) < 4.0 and np.mean(m2 < 7.81) > 0.85, (np.median(m2), np.mean(m2 < 7.81))
+    assert np.median(np.linalg.norm(r, axis=1)) < 0.04
+    start = dataclasses.replace(
+        truth, **{k: jnp.asarray(v) for k, v in zip(NAMES, (0.6, 0.6, 0.008, -0.008, 0.9))}
+    )
+    _, fit = _bounces.fit_rebound(start, b, NAMES)
+    for name in ("a1", "a2", "e_z"):
+        assert abs(fit.values[name] - TRUTH[name]) < max(4 * fit.sigma[name], 0.015), (name, fit.values[name])
+    # The spin couplings come out smaller than the truth, with its sign: the filter's spin estimate before the
+    # bounce is poor, and the fit is the best prediction from it (it does not see the true spin).
+    for name in ("a3", "a4"):
+        assert 0 < fit.values[name] / TRUTH[name] <= 1.2, (name, fit.values[name])
+
+
+def _true_after(params, traj, i):
+    """The simulated velocity just after row `i`'s bounce: its true state at the last capture before it, flown
+    to the contact height with the true spin, through eq. 5."""
+    k = np.flatnonzero(traj.mask[i])
+    before = k[int(np.argmin(traj.true_state[i, k, 2])) - 1]
+    spin = jnp.asarray(traj.true_spin[i])
+    state = _bounces.to_contact(
+        _bounces.flight_only(params), jnp.asarray(traj.true_state[i, before]), spin, 1.0
+    )
+    return np.asarray(ppjax.rebound(params, state[3:], spin)[0])
