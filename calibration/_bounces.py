@@ -13,11 +13,11 @@ nuisance states of every trajectory. Here each bounce is measured on its own:
 - *residual*: `r = v2 - rebound(v, w)`, Gaussian with covariance `S = J P J^T + C + q^2 I` (`J` the rebound's
   Jacobian in `(v, w)`, `q` an isotropic model error [m/s], fitted too).
 
-The rebound model's velocity coefficients (`VELOCITY_NAMES`) and `q` are fitted by
-MAP: this likelihood plus the coefficients' priors (`_priors.PRIORS`), by damped Newton on the unconstrained
-variables of `_coeffs` (exact Hessian: a handful of variables). The spin-only coefficients (b1-b4, e_w) do not
-move the velocity after the bounce and keep the trajectory fit's values. `q` is the rebound's error the filter
-should expect, its `FilterConfig.rebound_vel_std`.
+The rebound model's velocity coefficients (`VELOCITY_NAMES`) and `q` are fitted by MAP: this likelihood plus
+the coefficients' priors (`_priors.PRIORS`), by damped saddle-free Newton on the unconstrained variables of
+`_coeffs` (exact Hessian: a handful of variables). The spin-only coefficients (b1-b4, e_w) do not move the
+velocity after the bounce and keep the trajectory fit's values. `q` is the rebound's error beyond what the
+filter's covariance before the bounce already carries: the `FilterConfig.rebound_vel_std` of that filter.
 """
 
 from __future__ import annotations
@@ -51,9 +51,8 @@ SPIN_PRIOR_POST = 300.0  # [rad/s], the post-bounce flight fit's weak spin prior
 CLEAR = 0.015  # [m] above the contact height: the captures used on either side of the bounce
 POST_RMS_MAX = 0.004  # [m]: a post-bounce flight fit worse than this is left out (a second contact, a hit)
 Q_START = 0.1  # [m/s], the model error's starting value
-FILTER_STD_MIN = (
-    0.01  # [m/s], the least rebound noise the filter is given (a model without error still has some)
-)
+# [m/s], the least rebound noise the filter is given (a fitted model error of 0 is not an exact model).
+FILTER_STD_MIN = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,20 +151,22 @@ def filter_before(params, config, traj, windows):
     return tuple(np.asarray(a)[k, last] for a in (st.state, st.state_cov, st.spin, st.spin_cov))
 
 
+def _impact_one(params, x):
+    s = to_contact(params, x[:6], x[6:], 1.0)
+    return jnp.concatenate([s[3:], x[6:]])
+
+
+@jax.jit
+def _impacts(params, x):
+    return jax.vmap(lambda xi: (_impact_one(params, xi), jax.jacfwd(lambda y: _impact_one(params, y))(xi)))(x)
+
+
 def impact_from(params, state, state_cov, spin, spin_cov):
     """The filter's states flown to the contact height: velocity and spin (M, 6) and their covariance."""
-    flight = flight_only(params)
-
-    def one(x):
-        s = to_contact(flight, x[:6], x[6:], 1.0)
-        return jnp.concatenate([s[3:], x[6:]])
-
     x = np.concatenate([state, spin], axis=1)
     cov = np.zeros((len(x), 9, 9))
     cov[:, :6, :6], cov[:, 6:, 6:] = state_cov, spin_cov
-    vw, jac = (
-        np.asarray(a) for a in jax.jit(jax.vmap(lambda x: (one(x), jax.jacfwd(one)(x))))(jnp.asarray(x))
-    )
+    vw, jac = (np.asarray(a) for a in _impacts(flight_only(params), jnp.asarray(x)))
     return vw, np.einsum("nij,njk,nlk->nil", jac, cov, jac)
 
 
@@ -186,37 +187,52 @@ def _post_arrays(traj, windows):
     return t, pos, msk, x0
 
 
+def _post_residuals(params, x, t, pos, mask):
+    states, _ = ph.simulate(params, x[:6], x[6:], t, max_step=0.01, n_steps=1)
+    r = jnp.where(mask[:, None], states[:, :3] - pos, 0.0).reshape(-1)
+    return jnp.concatenate([r, x[6:] / SPIN_PRIOR_POST * 0.002])  # the prior in units of a 2 mm residual
+
+
+@jax.jit
+def _gauss_newton_step(params, x, t, pos, mask, lam):
+    """One damped Gauss-Newton step per bounce (vmapped): the step, the cost before and after, the normal
+    matrix."""
+
+    def one(x, t, pos, mask, lam):
+        f = lambda y: _post_residuals(params, y, t, pos, mask)  # noqa: E731
+        r, jac = f(x), jax.jacfwd(f)(x)
+        h = jac.T @ jac
+        dx = -jnp.linalg.solve(h + lam * jnp.diag(jnp.diag(h)), jac.T @ r)
+        return dx, jnp.sum(r**2), jnp.sum(f(x + dx) ** 2), h
+
+    return jax.vmap(one)(x, t, pos, mask, lam)
+
+
+def _back_one(params, x):
+    return to_contact(params, x[:6], x[6:], -1.0)[3:]
+
+
+@jax.jit
+def _backs(params, x):
+    return jax.vmap(lambda xi: (_back_one(params, xi), jax.jacfwd(lambda y: _back_one(params, y))(xi)))(x)
+
+
 def flight_after(params, traj, windows, iters: int = 12):
     """Velocity at the contact just after each bounce (M, 3), its covariance (M, 3, 3) and the fit's rms [m],
     from a Levenberg-damped Gauss-Newton flight fit to the captures after it."""
     flight = flight_only(params)
     t, pos, msk, x0 = _post_arrays(traj, windows)
-
-    def residuals(x, tk, pk, mk):
-        states, _ = ph.simulate(flight, x[:6], x[6:], tk, max_step=0.01, n_steps=1)
-        r = jnp.where(mk[:, None], states[:, :3] - pk, 0.0).reshape(-1)
-        return jnp.concatenate([r, x[6:] / SPIN_PRIOR_POST * 0.002])  # prior in units of a 2 mm residual
-
-    @jax.jit
-    @jax.vmap
-    def gn_step(x, tk, pk, mk, lam):
-        r, jac = residuals(x, tk, pk, mk), jax.jacfwd(residuals)(x, tk, pk, mk)
-        h = jac.T @ jac
-        dx = -jnp.linalg.solve(h + lam * jnp.diag(jnp.diag(h)), jac.T @ r)
-        return dx, jnp.sum(r**2), jnp.sum(residuals(x + dx, tk, pk, mk) ** 2), h
-
     x, lam = jnp.asarray(x0), jnp.full(len(windows), 1e-3)
     args = tuple(jnp.asarray(a) for a in (t, pos, msk))
     for _ in range(iters):
-        dx, c, c_new, _ = gn_step(x, *args, lam)
+        dx, c, c_new, _ = _gauss_newton_step(flight, x, *args, lam)
         better = c_new < c
         x = jnp.where(better[:, None], x + dx, x)
         lam = jnp.where(better, lam / 3, lam * 4)
-    _, c, _, h = gn_step(x, *args, lam)
+    _, c, _, h = _gauss_newton_step(flight, x, *args, lam)
     sigma2 = np.asarray(c) / np.maximum(3 * msk.sum(axis=1) - 9, 1)
     cov_x = np.linalg.inv(np.asarray(h)) * sigma2[:, None, None]
-    back = lambda x: to_contact(flight, x[:6], x[6:], -1.0)[3:]  # noqa: E731
-    v2, jac = (np.asarray(a) for a in jax.jit(jax.vmap(lambda x: (back(x), jax.jacfwd(back)(x))))(x))
+    v2, jac = (np.asarray(a) for a in _backs(flight, x))
     return v2, np.einsum("nij,njk,nlk->nil", jac, cov_x, jac), np.sqrt(sigma2)
 
 
@@ -328,12 +344,15 @@ def _mean_nll(params, log_q, arrays):
 
 
 def _damped_newton(x, specs, args, iters: int):
-    """Newton steps on `_objective` with Levenberg damping: a step that does not lower it is refused and the
-    damping raised."""
+    """Newton steps on `_objective`, saddle-free (the Hessian's eigenvalues taken by magnitude, so every step
+    goes downhill even where the posterior is not convex) with Levenberg damping: a step that does not lower
+    the objective is refused and the damping raised."""
     lam = 1e-3
     for _ in range(iters):
         f, g, h = _value_grad_hessian(x, specs, *args)
-        step = -jnp.linalg.solve(h + lam * jnp.diag(jnp.abs(jnp.diag(h)) + 1e-9), g)
+        w, v = np.linalg.eigh(np.asarray(h))
+        scale = np.abs(w) + lam * max(float(np.abs(w).max()), 1e-12)
+        step = jnp.asarray(-(v @ ((v.T @ np.asarray(g)) / scale)))
         f_new = _value(x + step, specs, *args) if bool(jnp.all(jnp.isfinite(step))) else jnp.inf
         if f_new < f:
             x, lam = x + step, max(lam / 3, 1e-9)
@@ -341,6 +360,8 @@ def _damped_newton(x, specs, args, iters: int):
                 break
         else:
             lam *= 10
+            if lam > 1e6:
+                break
     return x, np.asarray(_value_grad_hessian(x, specs, *args)[2])
 
 
