@@ -389,7 +389,9 @@ class FitOptions:
       (`_bounces.VELOCITY_NAMES`: eq. 5's a1-a4 and e_z, free or not) are refitted to the fitted set's bounces,
       each measured on its own (the filter's impact velocity, spin and covariance before it, a flight fit after
       it; MAP with the priors), where there are at least `_bounces.MIN_BOUNCES` usable ones; `"off"`: the
-      loss's fit alone.
+      loss's fit alone. The spin at the impact is the filter's estimate, not a known spin: the coefficients
+      are the best prediction from what a tracker that estimates the spin knows. For a tracker that is given
+      the spin, `"off"` keeps the loss's (physical) fit.
     - `min_width`: pad the fitted arrays to at least this many samples per trajectory, so that fits of
       different subsets of one set (cross-validation folds) share one compilation.
     """

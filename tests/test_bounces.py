@@ -79,12 +79,13 @@ def test_residual_likelihood_gradient_matches_central_differences():
     b = _simulated(12, seed=1)
     arrays = tuple(jnp.asarray(a) for a in (b.impact, b.impact_cov, b.after, b.after_cov))
 
+    @jax.jit
     def total(x):
         params = dataclasses.replace(params_from_dict(TRUTH).astype(jnp.float64), a1=x[0], a4=x[1], e_z=x[2])
         return jnp.sum(_bounces.residual_nll(params, x[3], arrays)[0])
 
     x = jnp.asarray([0.7, -0.004, 0.9, math.log(0.08)])
-    grad = np.asarray(jax.grad(total)(x))
+    grad = np.asarray(jax.jit(jax.grad(total))(x))
     for i in range(4):
         h = 1e-6 * max(1.0, abs(float(x[i])))
         fd = (float(total(x.at[i].add(h))) - float(total(x.at[i].add(-h)))) / (2 * h)

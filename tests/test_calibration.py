@@ -43,7 +43,10 @@ def synthetic():
 @pytest.fixture(scope="module")
 def recovery(synthetic):
     init = params_from_dict({k: v * (1 + START[k]) for k, v in TRUTH.items()})
-    return calibration.fit(synthetic, init=init, steps=60, polish=15, holdout=0.2, seed=0)
+    # The trajectory fit's recovery of the physical values, with the true spins as its prior; the refit of the
+    # rebound to the bounces fits what the tracker's own spin estimate predicts instead (test_bounces, and the
+    # CLI test below).
+    return calibration.fit(synthetic, init=init, steps=60, polish=15, holdout=0.2, seed=0, bounces="off")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -118,11 +121,8 @@ def test_recovers_the_coefficients_from_20_percent_off(recovery):
         # The uncertainty is honest: the error is within 4 sigma and sigma is not absurdly large.
         assert abs(c.after - truth) < 4 * c.sigma, f"{name}: error {c.after - truth:.3g}, sigma {c.sigma:.3g}"
         assert c.sigma < 0.05 * abs(truth)
-        assert c.flag in ("", "fitted to the bounces"), f"{name}: {c.flag}"
-    # The rebound's velocity coefficients come from the bounces, measured one by one.
-    fit = recovery.rebound_fit
-    assert fit is not None and fit.n_bounces >= 30 and set(fit.values) == {"a1", "a2", "a3", "a4", "e_z"}
-    assert recovery.coefficients["a1"].flag == "fitted to the bounces"
+        assert c.flag == "", f"{name}: {c.flag}"
+    assert recovery.rebound_fit is None
     assert recovery.loss_after < 0.6 < 5 < recovery.loss_before  # ~0.5 is the noise floor (z^2 / 2)
     assert recovery.n_bounced >= len(recovery.names) - 3
 
@@ -142,8 +142,7 @@ def test_holdout_error_improves_and_report_is_complete(recovery, tmp_path):
     recovery.save(path)
     loaded = ppjax.load_params(path)
     assert float(loaded.k_d) == pytest.approx(recovery.coefficients["k_d"].after)
-    assert float(loaded.b3) == pytest.approx(-30.0)  # frozen coefficients stay as they were
-    assert float(loaded.a3) == pytest.approx(recovery.coefficients["a3"].after)
+    assert float(loaded.a3) == pytest.approx(0.008)  # frozen coefficients stay as they were
 
 
 @pytest.mark.slow  # two fits
@@ -168,6 +167,8 @@ def test_flags_rebound_terms_without_bounces_and_spin_terms_without_spin(synthet
         noise=(),
     )
     assert res.n_bounced == 0
+    # No bounce to measure either: the rebound is the trajectory fit's, and the report says why.
+    assert res.rebound_fit is None and any("0 usable bounces of 0 found" in n for n in res.notes)
     for name in ("e_z", "a1"):
         assert "no bounce" in res.coefficients[name].flag
         assert res.coefficients[name].after == pytest.approx(res.coefficients[name].before)
@@ -216,7 +217,14 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     fitted = ppjax.load_params(out)
     assert abs(float(fitted.k_d) / TRUTH["k_d"] - 1) < TOL["k_d"]
     rep = json.loads((tmp_path / "rep.json").read_text())
-    assert set(rep["coefficients"]) == set(calibration.DEFAULT_FREE)
+    # The free coefficients, and eq. 5's velocity terms, refitted to the measured bounces (by default).
+    velocity = {"a1", "a2", "a3", "a4", "e_z"}
+    assert set(rep["coefficients"]) == set(calibration.DEFAULT_FREE) | velocity
+    assert rep["rebound_fit"]["n_bounces"] >= 30 and set(rep["rebound_fit"]["values"]) == velocity
+    assert rep["coefficients"]["a3"]["flag"].startswith("fitted to the bounces")
+    assert "rebound fitted to" in text
+    # The rebound's measured model error is the fitted filter section's rebound noise.
+    assert rep["filter"]["rebound_vel_std"] == pytest.approx(max(rep["rebound_fit"]["q"], 0.01))
 
 
 @pytest.mark.slow  # a full fit, end to end
@@ -385,7 +393,13 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     assert sum(v.n_captures[:8]) > 100
     assert v.score_fitted <= v.score_initial, v.lines()
     assert not v.worse and v.choice in ("fitted", "coefficients")
-    assert set(res.noise) >= {"meas_std", "accel_std", "rebound_vel_std"}
+    # The noise levels: the camera's and the flight's from the EKF likelihood, the rebound's from the bounces
+    # where there are enough of them.
+    assert set(res.noise) >= {"meas_std", "accel_std"}
+    if res.rebound_fit is not None:
+        assert float(res.filter_config.rebound_vel_std) == pytest.approx(res.rebound_fit.filter_std)
+    else:
+        assert "rebound_vel_std" in res.noise
     assert abs(float(res.filter_config.meas_std) - 0.002) < 0.0005  # the camera noise, from the likelihood
     # The fusion's memory was chosen on the fitting trajectories and is the one written.
     assert res.fusion is not None and res.fusion.n_trajectories == 15
@@ -438,6 +452,15 @@ def test_worse_fit_writes_the_starting_file(recovery, tmp_path):
     assert mixed.save(tmp_path / "c.json") == "coefficients"
     assert float(ppjax.load_params(tmp_path / "c.json").k_d) == pytest.approx(float(recovery.params.k_d))
     assert float(ppjax.load_config(tmp_path / "c.json").meas_std) == pytest.approx(0.001)
+    # Where the rebound was fitted to the bounces, its measured error comes with the coefficients.
+    from calibration._bounces import ReboundFit
+
+    bounced = dataclasses.replace(mixed, rebound_fit=ReboundFit({}, {}, 0.3, 2.0, 1.0, 40, 2))
+    assert bounced.save(tmp_path / "d.json") == "coefficients"
+    config = ppjax.load_config(tmp_path / "d.json")
+    assert float(config.rebound_vel_std) == pytest.approx(0.3) and float(config.meas_std) == pytest.approx(
+        0.001
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
