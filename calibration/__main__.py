@@ -162,7 +162,8 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         ("auto", "off"),
         "auto",
         "refit the rebound's velocity coefficients to the set's bounces, each measured on its own (the "
-        "filter before it, a flight fit after it), where there are at least 10 (auto, default), or off",
+        "filter before it, a flight fit after it), after the trajectory fit where there are at least 10 "
+        "(auto, default), or off",
     )
     f.add_argument(
         "--force",

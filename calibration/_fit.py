@@ -38,9 +38,9 @@ uncertainties.
 
 Both are MAP fits: every free coefficient's sourced prior (`_priors.PRIORS`) is part of the loss in Adam and in
 the polish, so a coefficient the data cannot see stays at its prior. Then (`bounces="auto"`) the rebound's
-velocity coefficients are refitted to the set's bounces, each measured on its own (`_bounces`), and its model
-error becomes the filter's `rebound_vel_std`. Last, the filter's other noise levels of the model file
-(`filter_config`) are fitted under the tracker's own EKF likelihood (`_noise`). `_validate.calibrate`
+velocity coefficients of the trajectory fit are refitted to the set's bounces, each measured on its own
+(`_bounces`), and its model error becomes the filter's `rebound_vel_std`. Last, the filter's other noise levels
+of the model file (`filter_config`) are fitted under the tracker's own EKF likelihood (`_noise`). `_validate.calibrate`
 wraps `fit` with the held-out check of `calibration fit`.
 """
 
@@ -385,7 +385,8 @@ class FitOptions:
       `_noise`); default `meas_std, accel_std, rebound_vel_std`; `None` or `()` fits none. Where the rebound
       was fitted to the bounces (`bounces`), `rebound_vel_std` is its measured model error instead. The
       result's `filter_config` is what `save` writes.
-    - `bounces`: `"auto"` (default): after the loss's fit, the rebound model's velocity coefficients
+    - `bounces`: `"auto"` (default): after the trajectory fit (`loss="fit"`; the EKF and hitting-point losses
+      already see the rebound through the tracker), the rebound model's velocity coefficients
       (`_bounces.VELOCITY_NAMES`: eq. 5's a1-a4 and e_z, free or not) are refitted to the fitted set's bounces,
       each measured on its own (the filter's impact velocity, spin and covariance before it, a flight fit after
       it; MAP with the priors), where there are at least `_bounces.MIN_BOUNCES` usable ones; `"off"`: the
@@ -539,7 +540,7 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
     opt = optimise(p, o, say, progress)
     coefficients, corr = _coefficient_results(p, o, opt)
     result = _assemble(p, o, opt, coefficients, corr)
-    if o.bounces == "auto":
+    if o.bounces == "auto" and o.loss == "fit":
         _fit_rebound_to_bounces(result, p, o, opt.used, say)
     _fit_filter_noise(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()

@@ -293,10 +293,13 @@ def test_impact_guessed_over_the_margin_but_located_beside_the_table_is_plain_fl
     step = lambda p, x: ph.joint_step(p, x, dt)[0]  # noqa: E731
     flight = lambda p, x: ph.joint_flight(p, x, dt)  # noqa: E731
     k_d = jnp.asarray(params.k_d)
-    d_step, d_flight = jax.jacfwd(lambda k: jac(step, k))(k_d), jax.jacfwd(lambda k: jac(flight, k))(k_d)
+    # Compiled: one program each runs faster than the nested Jacobians primitive by primitive.
+    d_step = jax.jit(jax.jacfwd(lambda k: jac(step, k)))(k_d)
+    d_flight = jax.jit(jax.jacfwd(lambda k: jac(flight, k)))(k_d)
     np.testing.assert_allclose(np.asarray(d_step), np.asarray(d_flight), rtol=0, atol=1e-12)
     eps = 1e-6
-    fd = (jac(step, k_d + eps) - jac(step, k_d - eps)) / (2 * eps)
+    jac_step = jax.jit(lambda k: jac(step, k))
+    fd = (jac_step(k_d + eps) - jac_step(k_d - eps)) / (2 * eps)
     np.testing.assert_allclose(np.asarray(d_step), np.asarray(fd), rtol=0, atol=1e-7)
 
 
