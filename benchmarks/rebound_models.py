@@ -106,14 +106,11 @@ def _model_params(base, model, values):
     )
 
 
-def _arrays(vw, p_cov, v2, c_post):
-    return tuple(jnp.asarray(a) for a in (vw, p_cov, v2, c_post))
-
-
 def nll_terms(base, model, values, log_q, vw, p_cov, v2, c_post):
     """Per bounce: negative log-likelihood and the residual (M, 3)."""
     params = _model_params(base, model, {k: jnp.asarray(v) for k, v in values.items()})
-    return _bounces.residual_nll(params, jnp.asarray(log_q), _arrays(vw, p_cov, v2, c_post))
+    bounces = _bounces.Bounces(np.arange(len(vw)), vw, p_cov, v2, c_post)
+    return _bounces.residual_nll(params, jnp.asarray(log_q), bounces.arrays())
 
 
 def fit_model(base, model, vw, p_cov, v2, c_post, train):

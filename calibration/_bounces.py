@@ -78,6 +78,12 @@ class Bounces:
     def __len__(self) -> int:
         return int(self.rows.size)
 
+    def arrays(self) -> tuple:
+        """`(impact, impact_cov, after, after_cov)` as float64 JAX arrays: `residual_nll`'s `bounces_arrays`."""
+        return tuple(
+            jnp.asarray(a, jnp.float64) for a in (self.impact, self.impact_cov, self.after, self.after_cov)
+        )
+
     def select(self, keep: np.ndarray) -> Bounces:
         return Bounces(
             self.rows[keep],
@@ -280,13 +286,6 @@ def residual_nll(params: ppjax.BallParams, log_q, bounces_arrays):
     return jax.vmap(one)(*bounces_arrays)
 
 
-def _arrays(bounces: Bounces) -> tuple:
-    return tuple(
-        jnp.asarray(a, jnp.float64)
-        for a in (bounces.impact, bounces.impact_cov, bounces.after, bounces.after_cov)
-    )
-
-
 @dataclasses.dataclass(frozen=True)
 class ReboundFit:
     """The rebound coefficients fitted to the bounces: `values` and their `sigma` (name -> float), the model
@@ -376,7 +375,7 @@ def fit_rebound(
         coefs = make_coefficients(names, start)
         specs, scales = tuple(c.spec for c in coefs), jnp.asarray([c.scale for c in coefs], jnp.float64)
         means, stds = (jnp.asarray(a, jnp.float64) for a in prior_arrays(names))
-        arrays = _arrays(bounces)
+        arrays = bounces.arrays()
         args = (scales, params, arrays, means, stds, jnp.asarray(prior_weight, jnp.float64))
         x0 = jnp.asarray(np.append(u_from_values(coefs, start), math.log(Q_START)))
         x, hessian = _damped_newton(x0, specs, args, iters)
