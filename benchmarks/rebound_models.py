@@ -14,10 +14,10 @@ For each real set (SpinDOE, MPI; `../shared/data` or `$PPJAX_DATA`) and each reb
    - *after*: a flight fit (drag + Magnus, Gauss-Newton on position, state and spin free with a weak spin prior
      of std 300 rad/s) to the captures after the bounce capture, up to the next low point or 0.15 s, flown back
      to the contact height: the post-bounce velocity `v2` and its covariance `C` (residual-scaled).
-   - *residual*: `r = v2 - rebound(v, w)`, with covariance `S = J P J^T + C + q^2 I` (`J` the model's Jacobian
-     in (v, w), `q` a fitted isotropic model error [m/s]).
+   - *residual*: `r = v2 - rebound(v, w)`, with covariance `S = J P J^T + C + diag(q_t^2, q_t^2, q_n^2)` (`J`
+     the model's Jacobian in (v, w), `q_t`, `q_n` a fitted model error along and normal to the table [m/s]).
 2. **Calibration on folds.** Each model's velocity coefficients (linear: a1-a4, e_z; friction: e_z, mu; speed:
-   the same as linear and e_zv, a_angle) and `q` are fitted by the Gaussian negative log-likelihood of the
+   the same as linear and e_zv, a_angle) and `q_t`, `q_n` are fitted by the Gaussian negative log-likelihood of the
    residuals on the training folds (`calibration._bounces.fit_rebound` without the priors: damped Newton on the
    coefficients' unconstrained variables), and the held-out bounces are scored: rms residual per axis and mean NLL per bounce.
 3. **Held-out hitting error.** The fold's fitted model runs `ppjax.track` on the held-out trajectories
@@ -118,7 +118,7 @@ def fit_model(base, model, vw, p_cov, v2, c_post, train):
     without the priors: the comparison asks what each model can do)."""
     b = _bounces.Bounces(np.flatnonzero(train), vw[train], p_cov[train], v2[train], c_post[train])
     _, fit = _bounces.fit_rebound(_model_params(base, model, {}), b, MODELS[model], prior_weight=0.0)
-    return fit.values, math.log(max(fit.q, 1e-12))
+    return fit.values, [math.log(max(q, 1e-12)) for q in (fit.q, fit.q_normal)]
 
 
 def _residual_summary(nll, r, axes):
@@ -232,7 +232,7 @@ def run_set(set_name, folds, seed, calibrate, say, limit=0):
                 if source == "filter":
                     fitted[(model, k)] = values
                 s = nll_terms(base, model, values, log_q, *(a[te] for a in (vw, p_cov, v2, c_post)))
-                held_r.append((np.asarray(s[0]), np.asarray(s[1]), values, math.exp(log_q)))
+                held_r.append((np.asarray(s[0]), np.asarray(s[1]), values, [math.exp(v) for v in log_q]))
             nll = np.concatenate([h[0] for h in held_r])
             r = np.concatenate([h[1] for h in held_r])
             entry = _residual_summary(nll, r, axes)

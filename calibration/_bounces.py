@@ -10,14 +10,16 @@ nuisance states of every trajectory. Here each bounce is measured on its own:
 - *after*: a flight fit (drag + Magnus, Gauss-Newton on the positions, a weak spin prior) to the captures after
   the bounce capture, up to the next low point or `POST_WINDOW`, flown back to the contact height: the velocity
   after the bounce `v2` with its covariance `C`;
-- *residual*: `r = v2 - rebound(v, w)`, Gaussian with covariance `S = J P J^T + C + q^2 I` (`J` the rebound's
-  Jacobian in `(v, w)`, `q` an isotropic model error [m/s], fitted too).
+- *residual*: `r = v2 - rebound(v, w)`, Gaussian with covariance `S = J P J^T + C + diag(q_t^2, q_t^2, q_n^2)`
+  (`J` the rebound's Jacobian in `(v, w)`; `q_t`, `q_n` the model error along and normal to the table [m/s],
+  fitted too: real bounces scatter far more along the table than off it).
 
 The rebound model's velocity coefficients (`VELOCITY_NAMES`) and `q` are fitted by MAP: this likelihood plus
 the coefficients' priors (`_priors.PRIORS`), by damped saddle-free Newton on the unconstrained variables of
 `_coeffs` (exact Hessian: a handful of variables). The spin-only coefficients (b1-b4, e_w) do not move the
-velocity after the bounce and keep the trajectory fit's values. `q` is the rebound's error beyond what the
-filter's covariance before the bounce already carries: the `FilterConfig.rebound_vel_std` of that filter.
+velocity after the bounce and keep the trajectory fit's values. `q_t`, `q_n` are the rebound's error beyond
+what the filter's covariance before the bounce already carries: that filter's `FilterConfig.rebound_vel_std`
+and `rebound_normal_std`.
 """
 
 from __future__ import annotations
@@ -126,7 +128,7 @@ def flight_only(params: ppjax.BallParams) -> ppjax.BallParams:
 
 def to_contact(params, state, spin, direction):
     """The state where the flight from `state` (forward, direction +1, or back, -1) meets the contact height."""
-    contact = params.table_height + params.ball_radius
+    contact = ph.contact_height(params)
     z0, vz = state[2] - contact, state[5]
     tau0 = jnp.clip(jnp.abs(z0 / jnp.where(jnp.abs(vz) > 0.05, vz, -0.05)), 0.0, 0.05)
     _, s = ph.solve_event_time(
@@ -223,10 +225,10 @@ def _backs(params, x):
     return jax.vmap(lambda xi: (_back_one(params, xi), jax.jacfwd(lambda y: _back_one(params, y))(xi)))(x)
 
 
-def flight_after(params, traj, windows, iters: int = 12):
-    """Velocity at the contact just after each bounce (M, 3), its covariance (M, 3, 3) and the fit's rms [m],
-    from a Levenberg-damped Gauss-Newton flight fit to the captures after it."""
-    flight = flight_only(params)
+def _flight_fits(flight, traj, windows, iters: int):
+    """Levenberg-damped Gauss-Newton flight fits to the captures `windows[k][2]`: the state and spin (M, 9) at
+    each window's first capture, the windows' times (M, W), the normal matrices (M, 9, 9) and the residual
+    variances (M,) [m^2]."""
     t, pos, msk, x0 = _post_arrays(traj, windows)
     x, lam = jnp.asarray(x0), jnp.full(len(windows), 1e-3)
     args = tuple(jnp.asarray(a) for a in (t, pos, msk))
@@ -236,10 +238,98 @@ def flight_after(params, traj, windows, iters: int = 12):
         x = jnp.where(better[:, None], x + dx, x)
         lam = jnp.where(better, lam / 3, lam * 4)
     _, c, _, h = _gauss_newton_step(flight, x, *args, lam)
-    sigma2 = np.asarray(c) / np.maximum(3 * msk.sum(axis=1) - 9, 1)
-    cov_x = np.linalg.inv(np.asarray(h)) * sigma2[:, None, None]
+    return x, t, np.asarray(h), np.asarray(c) / np.maximum(3 * msk.sum(axis=1) - 9, 1)
+
+
+def flight_after(params, traj, windows, iters: int = 12):
+    """Velocity at the contact just after each bounce (M, 3), its covariance (M, 3, 3) and the fit's rms [m],
+    from a Levenberg-damped Gauss-Newton flight fit to the captures after it."""
+    flight = flight_only(params)
+    x, _, h, sigma2 = _flight_fits(flight, traj, windows, iters)
+    cov_x = np.linalg.inv(h) * sigma2[:, None, None]
     v2, jac = (np.asarray(a) for a in _backs(flight, x))
     return v2, np.einsum("nij,njk,nlk->nil", jac, cov_x, jac), np.sqrt(sigma2)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The contact height: where the flights before and after a bounce meet
+
+PRE_SPAN = 0.1  # [s] of captures before the bounce fitted by the flight for the contact height
+MEET_GRID = (
+    65  # times between the last capture before a bounce and the first after, where the flights are compared
+)
+
+
+@jax.jit
+def _meeting_heights(flight, x_pre, t_pre, x_post, t_post):
+    """Per bounce: the height [m] where the flight fitted before it (state `x_pre` at `t_pre[:, 0]`) and the
+    one fitted after it (at `t_post[:, 0]`) meet, between the two captures either side; and whether they do."""
+
+    def one(xa, ta, xb, tb):
+        end, _ = ph.simulate(flight, xa[:6], xa[6:], ta, max_step=0.01, n_steps=1)
+        t_last, t_first = ta[-1], tb[0]
+        grid = t_last + (t_first - t_last) * jnp.linspace(0.0, 1.0, MEET_GRID, dtype=xa.dtype)
+        za = jax.vmap(lambda g: ph.flight_step(flight, end[-1], xa[6:], g - t_last)[2])(grid)
+        zb = jax.vmap(lambda g: ph.flight_step(flight, xb[:6], xb[6:], g - t_first)[2])(grid)
+        gap = za - zb  # > 0 before the meeting (coming down above the flight after), < 0 after it
+        k = jnp.clip(jnp.argmax(gap <= 0), 1, MEET_GRID - 1)
+        frac = gap[k - 1] / jnp.where(gap[k - 1] != gap[k], gap[k - 1] - gap[k], 1.0)
+        found = (gap[0] > 0) & (gap[-1] <= 0)
+        return za[k - 1] + frac * (za[k] - za[k - 1]), found
+
+    return jax.vmap(one)(x_pre, t_pre, x_post, t_post)
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactFit:
+    """The contact offset measured on the bounces: `offset` [m] relative to `table_height + ball_radius` and
+    its posterior `sigma` [m] (with the prior `PRIORS["contact_offset"]`), the median `measured` and the robust
+    `spread` (std) of the per-bounce meeting heights [m], the bounces used and left out."""
+
+    offset: float
+    sigma: float
+    measured: float
+    spread: float
+    n_bounces: int
+    left_out: int
+
+    def lines(self) -> list[str]:
+        return [
+            f"contact height measured on {self.n_bounces} bounces ({self.left_out} left out): the flights before "
+            f"and after meet {1e3 * self.measured:+.1f} mm from table_height + ball_radius (spread "
+            f"{1e3 * self.spread:.1f} mm); contact_offset {1e3 * self.offset:+.2f} mm (+- {1e3 * self.sigma:.2f})"
+        ]
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def measure_contact(params: ppjax.BallParams, traj: ppjax.Trajectories, windows) -> ContactFit | None:
+    """The contact offset from the bounces' `windows` (`bounce_windows`): per bounce, flights fitted to the
+    last `PRE_SPAN` of captures before it and to those after it (`flight_after`'s) and the height where they
+    meet; their median, with the precision-weighted prior `PRIORS["contact_offset"]` (the median's standard
+    error from the spread). None where no bounce gives two flights that meet."""
+    from ._priors import PRIORS
+
+    with jax.enable_x64(True):
+        flight = flight_only(params.astype(jnp.float64))
+        pre = [(i, b, b[traj.t[i, b] >= traj.t[i, b[-1]] - PRE_SPAN]) for i, b, _ in windows]
+        x_pre, t_pre, _, var_pre = _flight_fits(flight, traj, pre, 12)
+        x_post, t_post, _, var_post = _flight_fits(flight, traj, windows, 12)
+        height, found = (np.asarray(a) for a in _meeting_heights(flight, x_pre, t_pre, x_post, t_post))
+    good = found & (np.sqrt(np.maximum(var_pre, var_post)) <= POST_RMS_MAX)
+    if not good.any():
+        return None
+    rigid = float(params.table_height + params.ball_radius)
+    d = height[good] - rigid
+    measured = float(np.median(d))
+    spread = 1.4826 * float(np.median(np.abs(d - measured)))
+    se2 = (1.2533 * max(spread, 1e-4)) ** 2 / d.size  # the median's variance, Gaussian spread
+    prior = PRIORS["contact_offset"]
+    weight = prior.std**2 / (prior.std**2 + se2)
+    offset = prior.mean + weight * (measured - prior.mean)
+    sigma = math.sqrt(weight * se2)
+    return ContactFit(offset, sigma, measured, spread, int(d.size), int((~good).sum()))
 
 
 def collect_bounces(
@@ -272,13 +362,18 @@ def collect_bounces(
 
 
 def residual_nll(params: ppjax.BallParams, log_q, bounces_arrays):
-    """Per bounce: the residual's Gaussian negative log-likelihood (M,) and the residual (M, 3) [m/s]."""
+    """Per bounce: the residual's Gaussian negative log-likelihood (M,) and the residual (M, 3) [m/s].
+
+    `log_q`: `(log q_t, log q_n)`, the model error's log-std along and normal to the table; a scalar is the
+    same level for both (isotropic)."""
+    log_q = jnp.broadcast_to(jnp.asarray(log_q), (2,))
+    q2 = jnp.exp(2 * log_q)[jnp.array([0, 0, 1])]
 
     def one(vw, p, v2, c):
         f = lambda y: ph.rebound(params, y[:3], y[3:])[0]  # noqa: E731
         pred, jac = f(vw), jax.jacfwd(f)(vw)
         r = v2 - pred
-        s = jac @ p @ jac.T + c + jnp.exp(2 * log_q) * jnp.eye(3, dtype=vw.dtype)
+        s = jac @ p @ jac.T + c + jnp.diag(q2.astype(vw.dtype))
         chol = jnp.linalg.cholesky(s)
         z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
         return 0.5 * z @ z + jnp.sum(jnp.log(jnp.diag(chol))) + 1.5 * math.log(2 * math.pi), r
@@ -289,12 +384,13 @@ def residual_nll(params: ppjax.BallParams, log_q, bounces_arrays):
 @dataclasses.dataclass(frozen=True)
 class ReboundFit:
     """The rebound coefficients fitted to the bounces: `values` and their `sigma` (name -> float), the model
-    error `q` [m/s], the mean negative log-likelihood per bounce before and after (at the starting
-    coefficients and q), the number of bounces used and left out."""
+    error `q` along the table and `q_normal` normal to it [m/s], the mean negative log-likelihood per bounce
+    before and after (at the starting coefficients and `Q_START`), the number of bounces used and left out."""
 
     values: dict
     sigma: dict
     q: float
+    q_normal: float
     nll_before: float
     nll_after: float
     n_bounces: int
@@ -305,11 +401,21 @@ class ReboundFit:
         """The filter's `rebound_vel_std` [m/s]: the model error `q`, at least `FILTER_STD_MIN`."""
         return max(self.q, FILTER_STD_MIN)
 
+    @property
+    def filter_normal_std(self) -> float:
+        """The filter's `rebound_normal_std` [m/s]: the model error `q_normal`, at least `FILTER_STD_MIN`."""
+        return max(self.q_normal, FILTER_STD_MIN)
+
+    def filter_levels(self) -> dict:
+        """The filter's rebound noise levels from this fit: `FilterConfig` field -> value."""
+        return {"rebound_vel_std": self.filter_std, "rebound_normal_std": self.filter_normal_std}
+
     def lines(self) -> list[str]:
         coefs = ", ".join(f"{k} {v:.4g} (+- {self.sigma[k]:.2g})" for k, v in self.values.items())
         return [
             f"rebound fitted to {self.n_bounces} bounces ({self.left_out} left out): {coefs}; model error "
-            f"{self.q:.3f} m/s (the filter's rebound_vel_std {self.filter_std:.3f}); NLL per bounce "
+            f"{self.q:.3f} m/s along the table, {self.q_normal:.3f} normal to it (the filter's rebound_vel_std "
+            f"{self.filter_std:.3f}, rebound_normal_std {self.filter_normal_std:.3f}); NLL per bounce "
             f"{self.nll_before:.2f} -> {self.nll_after:.2f}"
         ]
 
@@ -318,11 +424,11 @@ class ReboundFit:
 
 
 def _objective(x, specs, scales, params, arrays, means, stds, prior_weight):
-    """The negative log-posterior: the bounces' NLL at the coefficients `x[:-1]` (unconstrained) and the model
-    error `exp(x[-1])`, plus the coefficients' priors."""
-    values = values_from_u(specs, scales, x[:-1])
+    """The negative log-posterior: the bounces' NLL at the coefficients `x[:-2]` (unconstrained) and the model
+    error `exp(x[-2:])` (along, normal), plus the coefficients' priors."""
+    values = values_from_u(specs, scales, x[:-2])
     c = jnp.stack([values[s[0]] for s in specs])
-    nll, _ = residual_nll(dataclasses.replace(params, **values), x[-1], arrays)
+    nll, _ = residual_nll(dataclasses.replace(params, **values), x[-2:], arrays)
     return jnp.sum(nll) + 0.5 * prior_weight * jnp.sum(((c - means) / stds) ** 2)
 
 
@@ -377,16 +483,26 @@ def fit_rebound(
         means, stds = (jnp.asarray(a, jnp.float64) for a in prior_arrays(names))
         arrays = bounces.arrays()
         args = (scales, params, arrays, means, stds, jnp.asarray(prior_weight, jnp.float64))
-        x0 = jnp.asarray(np.append(u_from_values(coefs, start), math.log(Q_START)))
+        x0 = jnp.asarray(np.append(u_from_values(coefs, start), [math.log(Q_START)] * 2))
         x, hessian = _damped_newton(x0, specs, args, iters)
-        values = {k: float(v) for k, v in values_from_u(specs, scales, x[:-1]).items()}
+        values = {k: float(v) for k, v in values_from_u(specs, scales, x[:-2]).items()}
         fitted = dataclasses.replace(params, **{k: jnp.asarray(v) for k, v in values.items()})
-        cov_u = np.linalg.pinv(hessian)[:-1, :-1]
-        dvdu = jacobian_diag(coefs, np.asarray(x[:-1]))
+        cov_u = np.linalg.pinv(hessian)[:-2, :-2]
+        dvdu = jacobian_diag(coefs, np.asarray(x[:-2]))
         sigma = {n: float(abs(dvdu[i]) * math.sqrt(max(cov_u[i, i], 0.0))) for i, n in enumerate(names)}
-        nll0, nll1 = float(_mean_nll(params, x0[-1], arrays)), float(_mean_nll(fitted, x[-1], arrays))
-    summary = ReboundFit(values, sigma, math.exp(float(x[-1])), nll0, nll1, len(bounces), bounces.left_out)
+        nll0, nll1 = float(_mean_nll(params, x0[-2:], arrays)), float(_mean_nll(fitted, x[-2:], arrays))
+    q, q_normal = (math.exp(float(v)) for v in x[-2:])
+    summary = ReboundFit(values, sigma, q, q_normal, nll0, nll1, len(bounces), bounces.left_out)
     return fitted, summary
 
 
-__all__ = ["VELOCITY_NAMES", "Bounces", "ReboundFit", "collect_bounces", "fit_rebound", "residual_nll"]
+__all__ = [
+    "VELOCITY_NAMES",
+    "Bounces",
+    "ContactFit",
+    "ReboundFit",
+    "collect_bounces",
+    "fit_rebound",
+    "measure_contact",
+    "residual_nll",
+]

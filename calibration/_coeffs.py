@@ -15,7 +15,7 @@ restitution below 1, spin retention `1 - 3 alpha / 2` in (-1, 1), friction coupl
 a4 < 0, b3 < 0, b4 > 0`. `e_w` (spin about the normal) is allowed slightly above 1 so that its default of 1 is
 inside the range. The other rebound models' coefficients: `mu` (friction) positive, the slopes `e_zv` in
 (-0.2, 0.2) s/m and `a_angle` in (-1, 1) of `rebound="speed"`, wide enough for any restitution and retention
-in (0, 1) over the impacts of play.
+in (0, 1) over the impacts of play. `contact_offset` in (-3, 3) cm: a ball deforms by millimetres.
 """
 
 from __future__ import annotations
@@ -46,12 +46,15 @@ BALL_BOUNDS: dict[str, tuple[str, float, float]] = {
     "mu": ("positive", 0.0, math.inf),
     "e_zv": ("interval", -0.2, 0.2),
     "a_angle": ("interval", -1.0, 1.0),
+    # Where the rebound takes place: `bounces="auto"` measures it, `--free contact_offset` fits it.
+    "contact_offset": ("interval", -0.03, 0.03),
 }
 # Noise levels of the filter (FilterConfig leaves); only the EKF likelihood loss can fit them.
 NOISE_BOUNDS: dict[str, tuple[str, float, float]] = {
     "meas_std": ("positive", 0.0, math.inf),
     "accel_std": ("positive", 0.0, math.inf),
     "rebound_vel_std": ("positive", 0.0, math.inf),
+    "rebound_normal_std": ("positive", 0.0, math.inf),
     "rebound_spin_std": ("positive", 0.0, math.inf),
     "spin_std": ("positive", 0.0, math.inf),
 }

@@ -60,7 +60,14 @@ import numpy as np
 import ppjax
 
 from . import _solve
-from ._bounces import MIN_BOUNCES, VELOCITY_NAMES, collect_bounces, fit_rebound
+from ._bounces import (
+    MIN_BOUNCES,
+    VELOCITY_NAMES,
+    bounce_windows,
+    collect_bounces,
+    fit_rebound,
+    measure_contact,
+)
 from ._coeffs import (
     NOISE_BOUNDS,
     REBOUND_NAMES,
@@ -140,6 +147,7 @@ class FitResult:
     fusion: object = None  # a `_fusion.FusionChoice` where the fusion's memory was chosen on the fitting set
     hit_scale: object = None  # a `_consistency.ScaleChoice`, chosen with the fusion
     rebound_fit: object = None  # a `_bounces.ReboundFit` where the rebound was fitted to the set's bounces
+    contact_fit: object = None  # a `_bounces.ContactFit` where the contact height was measured on them
 
     @property
     def free(self) -> tuple[str, ...]:
@@ -152,7 +160,7 @@ class FitResult:
         "the fitted coefficients with the starting filter settings" holds these."""
         if self.filter_config0 is None or self.rebound_fit is None:
             return self.filter_config0
-        return dataclasses.replace(self.filter_config0, rebound_vel_std=self.rebound_fit.filter_std)
+        return dataclasses.replace(self.filter_config0, **self.rebound_fit.filter_levels())
 
     def save(self, path: str | os.PathLike, *, force: bool = False) -> str:
         """Write the model file: `BallParams` and the filter settings (`ppjax.load_params`, `ppjax.load_config`).
@@ -482,7 +490,10 @@ class _Problem:
     fd: object  # `_data.FitData` of `fit_set`
     train: np.ndarray
     held: np.ndarray
-    params0: ppjax.BallParams
+    params0: ppjax.BallParams  # the starting file's
+    base: (
+        ppjax.BallParams
+    )  # what the losses start from: `params0`, with the contact measured (`_measure_contact`)
     filter_config: ppjax.FilterConfig  # the tracker's starting settings (the model file's)
     base_config: ppjax.FilterConfig  # the EKF likelihood's
     free: tuple[str, ...]
@@ -536,11 +547,16 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
         f"fitting {len(p.fd)} trajectories ({p.fd.n_obs // 3} captures), free: {', '.join(p.free)}; loss "
         f"{o.loss}, spin {o.spin_source if p.fd.spin_source == 'none' else p.fd.spin_source} ({p.spin_mode})"
     )
+    bounce_stages = o.bounces == "auto" and o.loss == "fit"
+    contact = _measure_contact(p, say) if bounce_stages and "contact_offset" not in p.free else None
     optimise = {"fit": _fit_trajectories, "nll": _fit_likelihood, "hit": _fit_hits}[o.loss]
     opt = optimise(p, o, say, progress)
     coefficients, corr = _coefficient_results(p, o, opt)
     result = _assemble(p, o, opt, coefficients, corr)
-    if o.bounces == "auto" and o.loss == "fit":
+    if contact is not None:
+        result.contact_fit = contact
+        result.coefficients["contact_offset"] = _contact_coefficient(p, contact)
+    if bounce_stages:
         _fit_rebound_to_bounces(result, p, o, opt.used, say)
     _fit_filter_noise(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
@@ -591,6 +607,7 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
         train=train,
         held=held,
         params0=params0,
+        base=params0,
         filter_config=filter_config,
         base_config=base_config,
         free=free,
@@ -683,7 +700,7 @@ def _trajectory_start(p: _Problem, o: FitOptions, progress) -> tuple[_Trajectory
     from the residuals there. **Returns:** the state and the per-trajectory loss there ("loss before")."""
     fd = p.fd
     prob = TrajectoryFit(
-        base=p.params0,
+        base=p.base,
         scales=p.scales,
         specs=p.specs,
         robust=o.robust,
@@ -767,7 +784,7 @@ def _trajectory_optimum(st: _TrajectoryState, p: _Problem, o: FitOptions, per_be
 
 def _fit_likelihood(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
     fd = p.fd
-    prob = EKFLikelihood(base=p.params0, config=p.base_config, scales=p.scales, specs=p.specs, **p.prior)
+    prob = EKFLikelihood(base=p.base, config=p.base_config, scales=p.scales, specs=p.specs, **p.prior)
     spin = np.where(fd.spin_known[:, None], fd.spin, 0.0)
     batch = tuple(jnp.asarray(x) for x in (fd.t, fd.pos, fd.mask, spin))
     n_obs = fd.n_obs
@@ -832,13 +849,13 @@ def _fit_hits(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
     """Coefficients (and noise levels) fitted to the fused hitting point's error at `o.leads` through the
     tracker with the model file's settings and the set's measured spin: Gauss-Newton, forward-mode Jacobian."""
     config = p.filter_config
-    batch = hit_batch(p.fit_set, p.params0, o.leads, o.plane, p.fit_set.spin)
+    batch = hit_batch(p.fit_set, p.base, o.leads, o.plane, p.fit_set.spin)
     n_scored = int(np.asarray(batch[3]).sum())
     if n_scored == 0:
         raise ValueError(f"loss='hit': no capture at the leads {o.leads} s before a crossing of the plane")
     say(f"hit loss: {n_scored} predictions at leads {', '.join(f'{x:g}' for x in o.leads)} s")
     prob = HitLoss(
-        base=p.params0,
+        base=p.base,
         config=config,
         scales=p.scales,
         specs=p.specs,
@@ -993,6 +1010,34 @@ SETTINGS = (
 )
 
 
+def _measure_contact(p: _Problem, say):
+    """The contact height measured on the fitting set's bounces (`_bounces.measure_contact`), before the
+    losses run: `p.base` gets its `contact_offset`. None (and a note) where too few bounces show it."""
+    windows = bounce_windows(p.params0, p.fit_set)
+    contact = measure_contact(p.params0, p.fit_set, windows) if len(windows) >= MIN_BOUNCES else None
+    if contact is None or contact.n_bounces < MIN_BOUNCES:
+        note = (
+            f"the contact height: {0 if contact is None else contact.n_bounces} bounces show it (at least "
+            f"{MIN_BOUNCES} needed): contact_offset kept at {float(p.params0.contact_offset):g} m"
+        )
+        p.notes.append(note)
+        say(note)
+        return None
+    for line in contact.lines():
+        say(line)
+    p.base = dataclasses.replace(p.base, contact_offset=jnp.asarray(contact.offset, jnp.float64))
+    return contact
+
+
+def _contact_coefficient(p: _Problem, contact) -> CoefficientFit:
+    s = contact.sigma
+    prior = PRIORS["contact_offset"]
+    start = float(p.params0.contact_offset)
+    return CoefficientFit(
+        "contact_offset", start, contact.offset, s, s, s, "measured on the bounces", prior.mean, prior.std
+    )
+
+
 def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
     """The rebound's velocity coefficients refitted to the bounces of the trajectories the fit used
     (`_bounces`), with the fitted flight and the model file's starting filter settings."""
@@ -1034,7 +1079,7 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used:
 
 def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
     """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, the rebound's model
-    error from the bounce fit (`rebound_vel_std`), then the others (`_noise.fit_noise` on the trajectories the
+    error from the bounce fit (`rebound_vel_std`, `rebound_normal_std`), then the others (`_noise.fit_noise` on the trajectories the
     fit used)."""
     fitted_filter = p.filter_config
     if result.config is not None:
@@ -1042,8 +1087,9 @@ def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.nd
         fitted_filter = dataclasses.replace(fitted_filter, **fitted)
     search = tuple(n for n in o.noise if not (o.loss != "fit" and n in p.free))
     if result.rebound_fit is not None:  # the rebound's model error, measured on the bounces themselves
-        fitted_filter = dataclasses.replace(fitted_filter, rebound_vel_std=result.rebound_fit.filter_std)
-        search = tuple(n for n in search if n != "rebound_vel_std")
+        levels = result.rebound_fit.filter_levels()
+        fitted_filter = dataclasses.replace(fitted_filter, **levels)
+        search = tuple(n for n in search if n not in levels)
     if search:
         # The trajectories left out by `trim` are masked rather than dropped: one shape, one compile.
         fit_set_used = dataclasses.replace(p.fit_set, mask=p.fit_set.mask & used[:, None])
@@ -1063,7 +1109,7 @@ def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> 
     spin_held, _ = known_spin(held_set, o.spin_source)
     changed = set(result.noise) - {"nll_before", "nll_after"}
     changed |= {n for n in p.free if n in NOISE_BOUNDS}
-    changed |= {"rebound_vel_std"} if result.rebound_fit is not None else set()
+    changed |= set(result.rebound_fit.filter_levels()) if result.rebound_fit is not None else set()
     for label, ec, spin_ec in _eval_configs(o.eval_spin, o.eval_config, spin_held, held_set.spin):
         ec_fit = dataclasses.replace(ec, **{n: getattr(result.filter_config, n) for n in changed})
         say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")

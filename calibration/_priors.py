@@ -48,10 +48,18 @@ PRIORS: dict[str, Prior] = {
     "a_angle": Prior(
         0.0, 0.3, "retention slope in the incidence sine: 0 is eq. 5 (speed rebound), no source"
     ),
+    "contact_offset": Prior(
+        0.0, 0.005, "effective contact below the rigid one [m]: the ball deforms over ~1 ms; no source, wide"
+    ),
     "meas_std": Prior(0.002, 0.0015, "stereo cameras at 100-200 Hz: 1-5 mm per axis [m]"),
     "accel_std": Prior(0.5, 0.5, "model error as white acceleration [m/s^2/sqrt(Hz)]: no source, wide"),
     "spin_std": Prior(5.0, 5.0, "spin random walk [rad/s/sqrt(s)]: constant in flight, wide"),
-    "rebound_vel_std": Prior(0.05, 0.3, "rebound model error [m/s]: real bounces leave up to ~0.4 m/s"),
+    "rebound_vel_std": Prior(
+        0.05, 0.3, "rebound model error along the table [m/s]: real bounces leave up to ~0.4 m/s"
+    ),
+    "rebound_normal_std": Prior(
+        0.05, 0.1, "rebound model error normal to the table [m/s]: restitution scatters less; no source, wide"
+    ),
     "rebound_spin_std": Prior(30.0, 30.0, "rebound spin model error [rad/s]: wide"),
 }
 

@@ -99,6 +99,8 @@ def format_report(res) -> str:
             f"filter noise levels (EKF likelihood, MAP): {levels}; -log posterior per coordinate "
             f"{res.noise['nll_before']:.6g} -> {res.noise['nll_after']:.6g}"
         )
+    if getattr(res, "contact_fit", None) is not None:
+        lines.extend(res.contact_fit.lines())
     if getattr(res, "rebound_fit", None) is not None:
         lines.extend(res.rebound_fit.lines())
     for label, (before, after) in res.evaluations.items():
@@ -148,6 +150,8 @@ def to_json(res) -> dict:
         out["filter"] = ppjax.config_to_dict(res.filter_config)
     if res.noise:
         out["noise"] = {k: v for k, v in res.noise.items()}
+    if getattr(res, "contact_fit", None) is not None:
+        out["contact_fit"] = res.contact_fit.to_json()
     if getattr(res, "rebound_fit", None) is not None:
         out["rebound_fit"] = res.rebound_fit.to_json()
     if getattr(res, "fusion", None) is not None:

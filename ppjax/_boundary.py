@@ -213,6 +213,7 @@ _CONFIG_NONNEGATIVE = (
     "spin_std",
     "spin_prior_std",
     "rebound_vel_std",
+    "rebound_normal_std",
     "rebound_spin_std",
     "fusion_lag",
 )

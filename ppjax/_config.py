@@ -29,7 +29,10 @@ class FilterConfig(eqx.Module):
     - `spin_std`: random-walk density of the spin in the 9-D state [rad/s/sqrt(s)].
     - `spin_prior_std`: prior std of each spin component [rad/s]; it regularises the RLS (rank-deficient early
       solves stay bounded) and is the spin's initial std in the 9-D state.
-    - `rebound_vel_std`, `rebound_spin_std`: model error of the rebound, added at each bounce [m/s], [rad/s].
+    - `rebound_vel_std`, `rebound_normal_std`, `rebound_spin_std`: model error of the rebound, added at each
+      bounce: of the velocity along the table (each horizontal axis) [m/s], of the velocity normal to it
+      [m/s], of each spin component [rad/s]. Real bounces scatter far more along the table than off it
+      (SpinDOE: 0.44 vs 0.07 m/s, docs/calibration.md); `calibration fit` measures both on the bounces.
     - `gate`: chi-square gate on the innovation's squared Mahalanobis distance (3 dof); 16.27 keeps 99.9% of good
       captures. `inf` turns gating off.
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion).
@@ -73,6 +76,7 @@ class FilterConfig(eqx.Module):
     spin_std: Float[Array, ""] = _leaf(5.0)
     spin_prior_std: Float[Array, ""] = _leaf(300.0)
     rebound_vel_std: Float[Array, ""] = _leaf(0.05)
+    rebound_normal_std: Float[Array, ""] = _leaf(0.05)
     rebound_spin_std: Float[Array, ""] = _leaf(30.0)
     gate: Float[Array, ""] = _leaf(16.27)
     reset_gap: Float[Array, ""] = _leaf(0.25)
@@ -177,6 +181,10 @@ def config_from_dict(values: object, source: str = "") -> FilterConfig:
     if unknown:
         raise ValueError(f'{where}unknown "filter" key(s) {unknown}; known: {list(CONFIG_NAMES)}')
     checked = {k: _check_field(k, v, where) for k, v in values.items()}
+    # A file written before the rebound's error was split along and normal to the table held one isotropic
+    # level: it stays isotropic.
+    if "rebound_vel_std" in checked and "rebound_normal_std" not in checked:
+        checked["rebound_normal_std"] = checked["rebound_vel_std"]
     try:
         return FilterConfig(**checked)
     except ValueError as err:

@@ -94,7 +94,8 @@ def process_noise(config: FilterConfig, h: Array) -> Array:
 
 def rebound_noise(config: FilterConfig, dtype) -> Array:
     """Covariance added at a bounce: the rebound model's error in velocity and (unless fixed) spin."""
-    vel = config.rebound_vel_std**2 * jnp.ones(3, dtype)
+    along, normal = config.rebound_vel_std**2, config.rebound_normal_std**2
+    vel = jnp.stack([along, along, normal]).astype(dtype)
     spin = (
         jnp.zeros(3, dtype)
         if config.spin_mode == "fixed"

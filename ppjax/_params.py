@@ -50,8 +50,13 @@ class BallParams(eqx.Module):
       `e_z + e_zv (|v_z| - 3 m/s)`. Default 0 (eq. 5).
     - `a_angle`: slope of the tangential retention `a1`, `a2` in the sine of the incidence `|v_z| / |v|` [-]
       (`rebound="speed"`): `a_i + a_angle (|v_z| / |v| - 0.5)`. Default 0 (eq. 5).
-    - `ball_radius`: [m], 0.02. The rebound happens when the ball centre reaches `table_height + ball_radius`.
+    - `ball_radius`: [m], 0.02. The rebound happens when the ball centre reaches the contact height
+      `table_height + ball_radius + contact_offset`.
     - `table_height`: z of the table surface [m], 0.
+    - `contact_offset`: where the rebound takes place relative to the rigid contact `table_height +
+      ball_radius` [m], default 0. A real bounce is no rigid reflection: the ball deforms over a contact of
+      about a millisecond, so the free flights before and after it meet a few millimetres lower (5-7 mm on the
+      public recordings, which `calibration fit` measures: docs/calibration.md).
     - `table_x`, `table_y`: the table's extent [min, max] along x and y [m]: 2.74 m x 1.525 m centred at the
       origin. The ball bounces only inside; outside it falls through.
     - `net_height`: height of the net above the table surface [m], 0.1525. The net stands across the middle of the
@@ -76,6 +81,7 @@ class BallParams(eqx.Module):
     a_angle: Float[Array, ""] = _scalar(default=0.0)
     ball_radius: Float[Array, ""] = _scalar(default=0.02)
     table_height: Float[Array, ""] = _scalar(default=0.0)
+    contact_offset: Float[Array, ""] = _scalar(default=0.0)
     table_x: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-1.37, 1.37))
     table_y: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-0.7625, 0.7625))
     net_height: Float[Array, ""] = _scalar(default=0.1525)

@@ -62,6 +62,11 @@ def _derivative(params, state, spin):
     return jnp.concatenate([state[3:], acceleration(params, state[3:], spin)])
 
 
+def contact_height(params: BallParams) -> Float[Array, ""]:
+    """The ball centre's height at a bounce [m]: `table_height + ball_radius + contact_offset`."""
+    return params.table_height + params.ball_radius + params.contact_offset
+
+
 def flight_step(
     params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
 ) -> Float[Array, "6"]:
@@ -218,7 +223,7 @@ def impact_guess(
     """Whether the ball comes down to the table's height within `dt` over the table (give or take a margin:
     `step` checks the extent at the located impact), and when: the root of its height to third order in time
     (`dt` when there is none)."""
-    z0, vz = state[2] - (params.table_height + params.ball_radius), state[5]
+    z0, vz = state[2] - contact_height(params), state[5]
     accel = lambda v: acceleration(params, v, spin)
     a0 = accel(state[3:])
     az, jz = (a[2] for a in jax.jvp(accel, (state[3:],), (a0,)))  # d2z/dt2, d3z/dt3
@@ -265,7 +270,7 @@ def step(
 ) -> tuple[Float[Array, "6"], Float[Array, "3"], Bool[Array, ""]]:
     """One sample step over `dt`: flight, and the rebound at the impact instant located inside the step.
 
-    The ball bounces when its centre comes down through `table_height + ball_radius` inside the table's extent;
+    The ball bounces when its centre comes down through `contact_height` inside the table's extent;
     outside the extent it falls through. Two RK4 evaluations: the flight to the impact (to the end of the step
     when there is none), then the rest of the step after the rebound (a zero-length step when there is none).
     Whether and when the ball reaches the table comes from its height to third order in time (the fourth-order
@@ -311,7 +316,7 @@ def _step_with_impact(params, state, spin, dt, crossing, tau0, branch=False):
     The rebound is a branch of its own (`branch_if`): beyond skipping it where no ball bounced, its result is
     then a buffer, where XLA's CPU backend otherwise recomputes the rebound (and the event's derivative) inside
     the last RK4 stage for every element it touches."""
-    contact = params.table_height + params.ball_radius
+    contact = contact_height(params)
     tau, impact = solve_event_time(
         lambda s: s[2] - contact,
         lambda tau: flight_step(params, state, spin, tau),

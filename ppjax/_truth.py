@@ -44,8 +44,8 @@ def present_first(t, pos, mask, plane):
 
 
 def contact_height(params) -> float:
-    """`table_height + ball_radius` [m]: the ball's centre height at a bounce."""
-    return float(np.asarray(params.table_height)) + float(np.asarray(params.ball_radius))
+    """`table_height + ball_radius + contact_offset` [m]: the ball's centre height at a bounce."""
+    return float(np.asarray(params.table_height + params.ball_radius + params.contact_offset))
 
 
 def find_bounce(params, t: np.ndarray, pos: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """The rebound fitted to measured bounces (`calibration._bounces`): the residual likelihood against a NumPy
 reference and finite differences, MAP recovery of known coefficients from simulated bounces, the priors
-holding coefficients no bounce can see, and the measurement of bounces from captured trajectories."""
+holding coefficients no bounce can see, the measurement of bounces and of the contact height from captured
+trajectories."""
 
 import dataclasses
 import math
@@ -37,17 +38,17 @@ def _linear_numpy(c, vw):
     return jac @ vw, jac
 
 
-def _simulated(m, seed, q=0.05, spin_scale=200.0):
+def _simulated(m, seed, q=(0.1, 0.04), spin_scale=200.0):
     """Bounces as `collect_bounces` measures them, drawn from eq. 5 with `TRUTH`: the filter's impact estimate
     and, given it, the true impact distributed as its posterior `N(estimate, P)`; the velocity after from the
-    true impact, plus the flight fit's error and the model error `q`."""
+    true impact, plus the flight fit's error and the model error `q` (along the table, normal to it)."""
     rng = np.random.default_rng(seed + 1)
     impact = _impacts(m, seed, spin_scale)
     p_cov = np.diag([0.03**2] * 3 + [(0.2 * spin_scale) ** 2] * 3)
     c_post = 0.02**2 * np.eye(3)
     true = impact + rng.multivariate_normal(np.zeros(6), p_cov, m)
     after = np.stack([_linear_numpy(TRUTH, x)[0] for x in true])
-    after += rng.normal(0, 0.02, (m, 3)) + rng.normal(0, q, (m, 3))
+    after += rng.normal(0, 0.02, (m, 3)) + rng.normal(0, 1, (m, 3)) * np.asarray([q[0], q[0], q[1]])
     return _bounces.Bounces(
         np.arange(m),
         impact,
@@ -61,12 +62,12 @@ def test_residual_likelihood_matches_a_numpy_reference(dtype):
     b = _simulated(12, seed=0)
     params = params_from_dict(TRUTH).astype(dtype)
     arrays = tuple(jnp.asarray(a, dtype) for a in (b.impact, b.impact_cov, b.after, b.after_cov))
-    nll, r = _bounces.residual_nll(params, jnp.asarray(math.log(0.05), dtype), arrays)
+    nll, r = _bounces.residual_nll(params, jnp.log(jnp.asarray([0.05, 0.02], dtype)), arrays)
     assert nll.dtype == dtype and nll.shape == (12,)
     for k in range(12):
         pred, jac = _linear_numpy(TRUTH, b.impact[k])
         res = b.after[k] - pred
-        s = jac @ b.impact_cov[k] @ jac.T + b.after_cov[k] + 0.05**2 * np.eye(3)
+        s = jac @ b.impact_cov[k] @ jac.T + b.after_cov[k] + np.diag([0.05**2, 0.05**2, 0.02**2])
         ref = (
             0.5 * res @ np.linalg.solve(s, res) + 0.5 * np.linalg.slogdet(s)[1] + 1.5 * math.log(2 * math.pi)
         )
@@ -82,11 +83,11 @@ def test_residual_likelihood_gradient_matches_central_differences():
     @jax.jit
     def total(x):
         params = dataclasses.replace(params_from_dict(TRUTH).astype(jnp.float64), a1=x[0], a4=x[1], e_z=x[2])
-        return jnp.sum(_bounces.residual_nll(params, x[3], arrays)[0])
+        return jnp.sum(_bounces.residual_nll(params, x[3:], arrays)[0])
 
-    x = jnp.asarray([0.7, -0.004, 0.9, math.log(0.08)])
+    x = jnp.asarray([0.7, -0.004, 0.9, math.log(0.08), math.log(0.03)])
     grad = np.asarray(jax.jit(jax.grad(total))(x))
-    for i in range(4):
+    for i in range(5):
         h = 1e-6 * max(1.0, abs(float(x[i])))
         fd = (float(total(x.at[i].add(h))) - float(total(x.at[i].add(-h)))) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-6, abs=1e-6), (i, grad[i], fd)
@@ -100,7 +101,7 @@ def test_map_fit_recovers_the_coefficients_of_simulated_bounces():
         assert float(getattr(fitted, name)) == pytest.approx(value)
         assert abs(value - truth) < 4 * sigma, (name, value, truth, sigma)
         assert 0 < sigma < 0.1 * max(abs(truth), 0.01), (name, sigma)
-    assert fit.q == pytest.approx(0.05, rel=0.5)
+    assert fit.q == pytest.approx(0.1, rel=0.3) and fit.q_normal == pytest.approx(0.04, rel=0.5)
     assert fit.nll_after < fit.nll_before and fit.n_bounces == 60
 
 
@@ -155,3 +156,16 @@ def _true_after(params, traj, i):
         _bounces.flight_only(params), jnp.asarray(traj.true_state[i, before]), spin, 1.0
     )
     return np.asarray(ppjax.rebound(params, state[3:], spin)[0])
+
+
+@pytest.mark.slow  # the flight fits before and after the bounces compile
+def test_contact_height_measured_where_the_flights_meet():
+    # Shots simulated with the rebound 6 mm below the rigid contact, measured from a model with it at the
+    # rigid one: the flights fitted before and after each bounce meet at the simulation's contact.
+    truth = params_from_dict(dict(TRUTH, contact_offset=-0.006))
+    traj = generate(24, params=truth, seed=5, noise_m=0.001, spin_max=200.0)
+    rigid = dataclasses.replace(truth, contact_offset=jnp.asarray(0.0))
+    contact = _bounces.measure_contact(rigid, traj, _bounces.bounce_windows(rigid, traj))
+    assert contact.n_bounces >= 18 and contact.spread < 0.002
+    assert contact.offset == pytest.approx(-0.006, abs=max(3 * contact.sigma, 5e-4)), contact
+    assert 0 < contact.sigma < 0.001 and abs(contact.offset) <= abs(contact.measured)  # shrunk to the prior

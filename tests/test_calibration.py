@@ -219,12 +219,17 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     rep = json.loads((tmp_path / "rep.json").read_text())
     # The free coefficients, and eq. 5's velocity terms, refitted to the measured bounces (by default).
     velocity = {"a1", "a2", "a3", "a4", "e_z"}
-    assert set(rep["coefficients"]) == set(calibration.DEFAULT_FREE) | velocity
+    assert set(rep["coefficients"]) == set(calibration.DEFAULT_FREE) | velocity | {"contact_offset"}
     assert rep["rebound_fit"]["n_bounces"] >= 30 and set(rep["rebound_fit"]["values"]) == velocity
+    # The contact height, measured on the bounces first: the simulation's rigid contact, to a millimetre.
+    assert rep["contact_fit"]["n_bounces"] >= 30 and abs(rep["contact_fit"]["offset"]) < 1e-3
+    assert float(fitted.contact_offset) == pytest.approx(rep["contact_fit"]["offset"])
+    assert "contact height measured on" in text
     assert rep["coefficients"]["a3"]["flag"].startswith("fitted to the bounces")
     assert "rebound fitted to" in text
     # The rebound's measured model error is the fitted filter section's rebound noise.
     assert rep["filter"]["rebound_vel_std"] == pytest.approx(max(rep["rebound_fit"]["q"], 0.01))
+    assert rep["filter"]["rebound_normal_std"] == pytest.approx(max(rep["rebound_fit"]["q_normal"], 0.01))
 
 
 @pytest.mark.slow  # a full fit, end to end
@@ -398,6 +403,7 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     assert set(res.noise) >= {"meas_std", "accel_std"}
     if res.rebound_fit is not None:
         assert float(res.filter_config.rebound_vel_std) == pytest.approx(res.rebound_fit.filter_std)
+        assert float(res.filter_config.rebound_normal_std) == pytest.approx(res.rebound_fit.filter_normal_std)
     else:
         assert "rebound_vel_std" in res.noise
     assert abs(float(res.filter_config.meas_std) - 0.002) < 0.0005  # the camera noise, from the likelihood
@@ -455,12 +461,13 @@ def test_worse_fit_writes_the_starting_file(recovery, tmp_path):
     # Where the rebound was fitted to the bounces, its measured error comes with the coefficients.
     from calibration._bounces import ReboundFit
 
-    bounced = dataclasses.replace(mixed, rebound_fit=ReboundFit({}, {}, 0.3, 2.0, 1.0, 40, 2))
+    bounced = dataclasses.replace(mixed, rebound_fit=ReboundFit({}, {}, 0.3, 0.1, 2.0, 1.0, 40, 2))
     assert bounced.save(tmp_path / "d.json") == "coefficients"
     config = ppjax.load_config(tmp_path / "d.json")
     assert float(config.rebound_vel_std) == pytest.approx(0.3) and float(config.meas_std) == pytest.approx(
         0.001
     )
+    assert float(config.rebound_normal_std) == pytest.approx(0.1)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -254,6 +254,20 @@ def test_transition_jacobian_equals_full_jacfwd(dtype):
         np.testing.assert_allclose(np.asarray(a), np.asarray(full[..., :n_free]), rtol=tol, atol=tol)
 
 
+def test_bounce_adds_the_rebound_error_along_and_normal_to_the_table():
+    """A step across a bounce, from a known state with no flight noise: the velocity's covariance after it is
+    the rebound's error alone, `rebound_vel_std` on both horizontal axes and `rebound_normal_std` on z."""
+    from ppjax._kalman import covariance_step
+
+    cfg = ppjax.FilterConfig(spin_mode="fixed", accel_std=0.0, rebound_vel_std=0.4, rebound_normal_std=0.07)
+    x = jnp.asarray(_STATES[1])  # its first impact is 30.5-31.0 ms ahead
+    _, cov, bounced = jax.jit(
+        lambda x: covariance_step(cfg, ppjax.BallParams(), x, jnp.zeros((9, 9)), jnp.asarray(0.04))
+    )(x)
+    assert bool(bounced)
+    np.testing.assert_allclose(np.asarray(cov), np.diag([0.0] * 3 + [0.4**2, 0.4**2, 0.07**2] + [0.0] * 3))
+
+
 @pytest.mark.slow  # compile-bound: another program of the whole filter
 @pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)
 @pytest.mark.parametrize("mode", ["state", "fixed"])  # "rls" shares the 9-column path of "state"

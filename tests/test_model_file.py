@@ -13,7 +13,13 @@ from ppjax import _cli
 def test_round_trip_with_filter_section(tmp_path):
     params = ppjax.BallParams(k_d=0.121, e_z=0.93, table_x=(-1.0, 1.5))
     config = ppjax.FilterConfig(
-        meas_std=0.0031, accel_std=0.8, gate=math.inf, fusion_forget=0.7, spin_mode="rls", n_init=4
+        meas_std=0.0031,
+        accel_std=0.8,
+        rebound_normal_std=0.07,
+        gate=math.inf,
+        fusion_forget=0.7,
+        spin_mode="rls",
+        n_init=4,
     )
     path = tmp_path / "model.json"
     ppjax.save_params(params.astype(np.float64), path, config=config.astype(np.float64))
@@ -25,6 +31,9 @@ def test_round_trip_with_filter_section(tmp_path):
     cfg = ppjax.load_config(path)
     assert float(cfg.meas_std) == pytest.approx(0.0031) and float(cfg.accel_std) == pytest.approx(0.8)
     assert math.isinf(float(cfg.gate)) and float(cfg.fusion_forget) == pytest.approx(0.7)
+    assert float(cfg.rebound_normal_std) == pytest.approx(0.07) and float(
+        cfg.rebound_vel_std
+    ) == pytest.approx(0.05)
     assert cfg.spin_mode == "rls" and cfg.n_init == 4 and cfg.horizon == ppjax.FilterConfig().horizon
     # The command line reads both sections of the same file.
     assert float(_cli._config(str(path)).meas_std) == pytest.approx(0.0031)
@@ -43,6 +52,14 @@ def test_flat_file_without_filter_gives_default_config(tmp_path):
     path.write_text(json.dumps({"k_d": 0.129, "filter": {"meas_std": 0.004}}))
     cfg = ppjax.load_config(path)
     assert float(cfg.meas_std) == pytest.approx(0.004) and float(cfg.accel_std) == pytest.approx(0.5)
+    # One rebound error and no normal one (an isotropic file): both levels take it; both given, each its own.
+    path.write_text(json.dumps({"filter": {"rebound_vel_std": 0.3}}))
+    cfg = ppjax.load_config(path)
+    assert float(cfg.rebound_vel_std) == pytest.approx(0.3) and float(
+        cfg.rebound_normal_std
+    ) == pytest.approx(0.3)
+    path.write_text(json.dumps({"filter": {"rebound_vel_std": 0.3, "rebound_normal_std": 0.07}}))
+    assert float(ppjax.load_config(path).rebound_normal_std) == pytest.approx(0.07)
 
 
 @pytest.mark.parametrize(

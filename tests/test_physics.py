@@ -133,7 +133,7 @@ def shots():
 
 def parabola(p, s0, w0, times):
     """k_d = k_m = 0: exact piecewise parabolas, the rebound at the contact height inside the table."""
-    contact = p["table_height"] + p["ball_radius"]
+    contact = p["table_height"] + p["ball_radius"] + p["contact_offset"]
     g = p["g"]
     segments = []  # (start time, state, spin)
     t_s, s, w = times[0], np.array(s0, float), np.array(w0, float)
@@ -157,9 +157,14 @@ def parabola(p, s0, w0, times):
     return np.stack(out), len(segments) - 1
 
 
-@pytest.mark.parametrize("bounce", [False, True], ids=["free", "bounce"])
-def test_parabola_without_air(dtype, bounce):
-    params = BallParams(k_d=0.0, k_m=0.0)
+@pytest.mark.parametrize(
+    "bounce, offset",
+    [(False, 0.0), (True, 0.0), (True, -0.006)],
+    ids=["free", "bounce", "bounce-lower-contact"],
+)
+def test_parabola_without_air(dtype, bounce, offset):
+    # `contact_offset` moves the rebound below the rigid contact (the free flights of a real bounce meet there).
+    params = BallParams(k_d=0.0, k_m=0.0, contact_offset=offset)
     s0 = [-1.2, 0.1, 0.3, 4.0, -0.5, 1.0] if bounce else [-1.2, 0.1, 8.0, 4.0, -0.5, 1.0]
     w0 = [100.0, -250.0, 50.0]
     exact, n_bounces = parabola(params_to_dict(params), s0, w0, TIMES)

@@ -975,7 +975,15 @@ def test_float32_faulted_batch(pool):
 # Gradients: one bad trajectory must not poison a fit
 # ------------------------------------------------------------------------------------------------------------
 
-NOISE_LEAVES = ("meas_std", "accel_std", "spin_std", "spin_prior_std", "rebound_vel_std", "rebound_spin_std")
+NOISE_LEAVES = (
+    "meas_std",
+    "accel_std",
+    "spin_std",
+    "spin_prior_std",
+    "rebound_vel_std",
+    "rebound_normal_std",
+    "rebound_spin_std",
+)
 
 
 @pytest.mark.slow  # compile-bound: the reverse mode through the filter
