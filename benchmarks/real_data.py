@@ -13,7 +13,7 @@ scores the fold with
 - the coefficients fitted with the friction rebound (a column that appears only when `BallParams` accepts
   `rebound=--friction-name`; otherwise the report says it is absent),
 
-each fitted column with the default `FilterConfig` but for the rebound's model error the fit measured on the
+each fitted column with the default `FilterConfig` but for the rebound's model errors the fit measured on the
 bounces (`FitResult.coefficients_config`; the frame file's column: the default `FilterConfig`), fused and
 unfiltered hitting point, and the polynomial baseline on the
 same captures. Every capture of every fold is pooled: per lead bin the median position error over the captures
@@ -92,6 +92,7 @@ def _fit(traj, frame, free, args, say):
         f"    fit on {len(traj)} trajectories in {time.perf_counter() - tic:.0f} s: "
         + ", ".join(f"{c.name} {c.before:.4g} -> {c.after:.4g}" for c in res.coefficients.values())
         + f"; rebound_vel_std {float(res.coefficients_config.rebound_vel_std):.3g}"
+        + f", rebound_normal_std {float(res.coefficients_config.rebound_normal_std):.3g}"
     )
     return res.params, res.coefficients_config
 

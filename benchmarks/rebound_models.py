@@ -71,11 +71,11 @@ LEADS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
 
 
 def base_params(set_name: str) -> ppjax.BallParams:
-    """The shipped file's flight and frame, the rebound coefficients at their defaults."""
+    """The shipped file's flight, frame and contact height, the rebound coefficients at their defaults."""
     fitted = ppjax.load_params(SETS[set_name][1])
     keep = {
         k: getattr(fitted, k)
-        for k in ("k_d", "k_m", "g", "ball_radius", "table_height", "table_x", "table_y")
+        for k in ("k_d", "k_m", "g", "ball_radius", "table_height", "contact_offset", "table_x", "table_y")
     }
     return ppjax.BallParams(**keep).astype(jnp.float64)
 
@@ -86,13 +86,19 @@ def base_params(set_name: str) -> ppjax.BallParams:
 
 def impact_before(params, traj, windows):
     """The filter's impact velocity and spin (M, 6) and covariance (M, 6, 6), by spin source: the filter's
-    estimate, zero, and the measured label where the set has one."""
-    state, state_cov, spin_f, spin_cov = _bounces.filter_before(params, ppjax.FilterConfig(), traj, windows)
+    estimate, zero, and the measured label where the set has one; and whether the filter runs before each
+    bounce (M,)."""
+    state, state_cov, spin_f, spin_cov, filtered = _bounces.filter_before(
+        params, ppjax.FilterConfig(), traj, windows
+    )
     sources = {"filter": (spin_f, spin_cov), "zero": (np.zeros_like(spin_f), np.zeros_like(spin_cov))}
     rows = np.array([w[0] for w in windows])
     if traj.spin is not None and np.isfinite(traj.spin[rows]).all():
         sources["measured"] = (traj.spin[rows], np.broadcast_to(LABEL_STD**2 * np.eye(3), spin_cov.shape))
-    return {name: _bounces.impact_from(params, state, state_cov, w, wc) for name, (w, wc) in sources.items()}
+    impacts = {
+        name: _bounces.impact_from(params, state, state_cov, w, wc) for name, (w, wc) in sources.items()
+    }
+    return impacts, filtered
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -194,13 +200,13 @@ def run_set(set_name, folds, seed, calibrate, say, limit=0):
     t0 = time.perf_counter()
     windows = _bounces.bounce_windows(base, traj)
     say(f"[{set_name}] {len(traj)} trajectories, {len(windows)} usable bounces; fitting before and after")
-    before = impact_before(base, traj, windows)
+    before, filtered = impact_before(base, traj, windows)
     v2, c_post, post_rms = _bounces.flight_after(base, traj, windows)
     # Left out as `calibration fit` leaves them out: a flight fit after the bounce that does not follow the
-    # captures, a filter already past the bounce.
-    good = (post_rms <= _bounces.POST_RMS_MAX) & (before["filter"][0][:, 2] < 0)
+    # captures, a filter not running before the bounce or already past it.
+    good = (post_rms <= _bounces.POST_RMS_MAX) & filtered & (before["filter"][0][:, 2] < 0)
     say(
-        f"[{set_name}] left out {int((~good).sum())} bounces (post-bounce fit rms > 4 mm or filter past the bounce)"
+        f"[{set_name}] left out {int((~good).sum())} bounces (post-bounce fit rms > 4 mm or no filter before or past the bounce)"
     )
     windows = [w for w, g in zip(windows, good) if g]
     before = {k: (a[good], b[good]) for k, (a, b) in before.items()}

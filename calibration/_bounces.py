@@ -14,7 +14,11 @@ nuisance states of every trajectory. Here each bounce is measured on its own:
   (`J` the rebound's Jacobian in `(v, w)`; `q_t`, `q_n` the model error along and normal to the table [m/s],
   fitted too: real bounces scatter far more along the table than off it).
 
-The rebound model's velocity coefficients (`VELOCITY_NAMES`) and `q` are fitted by MAP: this likelihood plus
+Where the bounce takes place comes first (`measure_contact`): flights fitted to the captures just before and
+just after each bounce meet below the rigid contact `table_height + ball_radius` (the ball deforms over a contact
+of about a millisecond); the median height where they meet, with its prior, is `BallParams.contact_offset`.
+
+The rebound model's velocity coefficients (`VELOCITY_NAMES`) and `q_t`, `q_n` are fitted by MAP: this likelihood plus
 the coefficients' priors (`_priors.PRIORS`), by damped saddle-free Newton on the unconstrained variables of
 `_coeffs` (exact Hessian: a handful of variables). The spin-only coefficients (b1-b4, e_w) do not move the
 velocity after the bounce and keep the trajectory fit's values. `q_t`, `q_n` are the rebound's error beyond
@@ -145,7 +149,8 @@ def to_contact(params, state, spin, direction):
 
 def filter_before(params, config, traj, windows):
     """The filter's state (M, 6), its covariance (M, 6, 6), spin (M, 3) and spin covariance (M, 3, 3) at the
-    last capture before each bounce."""
+    last capture before each bounce, and whether the filter runs there (M,): a track that has not started (or
+    has just restarted) holds no estimate."""
     rows = np.array([w[0] for w in windows])
     sub = traj.select(rows)
     last = np.array([w[1][-1] for w in windows])
@@ -156,7 +161,7 @@ def filter_before(params, config, traj, windows):
     far = np.array([1.0, 0.0, 0.0, 1e3])  # no crossing: the filter alone matters
     res = ppjax.track(params, sub.t[:, :width], sub.pos[:, :width], mask[:, :width], far, config=config)
     k, st = np.arange(len(rows)), res.steps
-    return tuple(np.asarray(a)[k, last] for a in (st.state, st.state_cov, st.spin, st.spin_cov))
+    return tuple(np.asarray(a)[k, last] for a in (st.state, st.state_cov, st.spin, st.spin_cov, st.filtered))
 
 
 def _impact_one(params, x):
@@ -255,9 +260,8 @@ def flight_after(params, traj, windows, iters: int = 12):
 # The contact height: where the flights before and after a bounce meet
 
 PRE_SPAN = 0.1  # [s] of captures before the bounce fitted by the flight for the contact height
-MEET_GRID = (
-    65  # times between the last capture before a bounce and the first after, where the flights are compared
-)
+# Times between the last capture before a bounce and the first after it, where the two flights are compared.
+MEET_GRID = 65
 
 
 @jax.jit
@@ -353,10 +357,12 @@ def collect_bounces(
         )
     with jax.enable_x64(True):
         params, config = params.astype(jnp.float64), config.astype(jnp.float64)
-        impact, impact_cov = impact_from(params, *filter_before(params, config, traj, windows))
+        *before, filtered = filter_before(params, config, traj, windows)
+        impact, impact_cov = impact_from(params, *before)
         after, after_cov, rms = flight_after(params, traj, windows)
-    # Left out: a flight fit after the bounce that does not follow the captures, a filter already past it.
-    good = (rms <= POST_RMS_MAX) & (impact[:, 2] < 0)
+    # Left out: a flight fit after the bounce that does not follow the captures, a filter not running before
+    # it or already past it.
+    good = (rms <= POST_RMS_MAX) & filtered & (impact[:, 2] < 0)
     rows = np.array([w[0] for w in windows])
     return Bounces(rows, impact, impact_cov, after, after_cov, int((~good).sum())).select(good)
 

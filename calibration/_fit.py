@@ -37,9 +37,11 @@ levels can be free too), Adam then damped Newton (Hessian by central differences
 uncertainties.
 
 Both are MAP fits: every free coefficient's sourced prior (`_priors.PRIORS`) is part of the loss in Adam and in
-the polish, so a coefficient the data cannot see stays at its prior. Then (`bounces="auto"`) the rebound's
-velocity coefficients of the trajectory fit are refitted to the set's bounces, each measured on its own
-(`_bounces`), and its model error becomes the filter's `rebound_vel_std`. Last, the filter's other noise levels
+the polish, so a coefficient the data cannot see stays at its prior. With `bounces="auto"` the trajectory fit
+starts from the contact height measured where the flights before and after each bounce meet
+(`contact_offset`), and after it the rebound's velocity coefficients are refitted to the set's bounces, each
+measured on its own (`_bounces`); its model error along and normal to the table becomes the filter's
+`rebound_vel_std` and `rebound_normal_std`. Last, the filter's other noise levels
 of the model file (`filter_config`) are fitted under the tracker's own EKF likelihood (`_noise`). `_validate.calibrate`
 wraps `fit` with the held-out check of `calibration fit`.
 """
@@ -391,10 +393,13 @@ class FitOptions:
       `init` where it is a path, else `FilterConfig()`); `noise`: its noise levels fitted to the fitted
       trajectories after the coefficients (MAP under the EKF likelihood with the tracker's own settings, see
       `_noise`); default `meas_std, accel_std, rebound_vel_std`; `None` or `()` fits none. Where the rebound
-      was fitted to the bounces (`bounces`), `rebound_vel_std` is its measured model error instead. The
+      was fitted to the bounces (`bounces`), `rebound_vel_std` and `rebound_normal_std` are its measured
+      model errors instead. The
       result's `filter_config` is what `save` writes.
-    - `bounces`: `"auto"` (default): after the trajectory fit (`loss="fit"`; the EKF and hitting-point losses
-      already see the rebound through the tracker), the rebound model's velocity coefficients
+    - `bounces`: `"auto"` (default): with the trajectory fit (`loss="fit"`; the EKF and hitting-point losses
+      already see the rebound through the tracker), the contact height is measured first
+      (`_bounces.measure_contact`: `contact_offset`, unless it is free), and after it the rebound model's
+      velocity coefficients
       (`_bounces.VELOCITY_NAMES`: eq. 5's a1-a4 and e_z, free or not) are refitted to the fitted set's bounces,
       each measured on its own (the filter's impact velocity, spin and covariance before it, a flight fit after
       it; MAP with the priors), where there are at least `_bounces.MIN_BOUNCES` usable ones; `"off"`: the

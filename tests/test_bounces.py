@@ -126,8 +126,14 @@ def test_prior_holds_coefficients_that_no_bounce_can_see():
 def test_bounces_measured_from_captures_recover_the_rebound():
     truth = params_from_dict(dict(TRUTH, k_d=0.14))
     traj = generate(40, params=truth, seed=11, noise_m=0.001, spin_max=300.0)
+    # One trajectory's last five captures before its bounce 0.3 m off along x: the gate rejects them and the
+    # track restarts, so no filter runs at the bounce and that bounce is left out (not measured from zeros).
+    row, pre, _ = _bounces.bounce_windows(truth, traj)[0]
+    pos = traj.pos.copy()
+    pos[row, pre[-5:], 0] += 0.3
+    traj = dataclasses.replace(traj, pos=pos)
     b = _bounces.collect_bounces(truth, ppjax.FilterConfig(), traj)
-    assert len(b) >= 30 and b.left_out <= 5
+    assert len(b) >= 30 and 1 <= b.left_out <= 6 and row not in b.rows
     # The velocity just after each bounce, from the flight fit, against the simulation's own: within the
     # covariance it reports (Mahalanobis distance, 3 dof: median 2.37, 95% below 7.81).
     r = b.after - np.stack([_true_after(truth, traj, i) for i in b.rows])
