@@ -161,8 +161,9 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "--bounces",
         ("auto", "off"),
         "auto",
-        "refit the rebound's velocity coefficients to the set's bounces, each measured on its own (the "
-        "filter before it, a flight fit after it), after the trajectory fit where there are at least 10 "
+        "measure the set's bounces with the trajectory fit, where there are at least 10: the contact height "
+        "where the flights before and after them meet (contact_offset), then the rebound's velocity "
+        "coefficients and model error, each bounce on its own (the filter before it, a flight fit after it) "
         "(auto, default), or off",
     )
     f.add_argument(

@@ -41,9 +41,9 @@ the polish, so a coefficient the data cannot see stays at its prior. With `bounc
 starts from the contact height measured where the flights before and after each bounce meet
 (`contact_offset`), and after it the rebound's velocity coefficients are refitted to the set's bounces, each
 measured on its own (`_bounces`); its model error along and normal to the table becomes the filter's
-`rebound_vel_std` and `rebound_normal_std`. Last, the filter's other noise levels
-of the model file (`filter_config`) are fitted under the tracker's own EKF likelihood (`_noise`). `_validate.calibrate`
-wraps `fit` with the held-out check of `calibration fit`.
+`rebound_vel_std` and `rebound_normal_std`. Last, the filter's other noise levels of the model file
+(`filter_config`) are fitted under the tracker's own EKF likelihood (`_noise`). `_validate.calibrate` wraps
+`fit` with the held-out check of `calibration fit`.
 """
 
 from __future__ import annotations
@@ -394,16 +394,14 @@ class FitOptions:
       trajectories after the coefficients (MAP under the EKF likelihood with the tracker's own settings, see
       `_noise`); default `meas_std, accel_std, rebound_vel_std`; `None` or `()` fits none. Where the rebound
       was fitted to the bounces (`bounces`), `rebound_vel_std` and `rebound_normal_std` are its measured
-      model errors instead. The
-      result's `filter_config` is what `save` writes.
+      model errors instead. The result's `filter_config` is what `save` writes.
     - `bounces`: `"auto"` (default): with the trajectory fit (`loss="fit"`; the EKF and hitting-point losses
       already see the rebound through the tracker), the contact height is measured first
       (`_bounces.measure_contact`: `contact_offset`, unless it is free), and after it the rebound model's
-      velocity coefficients
-      (`_bounces.VELOCITY_NAMES`: eq. 5's a1-a4 and e_z, free or not) are refitted to the fitted set's bounces,
-      each measured on its own (the filter's impact velocity, spin and covariance before it, a flight fit after
-      it; MAP with the priors), where there are at least `_bounces.MIN_BOUNCES` usable ones; `"off"`: the
-      loss's fit alone. The spin at the impact is the filter's estimate, not a known spin: the coefficients
+      velocity coefficients (`_bounces.VELOCITY_NAMES`: eq. 5's a1-a4 and e_z, free or not) are refitted to
+      the fitted set's bounces, each measured on its own (the filter's impact velocity, spin and covariance
+      before it, a flight fit after it; MAP with the priors), where there are at least `_bounces.MIN_BOUNCES`
+      usable ones; `"off"`: the loss's fit alone. The spin at the impact is the filter's estimate, not a known spin: the coefficients
       are the best prediction from what a tracker that estimates the spin knows. For a tracker that is given
       the spin, `"off"` keeps the loss's (physical) fit.
     - `min_width`: pad the fitted arrays to at least this many samples per trajectory, so that fits of
@@ -496,9 +494,8 @@ class _Problem:
     train: np.ndarray
     held: np.ndarray
     params0: ppjax.BallParams  # the starting file's
-    base: (
-        ppjax.BallParams
-    )  # what the losses start from: `params0`, with the contact measured (`_measure_contact`)
+    # What the losses start from: `params0`, with the contact height measured (`_measure_contact`).
+    base: ppjax.BallParams
     filter_config: ppjax.FilterConfig  # the tracker's starting settings (the model file's)
     base_config: ppjax.FilterConfig  # the EKF likelihood's
     free: tuple[str, ...]

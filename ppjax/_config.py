@@ -32,7 +32,7 @@ class FilterConfig(eqx.Module):
     - `rebound_vel_std`, `rebound_normal_std`, `rebound_spin_std`: model error of the rebound, added at each
       bounce: of the velocity along the table (each horizontal axis) [m/s], of the velocity normal to it
       [m/s], of each spin component [rad/s]. Real bounces scatter far more along the table than off it
-      (SpinDOE: 0.44 vs 0.07 m/s, docs/calibration.md); `calibration fit` measures both on the bounces.
+      (SpinDOE: 0.50 vs 0.11 m/s, docs/calibration.md); `calibration fit` measures both on the bounces.
     - `gate`: chi-square gate on the innovation's squared Mahalanobis distance (3 dof); 16.27 keeps 99.9% of good
       captures. `inf` turns gating off.
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion).
@@ -181,8 +181,7 @@ def config_from_dict(values: object, source: str = "") -> FilterConfig:
     if unknown:
         raise ValueError(f'{where}unknown "filter" key(s) {unknown}; known: {list(CONFIG_NAMES)}')
     checked = {k: _check_field(k, v, where) for k, v in values.items()}
-    # A file written before the rebound's error was split along and normal to the table held one isotropic
-    # level: it stays isotropic.
+    # A section with one rebound level and no normal one describes an isotropic rebound error: it stays so.
     if "rebound_vel_std" in checked and "rebound_normal_std" not in checked:
         checked["rebound_normal_std"] = checked["rebound_vel_std"]
     try:

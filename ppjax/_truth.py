@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _physics
+
 __all__ = ["crossing_from_captures", "find_bounce", "find_bounce_all", "first_up_crossing", "plane_rule"]
 
 PLANE_DELAY = 0.15  # plane rule: the plane is where the ball is this long after its first bounce [s]
@@ -44,8 +46,8 @@ def present_first(t, pos, mask, plane):
 
 
 def contact_height(params) -> float:
-    """`table_height + ball_radius + contact_offset` [m]: the ball's centre height at a bounce."""
-    return float(np.asarray(params.table_height + params.ball_radius + params.contact_offset))
+    """`_physics.contact_height` as a number [m]: the ball's centre height at a bounce."""
+    return float(np.asarray(_physics.contact_height(params)))
 
 
 def find_bounce(params, t: np.ndarray, pos: np.ndarray, mask: np.ndarray) -> np.ndarray:
