@@ -81,7 +81,7 @@ def main(argv=None):
         nargs=2,
         default=None,
         metavar=("VEL", "SPIN"),
-        help="FilterConfig.rebound_vel_std and rebound_spin_std",
+        help="FilterConfig.rebound_vel_std (along and normal to the table alike) and rebound_spin_std",
     )
     ap.add_argument("--forget", type=float, default=None, help="FilterConfig.fusion_forget")
     args = ap.parse_args(argv)
@@ -96,6 +96,7 @@ def main(argv=None):
         noise["accel_std"] = args.accel_std
     if args.rebound_std is not None:
         noise["rebound_vel_std"], noise["rebound_spin_std"] = args.rebound_std
+        noise["rebound_normal_std"] = noise["rebound_vel_std"]
     if args.forget is not None:
         noise["fusion_forget"] = args.forget
     out["noise"] = noise

@@ -203,7 +203,9 @@ def test_hit_covariance_matches_monte_carlo():
     jax.config.update("jax_enable_x64", True)
     params = ppjax.BallParams().astype(jnp.float64)
     # No process or rebound noise: the Monte Carlo samples only the initial state.
-    cfg = ppjax.FilterConfig(spin_mode="fixed", accel_std=1e-6, rebound_vel_std=0.0, rebound_spin_std=0.0)
+    cfg = ppjax.FilterConfig(
+        spin_mode="fixed", accel_std=1e-6, rebound_vel_std=0.0, rebound_normal_std=0.0, rebound_spin_std=0.0
+    )
     cfg = cfg.astype(jnp.float64)
     x = jnp.array([-0.5, 0.1, 0.3, 6.0, 0.2, 0.5])
     cov = jnp.diag(jnp.array([1e-3, 1e-3, 1e-3, 0.05, 0.05, 0.05]) ** 2)
