@@ -22,7 +22,7 @@ import numpy as np
 from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float
 
-from ._config import FilterConfig
+from ._config import NOISE_NAMES, FilterConfig
 from ._params import BallParams
 
 # Part A alone needs a plane that is never crossed.
@@ -208,17 +208,9 @@ def _as_array(x, name: str) -> np.ndarray:
 
 # FilterConfig leaves that must be finite and >= 0 (`_CONFIG_POSITIVE` > 0); `gate` and `reset_gap` > 0, inf
 # allowed.
-_CONFIG_NONNEGATIVE = (
-    "accel_std",
-    "spin_std",
-    "spin_prior_std",
-    "rebound_vel_std",
-    "rebound_normal_std",
-    "rebound_spin_std",
-    "fusion_lag",
-)
 _CONFIG_MAY_BE_INF = ("gate", "reset_gap")
 _CONFIG_POSITIVE = ("meas_std", "hit_cov_scale")
+_CONFIG_NONNEGATIVE = tuple(n for n in NOISE_NAMES if n not in _CONFIG_POSITIVE) + ("fusion_lag",)
 
 
 def validate_model(params: BallParams, config: FilterConfig) -> None:

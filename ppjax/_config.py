@@ -119,6 +119,8 @@ class FilterConfig(eqx.Module):
 # The filter section of the model file (see `ppjax.save_params`): every field by name, an infinite level as "inf".
 
 CONFIG_NAMES: tuple[str, ...] = tuple(FilterConfig.__dataclass_fields__)
+# The noise levels (the first group of `FilterConfig`'s fields): every leaf named as a standard deviation.
+NOISE_NAMES: tuple[str, ...] = tuple(n for n in CONFIG_NAMES if n.endswith("_std"))
 _DEFAULTS = FilterConfig()
 # Levels that may be infinite (`inf` turns the gate or the reset off), and the one that must be positive.
 _MAY_BE_INF = ("gate", "reset_gap")

@@ -21,17 +21,10 @@ import numpy as np
 import pytest
 
 import ppjax
+from ppjax._config import NOISE_NAMES
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_200hz.npz"
-NOISE = (
-    "meas_std",
-    "accel_std",
-    "spin_std",
-    "spin_prior_std",
-    "rebound_vel_std",
-    "rebound_normal_std",
-    "rebound_spin_std",
-)
+NOISE = NOISE_NAMES  # every noise level of FilterConfig, meas_std first
 FUSION = ("fusion_forget", "hit_cov_scale")  # the fusion's memory, the hit covariance's scale
 # Agreement with central differences, relative to the largest component of a gradient group (module notes).
 RTOL = 2e-3

@@ -27,6 +27,7 @@ from hypothesis import strategies as st
 
 import ppjax
 from ppjax import _chunks, _cli
+from ppjax._config import NOISE_NAMES
 from ppjax._params import params_to_dict
 from ppjax._track import STATUS_NAMES, validate_batch, validate_plane
 
@@ -975,15 +976,7 @@ def test_float32_faulted_batch(pool):
 # Gradients: one bad trajectory must not poison a fit
 # ------------------------------------------------------------------------------------------------------------
 
-NOISE_LEAVES = (
-    "meas_std",
-    "accel_std",
-    "spin_std",
-    "spin_prior_std",
-    "rebound_vel_std",
-    "rebound_normal_std",
-    "rebound_spin_std",
-)
+NOISE_LEAVES = NOISE_NAMES  # every noise level of FilterConfig, meas_std first
 
 
 @pytest.mark.slow  # compile-bound: the reverse mode through the filter
