@@ -86,6 +86,7 @@ from ._evaluate import HitErrors, hit_errors, planes_for, reference_crossings
 from ._losses import EKFLikelihood, HitLoss, TrajectoryFit
 from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
+from ._spin_prior import measure_spin_prior, spin_prior_note
 
 LOSSES = ("fit", "nll", "hit")
 BOUNCES = ("auto", "off")
@@ -150,19 +151,31 @@ class FitResult:
     hit_scale: object = None  # a `_consistency.ScaleChoice`, chosen with the fusion
     rebound_fit: object = None  # a `_bounces.ReboundFit` where the rebound was fitted to the set's bounces
     contact_fit: object = None  # a `_bounces.ContactFit` where the contact height was measured on them
+    spin_prior: object = None  # a `_spin_prior.SpinPrior` where the set's typical spin was measured
 
     @property
     def free(self) -> tuple[str, ...]:
         return tuple(self.coefficients)
 
+    def measured_filter(self) -> dict:
+        """The filter settings the coefficients' fit itself measured (`FilterConfig` field -> value): the
+        spin prior mean from the fitted spins (`spin_prior`), the rebound's model error where the rebound was
+        fitted to the bounces (`rebound_fit`)."""
+        out = {}
+        if self.spin_prior is not None:
+            out["spin_prior_mean"] = jnp.asarray(self.spin_prior.mean, jnp.float64)
+        if self.rebound_fit is not None:
+            out.update(self.rebound_fit.filter_levels())
+        return out
+
     @property
     def coefficients_config(self) -> ppjax.FilterConfig | None:
-        """The starting filter settings with what the coefficients' fit itself measured: the rebound's model
-        error where the rebound was fitted to the bounces (`rebound_fit`). The file the held-out check calls
-        "the fitted coefficients with the starting filter settings" holds these."""
-        if self.filter_config0 is None or self.rebound_fit is None:
-            return self.filter_config0
-        return dataclasses.replace(self.filter_config0, **self.rebound_fit.filter_levels())
+        """The starting filter settings with what the coefficients' fit itself measured (`measured_filter`).
+        The file the held-out check calls "the fitted coefficients with the starting filter settings" holds
+        these."""
+        if self.filter_config0 is None:
+            return None
+        return dataclasses.replace(self.filter_config0, **self.measured_filter())
 
     def save(self, path: str | os.PathLike, *, force: bool = False) -> str:
         """Write the model file: `BallParams` and the filter settings (`ppjax.load_params`, `ppjax.load_config`).
@@ -558,6 +571,8 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
     if contact is not None:
         result.contact_fit = contact
         result.coefficients["contact_offset"] = _contact_coefficient(p, contact)
+    if o.loss == "fit" and p.spin_mode != "fixed":  # each trajectory's spin was fitted
+        _measure_spin_prior(result, p, opt.used, say)
     if bounce_stages:
         _fit_rebound_to_bounces(result, p, o, opt.used, say)
     _fit_filter_noise(result, p, o, opt.used, say)
@@ -1040,11 +1055,28 @@ def _contact_coefficient(p: _Problem, contact) -> CoefficientFit:
     )
 
 
+def _measure_spin_prior(result: FitResult, p: _Problem, used: np.ndarray, say) -> None:
+    """The set's typical spin from the fitted spins of the trajectories the fit used (`_spin_prior`): the
+    tracker's `spin_prior_mean` (a note where too few)."""
+    prior = measure_spin_prior(
+        result.states0[used], result.spins0[used], float(p.filter_config.spin_prior_std)
+    )
+    if prior is None:
+        p.notes.append(spin_prior_note(int(used.sum())))
+        say(p.notes[-1])
+        return
+    result.spin_prior = prior
+    for line in prior.lines():
+        say(line)
+
+
 def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
     """The rebound's velocity coefficients refitted to the bounces of the trajectories the fit used
-    (`_bounces`), with the fitted flight and the model file's starting filter settings."""
+    (`_bounces`), with the fitted flight and the model file's starting filter settings (with the spin prior
+    the fit measured)."""
     used_set = p.fit_set.select(np.flatnonzero(used))
-    bounces = collect_bounces(result.params, p.filter_config, used_set, min_bounces=MIN_BOUNCES)
+    config = dataclasses.replace(p.filter_config, **result.measured_filter())
+    bounces = collect_bounces(result.params, config, used_set, min_bounces=MIN_BOUNCES)
     if len(bounces) < MIN_BOUNCES:
         found = len(bounces) + bounces.left_out
         note = (
@@ -1080,18 +1112,15 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used:
 
 
 def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
-    """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, the rebound's model
-    error from the bounce fit (`rebound_vel_std`, `rebound_normal_std`), then the others (`_noise.fit_noise` on the trajectories the
-    fit used)."""
-    fitted_filter = p.filter_config
+    """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, what the fit measured
+    (`FitResult.measured_filter`: the spin prior mean, the rebound's model error from the bounce fit), then the
+    other levels (`_noise.fit_noise` on the trajectories the fit used)."""
+    fitted_filter = dataclasses.replace(p.filter_config, **result.measured_filter())
     if result.config is not None:
         fitted = {n: getattr(result.config, n) for n in p.free if n in NOISE_BOUNDS}
         fitted_filter = dataclasses.replace(fitted_filter, **fitted)
     search = tuple(n for n in o.noise if not (o.loss != "fit" and n in p.free))
-    if result.rebound_fit is not None:  # the rebound's model error, measured on the bounces themselves
-        levels = result.rebound_fit.filter_levels()
-        fitted_filter = dataclasses.replace(fitted_filter, **levels)
-        search = tuple(n for n in search if n not in levels)
+    search = tuple(n for n in search if n not in result.measured_filter())
     if search:
         # The trajectories left out by `trim` are masked rather than dropped: one shape, one compile.
         fit_set_used = dataclasses.replace(p.fit_set, mask=p.fit_set.mask & used[:, None])
@@ -1111,7 +1140,7 @@ def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> 
     spin_held, _ = known_spin(held_set, o.spin_source)
     changed = set(result.noise) - {"nll_before", "nll_after"}
     changed |= {n for n in p.free if n in NOISE_BOUNDS}
-    changed |= set(result.rebound_fit.filter_levels()) if result.rebound_fit is not None else set()
+    changed |= set(result.measured_filter())
     for label, ec, spin_ec in _eval_configs(o.eval_spin, o.eval_config, spin_held, held_set.spin):
         ec_fit = dataclasses.replace(ec, **{n: getattr(result.filter_config, n) for n in changed})
         say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")

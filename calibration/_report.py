@@ -101,6 +101,8 @@ def format_report(res) -> str:
         )
     if getattr(res, "contact_fit", None) is not None:
         lines.extend(res.contact_fit.lines())
+    if getattr(res, "spin_prior", None) is not None:
+        lines.extend(res.spin_prior.lines())
     if getattr(res, "rebound_fit", None) is not None:
         lines.extend(res.rebound_fit.lines())
     for label, (before, after) in res.evaluations.items():
@@ -152,6 +154,8 @@ def to_json(res) -> dict:
         out["noise"] = {k: v for k, v in res.noise.items()}
     if getattr(res, "contact_fit", None) is not None:
         out["contact_fit"] = res.contact_fit.to_json()
+    if getattr(res, "spin_prior", None) is not None:
+        out["spin_prior"] = res.spin_prior.to_json()
     if getattr(res, "rebound_fit", None) is not None:
         out["rebound_fit"] = res.rebound_fit.to_json()
     if getattr(res, "fusion", None) is not None:

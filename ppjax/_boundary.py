@@ -244,6 +244,11 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
             ok, what = math.isfinite(v) and v >= 0, "finite and >= 0"
         if not ok:
             raise ValueError(f"config.{name} must be {what}, got {v}")
+    mean = config.spin_prior_mean
+    if _concrete(mean):
+        arr = np.asarray(mean)
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"config.spin_prior_mean must be 3 finite numbers [rad/s], got {mean}")
     forget = config.fusion_forget
     if _concrete(forget):
         arr = np.asarray(forget)

@@ -29,6 +29,14 @@ class FilterConfig(eqx.Module):
     - `spin_std`: random-walk density of the spin in the 9-D state [rad/s/sqrt(s)].
     - `spin_prior_std`: prior std of each spin component [rad/s]; it regularises the RLS (rank-deficient early
       solves stay bounded) and is the spin's initial std in the 9-D state.
+    - `spin_prior_mean`: (3,) prior mean of the spin in the frame of the ball's travel [rad/s]: topspin (about
+      the horizontal axis across the travel, `z x h`, with `h` the horizontal direction of the velocity at the
+      track's start; positive spins the ball's top forward, its Magnus force pushes down), sidespin (about
+      `z`, counter-clockwise seen from above) and spin about `h` (no Magnus force). A set's shots share a
+      kind of spin (a launcher's setting, a player's topspin): `calibration fit` sets it to the median of the
+      spins fitted on the set (docs/calibration.md). It is the prior of a track given no spin (a zero `spin`
+      to `track`); a given spin is that shot's own prior, and `spin_mode="fixed"` holds the given spin.
+      Default 0.
     - `rebound_vel_std`, `rebound_normal_std`, `rebound_spin_std`: model error of the rebound, added at each
       bounce: of the velocity along the table (each horizontal axis) [m/s], of the velocity normal to it
       [m/s], of each spin component [rad/s]. Real bounces scatter far more along the table than off it
@@ -75,6 +83,7 @@ class FilterConfig(eqx.Module):
     accel_std: Float[Array, ""] = _leaf(0.5)
     spin_std: Float[Array, ""] = _leaf(5.0)
     spin_prior_std: Float[Array, ""] = _leaf(300.0)
+    spin_prior_mean: Float[Array, "3"] = _leaf((0.0, 0.0, 0.0))
     rebound_vel_std: Float[Array, ""] = _leaf(0.05)
     rebound_normal_std: Float[Array, ""] = _leaf(0.05)
     rebound_spin_std: Float[Array, ""] = _leaf(30.0)
@@ -125,6 +134,8 @@ _DEFAULTS = FilterConfig()
 # Levels that may be infinite (`inf` turns the gate or the reset off), and the one that must be positive.
 _MAY_BE_INF = ("gate", "reset_gap")
 _POSITIVE = ("meas_std", "hit_cov_scale")
+# Leaves that are vectors (length), written as JSON lists of finite numbers.
+VECTOR_LEAVES = {"spin_prior_mean": 3}
 
 
 def _is_leaf(name: str) -> bool:
@@ -141,6 +152,14 @@ def _number(value) -> float | None:
 
 def _check_field(name: str, value, where: str):
     default = getattr(_DEFAULTS, name)
+    if name in VECTOR_LEAVES:
+        size = VECTOR_LEAVES[name]
+        numbers = [_number(v) for v in value] if isinstance(value, list) else []
+        if len(numbers) != size or not all(v is not None and math.isfinite(v) for v in numbers):
+            raise ValueError(
+                f'{where}"filter"."{name}" must be a list of {size} finite numbers, got {value!r}'
+            )
+        return numbers
     if _is_leaf(name):
         v = _number(value)
         if v is None or math.isnan(v):
@@ -197,7 +216,9 @@ def config_to_dict(config: FilterConfig) -> dict:
     out = {}
     for name in CONFIG_NAMES:
         value = getattr(config, name)
-        if _is_leaf(name):
+        if name in VECTOR_LEAVES:
+            out[name] = [float(v) for v in jax.device_get(value)]
+        elif _is_leaf(name):
             value = float(jax.device_get(value))
             out[name] = "inf" if math.isinf(value) else value
         else:

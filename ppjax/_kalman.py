@@ -176,6 +176,22 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
     )
 
 
+# [m/s]: below this horizontal speed the travel's direction fades out of `spin_in_travel_frame` smoothly.
+_TRAVEL_SPEED_FLOOR = 0.01
+
+
+def spin_in_travel_frame(velocity: Float[Array, "3"], components: Float[Array, "3"]) -> Float[Array, "3"]:
+    """The world-frame spin [rad/s] of `components` = (topspin, sidespin, spin about the travel) for a ball
+    moving with `velocity` (see `FilterConfig.spin_prior_mean`): axes `z x h`, `z` and `h`, with `h` the
+    horizontal direction of `velocity` (z up). Smooth in both arguments; for a ball falling straight down only
+    the sidespin remains."""
+    vx, vy = velocity[0], velocity[1]
+    scale = jnp.sqrt(vx**2 + vy**2 + _TRAVEL_SPEED_FLOOR**2)
+    hx, hy = vx / scale, vy / scale
+    top, side, axial = components[0], components[1], components[2]
+    return jnp.stack([-top * hy + axial * hx, top * hx + axial * hy, side])
+
+
 def initial_state(config: FilterConfig, params: BallParams, times, points, spin, spin_cov):
     """Joint state and covariance at the last of `n_init` captures, by least squares on them (spin: the prior).
 
@@ -183,6 +199,8 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
     model's acceleration at a first-pass velocity (gravity, drag and Magnus with the prior spin), so the fit is
     linear in `(p, v)`. Its covariance is the exact least-squares one, `meas_std^2 (H^T H)^-1`: with the filter
     starting after these captures (never re-using them), the initial covariance is the posterior given them.
+    Where the spin is estimated and none is given (`spin` zero), its prior mean is `config.spin_prior_mean` in
+    the frame of the first-pass velocity.
     """
     dtype = points.dtype
     tau = times - times[-1]
@@ -198,6 +216,10 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
         return matmul(matmul(info_inv, design.T), target)  # (2, 3): rows p, v
 
     first = fit(acceleration(params, jnp.zeros(3, dtype), spin))
+    if config.spin_mode != "fixed":  # a static option: a fixed spin is the given one
+        # A track given no spin (zero) starts from the set's typical one; a given spin is that shot's prior.
+        typical = spin_in_travel_frame(first[1], config.spin_prior_mean.astype(dtype))
+        spin = jnp.where(jnp.all(spin == 0), typical, spin)
     coef = fit(acceleration(params, first[1], spin))
     c = config.meas_std**2 * info_inv
     eye3 = jnp.eye(3, dtype=dtype)

@@ -568,3 +568,34 @@ def test_cli_options_are_the_fit_options():
     )
     with pytest.raises(ValueError, match="loss must be one of"):
         FitOptions(loss="hitting").checked()
+
+
+def test_spin_prior_is_the_median_spin_in_the_travel_frame():
+    """Shots in random directions sharing a topspin and a sidespin (and random spin about the travel): the prior
+    mean recovers both to within the median's error and sets the axial part to 0; the frame is the inverse of
+    the tracker's (`spin_in_travel_frame`); a small prior spread shrinks it; too few trajectories give none."""
+    from calibration._spin_prior import MIN_TRAJECTORIES, measure_spin_prior, travel_components
+    from ppjax._kalman import spin_in_travel_frame
+
+    rng = np.random.default_rng(4)
+    n = 60
+    heading = rng.uniform(-np.pi, np.pi, n)
+    speed = rng.uniform(4.0, 9.0, n)
+    v = np.stack([speed * np.cos(heading), speed * np.sin(heading), rng.normal(0.0, 1.0, n)], axis=1)
+    comps = np.stack(
+        [rng.normal(150.0, 80.0, n), rng.normal(-40.0, 30.0, n), rng.normal(0.0, 200.0, n)], axis=1
+    )
+    with jax.enable_x64(True):
+        spins = np.stack(
+            [np.asarray(spin_in_travel_frame(jnp.asarray(a), jnp.asarray(c))) for a, c in zip(v, comps)]
+        )
+    np.testing.assert_allclose(travel_components(v, spins), comps, atol=1e-3)  # the floor: 1e-6 relative
+    states = np.concatenate([np.zeros((n, 3)), v], axis=1)
+    prior = measure_spin_prior(states, spins, prior_std=300.0)
+    assert prior.n_trajectories == n and prior.mean[2] == 0.0
+    se = 1.2533 * np.array([80.0, 30.0]) / np.sqrt(n)
+    assert abs(prior.mean[0] - 150.0) < 3 * se[0] and abs(prior.mean[1] + 40.0) < 3 * se[1]
+    assert abs(prior.spread[0] - 80.0) < 25.0
+    tight = measure_spin_prior(states, spins, prior_std=5.0)  # a prior spread below the median's error
+    assert 0 < tight.mean[0] < 0.5 * prior.mean[0]
+    assert measure_spin_prior(states[: MIN_TRAJECTORIES - 1], spins[: MIN_TRAJECTORIES - 1], 300.0) is None

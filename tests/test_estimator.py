@@ -270,6 +270,55 @@ def test_bounce_adds_the_rebound_error_along_and_normal_to_the_table():
     np.testing.assert_allclose(np.asarray(cov), np.diag([0.0] * 3 + [0.4**2, 0.4**2, 0.07**2] + [0.0] * 3))
 
 
+def _travel_frame_spin(v, top, side, axial):
+    """NumPy reference of the spin prior's frame: topspin about z x h, sidespin about z, axial about h."""
+    h = np.array([v[0], v[1], 0.0]) / np.hypot(v[0], v[1])
+    return top * np.cross([0.0, 0.0, 1.0], h) + side * np.array([0.0, 0.0, 1.0]) + axial * h
+
+
+@pytest.mark.parametrize("mode", ["state", "fixed"])
+def test_track_starts_from_the_spin_prior_mean_in_the_travel_frame(mode, dtype):
+    """Three captures of a ball flying at 5 m/s along 30 deg: given no spin, the initial spin is
+    `spin_prior_mean` turned into the travel's frame; a given (world-frame) spin is the prior itself, in every
+    mode, and a fixed spin stays the given one."""
+    from ppjax._kalman import initial_state
+
+    heading = np.deg2rad(30.0)
+    v = np.array([5.0 * np.cos(heading), 5.0 * np.sin(heading), 1.0])
+    tau = np.array([0.0, 0.005, 0.01])
+    points = np.array([0.1, 0.2, 0.3]) + tau[:, None] * v - 0.5 * 9.81 * tau[:, None] ** 2 * [0, 0, 1]
+    given, mean = np.array([10.0, -20.0, 5.0]), (150.0, -40.0, 25.0)
+    cfg = ppjax.FilterConfig(spin_mode=mode, spin_prior_mean=mean).astype(dtype)
+    for spin, want in (
+        (np.zeros(3), _travel_frame_spin(v, *mean) if mode == "state" else 0.0),
+        (given, given),
+    ):
+        x, _ = initial_state(
+            cfg,
+            ppjax.BallParams().astype(dtype),
+            *(jnp.asarray(a, dtype) for a in (tau, points, spin, np.eye(3))),
+        )
+        # The first-pass velocity's heading is off by a fraction of a milliradian (drag and Magnus ignored).
+        np.testing.assert_allclose(np.asarray(x[6:], np.float64), want, atol=0.5)
+    v_last = v - [0.0, 0.0, 9.81 * tau[-1]]  # the state is at the last capture; the model's drag: ~0.02 m/s
+    assert np.abs(np.asarray(x[3:6], np.float64) - v_last).max() < 0.05
+
+
+def test_spin_prior_mean_reaches_the_tracks_start(shots, results):
+    """`track` with a spin prior mean: the spin at each track's first filtered capture is the mean in the frame
+    of that capture's velocity (the same compiled program: the mean is an array leaf)."""
+    mean = (120.0, 30.0, -10.0)
+    res = _run(shots, "state", np.float64, spin_prior_mean=mean)
+    filtered = np.asarray(res.steps.filtered)
+    first = np.argmax(filtered, axis=1)
+    rows = np.arange(len(first))
+    spin0, v0 = np.asarray(res.steps.spin)[rows, first], np.asarray(res.steps.state)[rows, first, 3:]
+    want = np.stack([_travel_frame_spin(v, *mean) for v in v0])
+    np.testing.assert_allclose(spin0, want, atol=1.0)  # the first-pass heading against the updated one
+    base = np.asarray(results[("state", "float64")].steps.spin)[rows, first]
+    np.testing.assert_allclose(base, 0.0, atol=1e-9)  # no mean: the prior spin, zero
+
+
 @pytest.mark.slow  # compile-bound: another program of the whole filter
 @pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)
 @pytest.mark.parametrize("mode", ["state", "fixed"])  # "rls" shares the 9-column path of "state"

@@ -3,7 +3,7 @@
 The loss is a fixed random weighting of the fused hitting point and its covariance at each trajectory's last
 valid step. Reverse mode (`jax.grad`, one jitted `value_and_grad`) is compared with central differences of
 the same jitted loss, with respect to every `BallParams` coefficient, every `FilterConfig` noise level (and
-the fusion's forgetting factor, the hit covariance's scale) and the captures.
+the fusion's forgetting factor, the hit covariance's scale, the spin prior mean) and the captures.
 
 Where an event is located (the bounce inside its step, the crossing of the plane), the derivative is the
 implicit-function one at the located time (`solve_event_time`): exact at convergence, while the located time
@@ -129,6 +129,16 @@ def test_grad_of_fused_hit_matches_finite_differences(problem):
         f = lambda x, k=k: value(params, _with(config, {k: jnp.asarray(x)}), pos)  # noqa: E731
         fd[k] = np.asarray(_central(f, v, 1e-6 * v))
     _check_group("FilterConfig", ad, fd)
+
+    # The spin prior mean (a vector leaf, in the frame of each track's first velocity), component by component.
+    mean = np.array([100.0, -30.0, 20.0])
+    at = _with(config, {"spin_prior_mean": jnp.asarray(mean)})
+    g_mean = grad(params, at, pos)[1].spin_prior_mean
+    fd_mean = []
+    for i in range(3):
+        f = lambda s, i=i: value(params, _with(at, {"spin_prior_mean": jnp.asarray(mean).at[i].set(s)}), pos)  # noqa: E731
+        fd_mean.append(_central(f, mean[i], 1e-3))
+    _check_group("spin_prior_mean", {"m": np.asarray(g_mean)}, {"m": np.asarray(fd_mean)})
 
     # The captures: directional derivatives along random perturbations of every present capture.
     rng = np.random.default_rng(1)
