@@ -152,6 +152,10 @@ class FitResult:
     rebound_fit: object = None  # a `_bounces.ReboundFit` where the rebound was fitted to the set's bounces
     contact_fit: object = None  # a `_bounces.ContactFit` where the contact height was measured on them
     spin_prior: object = None  # a `_spin_prior.SpinPrior` where the set's typical spin was measured
+    # The fusion memory and covariance scale chosen for the fitted coefficients with the starting filter
+    # settings (`FilterConfig` field -> value; see `coefficients_config`), and the choices themselves.
+    coefficients_tuning: dict = dataclasses.field(default_factory=dict)
+    coefficients_choices: tuple = ()  # (FusionChoice, ScaleChoice) where chosen
 
     @property
     def free(self) -> tuple[str, ...]:
@@ -170,12 +174,13 @@ class FitResult:
 
     @property
     def coefficients_config(self) -> ppjax.FilterConfig | None:
-        """The starting filter settings with what the coefficients' fit itself measured (`measured_filter`).
-        The file the held-out check calls "the fitted coefficients with the starting filter settings" holds
+        """The starting filter settings with what the coefficients' fit itself measured (`measured_filter`)
+        and, where chosen for them, their own fusion memory and covariance scale (`coefficients_tuning`). The
+        file the held-out check calls "the fitted coefficients with the starting filter settings" holds
         these."""
         if self.filter_config0 is None:
             return None
-        return dataclasses.replace(self.filter_config0, **self.measured_filter())
+        return dataclasses.replace(self.filter_config0, **self.measured_filter(), **self.coefficients_tuning)
 
     def save(self, path: str | os.PathLike, *, force: bool = False) -> str:
         """Write the model file: `BallParams` and the filter settings (`ppjax.load_params`, `ppjax.load_config`).

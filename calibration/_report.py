@@ -111,6 +111,8 @@ def format_report(res) -> str:
         lines.extend(res.fusion.lines())
     if getattr(res, "hit_scale", None) is not None:
         lines.extend(res.hit_scale.lines())
+    for choice in getattr(res, "coefficients_choices", ()):
+        lines.extend(["the fitted coefficients with the starting filter settings:"] + choice.lines())
     if res.validation is not None:
         lines.extend(res.validation.lines())
     for note in res.notes:
@@ -162,6 +164,9 @@ def to_json(res) -> dict:
         out["fusion"] = res.fusion.to_json()
     if getattr(res, "hit_scale", None) is not None:
         out["hit_cov_scale"] = res.hit_scale.to_json()
+    if getattr(res, "coefficients_choices", ()):
+        fusion, scale = res.coefficients_choices
+        out["coefficients_tuning"] = {"fusion": fusion.to_json(), "hit_cov_scale": scale.to_json()}
     if res.validation is not None:
         out["validation"] = res.validation.to_json()
     if res.evaluations:

@@ -181,20 +181,41 @@ def _fit_width(traj, kw) -> int:
     return prepare(traj, kw.get("spin_source", "auto"), max_interval=interval).t.shape[1]
 
 
-def _with_fusion(res, traj, plane, fusion: str, say):
-    """`res` with its filter's fusion memory (`_fusion`), then its hitting point's covariance scale
-    (`_consistency`), chosen on its fitting trajectories `traj`, unless `fusion` is `"keep"`."""
-    if fusion == "keep" or res.filter_config is None:
-        return res
+# The fields the fusion's choice and the covariance scale's set.
+_TUNED = ("fusion_forget", "fusion_lag", "hit_cov_scale")
+
+
+def _tune(params, config, traj, plane, say, what: str):
+    """`config` with its fusion memory (`_fusion`), then its hitting point's covariance scale
+    (`_consistency`), chosen on the fitting trajectories `traj`; and the two choices."""
     from ._consistency import choose_hit_scale
     from ._fusion import choose_fusion
 
-    res.filter_config, res.fusion = choose_fusion(res.params, res.filter_config, traj, plane)
-    for line in res.fusion.lines():
+    say(f"fusion memory and covariance scale for {what}:")
+    config, fusion = choose_fusion(params, config, traj, plane)
+    for line in fusion.lines():
         say(line)
-    res.filter_config, res.hit_scale = choose_hit_scale(res.params, res.filter_config, traj, plane)
-    for line in res.hit_scale.lines():
+    config, scale = choose_hit_scale(params, config, traj, plane)
+    for line in scale.lines():
         say(line)
+    return config, fusion, scale
+
+
+def _with_fusion(res, traj, plane, fusion: str, say):
+    """`res` with the fusion memory and covariance scale chosen on its fitting trajectories `traj` (`_tune`),
+    unless `fusion` is `"keep"`: for the fitted file and, on their own, for the fitted coefficients with the
+    starting filter settings (`FitResult.coefficients_config`), so the held-out check scores each as it
+    would be written."""
+    if fusion == "keep" or res.filter_config is None:
+        return res
+    res.filter_config, res.fusion, res.hit_scale = _tune(
+        res.params, res.filter_config, traj, plane, say, "the fitted file"
+    )
+    config, *choices = _tune(
+        res.params, res.coefficients_config, traj, plane, say, "the fitted coefficients, starting filter"
+    )
+    res.coefficients_tuning = {n: getattr(config, n) for n in _TUNED}
+    res.coefficients_choices = tuple(choices)
     return res
 
 

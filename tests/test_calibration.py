@@ -410,6 +410,12 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     # The fusion's memory was chosen on the fitting trajectories and is the one written.
     assert res.fusion is not None and res.fusion.n_trajectories == 15
     assert float(res.filter_config.fusion_lag) == res.fusion.lag
+    # ... and, on their own, those of the fitted coefficients with the starting filter settings.
+    fusion_c, scale_c = res.coefficients_choices
+    coeffs = res.coefficients_config
+    assert float(coeffs.fusion_lag) == fusion_c.lag and float(coeffs.fusion_forget) == fusion_c.forget
+    assert float(coeffs.hit_cov_scale) == pytest.approx(scale_c.scale)
+    assert float(coeffs.meas_std) == float(res.filter_config0.meas_std)  # the starting noise levels
     path = tmp_path / "fitted.json"
     assert res.save(path, force=True) == "fitted"
     assert float(ppjax.load_params(path).e_z) == pytest.approx(res.coefficients["e_z"].after)
