@@ -181,8 +181,8 @@ def _fit_width(traj, kw) -> int:
     return prepare(traj, kw.get("spin_source", "auto"), max_interval=interval).t.shape[1]
 
 
-# The fields the fusion's choice and the covariance scale's set.
-_TUNED = ("fusion_forget", "fusion_lag", "hit_cov_scale")
+# The fields the fusion's choice and the covariance scale's (and growth's) set.
+_TUNED = ("fusion_forget", "fusion_lag", "hit_cov_scale", "hit_cov_growth")
 
 
 def _tune(params, config, traj, plane, say, what: str):

@@ -244,6 +244,9 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
             ok, what = math.isfinite(v) and v >= 0, "finite and >= 0"
         if not ok:
             raise ValueError(f"config.{name} must be {what}, got {v}")
+    growth = config.hit_cov_growth
+    if _concrete(growth) and (np.asarray(growth).shape != () or not np.isfinite(growth)):
+        raise ValueError(f"config.hit_cov_growth must be a finite scalar [1/s], got {growth}")
     mean = config.spin_prior_mean
     if _concrete(mean):
         arr = np.asarray(mean)

@@ -61,6 +61,13 @@ class FilterConfig(eqx.Module):
       fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
       covariance the noise levels give); `calibration fit` sets it from the hit NEES on the fitting
       trajectories (on the public recordings it chose 0.16-1.3: docs/calibration.md).
+    - `hit_cov_growth`: how the covariances `track` and the `Tracker` report grow with the time to go [1/s]:
+      the hitting point's `c_h` and fused `C_h` of a prediction `tau` seconds before its predicted crossing
+      are multiplied by `exp(hit_cov_growth * tau)` (`tau` in [0, horizon]). The fusion runs on the
+      unmultiplied ones, so no predicted point moves. Model error that is not white noise grows faster with
+      the horizon than the noise levels make it (on the public recordings the fused NEES is too small a few
+      tenths of a second ahead and too large at the plane). Default 0 (off); any finite value. `calibration
+      fit` chooses it with `hit_cov_scale` (docs/calibration.md).
 
     **Static options:**
 
@@ -92,6 +99,7 @@ class FilterConfig(eqx.Module):
     fusion_forget: Float[Array, ""] = _leaf(0.9)
     fusion_lag: Float[Array, ""] = _leaf(0.0)
     hit_cov_scale: Float[Array, ""] = _leaf(1.0)
+    hit_cov_growth: Float[Array, ""] = _leaf(0.0)
     spin_mode: str = eqx.field(static=True, default="state")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)
@@ -134,6 +142,7 @@ _DEFAULTS = FilterConfig()
 # Levels that may be infinite (`inf` turns the gate or the reset off), and the one that must be positive.
 _MAY_BE_INF = ("gate", "reset_gap")
 _POSITIVE = ("meas_std", "hit_cov_scale")
+_ANY_SIGN = ("hit_cov_growth",)  # finite, of either sign
 # Leaves that are vectors (length), written as JSON lists of finite numbers.
 VECTOR_LEAVES = {"spin_prior_mean": 3}
 
@@ -170,6 +179,8 @@ def _check_field(name: str, value, where: str):
             ok, what = math.isfinite(v) and v > 0, "finite and > 0"
         elif name == "fusion_forget":
             ok, what = 0 < v <= 1, "in (0, 1]"
+        elif name in _ANY_SIGN:
+            ok, what = math.isfinite(v), "finite"
         else:
             ok, what = math.isfinite(v) and v >= 0, "finite and >= 0"
         if not ok:

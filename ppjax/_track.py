@@ -157,7 +157,15 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture, b
     else:
         hit_raw, c_h, valid = jnp.zeros(4, z.dtype), jnp.zeros((4, 4), z.dtype), jnp.zeros((), bool)
         h_bar, c_bar, fused, h_prev = carry.h_bar, carry.c_bar, carry.fused, carry.h_prev
-    return _outputs(carry, a, s, t, present, (hit_raw, c_h, valid), (h_bar, c_bar, fused, h_prev))
+    growth = (_cov_growth(config, hit_raw, s.t_new), _cov_growth(config, h_bar, s.t_new))
+    return _outputs(carry, a, s, t, present, (hit_raw, c_h, valid), (h_bar, c_bar, fused, h_prev), growth)
+
+
+def _cov_growth(config: FilterConfig, hit, t) -> Array:
+    """The factor `exp(hit_cov_growth * tau)` on a reported hit covariance, `tau` its time to go in [0,
+    horizon] (see `FilterConfig.hit_cov_growth`)."""
+    tau = jnp.clip(hit[3] - t, 0.0, config.horizon)
+    return jnp.exp(config.hit_cov_growth * tau)
 
 
 def _sanitise(carry: _Carry, blank: _Carry):
@@ -284,8 +292,9 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
     )
 
 
-def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hit):
-    """The next carry and this capture's `Step`."""
+def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hit, growth):
+    """The next carry and this capture's `Step` (its hit covariances multiplied by `growth`, the factors of
+    `_cov_growth` for the prediction and the fused point; the carry keeps the fusion's own)."""
     hit_raw, c_h, valid = raw
     h_bar, c_bar, fused, h_prev = fused_hit
     dtype = s.x.dtype
@@ -322,10 +331,10 @@ def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hi
         nis=jnp.where(a.use, a.nis, 0.0),
         loglik=a.loglik,
         hit_raw=hit_raw,
-        hit_raw_cov=c_h,
+        hit_raw_cov=c_h * growth[0],
         hit_raw_valid=valid,
         hit=h_bar,
-        hit_cov=c_bar,
+        hit_cov=c_bar * growth[1],
         hit_valid=fused,
     )
     return new, out

@@ -127,6 +127,24 @@ def test_hit_covariance_scale_scales_the_covariances_and_moves_no_point(shots, r
     np.testing.assert_array_equal(np.asarray(scaled.hit_valid), np.asarray(base.hit_valid))
 
 
+def test_hit_covariance_growth_multiplies_by_the_time_to_go_and_moves_no_point(shots, results):
+    """`hit_cov_growth` multiplies each reported c_h and C_h by `exp(growth tau)`, `tau` the time from the
+    capture to its predicted crossing, and leaves every predicted point where it was (the fusion runs on the
+    covariances without it)."""
+    base = results[("state", "float64")].steps
+    grown = _run(shots, "state", np.dtype("float64"), hit_cov_growth=2.5).steps
+    t = np.asarray(shots.t)
+    for hit, a, b in (
+        (base.hit_raw, base.hit_raw_cov, grown.hit_raw_cov),
+        (base.hit, base.hit_cov, grown.hit_cov),
+    ):
+        tau = np.clip(np.asarray(hit)[..., 3] - t, 0.0, ppjax.FilterConfig().horizon)
+        want = np.exp(2.5 * tau)[..., None, None] * np.asarray(a)
+        np.testing.assert_allclose(np.asarray(b), want, rtol=1e-9, atol=1e-18)
+    for a, b in ((base.hit_raw, grown.hit_raw), (base.hit, grown.hit)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-12)
+
+
 def test_late_fused_prediction_is_accurate(shots, results):
     """0.1 s before the crossing the fused hit is within a few mm and ms of the truth (9-D spin, float64)."""
     s = results[("state", "float64")].steps

@@ -286,3 +286,19 @@ def test_hit_covariance_scale_recovers_the_factor_of_a_misscaled_covariance():
         assert abs(np.log(factor / f)) < 0.15, (f, factor)
         assert after >= before - 0.005 and 0.93 <= after <= 0.97
     assert best_factor(np.full(3, np.nan), band)[0] == 1.0  # nothing to score: no change
+
+
+def test_hit_covariance_growth_recovers_a_covariance_too_small_far_ahead():
+    """Hit NEES of a covariance `f exp(g tau)` times too small, `tau` the time to go: the growth found is `g`
+    (on its grid) with the factor `f` to ~15%, and the fraction inside the band goes back to ~95%; NEES that
+    are only mis-scaled keep the starting rate."""
+    from calibration._consistency import best_factor_and_growth
+
+    band = tuple(ppjax.nees_band(np.ones(1), 3)["band"])
+    rng = np.random.default_rng(1)
+    draws, tau = rng.chisquare(3, 6000), rng.uniform(0.0, 0.6, 6000)
+    factor, growth, before, after = best_factor_and_growth(0.4 * np.exp(5.0 * tau) * draws, tau, 0.0, band)
+    assert growth == 5.0 and abs(np.log(factor / 0.4)) < 0.15, (growth, factor)
+    assert before < 0.8 and 0.93 <= after <= 0.97, (before, after)
+    factor, growth, _, _ = best_factor_and_growth(2.0 * draws, tau, 0.0, band)
+    assert growth == 0.0 and abs(np.log(factor / 2.0)) < 0.15

@@ -3,7 +3,7 @@
 The loss is a fixed random weighting of the fused hitting point and its covariance at each trajectory's last
 valid step. Reverse mode (`jax.grad`, one jitted `value_and_grad`) is compared with central differences of
 the same jitted loss, with respect to every `BallParams` coefficient, every `FilterConfig` noise level (and
-the fusion's forgetting factor, the hit covariance's scale, the spin prior mean) and the captures.
+the fusion's forgetting factor, the hit covariance's scale and growth, the spin prior mean) and the captures.
 
 Where an event is located (the bounce inside its step, the crossing of the plane), the derivative is the
 implicit-function one at the located time (`solve_event_time`): exact at convergence, while the located time
@@ -130,15 +130,20 @@ def test_grad_of_fused_hit_matches_finite_differences(problem):
         fd[k] = np.asarray(_central(f, v, 1e-6 * v))
     _check_group("FilterConfig", ad, fd)
 
-    # The spin prior mean (a vector leaf, in the frame of each track's first velocity), component by component.
+    # The spin prior mean (a vector leaf, in the frame of each track's first velocity), component by component,
+    # and the reported covariance's growth with the time to go, both away from their default of zero.
     mean = np.array([100.0, -30.0, 20.0])
-    at = _with(config, {"spin_prior_mean": jnp.asarray(mean)})
-    g_mean = grad(params, at, pos)[1].spin_prior_mean
+    at = _with(config, {"spin_prior_mean": jnp.asarray(mean), "hit_cov_growth": jnp.asarray(2.0)})
+    g_at = grad(params, at, pos)[1]
     fd_mean = []
     for i in range(3):
         f = lambda s, i=i: value(params, _with(at, {"spin_prior_mean": jnp.asarray(mean).at[i].set(s)}), pos)  # noqa: E731
         fd_mean.append(_central(f, mean[i], 1e-3))
-    _check_group("spin_prior_mean", {"m": np.asarray(g_mean)}, {"m": np.asarray(fd_mean)})
+    _check_group("spin_prior_mean", {"m": np.asarray(g_at.spin_prior_mean)}, {"m": np.asarray(fd_mean)})
+    f = lambda s: value(params, _with(at, {"hit_cov_growth": jnp.asarray(s)}), pos)  # noqa: E731
+    _check_group(
+        "hit_cov_growth", {"g": np.asarray(g_at.hit_cov_growth)}, {"g": np.asarray(_central(f, 2.0, 1e-5))}
+    )
 
     # The captures: directional derivatives along random perturbations of every present capture.
     rng = np.random.default_rng(1)

@@ -17,6 +17,7 @@ def test_round_trip_with_filter_section(tmp_path):
         accel_std=0.8,
         rebound_normal_std=0.07,
         spin_prior_mean=(120.0, -15.5, 0.0),
+        hit_cov_growth=-1.5,
         gate=math.inf,
         fusion_forget=0.7,
         spin_mode="rls",
@@ -37,6 +38,7 @@ def test_round_trip_with_filter_section(tmp_path):
     ) == pytest.approx(0.05)
     assert raw["filter"]["spin_prior_mean"] == [120.0, -15.5, 0.0]  # a vector leaf: a JSON list
     np.testing.assert_allclose(np.asarray(cfg.spin_prior_mean), [120.0, -15.5, 0.0])
+    assert float(cfg.hit_cov_growth) == pytest.approx(-1.5)  # of either sign
     assert cfg.spin_mode == "rls" and cfg.n_init == 4 and cfg.horizon == ppjax.FilterConfig().horizon
     # The command line reads both sections of the same file.
     assert float(_cli._config(str(path)).meas_std) == pytest.approx(0.0031)
@@ -78,6 +80,7 @@ def test_flat_file_without_filter_gives_default_config(tmp_path):
         ({"n_init": 1}, "n_init must be at least 2"),
         ({"spin_mode": "magic"}, "spin_mode must be one of"),
         ({"spin_mode": 3}, '"filter"."spin_mode" must be a string'),
+        ({"hit_cov_growth": "inf"}, '"filter"."hit_cov_growth" must be finite'),
         ({"spin_prior_mean": [100.0, 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         ({"spin_prior_mean": 100.0}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         ({"spin_prior_mean": [1.0, "inf", 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
