@@ -60,7 +60,7 @@ class FilterConfig(eqx.Module):
     - `hit_cov_scale`: multiplies Part B's covariance `c_h` (dimensionless, > 0), and so the fused `C_h`: the
       fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
       covariance the noise levels give); `calibration fit` sets it from the hit NEES on the fitting
-      trajectories (on the public recordings it chose 0.16-1.3: docs/calibration.md).
+      trajectories (on the public recordings it chose 0.09-1.3: docs/calibration.md).
     - `hit_cov_growth`: how the covariances `track` and the `Tracker` report grow with the time to go [1/s]:
       the hitting point's `c_h` and fused `C_h` of a prediction `tau` seconds before its predicted crossing
       are multiplied by `exp(hit_cov_growth * tau)` (`tau` in [0, horizon]). The fusion runs on the
