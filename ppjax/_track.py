@@ -161,11 +161,15 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture, b
     return _outputs(carry, a, s, t, present, (hit_raw, c_h, valid), (h_bar, c_bar, fused, h_prev), growth)
 
 
+# The exponent of the covariance's growth stays within +-this (float32 keeps the factor finite).
+_GROWTH_CAP = 30.0
+
+
 def _cov_growth(config: FilterConfig, hit, t) -> Array:
     """The factor `exp(hit_cov_growth * tau)` on a reported hit covariance, `tau` its time to go in [0,
     horizon] (see `FilterConfig.hit_cov_growth`)."""
     tau = jnp.clip(hit[3] - t, 0.0, config.horizon)
-    return jnp.exp(config.hit_cov_growth * tau)
+    return jnp.exp(jnp.clip(config.hit_cov_growth * tau, -_GROWTH_CAP, _GROWTH_CAP))
 
 
 def _sanitise(carry: _Carry, blank: _Carry):
