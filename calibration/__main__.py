@@ -217,9 +217,8 @@ def _cmd_fit(args) -> int:
         "initial": "the starting model",
     }[written]
     if res.validation is not None and written != "fitted":
-        print(
-            f"\nthe fitted model predicts worse held-out: wrote {what} to {args.out} (--force: the fitted one)"
-        )
+        verdict = "predicts worse held-out" if res.validation.worse else "is not the best held-out"
+        print(f"\nthe fitted model {verdict}: wrote {what} to {args.out} (--force: the fitted one)")
     elif res.validation is not None and res.validation.worse:
         print(f"\nthe fitted model predicts worse held-out; --force: wrote it to {args.out} anyway")
     else:
