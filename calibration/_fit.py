@@ -1120,12 +1120,13 @@ def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.nd
     """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, what the fit measured
     (`FitResult.measured_filter`: the spin prior mean, the rebound's model error from the bounce fit), then the
     other levels (`_noise.fit_noise` on the trajectories the fit used)."""
-    fitted_filter = dataclasses.replace(p.filter_config, **result.measured_filter())
+    measured = result.measured_filter()
+    fitted_filter = dataclasses.replace(p.filter_config, **measured)
     if result.config is not None:
         fitted = {n: getattr(result.config, n) for n in p.free if n in NOISE_BOUNDS}
         fitted_filter = dataclasses.replace(fitted_filter, **fitted)
     search = tuple(n for n in o.noise if not (o.loss != "fit" and n in p.free))
-    search = tuple(n for n in search if n not in result.measured_filter())
+    search = tuple(n for n in search if n not in measured)
     if search:
         # The trajectories left out by `trim` are masked rather than dropped: one shape, one compile.
         fit_set_used = dataclasses.replace(p.fit_set, mask=p.fit_set.mask & used[:, None])

@@ -154,10 +154,11 @@ def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture, b
             lag=config.fusion_lag,
         )
         h_prev = jnp.where(valid, hit_raw, carry.h_prev)
-    else:
+        growth = (_cov_growth(config, hit_raw, s.t_new), _cov_growth(config, h_bar, s.t_new))
+    else:  # Part A alone (`ekf`): no hitting point, nothing to grow
         hit_raw, c_h, valid = jnp.zeros(4, z.dtype), jnp.zeros((4, 4), z.dtype), jnp.zeros((), bool)
         h_bar, c_bar, fused, h_prev = carry.h_bar, carry.c_bar, carry.fused, carry.h_prev
-    growth = (_cov_growth(config, hit_raw, s.t_new), _cov_growth(config, h_bar, s.t_new))
+        growth = (1.0, 1.0)
     return _outputs(carry, a, s, t, present, (hit_raw, c_h, valid), (h_bar, c_bar, fused, h_prev), growth)
 
 
