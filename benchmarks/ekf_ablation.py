@@ -25,7 +25,7 @@ import ppjax._track as T  # noqa: E402
 
 def _no_update(config, x, cov, z, use):
     zero = jnp.zeros((), x.dtype)
-    return x, cov, use, zero, zero, jnp.zeros((3, 3), x.dtype)
+    return x, cov, use, zero, zero, jnp.zeros((3, 3), x.dtype), zero
 
 
 def _no_predict(config, params, x, cov, dt, branch=False):

@@ -7,8 +7,9 @@ scores the fold with
 
 - the set's frame file alone (the sourced default coefficients),
 - the coefficients fitted with eq. 5 (`rebound="linear"`), also with other fusion settings (`--forget`,
-  `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the fusion memory that `calibration fit`
-  chooses on the fitting folds with its hitting-point covariance scale (`calibration._fusion.choose_fusion`,
+  `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the spin prior, fusion memory and
+  hitting-point covariance scale that `calibration fit` chooses on the fitting folds (the spin modes where they
+  predict better, `calibration._spin_prior.choose_spin_prior`; `calibration._fusion.choose_fusion`,
   `calibration._consistency.choose_hit_scale`: "fitted fusion"),
 - the coefficients fitted with the friction rebound (a column that appears only when `BallParams` accepts
   `rebound=--friction-name`; otherwise the report says it is absent),
@@ -46,6 +47,7 @@ import calibration  # noqa: E402
 import ppjax  # noqa: E402
 from calibration._consistency import choose_hit_scale  # noqa: E402
 from calibration._fusion import choose_fusion  # noqa: E402
+from calibration._spin_prior import choose_spin_prior  # noqa: E402
 from ppjax._report import to_json  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._metrics.LEAD_WIDTH`
@@ -94,7 +96,7 @@ def _fit(traj, frame, free, args, say):
         + f"; rebound_vel_std {float(res.coefficients_config.rebound_vel_std):.3g}"
         + f", rebound_normal_std {float(res.coefficients_config.rebound_normal_std):.3g}"
     )
-    return res.params, res.coefficients_config
+    return res.params, res.coefficients_config, None if res.spin_prior is None else res.spin_prior.modes
 
 
 def _score(test, params, plane, chunk, length, poly: bool, config=None):
@@ -216,16 +218,20 @@ def run_set(key: str, args, say) -> dict | None:
         train_idx = np.setdiff1d(np.arange(n), test_idx)
         train, test = traj.select(train_idx), traj.select(test_idx)
         say(f"  fold {i + 1}/{args.folds}: fit on {train_idx.size}, score {test_idx.size}")
-        linear, linear_cfg = _fit(train, frame, free, args, say)
+        linear, linear_cfg, modes = _fit(train, frame, free, args, say)
         entry = {"linear": ppjax._params.params_to_dict(linear), "filter": ppjax.config_to_dict(linear_cfg)}
         out = {}
         out.update(_columns_of(_score(test, frame, plane, chunk, length, True), "defaults", True))
         arrays = _score(test, linear, plane, chunk, length, False, linear_cfg)
         out.update(_columns_of(arrays, "fitted eq. 5", False))
-        # The fusion memory chosen on the fitting folds, as `calibration fit` writes it to the model file.
-        # The fusion memory, then the hitting point's covariance scale, chosen on the fitting folds, as
-        # `calibration fit` writes them to the model file.
-        fused_cfg, choice = choose_fusion(linear, linear_cfg, train, plane)
+        # The spin prior (the spin modes where they predict better), the fusion memory, then the hitting
+        # point's covariance scale, chosen on the fitting folds, as `calibration fit` writes them.
+        fused_cfg = linear_cfg
+        if modes is not None:
+            fused_cfg, spin_choice = choose_spin_prior(linear, linear_cfg, modes, train, plane)
+            entry["spin_modes"] = dict(modes.to_json(), choice=spin_choice.to_json())
+            say("    " + modes.lines()[0] + ": " + ("used" if spin_choice.chosen else "not used"))
+        fused_cfg, choice = choose_fusion(linear, fused_cfg, train, plane)
         entry["fusion"] = choice.to_json()
         say(f"    fusion chosen on the fitting folds: forget {choice.forget:g}, lag {choice.lag:g}")
         fused_cfg, scale = choose_hit_scale(linear, fused_cfg, train, plane)
@@ -241,7 +247,7 @@ def run_set(key: str, args, say) -> dict | None:
             out.update(_columns_of(arrays, f"fitted eq. 5, {label}", False, unfiltered=False))
         # The friction rebound (a BallParams option of its own): a column only where the option exists.
         if friction is not None:
-            fr, fr_cfg = _fit(train, friction, free_friction, args, say)
+            fr, fr_cfg, _ = _fit(train, friction, free_friction, args, say)
             entry["friction"] = ppjax._params.params_to_dict(fr)
             arrays = _score(test, fr, plane, chunk, length, False, fr_cfg)
             out.update(_columns_of(arrays, "fitted friction", False))

@@ -156,6 +156,10 @@ class FitResult:
     # settings (`FilterConfig` field -> value; see `coefficients_config`), and the choices themselves.
     coefficients_tuning: dict = dataclasses.field(default_factory=dict)
     coefficients_choices: tuple = ()  # (FusionChoice, ScaleChoice) where chosen
+    # Where the fitted spins form modes (`SpinPrior.modes`): the `_spin_prior.SpinPriorChoice` of the fitted
+    # file and of the fitted coefficients with the starting filter settings.
+    spin_choice: object = None
+    coefficients_spin_choice: object = None
 
     @property
     def free(self) -> tuple[str, ...]:
@@ -180,7 +184,7 @@ class FitResult:
         these."""
         if self.filter_config0 is None:
             return None
-        return dataclasses.replace(self.filter_config0, **self.measured_filter(), **self.coefficients_tuning)
+        return dataclasses.replace(self.filter_config0, **{**self.measured_filter(), **self.coefficients_tuning})
 
     def save(self, path: str | os.PathLike, *, force: bool = False) -> str:
         """Write the model file: `BallParams` and the filter settings (`ppjax.load_params`, `ppjax.load_config`).

@@ -107,11 +107,14 @@ def format_report(res) -> str:
         lines.extend(res.rebound_fit.lines())
     for label, (before, after) in res.evaluations.items():
         lines.extend(_holdout_lines(label, before, after))
+    if getattr(res, "spin_choice", None) is not None:
+        lines.extend(res.spin_choice.lines())
     if getattr(res, "fusion", None) is not None:
         lines.extend(res.fusion.lines())
     if getattr(res, "hit_scale", None) is not None:
         lines.extend(res.hit_scale.lines())
-    for choice in getattr(res, "coefficients_choices", ()):
+    spin_c = getattr(res, "coefficients_spin_choice", None)
+    for choice in ((spin_c,) if spin_c is not None else ()) + tuple(getattr(res, "coefficients_choices", ())):
         lines.extend(["the fitted coefficients with the starting filter settings:"] + choice.lines())
     if res.validation is not None:
         lines.extend(res.validation.lines())
@@ -160,6 +163,8 @@ def to_json(res) -> dict:
         out["spin_prior"] = res.spin_prior.to_json()
     if getattr(res, "rebound_fit", None) is not None:
         out["rebound_fit"] = res.rebound_fit.to_json()
+    if getattr(res, "spin_choice", None) is not None:
+        out["spin_modes_choice"] = res.spin_choice.to_json()
     if getattr(res, "fusion", None) is not None:
         out["fusion"] = res.fusion.to_json()
     if getattr(res, "hit_scale", None) is not None:
@@ -167,6 +172,8 @@ def to_json(res) -> dict:
     if getattr(res, "coefficients_choices", ()):
         fusion, scale = res.coefficients_choices
         out["coefficients_tuning"] = {"fusion": fusion.to_json(), "hit_cov_scale": scale.to_json()}
+        if getattr(res, "coefficients_spin_choice", None) is not None:
+            out["coefficients_tuning"]["spin_modes_choice"] = res.coefficients_spin_choice.to_json()
     if res.validation is not None:
         out["validation"] = res.validation.to_json()
     if res.evaluations:

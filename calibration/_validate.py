@@ -181,24 +181,39 @@ def _fit_width(traj, kw) -> int:
     return prepare(traj, kw.get("spin_source", "auto"), max_interval=interval).t.shape[1]
 
 
-# The fields the fusion's choice and the covariance scale's (and growth's) set.
-_TUNED = ("fusion_forget", "fusion_lag", "hit_cov_scale", "hit_cov_growth")
+# The fields the spin prior's choice, the fusion's and the covariance scale's (and growth's) set.
+_TUNED = (
+    "spin_prior_mean",
+    "spin_prior_weight",
+    "spin_prior_std",
+    "fusion_forget",
+    "fusion_lag",
+    "hit_cov_scale",
+    "hit_cov_growth",
+)
 
 
-def _tune(params, config, traj, plane, say, what: str):
-    """`config` with its fusion memory (`_fusion`), then its hitting point's covariance scale
-    (`_consistency`), chosen on the fitting trajectories `traj`; and the two choices."""
+def _tune(params, config, traj, plane, say, what: str, modes=None):
+    """`config` with its spin prior (the spin `modes` where they predict better, `_spin_prior`), its fusion
+    memory (`_fusion`), then its hitting point's covariance scale (`_consistency`), chosen on the fitting
+    trajectories `traj`; and the three choices (the spin prior's None without modes)."""
     from ._consistency import choose_hit_scale
     from ._fusion import choose_fusion
+    from ._spin_prior import choose_spin_prior
 
-    say(f"fusion memory and covariance scale for {what}:")
+    say(f"spin prior, fusion memory and covariance scale for {what}:")
+    spin = None
+    if modes is not None:
+        config, spin = choose_spin_prior(params, config, modes, traj, plane)
+        for line in spin.lines():
+            say(line)
     config, fusion = choose_fusion(params, config, traj, plane)
     for line in fusion.lines():
         say(line)
     config, scale = choose_hit_scale(params, config, traj, plane)
     for line in scale.lines():
         say(line)
-    return config, fusion, scale
+    return config, fusion, scale, spin
 
 
 def _with_fusion(res, traj, plane, fusion: str, say):
@@ -208,14 +223,15 @@ def _with_fusion(res, traj, plane, fusion: str, say):
     would be written."""
     if fusion == "keep" or res.filter_config is None:
         return res
-    res.filter_config, res.fusion, res.hit_scale = _tune(
-        res.params, res.filter_config, traj, plane, say, "the fitted file"
+    modes = None if res.spin_prior is None else res.spin_prior.modes
+    res.filter_config, res.fusion, res.hit_scale, res.spin_choice = _tune(
+        res.params, res.filter_config, traj, plane, say, "the fitted file", modes
     )
-    config, *choices = _tune(
-        res.params, res.coefficients_config, traj, plane, say, "the fitted coefficients, starting filter"
+    config, fusion_c, scale_c, res.coefficients_spin_choice = _tune(
+        res.params, res.coefficients_config, traj, plane, say, "the fitted coefficients, starting filter", modes
     )
     res.coefficients_tuning = {n: getattr(config, n) for n in _TUNED}
-    res.coefficients_choices = tuple(choices)
+    res.coefficients_choices = (fusion_c, scale_c)
     return res
 
 

@@ -247,13 +247,28 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
     growth = config.hit_cov_growth
     if _concrete(growth) and (np.asarray(growth).shape != () or not np.isfinite(growth)):
         raise ValueError(f"config.hit_cov_growth must be a finite scalar [1/s], got {growth}")
-    mean = config.spin_prior_mean
-    if _concrete(mean):
-        arr = np.asarray(mean)
-        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-            raise ValueError(f"config.spin_prior_mean must be 3 finite numbers [rad/s], got {mean}")
+    _check_spin_prior(config)
     forget = config.fusion_forget
     if _concrete(forget):
         arr = np.asarray(forget)
         if arr.shape != () or not (0.0 < float(arr) <= 1.0):  # NaN fails
             raise ValueError(f"config.fusion_forget must be a scalar in (0, 1], got {forget}")
+
+
+def _check_spin_prior(config) -> None:
+    """The spin prior's mean, (3,) or (K, 3) for K modes, and its K positive weights."""
+    mean, weight = config.spin_prior_mean, config.spin_prior_weight
+    if _concrete(mean):
+        arr = np.asarray(mean)
+        if arr.shape[-1:] != (3,) or arr.ndim not in (1, 2) or arr.size == 0 or not np.all(np.isfinite(arr)):
+            raise ValueError(
+                f"config.spin_prior_mean must be 3 finite numbers [rad/s], or (K, 3) for K spin modes, got {mean}"
+            )
+        modes = 1 if arr.ndim == 1 else arr.shape[0]
+        if _concrete(weight):
+            w = np.asarray(weight)
+            if w.shape != (modes,) or not np.all(np.isfinite(w) & (w > 0)):
+                raise ValueError(
+                    f"config.spin_prior_weight must be {modes} positive finite number(s), one per spin mode, "
+                    f"got {weight}"
+                )

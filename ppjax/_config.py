@@ -8,6 +8,7 @@ import os
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 SPIN_MODES = ("rls", "state", "fixed")
@@ -36,7 +37,12 @@ class FilterConfig(eqx.Module):
       kind of spin (a launcher's setting, a player's topspin): `calibration fit` sets it to the median of the
       spins fitted on the set (docs/calibration.md). It is the prior of a track given no spin (a zero `spin`
       to `track`); a given spin is that shot's own prior, and `spin_mode="fixed"` holds the given spin.
-      Default 0.
+      Default 0. A (K, 3) array makes the prior a Gaussian sum of K spin modes (a set of several launcher
+      settings, say): the tracker runs one filter per mode, each from its own mean with `spin_prior_std`, and
+      reports their mixture, weighted by `spin_prior_weight` times how well each mode predicted the captures
+      (docs/model.md). K modes cost K filters; `calibration fit` keeps a mixture only where it predicts better
+      on the fitting trajectories.
+    - `spin_prior_weight`: (K,) prior weights of the modes (positive, normalised by their sum). Default (1,).
     - `rebound_vel_std`, `rebound_normal_std`, `rebound_spin_std`: model error of the rebound, added at each
       bounce: of the velocity along the table (each horizontal axis) [m/s], of the velocity normal to it
       [m/s], of each spin component [rad/s]. Real bounces scatter far more along the table than off it
@@ -90,7 +96,8 @@ class FilterConfig(eqx.Module):
     accel_std: Float[Array, ""] = _leaf(0.5)
     spin_std: Float[Array, ""] = _leaf(5.0)
     spin_prior_std: Float[Array, ""] = _leaf(300.0)
-    spin_prior_mean: Float[Array, "3"] = _leaf((0.0, 0.0, 0.0))
+    spin_prior_mean: Float[Array, "3"] | Float[Array, "K 3"] = _leaf((0.0, 0.0, 0.0))
+    spin_prior_weight: Float[Array, " K"] = _leaf((1.0,))
     rebound_vel_std: Float[Array, ""] = _leaf(0.05)
     rebound_normal_std: Float[Array, ""] = _leaf(0.05)
     rebound_spin_std: Float[Array, ""] = _leaf(30.0)
@@ -143,8 +150,9 @@ _DEFAULTS = FilterConfig()
 _MAY_BE_INF = ("gate", "reset_gap")
 _POSITIVE = ("meas_std", "hit_cov_scale")
 _ANY_SIGN = ("hit_cov_growth",)  # finite, of either sign
-# Leaves that are vectors (length), written as JSON lists of finite numbers.
-VECTOR_LEAVES = {"spin_prior_mean": 3}
+# Leaves that are arrays, written as JSON lists (of lists) of finite numbers: the spin prior's mean (3 numbers,
+# or K lists of 3 for a mixture) and its weights (K positive numbers, 1 for a single mean).
+VECTOR_LEAVES = ("spin_prior_mean", "spin_prior_weight")
 
 
 def _is_leaf(name: str) -> bool:
@@ -162,13 +170,7 @@ def _number(value) -> float | None:
 def _check_field(name: str, value, where: str):
     default = getattr(_DEFAULTS, name)
     if name in VECTOR_LEAVES:
-        size = VECTOR_LEAVES[name]
-        numbers = [_number(v) for v in value] if isinstance(value, list) else []
-        if len(numbers) != size or not all(v is not None and math.isfinite(v) for v in numbers):
-            raise ValueError(
-                f'{where}"filter"."{name}" must be a list of {size} finite numbers, got {value!r}'
-            )
-        return numbers
+        return _check_array(name, value, where)
     if _is_leaf(name):
         v = _number(value)
         if v is None or math.isnan(v):
@@ -200,6 +202,28 @@ def _check_field(name: str, value, where: str):
     return v
 
 
+def _finite_list(value, size: int | None = None) -> list[float] | None:
+    numbers = [_number(v) for v in value] if isinstance(value, list) else []
+    ok = numbers and all(v is not None and math.isfinite(v) for v in numbers)
+    return numbers if ok and (size is None or len(numbers) == size) else None
+
+
+def _check_array(name: str, value, where: str) -> list:
+    if name == "spin_prior_weight":
+        numbers = _finite_list(value)
+        if numbers is None or not all(v > 0 for v in numbers):
+            raise ValueError(f'{where}"filter"."{name}" must be a list of positive numbers, got {value!r}')
+        return numbers
+    rows = value if isinstance(value, list) and value and isinstance(value[0], list) else None
+    checked = [_finite_list(r, 3) for r in rows] if rows is not None else [_finite_list(value, 3)]
+    if any(r is None for r in checked):
+        raise ValueError(
+            f'{where}"filter"."{name}" must be a list of 3 finite numbers, or a list of such lists (one per '
+            f"spin mode), got {value!r}"
+        )
+    return checked if rows is not None else checked[0]
+
+
 def config_from_dict(values: object, source: str = "") -> FilterConfig:
     """`FilterConfig` from a mapping of field names (the model file's `"filter"` object); defaults where
     absent.
@@ -216,6 +240,12 @@ def config_from_dict(values: object, source: str = "") -> FilterConfig:
     # A section with one rebound level and no normal one describes an isotropic rebound error: it stays so.
     if "rebound_vel_std" in checked and "rebound_normal_std" not in checked:
         checked["rebound_normal_std"] = checked["rebound_vel_std"]
+    modes = len(checked["spin_prior_mean"]) if isinstance(checked.get("spin_prior_mean", [0])[0], list) else 1
+    weights = len(checked.get("spin_prior_weight", [1.0]))
+    if weights != modes:
+        raise ValueError(
+            f'{where}"filter"."spin_prior_weight" must hold one weight per spin mode ({modes}), got {weights}'
+        )
     try:
         return FilterConfig(**checked)
     except ValueError as err:
@@ -228,7 +258,7 @@ def config_to_dict(config: FilterConfig) -> dict:
     for name in CONFIG_NAMES:
         value = getattr(config, name)
         if name in VECTOR_LEAVES:
-            out[name] = [float(v) for v in jax.device_get(value)]
+            out[name] = np.asarray(jax.device_get(value), np.float64).tolist()
         elif _is_leaf(name):
             value = float(jax.device_get(value))
             out[name] = "inf" if math.isinf(value) else value

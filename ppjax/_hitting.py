@@ -41,7 +41,7 @@ def predict_hit(
     cov: Float[Array, "9 9"],
     t: Float[Array, ""],
     *,
-    branch: bool | str = False,
+    branch: bool | str | tuple[str, ...] = False,
 ):
     """Predict where and when the ball crosses the plane `n.p = d` along +n, from state `x` (covariance `cov`).
 

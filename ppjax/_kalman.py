@@ -34,7 +34,7 @@ def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
 
 
 def transition(
-    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool | str = False, impact: bool = True
+    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool | str | tuple[str, ...] = False, impact: bool = True
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`).
 
@@ -52,7 +52,7 @@ def transition_jacobian(
     h: Array,
     n_free: int = 9,
     *,
-    branch: bool | str = False,
+    branch: bool | str | tuple[str, ...] = False,
     impact: bool = True,
 ):
     """`(x', bounced, A)` with `A = d x' / d x[:n_free]` (9 x n_free) by `jax.jacfwd`: exact, bounce included
@@ -104,7 +104,7 @@ def rebound_noise(config: FilterConfig, dtype) -> Array:
     return jnp.diag(jnp.concatenate([jnp.zeros(3, dtype), vel, spin]))
 
 
-def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool | str = False):
+def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool | str | tuple[str, ...] = False):
     """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise).
 
     With `spin_mode="fixed"` the spin is known (zero covariance, kept so across bounces): only the 6 position
@@ -120,7 +120,7 @@ def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, bran
     return x2, symmetrize(cov2), bounced
 
 
-def predict(config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool | str = False):
+def predict(config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool | str | tuple[str, ...] = False):
     """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step (`branch`: see
     `step`).
 
@@ -141,9 +141,11 @@ def predict(config: FilterConfig, params: BallParams, x, cov, dt, *, branch: boo
 def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, ""]):
     """Measurement update with a position capture `z`, gated by chi-square; Joseph form.
 
-    **Returns:** `(x, cov, accepted, nis, loglik, dv_cov)`: `nis` is the innovation's squared Mahalanobis
-    distance, `loglik` the Gaussian log-likelihood of the innovation (0 where not accepted), `dv_cov` the
-    covariance of the velocity correction `K_v S K_v^T` (the noise of a filtered velocity change, for the RLS).
+    **Returns:** `(x, cov, accepted, nis, loglik, dv_cov, evidence)`: `nis` is the innovation's squared
+    Mahalanobis distance, `loglik` the Gaussian log-likelihood of the innovation (0 where not accepted), `dv_cov`
+    the covariance of the velocity correction `K_v S K_v^T` (the noise of a filtered velocity change, for the
+    RLS), `evidence` the log-likelihood with `nis` capped at the gate, for every used capture (0 where not
+    used): what a gated capture says against the filter, for the weights of a spin mixture.
     """
     # Outside `"state"` mode the spin is not the Kalman update's to change: the position-spin cross-covariance
     # is cleared, and the update works on the 6 x 6 position-velocity block alone (the spin's block is kept).
@@ -165,7 +167,9 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
     # (I - K H) are rank-3 corrections, a third of the dense arithmetic.
     m = p - matmul(k, p[:3, :])
     cov_new = cov.at[:n, :n].set(symmetrize(m - matmul(m[:, :3], k.T) + config.meas_std**2 * matmul(k, k.T)))
-    loglik = -0.5 * (nis + jnp.log(jnp.where(det > 0, det, 1.0)) + 3 * jnp.log(2 * jnp.pi))
+    log_norm = jnp.log(jnp.where(det > 0, det, 1.0)) + 3 * jnp.log(2 * jnp.pi)
+    loglik = -0.5 * (nis + log_norm)
+    evidence = -0.5 * (jnp.minimum(nis, config.gate) + log_norm)
     return (
         jnp.where(accepted, x_new, x),
         jnp.where(accepted, cov_new, cov),
@@ -173,6 +177,7 @@ def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, 
         nis,
         jnp.where(accepted, loglik, 0.0),
         matmul(matmul(k[3:6], s), k[3:6].T),
+        jnp.where(use, evidence, 0.0),
     )
 
 

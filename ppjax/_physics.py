@@ -266,7 +266,7 @@ def step(
     spin: Float[Array, "3"],
     dt: Float[Array, ""],
     *,
-    branch: bool | str = False,
+    branch: bool | str | tuple[str, ...] = False,
 ) -> tuple[Float[Array, "6"], Float[Array, "3"], Bool[Array, ""]]:
     """One sample step over `dt`: flight, and the rebound at the impact instant located inside the step.
 
@@ -292,7 +292,7 @@ def step(
 
 
 def joint_step(
-    params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""], *, branch: bool | str = False
+    params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""], *, branch: bool | str | tuple[str, ...] = False
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """`step` on the joint vector `[state, spin]`. Its branch takes and returns that one buffer, so no kernels of
     their own cut it into state and spin before the branch and join them after (`ekf` float64 +9-10%)."""

@@ -95,7 +95,8 @@ def _spin_prior_cov(config: FilterConfig, dtype) -> Array:
     return std**2 * jnp.eye(3, dtype=dtype)
 
 
-def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
+def _init_mode_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
+    """One filter's carry before its first capture (a spin mixture holds one per mode)."""
     zero_i = jnp.zeros((), jnp.int32)
     false = jnp.zeros((), bool)
     return _Carry(
@@ -117,6 +118,40 @@ def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
     )
 
 
+class _MixCarry(NamedTuple):
+    """The carry of a Gaussian sum over spin modes (`FilterConfig.spin_prior_mean` of shape (K, 3)): one filter
+    per mode, each started from its mode's spin, their weights, and one fusion of the mixture's hitting point."""
+
+    modes: _Carry  # every leaf with a leading axis of K (their fusion fields unused)
+    logw: Array  # (K,) log posterior weights, normalised
+    fusion: _Carry  # the fused point: h_bar, c_bar, fused, h_prev, ever_valid (the rest unused)
+
+
+# The vmapped axis of a spin mixture's modes (their steps branch together, as a batch's rows do).
+_MODES = "modes"
+
+
+def _spin_mixture(config: FilterConfig) -> bool:
+    """Whether the spin prior is a Gaussian sum (a (K, 3) `spin_prior_mean`, static by its shape); a fixed spin
+    is the given one and ignores it."""
+    return jnp.ndim(config.spin_prior_mean) == 2 and config.spin_mode != "fixed"
+
+
+def _log_prior_weights(config: FilterConfig, dtype) -> Array:
+    w = jnp.asarray(config.spin_prior_weight, dtype)
+    return jnp.log(w) - jnp.log(jnp.sum(w))
+
+
+def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry | _MixCarry:
+    """The carry before the first capture: one filter's, or a spin mixture's."""
+    base = _init_mode_carry(config, t0, w0, dtype)
+    if not _spin_mixture(config):
+        return base
+    k = config.spin_prior_mean.shape[0]
+    modes = jax.tree.map(lambda a: jnp.broadcast_to(a, (k, *a.shape)), base)
+    return _MixCarry(modes, _log_prior_weights(config, dtype), base)
+
+
 # Beyond these the state is no ball's (a runaway filter): |position| [m], |velocity| [m/s], |spin| [rad/s].
 _STATE_BOUNDS = (1e3, 1e3, 1e5)
 
@@ -128,38 +163,128 @@ def _sane(x, cov) -> Bool[Array, ""]:
     return jnp.all(jnp.abs(x) <= bound) & jnp.all(jnp.isfinite(cov))
 
 
-def _capture_step(config, params, plane, w0, with_hit, carry: _Carry, capture, branch=False):
+def _capture_step(config, params, plane, w0, with_hit, carry, capture, branch=False):
     """Process one capture `(t, z, present)`: predict, gate, update, spin, restarts, start, hitting point, fusion.
 
     `branch` (see `step`) skips the bounce's arithmetic with `lax.cond`s where no impact is possible: `True` for
-    one trajectory (the `Tracker`), the vmapped axis's name for a batch (`_run_batch`)."""
+    one trajectory (the `Tracker`), the vmapped axis's name for a batch (`_run_batch`). A spin mixture's carry
+    (`_MixCarry`) runs `_mixture_step`."""
+    if _spin_mixture(config):
+        return _mixture_step(config, params, plane, w0, with_hit, carry, capture, branch)
     t, z, present = capture
-    blank = _init_carry(config, 0.0, w0, z.dtype)
+    blank = _init_mode_carry(config, 0.0, w0, z.dtype)
     carry, sane = _sanitise(carry, blank)
     a = _filter(config, params, carry, sane, t, z, present, branch)
     s = _restart_and_start(config, params, carry, blank, a, t, z, w0, branch)
+    raw = _raw_hit(config, params, plane, a, s, with_hit, branch)
     if with_hit:
-        hit_raw, c_h, valid = predict_hit(config, params, plane, s.x, s.cov, s.t_new, branch=branch)
-        valid = valid & s.tracking & (a.accepted | s.start)
-        h_bar, c_bar, fused = fuse(
-            config.fusion_forget,
-            plane,
-            jnp.where(s.fresh, 0.0, carry.h_bar),
-            jnp.where(s.fresh, 0.0, carry.c_bar),
-            carry.fused & ~s.fresh,
-            hit_raw,
-            c_h,
-            valid,
-            h_prev=carry.h_prev,
-            lag=config.fusion_lag,
-        )
-        h_prev = jnp.where(valid, hit_raw, carry.h_prev)
-        growth = (_cov_growth(config, hit_raw, s.t_new), _cov_growth(config, h_bar, s.t_new))
+        fused_hit = _fuse_step(config, plane, carry, s.fresh, raw)
+        growth = (_cov_growth(config, raw[0], s.t_new), _cov_growth(config, fused_hit[0], s.t_new))
     else:  # Part A alone (`ekf`): no hitting point, nothing to grow
-        hit_raw, c_h, valid = jnp.zeros(4, z.dtype), jnp.zeros((4, 4), z.dtype), jnp.zeros((), bool)
-        h_bar, c_bar, fused, h_prev = carry.h_bar, carry.c_bar, carry.fused, carry.h_prev
-        growth = (1.0, 1.0)
-    return _outputs(carry, a, s, t, present, (hit_raw, c_h, valid), (h_bar, c_bar, fused, h_prev), growth)
+        fused_hit, growth = (carry.h_bar, carry.c_bar, carry.fused, carry.h_prev), (1.0, 1.0)
+    return _outputs(carry, a, s, t, present, raw, fused_hit, growth)
+
+
+def _raw_hit(config, params, plane, a: "_Filtered", s: "_Started", with_hit, branch):
+    """Part B from the state after this capture: `(H_k, c_h, valid)` (zeros, not valid, without the hit)."""
+    dtype = s.x.dtype
+    if not with_hit:
+        return jnp.zeros(4, dtype), jnp.zeros((4, 4), dtype), jnp.zeros((), bool)
+    hit_raw, c_h, valid = predict_hit(config, params, plane, s.x, s.cov, s.t_new, branch=branch)
+    return hit_raw, c_h, valid & s.tracking & (a.accepted | s.start)
+
+
+def _fuse_step(config, plane, carry: _Carry, fresh, raw):
+    """Eq. 15 with the new prediction `raw`; `fresh`: a new track, the fusion starts over."""
+    hit_raw, c_h, valid = raw
+    h_bar, c_bar, fused = fuse(
+        config.fusion_forget,
+        plane,
+        jnp.where(fresh, 0.0, carry.h_bar),
+        jnp.where(fresh, 0.0, carry.c_bar),
+        carry.fused & ~fresh,
+        hit_raw,
+        c_h,
+        valid,
+        h_prev=carry.h_prev,
+        lag=config.fusion_lag,
+    )
+    return h_bar, c_bar, fused, jnp.where(valid, hit_raw, carry.h_prev)
+
+
+def _mixture_step(config, params, plane, w0, with_hit, carry: _MixCarry, capture, branch):
+    """`_capture_step` for a Gaussian sum over spin modes (a multiple-model filter).
+
+    Each mode runs the one-filter step from its own spin prior (`spin_prior_mean[k]`, with `spin_prior_std`),
+    vmapped; its weight is the prior weight times the likelihood of the captures it used (each innovation's
+    Gaussian density, capped at the gate, so a capture one mode gates counts against it by as much as the gate
+    allows), and a mode's restart puts it back at its prior weight. What the step reports is the mixture's:
+    the weighted mean and covariance (the spread of the modes included) of the state, the spin and the
+    hitting point, and the fusion (eq. 15) of the mixture's hitting point; the gate's verdict, the NIS and the
+    counts are those of the heaviest mode."""
+    t, z, present = capture
+    mode_branch = False if branch is False else (_MODES if branch is True else (branch, _MODES))
+
+    def one_mode(mean, c: _Carry):
+        cfg = eqx.tree_at(lambda k: k.spin_prior_mean, config, mean)
+        blank = _init_mode_carry(cfg, 0.0, w0, z.dtype)
+        c, sane = _sanitise(c, blank)
+        a = _filter(cfg, params, c, sane, t, z, present, mode_branch)
+        s = _restart_and_start(cfg, params, c, blank, a, t, z, w0, mode_branch)
+        raw = _raw_hit(cfg, params, plane, a, s, with_hit, mode_branch)
+        new, out = _outputs(c, a, s, t, present, raw, (c.h_bar, c.c_bar, c.fused, c.h_prev), (1.0, 1.0))
+        return new, out, s.fresh, a.evidence, s.t_new
+
+    modes, outs, fresh, evidence, t_new = jax.vmap(one_mode, axis_name=_MODES)(
+        config.spin_prior_mean, carry.modes
+    )
+    logw = jnp.where(fresh, _log_prior_weights(config, z.dtype), carry.logw + evidence)
+    logw = logw - jax.nn.logsumexp(logw)
+    w = jnp.exp(logw)
+    filtered = jnp.any(outs.filtered)
+    state, state_cov = _moments(w, outs.state, outs.state_cov, outs.filtered)
+    spin, spin_cov = _moments(w, outs.spin, outs.spin_cov, outs.filtered)
+    hit_raw, c_h = _moments(w, outs.hit_raw, outs.hit_raw_cov, outs.hit_raw_valid)
+    raw = (hit_raw, c_h, jnp.any(outs.hit_raw_valid))
+    f = carry.fusion
+    t_now = jnp.max(t_new)
+    if with_hit:
+        h_bar, c_bar, fused, h_prev = _fuse_step(config, plane, f, jnp.any(fresh), raw)
+        growth = (_cov_growth(config, hit_raw, t_now), _cov_growth(config, h_bar, t_now))
+    else:
+        (h_bar, c_bar, fused, h_prev), growth = (f.h_bar, f.c_bar, f.fused, f.h_prev), (1.0, 1.0)
+    best = jnp.argmax(logw)
+    dtype = z.dtype
+    loglik = jnp.where(jnp.any(outs.accepted), jax.nn.logsumexp(carry.logw + evidence), 0.0)
+    out = Step(
+        state=jnp.where(filtered, state, jnp.zeros(6, dtype)),
+        state_cov=jnp.where(filtered, state_cov, jnp.eye(6, dtype=dtype)),
+        spin=spin,
+        spin_cov=spin_cov,
+        filtered=filtered,
+        accepted=outs.accepted[best],
+        nis=outs.nis[best],
+        loglik=loglik,
+        hit_raw=hit_raw,
+        hit_raw_cov=c_h * growth[0],
+        hit_raw_valid=raw[2],
+        hit=h_bar,
+        hit_cov=c_bar * growth[1],
+        hit_valid=fused,
+    )
+    fusion = f._replace(h_bar=h_bar, c_bar=c_bar, fused=fused, h_prev=h_prev, ever_valid=f.ever_valid | raw[2])
+    return _MixCarry(modes, logw, fusion), out
+
+
+def _moments(w, means, covs, mask):
+    """The mean and covariance of a Gaussian sum over the modes where `mask` (all of them where none is), with
+    weights `w` renormalised over those."""
+    w = jnp.where(jnp.any(mask), jnp.where(mask, w, 0.0), w)
+    w = w / jnp.sum(w)
+    mean = jnp.einsum("k,k...->...", w, means)
+    d = means - mean[None]
+    cov = jnp.einsum("k,kij->ij", w, covs + d[:, :, None] * d[:, None, :])
+    return mean, cov
 
 
 # The exponent of the covariance's growth stays within +-this (float32 keeps the factor finite).
@@ -197,6 +322,7 @@ class _Filtered(NamedTuple):
     rejected: Array
     nis: Array
     loglik: Array
+    evidence: Array  # the innovation's log-likelihood, capped at the gate (`update`)
 
 
 def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filtered:
@@ -215,7 +341,7 @@ def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filt
     dt_go = jnp.where(advance, dt, 0.0)
     x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go, branch=branch)
     use = advance & measured
-    x, cov, accepted, nis, loglik, dv_cov = update(config, x, cov, z, use)
+    x, cov, accepted, nis, loglik, dv_cov, evidence = update(config, x, cov, z, use)
     # Spin by RLS on the filtered velocities; across a bounce the prediction has already mapped the spin and its
     # covariance through the rebound (eq. 6), and the regression skips that interval.
     if config.spin_mode == "rls":
@@ -238,6 +364,7 @@ def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filt
         use & ~accepted,
         nis,
         loglik,
+        evidence,
     )
 
 
@@ -345,7 +472,17 @@ def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hi
     return new, out
 
 
-def _status(carry: _Carry) -> Int[Array, ""]:
+def _final(carry: _Carry | _MixCarry) -> _Carry:
+    """The carry the status and counts come from: a mixture's heaviest mode, with the mixture's crossing."""
+    if not isinstance(carry, _MixCarry):
+        return carry
+    best = jnp.argmax(carry.logw)
+    mode = jax.tree.map(lambda a: a[best], carry.modes)
+    return mode._replace(ever_valid=carry.fusion.ever_valid)
+
+
+def _status(carry: _Carry | _MixCarry) -> Int[Array, ""]:
+    carry = _final(carry)
     started = carry.counts[0] > 0
     status = jnp.where(carry.ever_valid, OK, NO_CROSSING)
     status = jnp.where(carry.diverged & ~carry.ever_valid, DIVERGED, status)
@@ -380,7 +517,7 @@ def _run_batch_impl(config, params, plane, spin0, t, pos, mask, with_hit, block:
             return c, out._replace(**unused)
 
         carry, out = lax.scan(step, carry, (t, pos, mask))
-        return out, _status(carry), carry.counts
+        return out, _status(carry), _final(carry).counts
 
     rows = (plane, spin0, t, pos, mask)
     n = t.shape[0]
@@ -634,6 +771,15 @@ def _compile_tracker_step(model, key, dtype) -> _TrackerStep:
     return _TrackerStep(compiled["step"], compiled["init"], flat_model, flat_carry, flat_out)
 
 
+def _shift_clock(c: _Carry | _MixCarry, shift) -> _Carry | _MixCarry:
+    """The carry with every time it holds moved back by `shift` [s] (`Tracker._reanchor`)."""
+    if isinstance(c, _MixCarry):
+        return c._replace(modes=_shift_clock(c.modes, shift), fusion=_shift_clock(c.fusion, shift))
+    h_bar = c.h_bar.at[..., 3].add(jnp.where(c.fused, -shift, 0.0))
+    h_prev = c.h_prev.at[..., 3].add(jnp.where(c.fused, -shift, 0.0))
+    return c._replace(t=c.t - shift, t_seen=c.t_seen - shift, buf_t=c.buf_t - shift, h_bar=h_bar, h_prev=h_prev)
+
+
 class Tracker:
     """Streaming tracker for robot code: one capture in, the updated fused prediction out.
 
@@ -683,11 +829,11 @@ class Tracker:
     REANCHOR_S = 10.0  # [s] the relative clock's origin moves up once it lies this far behind a capture
 
     @property
-    def _carry(self) -> _Carry:
+    def _carry(self) -> _Carry | _MixCarry:
         return self._compiled.carry.unpack(self._carry_vec)
 
     @_carry.setter
-    def _carry(self, carry: _Carry) -> None:
+    def _carry(self, carry: _Carry | _MixCarry) -> None:
         self._carry_vec = self._compiled.carry.pack(carry)
 
     def reset(self) -> None:
@@ -698,12 +844,7 @@ class Tracker:
     def _reanchor(self, t: float) -> None:
         """Move the relative clock's origin to `t`: every time the carry holds moves back by as much."""
         shift = jnp.asarray(t - self._t0, self.dtype)
-        c = self._carry
-        h_bar = c.h_bar.at[3].add(jnp.where(c.fused, -shift, 0.0))
-        h_prev = c.h_prev.at[3].add(jnp.where(c.fused, -shift, 0.0))
-        self._carry = c._replace(
-            t=c.t - shift, t_seen=c.t_seen - shift, buf_t=c.buf_t - shift, h_bar=h_bar, h_prev=h_prev
-        )
+        self._carry = _shift_clock(self._carry, shift)
         self._t0 = t
 
     def update(self, t: ArrayLike, pos: ArrayLike, present: bool = True) -> Prediction:

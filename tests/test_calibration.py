@@ -605,3 +605,70 @@ def test_spin_prior_is_the_median_spin_in_the_travel_frame():
     tight = measure_spin_prior(states, spins, prior_std=5.0)  # a prior spread below the median's error
     assert 0 < tight.mean[0] < 0.5 * prior.mean[0]
     assert measure_spin_prior(states[: MIN_TRAJECTORIES - 1], spins[: MIN_TRAJECTORIES - 1], 300.0) is None
+    assert prior.modes is None  # one cluster: no spin modes
+
+
+def test_spin_modes_recover_a_launchers_settings():
+    """Fitted spins from three launcher settings (backspin, none, topspin: 40, 25 and 15 shots, each spread 15
+    rad/s): three modes at the settings' medians with their shares, the within-mode std from the spread
+    (times `MODE_STD_FACTOR`, at least `MIN_MODE_STD`); one setting alone gives none."""
+    from calibration._spin_prior import MIN_MODE_STD, MODE_STD_FACTOR, spin_modes
+
+    rng = np.random.default_rng(5)
+    settings = np.array([[-450.0, -20.0], [-40.0, 20.0], [330.0, -10.0]])
+    sizes = (40, 25, 15)
+    comps = np.concatenate([rng.normal(c, 15.0, (k, 2)) for c, k in zip(settings, sizes)])
+    modes = spin_modes(comps, prior_std=300.0)
+    assert modes is not None and len(modes.means) == 3
+    np.testing.assert_allclose(modes.weights, np.array(sizes) / sum(sizes))  # largest first
+    np.testing.assert_allclose(np.array(modes.means)[:, :2], settings, atol=3 * 1.2533 * 15.0 / np.sqrt(15))
+    assert all(m[2] == 0.0 for m in modes.means)
+    assert modes.std == pytest.approx(max(MIN_MODE_STD, MODE_STD_FACTOR * 15.0), rel=0.25)
+    assert np.argmin(modes.bic) == 2
+    assert spin_modes(rng.normal(settings[0], 15.0, (60, 2)), prior_std=300.0) is None
+
+
+def _spin_setting_shots(topspins, seed):
+    """Shots along +x over the default table, one per topspin [rad/s] (about +y), 200 Hz with 2 mm noise, up to
+    just past the plane x = 0.2 m (in flight: they come down to the table beyond it)."""
+    params = ppjax.BallParams()
+    rng = np.random.default_rng(seed)
+    times = np.arange(0.0, 0.6, 0.005)
+    t, pos, mask = [], [], []
+    with jax.enable_x64(True):
+        for top in topspins:
+            state0 = [-1.6, rng.uniform(-0.3, 0.3), 0.3, rng.uniform(4.5, 5.5), rng.uniform(-0.3, 0.3), 2.0]
+            spin0 = [rng.normal(0.0, 15.0), top + rng.normal(0.0, 15.0), rng.normal(0.0, 15.0)]
+            states, _ = ppjax.simulate(params, np.array(state0), np.array(spin0), times)
+            states = np.asarray(states)
+            keep = np.cumsum(states[:, 0] > 0.2) <= 2  # two captures past the plane, for its crossing
+            t.append(times)
+            pos.append(states[:, :3] + rng.normal(0.0, 0.002, (len(times), 3)))
+            mask.append(keep)
+    names = [f"shot{i}" for i in range(len(topspins))]
+    return ppjax.Trajectories(np.array(t), np.array(pos), np.array(mask), names)
+
+
+@pytest.mark.slow  # two filter programs (one and two spin modes) on 40 shots
+def test_spin_modes_are_chosen_where_the_shots_have_two_settings():
+    """Half the shots with 350 rad/s of topspin, half with as much backspin: two spin modes at the settings
+    predict the hitting point far better than the single mean between them, so `choose_spin_prior` takes
+    them; where every shot is topspin, the same modes gain nothing over the setting's own mean, and the
+    single mean stays."""
+    from calibration._spin_prior import SpinModes, choose_spin_prior
+
+    params, plane = ppjax.BallParams(), np.array([1.0, 0.0, 0.0, 0.2])
+    modes = SpinModes(((350.0, 0.0, 0.0), (-350.0, 0.0, 0.0)), (0.5, 0.5), 50.0, ())
+    two = _spin_setting_shots([350.0, -350.0] * 20, seed=0)
+    config, choice = choose_spin_prior(params, ppjax.FilterConfig(), modes, two, plane)
+    assert choice.chosen and choice.support >= 0.9 and choice.n_trajectories == 40
+    # 0.2-0.3 s ahead the single mean (no spin) errs by the settings' curvature; 0.4 s ahead is the shots'
+    # first few captures, which do not tell the settings apart yet.
+    mid = [r for c, r in zip(choice.lead_times, choice.ratios) if 0.2 - 1e-9 <= c <= 0.3 + 1e-9]
+    assert len(mid) == 3 and max(mid) < 0.7
+    np.testing.assert_allclose(np.asarray(config.spin_prior_mean), np.array(modes.means))
+    assert float(config.spin_prior_std) == 50.0
+    one = _spin_setting_shots([350.0] * 40, seed=1)
+    own = ppjax.FilterConfig(spin_prior_mean=(350.0, 0.0, 0.0), spin_prior_std=50.0)
+    config, choice = choose_spin_prior(params, own, modes, one, plane)
+    assert not choice.chosen and np.asarray(config.spin_prior_mean).shape == (3,)

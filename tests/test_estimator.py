@@ -552,3 +552,109 @@ def test_hit_covariance_through_a_bounce_against_fine_steps(dtype, x0, t_cross, 
     split = err(_cov_steps(2, t_cross, jnp.asarray(t_impact, dtype)))
     equal = err(jnp.full(3, t_cross / 3))
     assert split < 0.03 and equal > 2 * split, (split, equal)
+
+
+# A two-mode spin prior (topspin, sidespin, axial in the travel frame [rad/s]) and its prior weights.
+MODES = np.array([[-300.0, 0.0, 0.0], [250.0, 40.0, 0.0]])
+MODE_WEIGHTS = np.array([1.0, 3.0])
+MODE_STD = 100.0
+
+
+@pytest.fixture(scope="module")
+def mixture_runs(shots):
+    """`track` with the two-mode prior, and with each mode's mean alone (the single-mean program, its leaves
+    changed: no new compile)."""
+    mixed = _run(shots, "state", np.float64, spin_prior_mean=MODES, spin_prior_weight=MODE_WEIGHTS,
+                 spin_prior_std=MODE_STD)
+    singles = [_run(shots, "state", np.float64, spin_prior_mean=m, spin_prior_std=MODE_STD) for m in MODES]
+    return mixed, singles
+
+
+def _mixture_reference(singles, rows):
+    """NumPy reference of the Gaussian sum from the single-mean runs: weights prior x the product of the used
+    captures' likelihoods (`loglik`; the rows have no gated capture and no restart), then the weighted mean and
+    covariance, the spread of the modes included."""
+    loglik = np.stack([np.asarray(s.steps.loglik)[rows] for s in singles])  # (K, R, T)
+    logw = np.log(MODE_WEIGHTS / MODE_WEIGHTS.sum())[:, None, None] + np.cumsum(loglik, axis=-1)
+    w = np.exp(logw - logw.max(0))
+    w /= w.sum(0)
+
+    def moments(mean_name, cov_name, mask_name):
+        means = np.stack([np.asarray(getattr(s.steps, mean_name))[rows] for s in singles])
+        covs = np.stack([np.asarray(getattr(s.steps, cov_name))[rows] for s in singles])
+        mask = np.stack([np.asarray(getattr(s.steps, mask_name))[rows] for s in singles])
+        wm = np.where(mask.any(0), w * mask, w)
+        wm = wm / wm.sum(0)
+        mean = np.einsum("krt,krti->rti", wm, means)
+        d = means - mean
+        cov = np.einsum("krt,krtij->rtij", wm, covs + d[..., :, None] * d[..., None, :])
+        return mean, cov, mask.any(0)
+
+    return w, moments
+
+
+def test_spin_mixture_is_the_weighted_sum_of_its_modes(shots, mixture_runs):
+    """The mixture against an independent reference built from one run per mode: each mode's filter is the
+    single-mean filter; the reported state, spin and hitting point (with its covariance) are their Gaussian
+    sum under the posterior weights; the fused point is eq. 15 over the mixture's hitting points."""
+    from test_fusion import _fuse_numpy
+
+    mixed, singles = mixture_runs
+    clean = np.flatnonzero(
+        (np.asarray(singles[0].n_rejected) == 0) & (np.asarray(singles[1].n_rejected) == 0)
+        & (np.asarray(singles[0].n_restarts) == 0) & (np.asarray(singles[1].n_restarts) == 0)
+    )
+    assert clean.size >= N // 2
+    w, moments = _mixture_reference(singles, clean)
+    steps = mixed.steps
+    for mean_name, cov_name, mask_name, tol in (
+        ("state", "state_cov", "filtered", 1e-7),
+        ("spin", "spin_cov", "filtered", 1e-4),
+        ("hit_raw", "hit_raw_cov", "hit_raw_valid", 1e-7),
+    ):
+        mean, cov, mask = moments(mean_name, cov_name, mask_name)
+        got = np.asarray(getattr(steps, mean_name))[clean]
+        sel = mask & np.asarray(getattr(steps, mask_name))[clean]
+        np.testing.assert_array_equal(np.asarray(getattr(steps, mask_name))[clean], mask)
+        np.testing.assert_allclose(got[sel], mean[sel], rtol=1e-7, atol=tol)
+        got_cov = np.asarray(getattr(steps, cov_name))[clean]
+        np.testing.assert_allclose(got_cov[sel], cov[sel], rtol=1e-6, atol=tol**2)
+    # The data decide: the weights move far from the prior's (0.25, 0.75) on most balls.
+    assert np.median(np.abs(w[0, :, -1] - 0.25)) > 0.2
+    hit, hit_cov, valid = moments("hit_raw", "hit_raw_cov", "hit_raw_valid")
+    planes = np.broadcast_to(np.asarray(shots.plane), (N, 4))
+    for r, row in enumerate(clean[:3]):
+        want_h, want_c = _fuse_numpy(0.9, planes[row], hit[r], hit_cov[r], valid[r], lag=0.0)
+        fused = np.asarray(steps.hit_valid[row])
+        np.testing.assert_allclose(np.asarray(steps.hit[row])[fused], want_h[fused], atol=1e-7)
+        np.testing.assert_allclose(np.asarray(steps.hit_cov[row])[fused], want_c[fused], rtol=1e-6, atol=1e-14)
+    assert np.all(np.asarray(mixed.status)[clean] == 0)
+
+
+def test_one_mode_and_identical_modes_are_the_single_prior(shots, mixture_runs):
+    """A (1, 3) mean, and K copies of one mean with any weights, give the single-mean filter's numbers (the
+    mixture of identical modes is that mode: its weights never move)."""
+    _, singles = mixture_runs
+    same = _run(shots, "state", np.float64, spin_prior_mean=np.stack([MODES[1]] * 2),
+                spin_prior_weight=MODE_WEIGHTS, spin_prior_std=MODE_STD)
+    for field in ("hit", "hit_cov", "hit_raw", "state", "spin", "loglik"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(same.steps, field)), np.asarray(getattr(singles[1].steps, field)),
+            rtol=1e-9, atol=1e-9,
+        )
+    np.testing.assert_array_equal(np.asarray(same.status), np.asarray(singles[1].status))
+    np.testing.assert_array_equal(np.asarray(same.n_used), np.asarray(singles[1].n_used))
+
+
+def test_tracker_streams_the_spin_mixture_as_track_does(shots, mixture_runs):
+    mixed, _ = mixture_runs
+    tr = shots.select(np.arange(2))
+    cfg = ppjax.FilterConfig(spin_prior_mean=MODES, spin_prior_weight=MODE_WEIGHTS, spin_prior_std=MODE_STD)
+    tracker = ppjax.Tracker(ppjax.BallParams(), tr.plane, config=cfg)
+    for i in range(2):
+        tracker.reset()
+        for j in np.flatnonzero(tr.mask[i]):
+            pred = tracker.update(tr.t[i, j], tr.pos[i, j])
+            assert bool(pred.valid) == bool(mixed.steps.hit_valid[i, j])
+            np.testing.assert_allclose(pred.hit, np.asarray(mixed.steps.hit[i, j]), rtol=1e-9, atol=1e-9)
+        assert tracker.status == "ok"

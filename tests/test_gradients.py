@@ -3,7 +3,8 @@
 The loss is a fixed random weighting of the fused hitting point and its covariance at each trajectory's last
 valid step. Reverse mode (`jax.grad`, one jitted `value_and_grad`) is compared with central differences of
 the same jitted loss, with respect to every `BallParams` coefficient, every `FilterConfig` noise level (and
-the fusion's forgetting factor, the hit covariance's scale and growth, the spin prior mean) and the captures.
+the fusion's forgetting factor, the hit covariance's scale and growth, the spin prior mean, a spin mixture's
+modes and weights) and the captures.
 
 Where an event is located (the bounce inside its step, the crossing of the plane), the derivative is the
 implicit-function one at the located time (`solve_event_time`): exact at convergence, while the located time
@@ -154,6 +155,42 @@ def test_grad_of_fused_hit_matches_finite_differences(problem):
         fd[f"u{j}"] = np.asarray(_central(lambda s, u=u: value(params, config, pos + s * u), 0.0, 1e-7))
     _check_group("captures", ad, fd)
     assert np.any(np.asarray(g_pos) != 0)
+
+
+@pytest.mark.slow  # another program of the whole filter: one filter per spin mode
+def test_grad_through_the_spin_mixture_matches_finite_differences(problem):
+    """A two-mode spin prior: the gradients in each mode's mean, the prior weights and std, a noise level, a
+    coefficient and the captures, through the mixture's weights (the innovations' likelihoods) and moments."""
+    value, grad, params, config, pos = problem
+    modes = np.array([[-250.0, 30.0, 10.0], [200.0, -20.0, 0.0]])
+    weights = np.array([0.4, 0.6])
+    at = _with(
+        config,
+        {
+            "spin_prior_mean": jnp.asarray(modes),
+            "spin_prior_weight": jnp.asarray(weights),
+            "spin_prior_std": jnp.asarray(120.0),
+        },
+    )
+    g_params, g_at, g_pos = grad(params, at, pos)
+    for name, x0, eps in (("spin_prior_mean", modes, 1e-3), ("spin_prior_weight", weights, 1e-6)):
+        fd = np.zeros_like(x0)
+        for i in np.ndindex(x0.shape):
+            f = lambda s, i=i, name=name, x0=x0: value(  # noqa: E731
+                params, _with(at, {name: jnp.asarray(x0).at[i].set(s)}), pos
+            )
+            fd[i] = _central(f, x0[i], eps)
+        _check_group(name, {"g": np.asarray(getattr(g_at, name))}, {"g": fd})
+    for name in ("spin_prior_std", "meas_std"):
+        v = float(getattr(at, name))
+        f = lambda x, name=name: value(params, _with(at, {name: jnp.asarray(x)}), pos)  # noqa: E731
+        _check_group(name, {"g": np.asarray(getattr(g_at, name))}, {"g": np.asarray(_central(f, v, 1e-6 * v))})
+    f = lambda x: value(_with(params, {"k_d": jnp.asarray(x)}), at, pos)  # noqa: E731
+    k_d = float(params.k_d)
+    _check_group("k_d", {"g": np.asarray(g_params.k_d)}, {"g": np.asarray(_central(f, k_d, 1e-6 * k_d))})
+    u = jnp.asarray(np.random.default_rng(2).normal(size=pos.shape))
+    fd_u = _central(lambda s: value(params, at, pos + s * u), 0.0, 1e-7)
+    _check_group("captures", {"u": np.asarray(jnp.vdot(g_pos, u))}, {"u": np.asarray(fd_u)})
 
 
 @pytest.fixture(scope="module")

@@ -45,6 +45,37 @@ def test_round_trip_with_filter_section(tmp_path):
     assert float(_cli._params(str(path)).k_d) == pytest.approx(0.121)
 
 
+def test_round_trip_with_spin_modes(tmp_path):
+    """A Gaussian-sum spin prior: (K, 3) means as K JSON lists, K weights; the file's arrays come back."""
+    modes = [[-470.0, -20.0, 0.0], [-35.0, 20.0, 0.0], [340.0, -12.0, 0.0]]
+    config = ppjax.FilterConfig(spin_prior_mean=modes, spin_prior_weight=(0.2, 0.5, 0.3), spin_prior_std=50.0)
+    path = tmp_path / "modes.json"
+    ppjax.save_params(ppjax.BallParams().astype(np.float64), path, config=config.astype(np.float64))
+    raw = json.loads(path.read_text())["filter"]
+    assert raw["spin_prior_mean"] == modes and raw["spin_prior_weight"] == [0.2, 0.5, 0.3]
+    cfg = ppjax.load_config(path)
+    np.testing.assert_allclose(np.asarray(cfg.spin_prior_mean), modes)
+    np.testing.assert_allclose(np.asarray(cfg.spin_prior_weight), [0.2, 0.5, 0.3])
+    # A file with a single mean writes one weight, and reads back as before.
+    ppjax.save_params(ppjax.BallParams().astype(np.float64), path, config=ppjax.FilterConfig().astype(np.float64))
+    assert json.loads(path.read_text())["filter"]["spin_prior_weight"] == [1.0]
+
+
+@pytest.mark.parametrize(
+    "fields, match",
+    [
+        ({"spin_prior_mean": np.zeros((2, 2))}, "spin_prior_mean must be 3 finite numbers .* or \\(K, 3\\)"),
+        ({"spin_prior_mean": np.zeros((2, 3))}, "spin_prior_weight must be 2 positive finite number"),
+        ({"spin_prior_mean": np.zeros((2, 3)), "spin_prior_weight": (1.0, -1.0)}, "spin_prior_weight must be 2"),
+        ({"spin_prior_weight": (1.0, 1.0)}, "spin_prior_weight must be 1 positive finite number"),
+    ],
+)
+def test_bad_spin_modes_are_refused_before_tracking(fields, match):
+    config = ppjax.FilterConfig(**fields)
+    with pytest.raises(ValueError, match=match):
+        ppjax.Tracker(ppjax.BallParams(), [1.0, 0.0, 0.0, 1.67], config=config)
+
+
 def test_flat_file_without_filter_gives_default_config(tmp_path):
     path = tmp_path / "old.json"
     path.write_text(json.dumps({"k_d": 0.129, "e_z": 0.91}))
@@ -84,6 +115,13 @@ def test_flat_file_without_filter_gives_default_config(tmp_path):
         ({"spin_prior_mean": [100.0, 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         ({"spin_prior_mean": 100.0}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         ({"spin_prior_mean": [1.0, "inf", 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
+        ({"spin_prior_mean": [[1.0, 2.0, 0.0], [1.0, 2.0]]}, '"filter"."spin_prior_mean" must be a list of 3'),
+        ({"spin_prior_mean": [[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]]}, "one weight per spin mode \\(2\\), got 1"),
+        ({"spin_prior_weight": [1.0, 1.0]}, "one weight per spin mode \\(1\\), got 2"),
+        (
+            {"spin_prior_mean": [[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]], "spin_prior_weight": [1.0, 0.0]},
+            '"filter"."spin_prior_weight" must be a list of positive numbers',
+        ),
         ([1, 2], '"filter" must be a JSON object'),
     ],
 )
