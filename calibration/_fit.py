@@ -184,7 +184,9 @@ class FitResult:
         these."""
         if self.filter_config0 is None:
             return None
-        return dataclasses.replace(self.filter_config0, **{**self.measured_filter(), **self.coefficients_tuning})
+        return dataclasses.replace(
+            self.filter_config0, **{**self.measured_filter(), **self.coefficients_tuning}
+        )
 
     def save(self, path: str | os.PathLike, *, force: bool = False) -> str:
         """Write the model file: `BallParams` and the filter settings (`ppjax.load_params`, `ppjax.load_config`).

@@ -64,8 +64,12 @@ class SpinModes:
         return [f"spin modes (topspin, sidespin) [rad/s]: {modes}; within-mode std {self.std:.0f} rad/s"]
 
     def to_json(self) -> dict:
-        return {"means": [list(m) for m in self.means], "weights": list(self.weights), "std": self.std,
-                "bic": list(self.bic)}
+        return {
+            "means": [list(m) for m in self.means],
+            "weights": list(self.weights),
+            "std": self.std,
+            "bic": list(self.bic),
+        }
 
 
 @dataclasses.dataclass
@@ -139,7 +143,9 @@ def _kmeans(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
             centres = np.vstack([centres, x[rng.choice(len(x), p=d2 / d2.sum())]])
         for _ in range(100):
             labels = ((x[:, None] - centres[None]) ** 2).sum(-1).argmin(1)
-            new = np.array([np.median(x[labels == j], 0) if (labels == j).any() else centres[j] for j in range(k)])
+            new = np.array(
+                [np.median(x[labels == j], 0) if (labels == j).any() else centres[j] for j in range(k)]
+            )
             if np.allclose(new, centres):
                 break
             centres = new

@@ -228,7 +228,13 @@ def _with_fusion(res, traj, plane, fusion: str, say):
         res.params, res.filter_config, traj, plane, say, "the fitted file", modes
     )
     config, fusion_c, scale_c, res.coefficients_spin_choice = _tune(
-        res.params, res.coefficients_config, traj, plane, say, "the fitted coefficients, starting filter", modes
+        res.params,
+        res.coefficients_config,
+        traj,
+        plane,
+        say,
+        "the fitted coefficients, starting filter",
+        modes,
     )
     res.coefficients_tuning = {n: getattr(config, n) for n in _TUNED}
     res.coefficients_choices = (fusion_c, scale_c)

@@ -34,7 +34,12 @@ def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
 
 
 def transition(
-    params: BallParams, x: Float[Array, "9"], h: Array, *, branch: bool | str | tuple[str, ...] = False, impact: bool = True
+    params: BallParams,
+    x: Float[Array, "9"],
+    h: Array,
+    *,
+    branch: bool | str | tuple[str, ...] = False,
+    impact: bool = True,
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`).
 
@@ -104,7 +109,9 @@ def rebound_noise(config: FilterConfig, dtype) -> Array:
     return jnp.diag(jnp.concatenate([jnp.zeros(3, dtype), vel, spin]))
 
 
-def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool | str | tuple[str, ...] = False):
+def covariance_step(
+    config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool | str | tuple[str, ...] = False
+):
     """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise).
 
     With `spin_mode="fixed"` the spin is known (zero covariance, kept so across bounces): only the 6 position
@@ -120,7 +127,9 @@ def covariance_step(config: FilterConfig, params: BallParams, x, cov, h, *, bran
     return x2, symmetrize(cov2), bounced
 
 
-def predict(config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool | str | tuple[str, ...] = False):
+def predict(
+    config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool | str | tuple[str, ...] = False
+):
     """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step (`branch`: see
     `step`).
 

@@ -292,7 +292,11 @@ def step(
 
 
 def joint_step(
-    params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""], *, branch: bool | str | tuple[str, ...] = False
+    params: BallParams,
+    x: Float[Array, "9"],
+    dt: Float[Array, ""],
+    *,
+    branch: bool | str | tuple[str, ...] = False,
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """`step` on the joint vector `[state, spin]`. Its branch takes and returns that one buffer, so no kernels of
     their own cut it into state and spin before the branch and join them after (`ekf` float64 +9-10%)."""

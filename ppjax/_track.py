@@ -272,7 +272,9 @@ def _mixture_step(config, params, plane, w0, with_hit, carry: _MixCarry, capture
         hit_cov=c_bar * growth[1],
         hit_valid=fused,
     )
-    fusion = f._replace(h_bar=h_bar, c_bar=c_bar, fused=fused, h_prev=h_prev, ever_valid=f.ever_valid | raw[2])
+    fusion = f._replace(
+        h_bar=h_bar, c_bar=c_bar, fused=fused, h_prev=h_prev, ever_valid=f.ever_valid | raw[2]
+    )
     return _MixCarry(modes, logw, fusion), out
 
 
@@ -718,7 +720,7 @@ class _TrackerStep(NamedTuple):
     out: _Flat
 
 
-_TRACKER_STEPS: dict = {}  # (dtype, tree structure of params, config, plane, spin) -> _TrackerStep
+_TRACKER_STEPS: dict = {}  # (dtype, tree structure and leaf shapes of params, config, plane, spin) -> _TrackerStep
 _status_jit = jax.jit(_status)  # a handful of ops: eagerly, ~10 ms a call
 
 
@@ -728,7 +730,9 @@ def _tracker_step(params, config, plane, spin, dtype) -> _TrackerStep:
     Compiled ahead of time, once per process; where the persistent compilation cache is on, the compiled
     programs are also kept on disk whole (`_aot`), so a new process loads them without tracing anything."""
     model = (params, config, plane, spin)
-    key = (np.dtype(dtype).name, jax.tree.structure(model))
+    # The leaves' shapes too: a spin mixture's (K, 3) mean has the tree of a single (3,) one.
+    shapes = tuple(np.shape(leaf) for leaf in jax.tree.leaves(model))
+    key = (np.dtype(dtype).name, jax.tree.structure(model), shapes)
     if key not in _TRACKER_STEPS:
         stored = _aot.load("tracker", key)
         if stored is not None:
@@ -777,7 +781,9 @@ def _shift_clock(c: _Carry | _MixCarry, shift) -> _Carry | _MixCarry:
         return c._replace(modes=_shift_clock(c.modes, shift), fusion=_shift_clock(c.fusion, shift))
     h_bar = c.h_bar.at[..., 3].add(jnp.where(c.fused, -shift, 0.0))
     h_prev = c.h_prev.at[..., 3].add(jnp.where(c.fused, -shift, 0.0))
-    return c._replace(t=c.t - shift, t_seen=c.t_seen - shift, buf_t=c.buf_t - shift, h_bar=h_bar, h_prev=h_prev)
+    return c._replace(
+        t=c.t - shift, t_seen=c.t_seen - shift, buf_t=c.buf_t - shift, h_bar=h_bar, h_prev=h_prev
+    )
 
 
 class Tracker:

@@ -564,8 +564,14 @@ MODE_STD = 100.0
 def mixture_runs(shots):
     """`track` with the two-mode prior, and with each mode's mean alone (the single-mean program, its leaves
     changed: no new compile)."""
-    mixed = _run(shots, "state", np.float64, spin_prior_mean=MODES, spin_prior_weight=MODE_WEIGHTS,
-                 spin_prior_std=MODE_STD)
+    mixed = _run(
+        shots,
+        "state",
+        np.float64,
+        spin_prior_mean=MODES,
+        spin_prior_weight=MODE_WEIGHTS,
+        spin_prior_std=MODE_STD,
+    )
     singles = [_run(shots, "state", np.float64, spin_prior_mean=m, spin_prior_std=MODE_STD) for m in MODES]
     return mixed, singles
 
@@ -601,8 +607,10 @@ def test_spin_mixture_is_the_weighted_sum_of_its_modes(shots, mixture_runs):
 
     mixed, singles = mixture_runs
     clean = np.flatnonzero(
-        (np.asarray(singles[0].n_rejected) == 0) & (np.asarray(singles[1].n_rejected) == 0)
-        & (np.asarray(singles[0].n_restarts) == 0) & (np.asarray(singles[1].n_restarts) == 0)
+        (np.asarray(singles[0].n_rejected) == 0)
+        & (np.asarray(singles[1].n_rejected) == 0)
+        & (np.asarray(singles[0].n_restarts) == 0)
+        & (np.asarray(singles[1].n_restarts) == 0)
     )
     assert clean.size >= N // 2
     w, moments = _mixture_reference(singles, clean)
@@ -627,7 +635,9 @@ def test_spin_mixture_is_the_weighted_sum_of_its_modes(shots, mixture_runs):
         want_h, want_c = _fuse_numpy(0.9, planes[row], hit[r], hit_cov[r], valid[r], lag=0.0)
         fused = np.asarray(steps.hit_valid[row])
         np.testing.assert_allclose(np.asarray(steps.hit[row])[fused], want_h[fused], atol=1e-7)
-        np.testing.assert_allclose(np.asarray(steps.hit_cov[row])[fused], want_c[fused], rtol=1e-6, atol=1e-14)
+        np.testing.assert_allclose(
+            np.asarray(steps.hit_cov[row])[fused], want_c[fused], rtol=1e-6, atol=1e-14
+        )
     assert np.all(np.asarray(mixed.status)[clean] == 0)
 
 
@@ -635,21 +645,35 @@ def test_one_mode_and_identical_modes_are_the_single_prior(shots, mixture_runs):
     """A (1, 3) mean, and K copies of one mean with any weights, give the single-mean filter's numbers (the
     mixture of identical modes is that mode: its weights never move)."""
     _, singles = mixture_runs
-    same = _run(shots, "state", np.float64, spin_prior_mean=np.stack([MODES[1]] * 2),
-                spin_prior_weight=MODE_WEIGHTS, spin_prior_std=MODE_STD)
+    same = _run(
+        shots,
+        "state",
+        np.float64,
+        spin_prior_mean=np.stack([MODES[1]] * 2),
+        spin_prior_weight=MODE_WEIGHTS,
+        spin_prior_std=MODE_STD,
+    )
     for field in ("hit", "hit_cov", "hit_raw", "state", "spin", "loglik"):
         np.testing.assert_allclose(
-            np.asarray(getattr(same.steps, field)), np.asarray(getattr(singles[1].steps, field)),
-            rtol=1e-9, atol=1e-9,
+            np.asarray(getattr(same.steps, field)),
+            np.asarray(getattr(singles[1].steps, field)),
+            rtol=1e-9,
+            atol=1e-9,
         )
     np.testing.assert_array_equal(np.asarray(same.status), np.asarray(singles[1].status))
     np.testing.assert_array_equal(np.asarray(same.n_used), np.asarray(singles[1].n_used))
 
 
+@pytest.mark.slow  # the streaming step of a mixture: another compile of the whole filter
 def test_tracker_streams_the_spin_mixture_as_track_does(shots, mixture_runs):
+    """The streaming step with spin modes gives `track`'s numbers, beside a Tracker with one mean (the compiled
+    step is per tree and leaf shape: a (K, 3) mean has the tree of a (3,) one)."""
     mixed, _ = mixture_runs
     tr = shots.select(np.arange(2))
     cfg = ppjax.FilterConfig(spin_prior_mean=MODES, spin_prior_weight=MODE_WEIGHTS, spin_prior_std=MODE_STD)
+    ppjax.Tracker(
+        ppjax.BallParams(), tr.plane
+    )  # a single mean's step first: the mixture's is another program
     tracker = ppjax.Tracker(ppjax.BallParams(), tr.plane, config=cfg)
     for i in range(2):
         tracker.reset()

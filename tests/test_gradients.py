@@ -184,7 +184,9 @@ def test_grad_through_the_spin_mixture_matches_finite_differences(problem):
     for name in ("spin_prior_std", "meas_std"):
         v = float(getattr(at, name))
         f = lambda x, name=name: value(params, _with(at, {name: jnp.asarray(x)}), pos)  # noqa: E731
-        _check_group(name, {"g": np.asarray(getattr(g_at, name))}, {"g": np.asarray(_central(f, v, 1e-6 * v))})
+        _check_group(
+            name, {"g": np.asarray(getattr(g_at, name))}, {"g": np.asarray(_central(f, v, 1e-6 * v))}
+        )
     f = lambda x: value(_with(params, {"k_d": jnp.asarray(x)}), at, pos)  # noqa: E731
     k_d = float(params.k_d)
     _check_group("k_d", {"g": np.asarray(g_params.k_d)}, {"g": np.asarray(_central(f, k_d, 1e-6 * k_d))})

@@ -57,7 +57,9 @@ def test_round_trip_with_spin_modes(tmp_path):
     np.testing.assert_allclose(np.asarray(cfg.spin_prior_mean), modes)
     np.testing.assert_allclose(np.asarray(cfg.spin_prior_weight), [0.2, 0.5, 0.3])
     # A file with a single mean writes one weight, and reads back as before.
-    ppjax.save_params(ppjax.BallParams().astype(np.float64), path, config=ppjax.FilterConfig().astype(np.float64))
+    ppjax.save_params(
+        ppjax.BallParams().astype(np.float64), path, config=ppjax.FilterConfig().astype(np.float64)
+    )
     assert json.loads(path.read_text())["filter"]["spin_prior_weight"] == [1.0]
 
 
@@ -66,7 +68,10 @@ def test_round_trip_with_spin_modes(tmp_path):
     [
         ({"spin_prior_mean": np.zeros((2, 2))}, "spin_prior_mean must be 3 finite numbers .* or \\(K, 3\\)"),
         ({"spin_prior_mean": np.zeros((2, 3))}, "spin_prior_weight must be 2 positive finite number"),
-        ({"spin_prior_mean": np.zeros((2, 3)), "spin_prior_weight": (1.0, -1.0)}, "spin_prior_weight must be 2"),
+        (
+            {"spin_prior_mean": np.zeros((2, 3)), "spin_prior_weight": (1.0, -1.0)},
+            "spin_prior_weight must be 2",
+        ),
         ({"spin_prior_weight": (1.0, 1.0)}, "spin_prior_weight must be 1 positive finite number"),
     ],
 )
@@ -115,7 +120,10 @@ def test_flat_file_without_filter_gives_default_config(tmp_path):
         ({"spin_prior_mean": [100.0, 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         ({"spin_prior_mean": 100.0}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         ({"spin_prior_mean": [1.0, "inf", 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
-        ({"spin_prior_mean": [[1.0, 2.0, 0.0], [1.0, 2.0]]}, '"filter"."spin_prior_mean" must be a list of 3'),
+        (
+            {"spin_prior_mean": [[1.0, 2.0, 0.0], [1.0, 2.0]]},
+            '"filter"."spin_prior_mean" must be a list of 3',
+        ),
         ({"spin_prior_mean": [[1.0, 2.0, 0.0], [3.0, 4.0, 0.0]]}, "one weight per spin mode \\(2\\), got 1"),
         ({"spin_prior_weight": [1.0, 1.0]}, "one weight per spin mode \\(1\\), got 2"),
         (
