@@ -491,8 +491,8 @@ def evaluate_set(
     - `params`: the `BallParams` of the set's frame (table geometry); on synthetic sets also the oracle's
       truth.
     - `plane`: (4,) or (N, 4) hitting plane; default the set's own, else `plane_rule`.
-    - `config`: the `FilterConfig` of the evaluated tracker (default `FilterConfig()`, spin by RLS, zero
-      prior).
+    - `config`: the `FilterConfig` of the evaluated tracker (default `FilterConfig()`); each track starts
+      from its spin prior (`spin_prior_mean`, or its spin modes), not from a measured spin.
     - `chunk`: trajectories per `track` call.
     - `baselines`: any of `"poly"` (polynomial fit), `"nospin"` (the EKF without spin), `"oracle"` (true spin
       and coefficients; synthetic sets only).
@@ -527,7 +527,11 @@ def evaluate_set(
         "reference_source": s.reference_source,
         "plane": _plane_info(s),
         "params": params_to_dict(params),
-        "config": {"spin_mode": config.spin_mode, "spin_prior": "zero"},
+        "config": {
+            "spin_mode": config.spin_mode,
+            "spin_prior_mean": np.asarray(config.spin_prior_mean, np.float64).tolist(),
+            "spin_prior_weight": np.asarray(config.spin_prior_weight, np.float64).tolist(),
+        },
         "trajectories": _trajectory_account(s, main["status"]),
         "captures": _capture_account(s, main, use),
         "table1": _table_summary(s, table, table_post, main, use),
