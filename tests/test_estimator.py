@@ -599,6 +599,7 @@ def _mixture_reference(singles, rows):
     return w, moments
 
 
+@pytest.mark.slow  # the mixture's filter program: another compile of the whole filter
 def test_spin_mixture_is_the_weighted_sum_of_its_modes(shots, mixture_runs):
     """The mixture against an independent reference built from one run per mode: each mode's filter is the
     single-mean filter; the reported state, spin and hitting point (with its covariance) are their Gaussian
@@ -641,6 +642,7 @@ def test_spin_mixture_is_the_weighted_sum_of_its_modes(shots, mixture_runs):
     assert np.all(np.asarray(mixed.status)[clean] == 0)
 
 
+@pytest.mark.slow  # shares the mixture's compile
 def test_one_mode_and_identical_modes_are_the_single_prior(shots, mixture_runs):
     """A (1, 3) mean, and K copies of one mean with any weights, give the single-mean filter's numbers (the
     mixture of identical modes is that mode: its weights never move)."""
