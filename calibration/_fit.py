@@ -179,9 +179,9 @@ class FitResult:
     @property
     def coefficients_config(self) -> ppjax.FilterConfig | None:
         """The starting filter settings with what the coefficients' fit itself measured (`measured_filter`)
-        and, where chosen for them, their own fusion memory and covariance scale (`coefficients_tuning`). The
-        file the held-out check calls "the fitted coefficients with the starting filter settings" holds
-        these."""
+        and, where chosen for them, their own spin prior, fusion memory and covariance scale
+        (`coefficients_tuning`). The file the held-out check calls "the fitted coefficients with the starting
+        filter settings" holds these."""
         if self.filter_config0 is None:
             return None
         return dataclasses.replace(

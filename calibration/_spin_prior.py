@@ -14,9 +14,9 @@ median, in that frame, is the set's typical spin:
 A set of several spin settings (a launcher's backspin, no-spin and topspin folders, say) has no typical spin: a
 median between its settings is a poor prior for each. So the fitted spins are also clustered (k-means on
 topspin and sidespin, 2 to `MAX_MODES` clusters of at least `MIN_MODE_SHARE` of the trajectories, the number
-by BIC, each cluster a Gaussian with its own spread along each axis): where more than one cluster is found, the clusters' medians (shrunk
-as above), their shares and a within-mode spread make a Gaussian-sum prior, the tracker's spin modes
-(`FilterConfig.spin_prior_mean` of shape (K, 3)). The within-mode std is `MODE_STD_FACTOR` times the pooled
+by BIC, each cluster a Gaussian with its own spread along each axis): where more than one cluster is found,
+the clusters' medians (shrunk as above), their shares and a within-mode spread make a Gaussian-sum prior, the
+tracker's spin modes (`FilterConfig.spin_prior_mean` of shape (K, 3)). The within-mode std is `MODE_STD_FACTOR` times the pooled
 robust spread of the spins about their cluster's median, at least `MIN_MODE_STD` and at most the single
 prior's `spin_prior_std`. Whether the tracker uses the modes is decided by how well they predict
 (`choose_spin_prior`): on a set whose fitted spins form clusters that are artefacts of the fit rather than of
