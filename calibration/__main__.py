@@ -158,6 +158,15 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     )
     _choice(
         f,
+        "--spin-mixture",
+        ("auto", "off"),
+        "auto",
+        "where the fitted spins form clusters (a launcher's settings), try them as spin modes, one filter per "
+        "mode, kept where they predict better on the fitting trajectories (auto, default), or keep one spin "
+        "prior mean (off: one filter per track)",
+    )
+    _choice(
+        f,
         "--bounces",
         ("auto", "off"),
         "auto",
@@ -203,6 +212,7 @@ def _cmd_fit(args) -> int:
         validate=args.validate,
         folds=args.folds,
         fusion=args.fusion,
+        spin_mixture=args.spin_mixture,
         say=lambda line: print(line, flush=True),
         prior_weight=_prior_weight(args.prior_weight),
         progress=True,

@@ -181,6 +181,8 @@ def _fit_width(traj, kw) -> int:
     return prepare(traj, kw.get("spin_source", "auto"), max_interval=interval).t.shape[1]
 
 
+SPIN_MIXTURE = ("auto", "off")  # `calibrate(spin_mixture=...)`: try the spin modes where found, or not
+
 # The fields the spin prior's choice, the fusion's and the covariance scale's (and growth's) set.
 _TUNED = (
     "spin_prior_mean",
@@ -216,14 +218,14 @@ def _tune(params, config, traj, plane, say, what: str, modes=None):
     return config, fusion, scale, spin
 
 
-def _with_fusion(res, traj, plane, fusion: str, say):
-    """`res` with the fusion memory and covariance scale chosen on its fitting trajectories `traj` (`_tune`),
-    unless `fusion` is `"keep"`: for the fitted file and, on their own, for the fitted coefficients with the
-    starting filter settings (`FitResult.coefficients_config`), so the held-out check scores each as it
-    would be written."""
+def _with_fusion(res, traj, plane, fusion: str, say, spin_mixture: str = "auto"):
+    """`res` with the spin prior, fusion memory and covariance scale chosen on its fitting trajectories `traj`
+    (`_tune`), unless `fusion` is `"keep"`: for the fitted file and, on their own, for the fitted coefficients
+    with the starting filter settings (`FitResult.coefficients_config`), so the held-out check scores each as
+    it would be written. `spin_mixture="off"`: the spin modes are not tried (one mean)."""
     if fusion == "keep" or res.filter_config is None:
         return res
-    modes = None if res.spin_prior is None else res.spin_prior.modes
+    modes = None if res.spin_prior is None or spin_mixture == "off" else res.spin_prior.modes
     res.filter_config, res.fusion, res.hit_scale, res.spin_choice = _tune(
         res.params, res.filter_config, traj, plane, say, "the fitted file", modes
     )
@@ -242,13 +244,22 @@ def _with_fusion(res, traj, plane, fusion: str, say):
 
 
 def calibrate(
-    data, *, validate: str = "auto", folds: int = FOLDS, fusion: str = "fit", say=None, **fit_kwargs
+    data,
+    *,
+    validate: str = "auto",
+    folds: int = FOLDS,
+    fusion: str = "fit",
+    spin_mixture: str = "auto",
+    say=None,
+    **fit_kwargs,
 ):
     """`fit`, checked on held-out trajectories (see the module docstring); the result's `validation` holds the
     check, and `FitResult.save` then writes the better of the starting and the fitted files.
 
     After each fit the fusion's memory is chosen on the fitting trajectories (`fusion="fit"`, see `_fusion`;
-    `"keep"`: the starting file's), so the held-out check scores the fitted file as it will be used.
+    `"keep"`: the starting file's), so the held-out check scores the fitted file as it will be used. With it,
+    where the fitted spins form modes, the spin mixture is tried (`spin_mixture="auto"`, see `_spin_prior`;
+    `"off"`: the one spin mean, one filter per track).
 
     **Arguments:** `data` and `fit_kwargs` as for `fit` (`holdout` is the fraction held out in `"holdout"`
     mode, default 0.2); `validate`: `"auto"` (k-fold below `KFOLD_BELOW` trajectories, else holdout),
@@ -263,6 +274,8 @@ def calibrate(
         raise ValueError(f"validate must be one of {VALIDATE}, got {validate!r}")
     if fusion not in FUSION:
         raise ValueError(f"fusion must be one of {FUSION}, got {fusion!r}")
+    if spin_mixture not in SPIN_MIXTURE:
+        raise ValueError(f"spin_mixture must be one of {SPIN_MIXTURE}, got {spin_mixture!r}")
     if fit_kwargs.get("free") is not None:
         parse_free(fit_kwargs["free"])  # a bad name is an error before the data is looked at
     say = say or (lambda line: None)
@@ -273,14 +286,18 @@ def calibrate(
         validate = "kfold" if n < KFOLD_BELOW else "holdout"
     if validate == "none":
         res = fit(traj, **fit_kwargs)
-        return _with_fusion(res, traj.select(res.train), _held_plane(plane, res.train), fusion, say)
+        return _with_fusion(
+            res, traj.select(res.train), _held_plane(plane, res.train), fusion, say, spin_mixture
+        )
     if validate == "holdout":
         kw = dict(fit_kwargs)
         kw.setdefault("holdout", 0.2)
         if kw["holdout"] <= 0:
             raise ValueError("validate='holdout' needs holdout > 0 (or validate='kfold' / 'none')")
         res = fit(traj, **kw)
-        res = _with_fusion(res, traj.select(res.train), _held_plane(plane, res.train), fusion, say)
+        res = _with_fusion(
+            res, traj.select(res.train), _held_plane(plane, res.train), fusion, say, spin_mixture
+        )
         held = traj.select(res.holdout)
         say(f"held-out check on {len(held)} trajectories: the starting and the fitted model files")
         lead, e0 = capture_errors(res.init_params, res.filter_config0, held, _held_plane(plane, res.holdout))
@@ -302,7 +319,9 @@ def calibrate(
         train_rows = np.setdiff1d(np.arange(n), held_rows)
         say(f"fold {k + 1}/{folds}: fitting {train_rows.size} trajectories, scoring {held_rows.size}")
         res_k = fit(traj.select(train_rows), holdout=0.0, **quiet)
-        res_k = _with_fusion(res_k, traj.select(train_rows), _held_plane(plane, train_rows), fusion, say)
+        res_k = _with_fusion(
+            res_k, traj.select(train_rows), _held_plane(plane, train_rows), fusion, say, spin_mixture
+        )
         held = traj.select(held_rows)
         p = _held_plane(plane, held_rows)
         lead, e0 = capture_errors(res_k.init_params, res_k.filter_config0, held, p, min_length=width)
@@ -314,7 +333,7 @@ def calibrate(
         errs2.append(_pad(e2, width, np.nan))
     say(f"fitting all {n} trajectories")
     res = fit(traj, holdout=0.0, **kw)
-    res = _with_fusion(res, traj, plane, fusion, say)
+    res = _with_fusion(res, traj, plane, fusion, say, spin_mixture)
     res.validation = summarise(
         f"{folds}-fold",
         np.concatenate(leads),

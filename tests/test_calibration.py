@@ -672,3 +672,8 @@ def test_spin_modes_are_chosen_where_the_shots_have_two_settings():
     own = ppjax.FilterConfig(spin_prior_mean=(350.0, 0.0, 0.0), spin_prior_std=50.0)
     config, choice = choose_spin_prior(params, own, modes, one, plane)
     assert not choice.chosen and np.asarray(config.spin_prior_mean).shape == (3,)
+
+
+def test_spin_mixture_option_is_checked_before_any_work():
+    with pytest.raises(ValueError, match="spin_mixture must be one of"):
+        calibration.calibrate(np.zeros((2, 3, 4)), spin_mixture="maybe")

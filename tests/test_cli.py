@@ -223,6 +223,7 @@ def test_calibrate_has_the_options_of_calibration_fit(capsys, tmp_path, monkeypa
     rc, _, err = run_cli(capsys, "calibrate", data, "--out", tmp_path / "p.json", "--steps", "5")
     assert rc == 0, err
     assert seen["inputs"] == [str(data)] and seen["steps"] == 5 and seen["loss"] == "fit"
+    assert seen["spin_mixture"] == "auto"
 
 
 # ------------------------------------------------------------------------------------------------------------
