@@ -8,9 +8,9 @@ scores the fold with
 - the set's frame file alone (the sourced default coefficients),
 - the coefficients fitted with eq. 5 (`rebound="linear"`), also with other fusion settings (`--forget`,
   `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the spin prior, fusion memory and
-  hitting-point covariance scale that `calibration fit` chooses on the fitting folds (the spin modes where they
-  predict better, `calibration._spin_prior.choose_spin_prior`; `calibration._fusion.choose_fusion`,
-  `calibration._consistency.choose_hit_scale`: "fitted fusion"),
+  hitting-point covariance scale that `calibration fit` chooses on the fitting folds (its own
+  `calibration._validate._tune`: the spin modes where they predict better, then the fusion's memory and the
+  covariance scale: "fitted fusion"),
 - the coefficients fitted with the friction rebound (a column that appears only when `BallParams` accepts
   `rebound=--friction-name`; otherwise the report says it is absent),
 
@@ -45,9 +45,7 @@ jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is
 
 import calibration  # noqa: E402
 import ppjax  # noqa: E402
-from calibration._consistency import choose_hit_scale  # noqa: E402
-from calibration._fusion import choose_fusion  # noqa: E402
-from calibration._spin_prior import choose_spin_prior  # noqa: E402
+from calibration._validate import _tune  # noqa: E402
 from ppjax._report import to_json  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._metrics.LEAD_WIDTH`
@@ -225,16 +223,14 @@ def run_set(key: str, args, say) -> dict | None:
         arrays = _score(test, linear, plane, chunk, length, False, linear_cfg)
         out.update(_columns_of(arrays, "fitted eq. 5", False))
         # The spin prior (the spin modes where they predict better), the fusion memory, then the hitting
-        # point's covariance scale, chosen on the fitting folds, as `calibration fit` writes them.
-        fused_cfg = linear_cfg
+        # point's covariance scale, chosen on the fitting folds as `calibration fit` chooses them.
+        quiet = lambda line: None  # noqa: E731
+        fused_cfg, choice, scale, spin_choice = _tune(linear, linear_cfg, train, plane, quiet, "", modes)
         if modes is not None:
-            fused_cfg, spin_choice = choose_spin_prior(linear, linear_cfg, modes, train, plane)
             entry["spin_modes"] = dict(modes.to_json(), choice=spin_choice.to_json())
             say("    " + modes.lines()[0] + ": " + ("used" if spin_choice.chosen else "not used"))
-        fused_cfg, choice = choose_fusion(linear, fused_cfg, train, plane)
         entry["fusion"] = choice.to_json()
         say(f"    fusion chosen on the fitting folds: forget {choice.forget:g}, lag {choice.lag:g}")
-        fused_cfg, scale = choose_hit_scale(linear, fused_cfg, train, plane)
         entry["hit_cov_scale"] = scale.to_json()
         say("    " + scale.lines()[0])
         arrays = _score(test, linear, plane, chunk, length, False, fused_cfg)
