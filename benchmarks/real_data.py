@@ -6,13 +6,13 @@ folds (public API, modest steps; the rebound refitted to the bounces, `--bounces
 scores the fold with
 
 - the set's frame file alone (the sourced default coefficients),
-- the coefficients fitted with eq. 5 (`rebound="linear"`), also with other fusion settings (`--forget`,
+- the coefficients fitted with each rebound model of `--rebounds` (`BallParams.rebound`: eq. 5 `"linear"`,
+  `"speed"`, `"friction"`), each from the same frame, its own rebound coefficients refitted to the bounces,
+- the `--main` model (default: `BallParams`' default rebound) also with other fusion settings (`--forget`,
   `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the spin prior, fusion memory and
   hitting-point covariance scale that `calibration fit` chooses on the fitting folds (its own
   `calibration._validate._tune`: the spin modes where they predict better, then the fusion's memory and the
-  covariance scale: "fitted fusion"),
-- the coefficients fitted with the friction rebound (a column that appears only when `BallParams` accepts
-  `rebound=--friction-name`; otherwise the report says it is absent),
+  covariance scale: "fitted fusion", what a calibrated model file holds),
 
 each fitted column with the default `FilterConfig` but for the rebound's model errors the fit measured on the
 bounces (`FitResult.coefficients_config`; the frame file's column: the default `FilterConfig`), fused and
@@ -51,29 +51,24 @@ from ppjax._report import to_json  # noqa: E402
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._metrics.LEAD_WIDTH`
 AXES = ("x", "y", "z", "t")
 
-# The recorded sets: folder under --data, frame file, plane (None: the rule of `ppjax evaluate`), free
-# coefficients of the eq. 5 fit (those the calibration commands of docs/calibration.md free for the set) and of
-# the friction rebound's fit (the same flight coefficients, the friction model's own rebound ones).
+# The recorded sets: folder under --data, frame file, plane (None: the rule of `ppjax evaluate`), and per rebound
+# model the free coefficients of its trajectory fit (those the calibration commands of docs/calibration.md free for
+# the set; each model's own rebound coefficients are then refitted to the bounces).
 SETS = {
-    "spindoe": ("spindoe", "data/frame_spindoe.json", None, "k_d,k_m,e_z,a2,a4", "k_d,k_m,e_z,mu"),
+    "spindoe": (
+        "spindoe",
+        "data/frame_spindoe.json",
+        None,
+        {"linear": "k_d,k_m,e_z,a2,a4", "speed": "k_d,k_m,e_z,a2,a4", "friction": "k_d,k_m,e_z,mu"},
+    ),
     "mpi": (
         "mpi_ball_prediction",
         "data/frame_mpi.json",
         (1.0, 0.0, 0.0, 2.0),
-        "k_d,e_z,a1,a3",
-        "k_d,e_z,mu",
+        {"linear": "k_d,e_z,a1,a3", "speed": "k_d,e_z,a1,a3", "friction": "k_d,e_z,mu"},
     ),
 }
-
-
-def _friction(params: ppjax.BallParams, name: str) -> ppjax.BallParams | None:
-    """`params` with the friction rebound, or None where `BallParams` has no such option (yet)."""
-    if "rebound" not in {f.name for f in dataclasses.fields(params)}:
-        return None
-    try:
-        return dataclasses.replace(params, rebound=name)
-    except (TypeError, ValueError):
-        return None
+LABELS = {"linear": "eq. 5", "speed": "speed", "friction": "friction"}  # column names of the rebound models
 
 
 def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
@@ -196,16 +191,13 @@ def _columns_of(arrays: dict, tag: str, with_poly: bool, unfiltered: bool = True
 
 
 def run_set(key: str, args, say) -> dict | None:
-    folder, frame_file, plane, free, free_friction = SETS[key]
+    folder, frame_file, plane, free_of = SETS[key]
     path = Path(args.data) / folder
     if not path.exists():
         say(f"{key}: {path} is absent, skipped")
         return None
     traj = ppjax.load_trajectories(path)
     frame = ppjax.load_params(ROOT / frame_file)
-    friction = _friction(frame, args.friction_name)
-    if friction is None:
-        say(f"{key}: BallParams has no rebound={args.friction_name!r}: the friction column is left out")
     n = len(traj)
     folds = _folds(n, args.folds, args.seed)
     chunk = max(f.size for f in folds)
@@ -216,44 +208,52 @@ def run_set(key: str, args, say) -> dict | None:
         train_idx = np.setdiff1d(np.arange(n), test_idx)
         train, test = traj.select(train_idx), traj.select(test_idx)
         say(f"  fold {i + 1}/{args.folds}: fit on {train_idx.size}, score {test_idx.size}")
-        linear, linear_cfg, modes = _fit(train, frame, free, args, say)
-        entry = {"linear": ppjax._params.params_to_dict(linear), "filter": ppjax.config_to_dict(linear_cfg)}
-        out = {}
-        out.update(_columns_of(_score(test, frame, plane, chunk, length, True), "defaults", True))
-        arrays = _score(test, linear, plane, chunk, length, False, linear_cfg)
-        out.update(_columns_of(arrays, "fitted eq. 5", False))
+        out = dict(_columns_of(_score(test, frame, plane, chunk, length, True), "defaults", True))
+        entry = {}
+        for (
+            model
+        ) in args.rebounds:  # each rebound model fitted alike, scored with the filter its fit measured
+            fit, cfg, modes = _fit(
+                train, dataclasses.replace(frame, rebound=model), free_of[model], args, say
+            )
+            entry[model] = {"params": ppjax._params.params_to_dict(fit), "filter": ppjax.config_to_dict(cfg)}
+            tag = f"fitted {LABELS[model]}"
+            out.update(_columns_of(_score(test, fit, plane, chunk, length, False, cfg), tag, False))
+            if model == args.main:
+                main = (fit, cfg, modes, tag)
+        fit, cfg, modes, tag = main
         # The spin prior (the spin modes where they predict better), the fusion memory, then the hitting
         # point's covariance scale, chosen on the fitting folds as `calibration fit` chooses them.
         quiet = lambda line: None  # noqa: E731
-        fused_cfg, choice, scale, spin_choice = _tune(linear, linear_cfg, train, plane, quiet, "", modes)
+        fused_cfg, choice, scale, spin_choice = _tune(fit, cfg, train, plane, quiet, "", modes)
+        tuned = entry[args.main]
         if modes is not None:
-            entry["spin_modes"] = dict(modes.to_json(), choice=spin_choice.to_json())
+            tuned["spin_modes"] = dict(modes.to_json(), choice=spin_choice.to_json())
             say("    " + modes.lines()[0] + ": " + ("used" if spin_choice.chosen else "not used"))
-        entry["fusion"] = choice.to_json()
+        tuned["fusion"] = choice.to_json()
         say(f"    fusion chosen on the fitting folds: forget {choice.forget:g}, lag {choice.lag:g}")
-        entry["hit_cov_scale"] = scale.to_json()
+        tuned["hit_cov_scale"] = scale.to_json()
         say("    " + scale.lines()[0])
-        arrays = _score(test, linear, plane, chunk, length, False, fused_cfg)
-        out.update(_columns_of(arrays, "fitted eq. 5, fitted fusion", False))
+        out.update(
+            _columns_of(
+                _score(test, fit, plane, chunk, length, False, fused_cfg), f"{tag}, fitted fusion", False
+            )
+        )
         variants = [(f"forget {f:g}", {"fusion_forget": f}) for f in args.forget]
         variants += [(f"lag {k:g}", {"fusion_lag": k}) for k in args.lag]
         for label, fields in variants:
-            cfg = dataclasses.replace(linear_cfg, **{k: jnp.asarray(v) for k, v in fields.items()})
-            arrays = _score(test, linear, plane, chunk, length, False, cfg)
-            out.update(_columns_of(arrays, f"fitted eq. 5, {label}", False, unfiltered=False))
-        # The friction rebound (a BallParams option of its own): a column only where the option exists.
-        if friction is not None:
-            fr, fr_cfg, _ = _fit(train, friction, free_friction, args, say)
-            entry["friction"] = ppjax._params.params_to_dict(fr)
-            arrays = _score(test, fr, plane, chunk, length, False, fr_cfg)
-            out.update(_columns_of(arrays, "fitted friction", False))
+            varied = dataclasses.replace(cfg, **{k: jnp.asarray(v) for k, v in fields.items()})
+            arrays = _score(test, fit, plane, chunk, length, False, varied)
+            out.update(_columns_of(arrays, f"{tag}, {label}", False, unfiltered=False))
         per_fold.append(out)
         fitted.append(entry)
+        # Each fit, model and fusion setting leaves compiled programs behind; with several rebound models
+        # they run the process out of memory maps. The next fold reloads what it needs from the disk cache.
+        jax.clear_caches()
     columns = list(per_fold[0])
     pooled = _pool(per_fold, columns)
-    pooled.update(name=key, n_trajectories=n, folds=args.folds, fitted=fitted, free=free)
-    if friction is not None:
-        pooled["free_friction"] = free_friction
+    pooled.update(name=key, n_trajectories=n, folds=args.folds, fitted=fitted, main=args.main)
+    pooled["free"] = {m: free_of[m] for m in args.rebounds}
     return pooled
 
 
@@ -297,17 +297,24 @@ def main(argv=None) -> int:
         type=float,
         nargs="*",
         default=[0.05],
-        help="also score the fitted eq. 5 with these fusion_forget values (the default config's is 0.9)",
+        help="also score the --main model with these fusion_forget values (the default config's is 0.9)",
     )
     parser.add_argument(
         "--lag",
         type=float,
         nargs="*",
         default=[10.0],
-        help="also score the fitted eq. 5 with these fusion_lag values (the default config's is 0, off)",
+        help="also score the --main model with these fusion_lag values (the default config's is 0, off)",
     )
     parser.add_argument(
-        "--friction-name", default="friction", help="BallParams(rebound=...) of the friction model"
+        "--rebounds",
+        default=",".join(LABELS),
+        help="the rebound models fitted and scored (BallParams.rebound), each a column",
+    )
+    parser.add_argument(
+        "--main",
+        default=ppjax.BallParams().rebound,
+        help="the rebound model of the calibrated column, its fusion variants (default: BallParams' default)",
     )
     parser.add_argument(
         "--bounces",
@@ -317,7 +324,14 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "real_data.json"))
     args = parser.parse_args(argv)
+    args.rebounds = [m for m in args.rebounds.split(",") if m]
+    for model in args.rebounds + [args.main]:
+        if model not in LABELS:
+            parser.error(f"unknown rebound model {model!r}; known: {', '.join(LABELS)}")
+    if args.main not in args.rebounds:
+        args.rebounds.append(args.main)
     say = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    ppjax.enable_compilation_cache()  # the command line's cache folder
     tic = time.perf_counter()
     results = []
     keys = [s for s in args.sets.split(",") if s]

@@ -17,8 +17,8 @@ For each real set (SpinDOE, MPI; `../shared/data` or `$PPJAX_DATA`) and each reb
    - *residual*: `r = v2 - rebound(v, w)`, with covariance `S = J P J^T + C + diag(q_t^2, q_t^2, q_n^2)` (`J`
      the model's Jacobian in (v, w), `q_t`, `q_n` a fitted model error along and normal to the table [m/s]).
 2. **Calibration on folds.** Each model's velocity coefficients (linear: a1-a4, e_z; friction: e_z, mu; speed:
-   the same as linear and e_zv, a_angle) and `q_t`, `q_n` are fitted by the Gaussian negative log-likelihood of the
-   residuals on the training folds (`calibration._bounces.fit_rebound` without the priors: damped Newton on the
+   the same as linear and e_zv, a_angle, a_side) and `q_t`, `q_n` are fitted by the Gaussian negative
+   log-likelihood of the residuals on the training folds (`calibration._bounces.fit_rebound` without the priors: damped Newton on the
    coefficients' unconstrained variables), and the held-out bounces are scored: rms residual per axis and mean NLL per bounce.
 3. **Held-out hitting error.** The fold's fitted model runs `ppjax.track` on the held-out trajectories
    (default `FilterConfig`, plane per trajectory by the rule of `ppjax evaluate`: 0.15 s after the first

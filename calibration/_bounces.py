@@ -47,7 +47,7 @@ from ._priors import prior_arrays
 VELOCITY_NAMES = {
     "linear": ("a1", "a2", "a3", "a4", "e_z"),
     "friction": ("e_z", "mu"),
-    "speed": ("a1", "a2", "a3", "a4", "e_z", "e_zv", "a_angle"),
+    "speed": ("a1", "a2", "a3", "a4", "e_z", "e_zv", "a_angle", "a_side"),
 }
 MIN_BOUNCES = 10  # fewer usable bounces: the trajectory fit's rebound stays
 POST_WINDOW = 0.15  # [s] of captures after the bounce fitted by the flight

@@ -15,7 +15,8 @@ restitution below 1, spin retention `1 - 3 alpha / 2` in (-1, 1), friction coupl
 a4 < 0, b3 < 0, b4 > 0`. `e_w` (spin about the normal) is allowed slightly above 1 so that its default of 1 is
 inside the range. The other rebound models' coefficients: `mu` (friction) positive, the slopes `e_zv` in
 (-0.2, 0.2) s/m and `a_angle` in (-1, 1) of `rebound="speed"`, wide enough for any restitution and retention
-in (0, 1) over the impacts of play. `contact_offset` in (-3, 3) cm: a ball deforms by millimetres.
+in (0, 1) over the impacts of play, and its sidespin kick `a_side` in (-1, 1) cm (a kick of 1 m/s at 100 rad/s).
+`contact_offset` in (-3, 3) cm: a ball deforms by millimetres.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ BALL_BOUNDS: dict[str, tuple[str, float, float]] = {
     "mu": ("positive", 0.0, math.inf),
     "e_zv": ("interval", -0.2, 0.2),
     "a_angle": ("interval", -1.0, 1.0),
+    "a_side": ("interval", -0.01, 0.01),
     # Where the rebound takes place: `bounces="auto"` measures it, `--free contact_offset` fits it.
     "contact_offset": ("interval", -0.03, 0.03),
 }
@@ -58,17 +60,23 @@ NOISE_BOUNDS: dict[str, tuple[str, float, float]] = {
     "rebound_spin_std": ("positive", 0.0, math.inf),
     "spin_std": ("positive", 0.0, math.inf),
 }
-REBOUND_NAMES = ("a1", "a2", "a3", "a4", "b1", "b2", "b3", "b4", "e_z", "e_w", "mu", "e_zv", "a_angle")
 _LINEAR = ("a1", "a2", "a3", "a4", "b1", "b2", "b3", "b4", "e_z", "e_w")
+REBOUND_NAMES = _LINEAR + ("mu", "e_zv", "a_angle", "a_side")
 # The rebound coefficients each rebound model reads (`BallParams.rebound`).
-REBOUND_USES = {"linear": _LINEAR, "friction": ("e_z", "mu", "e_w"), "speed": _LINEAR + ("e_zv", "a_angle")}
+REBOUND_USES = {
+    "linear": _LINEAR,
+    "friction": ("e_z", "mu", "e_w"),
+    "speed": _LINEAR + ("e_zv", "a_angle", "a_side"),
+}
 # Coefficients that act only through the spin before the bounce (no spin: nothing to see).
-SPIN_NAMES = ("k_m", "a3", "a4", "b1", "b2", "e_w")
+SPIN_NAMES = ("k_m", "a3", "a4", "b1", "b2", "e_w", "a_side")
 DEFAULT_FREE = ("k_d", "k_m", "a1", "a2", "b1", "b2", "e_z")
+# The trajectory fit's default: the speed model's impact terms come from the bounces (`_bounces`), which see
+# them directly; where there are too few, they stay at 0 (eq. 5).
 DEFAULT_FREE_BY_REBOUND = {
     "linear": DEFAULT_FREE,
     "friction": ("k_d", "k_m", "e_z", "mu"),
-    "speed": DEFAULT_FREE + ("e_zv", "a_angle"),
+    "speed": DEFAULT_FREE,
 }
 _SOFTPLUS_INV_1 = math.log(math.e - 1.0)  # softplus(0.5413) = 1
 
@@ -141,7 +149,7 @@ def transform(kind: str, lo: float, hi: float, scale, u):
     return lo + (hi - lo) * jax.nn.sigmoid(u)
 
 
-def parse_free(free, rebound: str = "linear") -> tuple[str, ...]:
+def parse_free(free, rebound: str = "speed") -> tuple[str, ...]:
     """A tuple of names from a tuple or a comma-separated string (None: the default of the rebound model
     `rebound`); a clear error for an unknown or repeated one."""
     if free is None:

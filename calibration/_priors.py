@@ -48,6 +48,7 @@ PRIORS: dict[str, Prior] = {
     "a_angle": Prior(
         0.0, 0.3, "retention slope in the incidence sine: 0 is eq. 5 (speed rebound), no source"
     ),
+    "a_side": Prior(0.0, 0.003, "sidespin kick [m]: 0 is eq. 5 (speed rebound), no source; r / 10 is 0.002"),
     "contact_offset": Prior(
         0.0, 0.005, "effective contact below the rigid one [m]: the ball deforms over ~1 ms; no source, wide"
     ),

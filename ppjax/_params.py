@@ -40,16 +40,20 @@ class BallParams(eqx.Module):
       friction model of Nakashima et al. 2010 (alpha = 2/5): a1 = a2 = 0.6, a3 = -a4 = alpha r = 0.008 m,
       b1 = b2 = 0.4, b4 = -b3 = 3 alpha / (2 r) = 30 1/m, e_w = 1; e_z = 0.9 (measured 0.88-0.93).
     - `rebound`: which rebound model the step applies at the located impact (static: a choice of code, not a
-      coefficient), one of `REBOUND_MODELS` (see `ppjax.rebound`): `"linear"` (default), eq. 5-6 with the
-      coefficients above; `"friction"`, contact-point friction with sliding and rolling (Nakashima et al. 2010,
-      hollow ball I = 2/3 m r^2), from `e_z`, `mu`, `e_w` and `ball_radius` alone; `"speed"`, eq. 5-6 with the
-      normal restitution and the tangential retention depending on the impact (`e_zv`, `a_angle`).
+      coefficient), one of `REBOUND_MODELS` (see `ppjax.rebound`): `"speed"` (default), eq. 5-6 with the
+      coefficients above, the normal restitution and the tangential retention depending on the impact (`e_zv`,
+      `a_angle`) and a sidespin kick (`a_side`), all three 0 by default, so that the default is eq. 5-6
+      exactly (it predicts best held out on the recorded sets once fitted: docs/evaluation.md); `"linear"`,
+      eq. 5-6 alone; `"friction"`, contact-point friction with sliding and rolling (Nakashima et al. 2010,
+      hollow ball I = 2/3 m r^2), from `e_z`, `mu`, `e_w` and `ball_radius` alone.
     - `mu`: friction coefficient between ball and table [-] (`rebound="friction"`). Default 0.25, the order
       measured for a table tennis ball on a table (Nakashima et al. 2010).
     - `e_zv`: slope of the normal restitution in the normal impact speed [s/m] (`rebound="speed"`):
       `e_z + e_zv (|v_z| - 3 m/s)`. Default 0 (eq. 5).
     - `a_angle`: slope of the tangential retention `a1`, `a2` in the sine of the incidence `|v_z| / |v|` [-]
       (`rebound="speed"`): `a_i + a_angle (|v_z| / |v| - 0.5)`. Default 0 (eq. 5).
+    - `a_side`: sidespin kick [m] (`rebound="speed"`): the velocity along the table gains `a_side w_z` across
+      the direction of travel, `a_side w_z (z x v_h) / |v_h|`. Default 0 (eq. 5).
     - `ball_radius`: [m], 0.02. The rebound happens when the ball centre reaches the contact height
       `table_height + ball_radius + contact_offset`.
     - `table_height`: z of the table surface [m], 0.
@@ -79,13 +83,14 @@ class BallParams(eqx.Module):
     mu: Float[Array, ""] = _scalar(default=0.25)
     e_zv: Float[Array, ""] = _scalar(default=0.0)
     a_angle: Float[Array, ""] = _scalar(default=0.0)
+    a_side: Float[Array, ""] = _scalar(default=0.0)
     ball_radius: Float[Array, ""] = _scalar(default=0.02)
     table_height: Float[Array, ""] = _scalar(default=0.0)
     contact_offset: Float[Array, ""] = _scalar(default=0.0)
     table_x: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-1.37, 1.37))
     table_y: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-0.7625, 0.7625))
     net_height: Float[Array, ""] = _scalar(default=0.1525)
-    rebound: str = eqx.field(static=True, default="linear")
+    rebound: str = eqx.field(static=True, default="speed")
 
     def __check_init__(self):
         if self.rebound not in REBOUND_MODELS:

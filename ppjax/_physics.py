@@ -142,15 +142,22 @@ SINE_REF = 0.5  # sine of the incidence |v_z| / |v|
 def speed_rebound(
     params: BallParams, vel: Float[Array, "3"], spin: Float[Array, "3"]
 ) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
-    """Eq. 5-6 with the normal restitution depending on the normal impact speed and the tangential retention on
-    the incidence: `e_z + e_zv (|v_z| - 3 m/s)` and `a_i + a_angle (|v_z| / |v| - 0.5)`, the other terms as eq.
-    5-6. A ball's restitution falls with impact speed, and a steep impact grips (rolls) where a grazing one slides;
-    with `e_zv = a_angle = 0` it is eq. 5-6 exactly."""
+    """Eq. 5-6 with coefficients depending on the impact: the normal restitution on the normal impact speed,
+    `e_z + e_zv (|v_z| - 3 m/s)`; the tangential retention on the incidence, `a_i + a_angle (|v_z| / |v| -
+    0.5)`; and a sidespin kick, the tangential velocity gaining `a_side w_z` across the direction of travel
+    (`a_side w_z (z x v_h) / |v_h|`, `v_h` the velocity along the table). The other terms as eq. 5-6. A ball's
+    restitution falls with impact speed, a steep impact grips (rolls) where a grazing one slides, and a ball
+    spinning about the vertical leaves the table pushed sideways; with `e_zv = a_angle = a_side = 0` it is eq.
+    5-6 exactly."""
     speed_n = jnp.abs(vel[2])
     sine = speed_n / jnp.maximum(safe_norm(vel), jnp.finfo(vel.dtype).tiny)
     e_z = params.e_z + params.e_zv * (speed_n - SPEED_REF)
     grip = params.a_angle * (sine - SINE_REF)
-    return _linear(params, vel, spin, params.a1 + grip, params.a2 + grip, e_z)
+    vel2, spin2 = _linear(params, vel, spin, params.a1 + grip, params.a2 + grip, e_z)
+    across = jnp.stack([-vel[1], vel[0], jnp.zeros_like(vel[0])])  # z x v_h
+    tangential = safe_norm(jnp.stack([vel[0], vel[1], jnp.zeros_like(vel[0])]))
+    kick = params.a_side * spin[2] / jnp.maximum(tangential, jnp.finfo(vel.dtype).tiny)
+    return vel2 + kick * across, spin2
 
 
 def friction_rebound(

@@ -105,6 +105,42 @@ def test_map_fit_recovers_the_coefficients_of_simulated_bounces():
     assert fit.nll_after < fit.nll_before and fit.n_bounces == 60
 
 
+SPEED_TRUTH = dict(TRUTH, e_zv=-0.02, a_angle=0.25, a_side=0.0015)
+
+
+def _speed_numpy(c, vw):
+    """The speed rebound's velocity after the bounce, written out (NumPy): eq. 5 with the restitution and the
+    retention at the impact's speed and incidence, and the sidespin kick across the travel."""
+    v, w = vw[:3], vw[3:]
+    grip = c["a_angle"] * (abs(v[2]) / np.linalg.norm(v) - 0.5)
+    kick = c["a_side"] * w[2] * np.array([-v[1], v[0]]) / np.hypot(v[0], v[1])
+    return np.array(
+        [
+            (c["a1"] + grip) * v[0] + c["a3"] * w[1] + kick[0],
+            (c["a2"] + grip) * v[1] + c["a4"] * w[0] + kick[1],
+            -(c["e_z"] + c["e_zv"] * (abs(v[2]) - 3.0)) * v[2],
+        ]
+    )
+
+
+def test_map_fit_recovers_the_sidespin_kick_of_simulated_bounces():
+    """Bounces drawn from the speed rebound (NumPy) with a sidespin kick: the MAP fit of its velocity
+    coefficients recovers them, and it explains the bounces better than eq. 5 fitted to the same."""
+    rng = np.random.default_rng(7)
+    b = _simulated(120, seed=4)
+    true = b.impact + rng.multivariate_normal(np.zeros(6), b.impact_cov[0], len(b))
+    after = np.stack([_speed_numpy(SPEED_TRUTH, x) for x in true]) + rng.normal(0, 0.05, (len(b), 3))
+    b = dataclasses.replace(b, after=after)
+    start = ppjax.BallParams(rebound="speed").astype(jnp.float64)
+    _, fit = _bounces.fit_rebound(start, b, _bounces.VELOCITY_NAMES["speed"])
+    for name, truth in SPEED_TRUTH.items():
+        value, sigma = fit.values[name], fit.sigma[name]
+        assert abs(value - truth) < 4 * sigma, (name, value, truth, sigma)
+    assert fit.sigma["a_side"] < 0.2 * SPEED_TRUTH["a_side"]
+    _, eq5 = _bounces.fit_rebound(ppjax.BallParams().astype(jnp.float64), b, NAMES)
+    assert fit.nll_after < eq5.nll_after and fit.q < eq5.q
+
+
 def test_prior_holds_coefficients_that_no_bounce_can_see():
     # No spin at all (and none in the filter's covariance): a3 and a4 multiply nothing, so only the prior
     # speaks for them; the velocity terms are still recovered. Without the prior they keep their start.

@@ -154,7 +154,7 @@ def test_friction_is_continuous_across_the_switch():
 @pytest.mark.parametrize("case", [SLIDING, ROLLING], ids=["sliding", "rolling"])
 @pytest.mark.parametrize("model", ["friction", "speed"])
 def test_rebound_models_float32_match_float64(case, model):
-    p = BallParams(rebound=model, e_zv=-0.02, a_angle=0.1)
+    p = BallParams(rebound=model, e_zv=-0.02, a_angle=0.1, a_side=0.001)
     v, w = case
     with jax.enable_x64(True):
         ref = ph.rebound(p.astype(jnp.float64), jnp.asarray(v, jnp.float64), jnp.asarray(w, jnp.float64))
@@ -184,20 +184,80 @@ def test_speed_model_is_eq5_at_zero_slopes_and_scales_by_the_impact():
     same = ph.rebound(BallParams(rebound="speed"), v, w)
     for a, b in zip(lin, same):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    p = BallParams(rebound="speed", e_zv=-0.02, a_angle=0.3)
+    p = BallParams(rebound="speed", e_zv=-0.02, a_angle=0.3, a_side=0.002)
     v2, w2 = ph.rebound(p, v, w)
     sine = 4.0 / math.sqrt(9 + 1 + 16)
     e = 0.9 - 0.02 * (4.0 - 3.0)
     a = 0.6 + 0.3 * (sine - 0.5)
-    np.testing.assert_allclose(np.asarray(v2), [a * 3 + 0.008 * -80, a * 1 - 0.008 * 50, e * 4], rtol=1e-6)
+    kick = 0.002 * 20.0 * np.array([-1.0, 3.0]) / math.sqrt(10.0)  # a_side w_z (z x v_h) / |v_h|
+    expected = [a * 3 + 0.008 * -80 + kick[0], a * 1 - 0.008 * 50 + kick[1], e * 4]
+    np.testing.assert_allclose(np.asarray(v2), expected, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(w2), np.asarray(lin[1]), rtol=1e-6)  # the spin as eq. 6
+
+
+def _turn(theta):
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize("theta", [0.0, 0.7, -2.2, math.pi])
+def test_sidespin_kick_is_across_the_travel_whatever_its_heading(theta):
+    """With eq. 5's coefficients isotropic in the table plane the speed model turns with the impact: the kick
+    is `a_side w_z` along z x the direction of travel, for a ball travelling any way across the table."""
+    iso = dict(rebound="speed", a1=0.7, a2=0.7, a3=0.005, a4=-0.005, b1=0.5, b2=0.5, b3=-25.0, b4=25.0)
+    iso.update(e_zv=-0.02, a_angle=0.2)
+    turn = _turn(theta)
+    v, w = turn @ np.array([5.0, 0.0, -3.0]), turn @ np.array([40.0, -120.0, 150.0])
+    with jax.enable_x64(True):
+        out = {}
+        for side in (0.0, 0.0015):
+            p = BallParams(a_side=side, **iso).astype(jnp.float64)
+            out[side] = [np.asarray(x) for x in ph.rebound(p, jnp.asarray(v), jnp.asarray(w))]
+        v0, w0 = (
+            np.asarray(x)
+            for x in ph.rebound(
+                BallParams(a_side=0.0015, **iso).astype(jnp.float64),
+                jnp.asarray(turn.T @ v),
+                jnp.asarray(turn.T @ w),
+            )
+        )
+    across = turn @ np.array([0.0, 1.0, 0.0])
+    np.testing.assert_allclose(out[0.0015][0] - out[0.0][0], 0.0015 * 150.0 * across, atol=1e-12)
+    np.testing.assert_allclose(out[0.0015][1], out[0.0][1], atol=1e-12)  # the spin is eq. 6's
+    np.testing.assert_allclose(out[0.0015][0], turn @ v0, atol=1e-12)
+    np.testing.assert_allclose(out[0.0015][1], turn @ w0, atol=1e-9)
+
+
+def _flat_speed(x):
+    """The speed rebound as a map of (v, w, e_zv, a_angle, a_side) (9,) to (v', w') (6,)."""
+    p = BallParams(rebound="speed", e_zv=x[6], a_angle=x[7], a_side=x[8]).astype(x.dtype)
+    v2, w2 = ph.rebound(p, x[:3], x[3:6])
+    return jnp.concatenate([v2, w2])
+
+
+def test_speed_model_gradients_match_finite_differences():
+    with jax.enable_x64(True):
+        x = jnp.asarray([3.0, -1.2, -4.0, 60.0, -150.0, 120.0, -0.03, 0.25, 0.0012])
+        fwd, rev = np.asarray(jax.jacfwd(_flat_speed)(x)), np.asarray(jax.jacrev(_flat_speed)(x))
+        np.testing.assert_allclose(fwd, rev, rtol=1e-12, atol=1e-12)
+        eps = 1e-6 * np.maximum(1.0, np.abs(np.asarray(x)))
+        fd = np.stack(
+            [
+                (np.asarray(_flat_speed(x.at[k].add(eps[k]))) - np.asarray(_flat_speed(x.at[k].add(-eps[k]))))
+                / (2 * eps[k])
+                for k in range(9)
+            ],
+            axis=1,
+        )
+    np.testing.assert_allclose(fwd, fd, rtol=1e-6, atol=1e-7 * np.abs(fd).max())
+    assert np.abs(fwd[1, 8]) > 1.0 and np.abs(fwd[0, 5]) > 1e-4  # the kick moves with a_side and w_z
 
 
 @pytest.mark.parametrize("model", ["friction", "speed"])
 def test_step_applies_each_model_at_the_located_impact(model):
     """k_d = k_m = 0: a parabola down to the contact height, the model's rebound, a parabola up, sampled on
     a 5 ms grid whatever the impact's phase in its step."""
-    params = BallParams(k_d=0.0, k_m=0.0, rebound=model, mu=0.2, e_zv=-0.03, a_angle=0.2)
+    params = BallParams(k_d=0.0, k_m=0.0, rebound=model, mu=0.2, e_zv=-0.03, a_angle=0.2, a_side=0.0015)
     s0 = np.array([-0.5, 0.1, 0.3, 4.0, -0.5, -1.0])
     w0 = np.array([100.0, -250.0, 50.0])
     times = np.arange(61) * 0.005
@@ -240,7 +300,8 @@ def test_rebound_choice_round_trips_through_json(tmp_path):
     ppjax.save_params(p, path)
     loaded = ppjax.load_params(path)
     assert loaded.rebound == "friction" and float(loaded.e_z) == pytest.approx(0.93)
-    assert params_from_dict({"k_d": 0.14}).rebound == "linear"  # an old file: eq. 5
+    old = params_from_dict({"k_d": 0.14})  # a file without the key or the impact terms: eq. 5
+    assert old.rebound == "speed" and float(old.e_zv) == float(old.a_angle) == float(old.a_side) == 0.0
     assert p.astype(jnp.float32).rebound == "friction"  # static: dtype casts keep it
     with pytest.raises(ValueError, match="rebound"):
         params_from_dict({"rebound": "bouncy"}, source="p.json")
@@ -254,12 +315,14 @@ def test_calibration_knows_each_models_coefficients():
     assert _coeffs.parse_free(None, "friction") == ("k_d", "k_m", "e_z", "mu")
     assert _coeffs.parse_free("mu,e_z") == ("mu", "e_z")
     _coeffs.check_rebound_names(("k_d", "e_z", "mu"), "friction")
-    _coeffs.check_rebound_names(("a1", "e_zv", "a_angle"), "speed")
+    _coeffs.check_rebound_names(("a1", "e_zv", "a_angle", "a_side"), "speed")
+    with pytest.raises(ValueError, match="rebound='linear'"):
+        _coeffs.check_rebound_names(("a_side",), "linear")
     with pytest.raises(ValueError, match="rebound='friction'"):
         _coeffs.check_rebound_names(("a1",), "friction")
     with pytest.raises(ValueError, match="rebound='linear'"):
         _coeffs.check_rebound_names(("mu",), "linear")
-    start = {"mu": 0.25, "e_zv": 0.0, "a_angle": 0.0}
+    start = {"mu": 0.25, "e_zv": 0.0, "a_angle": 0.0, "a_side": 0.0}
     coefs = _coeffs.make_coefficients(tuple(start), start)
     u = _coeffs.u_from_values(coefs, start)
     back = _coeffs.values_from_u([c.spec for c in coefs], [c.scale for c in coefs], jnp.asarray(u))
