@@ -263,7 +263,7 @@ def run_set(set_name, folds, seed, calibrate, say, limit=0):
     pre = pre_bounce_index(traj, base, last)
     candidates = {
         "linear/defaults": [(base, None)] * folds,
-        "linear/shipped": [(ppjax.load_params(SETS[set_name][1]).astype(jnp.float64), None)] * folds,
+        "shipped": [(ppjax.load_params(SETS[set_name][1]).astype(jnp.float64), None)] * folds,
     }
     for model in MODELS:
         candidates[f"{model}/bounce-fit"] = [
