@@ -381,8 +381,8 @@ class FitOptions:
     - `init`: the starting `BallParams` (or a JSON path); it also carries the frame: table height and extent.
     - `free`: names to fit (tuple or "k_d,k_m,..."); default `k_d, k_m, a1, a2, b1, b2, e_z` (with
       `init.rebound="friction"`: `k_d, k_m, e_z, mu`; `"speed"`: the same as eq. 5's, its `e_zv, a_angle,
-      a_side` refitted with the rest of the rebound to the measured bounces). The noise levels `meas_std, accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be
-      free with `loss="nll"` or `"hit"`.
+      a_side` refitted with the rest of the rebound to the measured bounces). The noise levels `meas_std,
+      accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be free with `loss="nll"` or `"hit"`.
     - `loss`: `"fit"` (trajectory fit, robust), `"nll"` (EKF innovation likelihood) or `"hit"` (the error of
       the fused hitting point at `leads` [s] before each reference crossing, through the tracker with the
       model file's filter settings; Gauss-Newton only, `polish` iterations, `robust`/`delta` in units of 1

@@ -137,6 +137,7 @@ def _linear(p, vel, spin, a1, a2, e_z):
 # The reference impact of `speed_rebound`: there its coefficients are eq. 5's.
 SPEED_REF = 3.0  # normal impact speed [m/s]
 SINE_REF = 0.5  # sine of the incidence |v_z| / |v|
+KICK_FLOOR = 1e-3  # [m/s] of velocity along the table, below which the sidespin kick fades out
 
 
 def speed_rebound(
@@ -156,7 +157,9 @@ def speed_rebound(
     vel2, spin2 = _linear(params, vel, spin, params.a1 + grip, params.a2 + grip, e_z)
     across = jnp.stack([-vel[1], vel[0], jnp.zeros_like(vel[0])])  # z x v_h
     tangential = safe_norm(jnp.stack([vel[0], vel[1], jnp.zeros_like(vel[0])]))
-    kick = params.a_side * spin[2] / jnp.maximum(tangential, jnp.finfo(vel.dtype).tiny)
+    # Below KICK_FLOOR the direction of travel is undefined: the kick fades out with |v_h| instead of turning
+    # on a division by nearly zero (its value and derivatives stay bounded, in float32 too).
+    kick = params.a_side * spin[2] / jnp.maximum(tangential, KICK_FLOOR)
     return vel2 + kick * across, spin2
 
 

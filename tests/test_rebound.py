@@ -253,6 +253,23 @@ def test_speed_model_gradients_match_finite_differences():
     assert np.abs(fwd[1, 8]) > 1.0 and np.abs(fwd[0, 5]) > 1e-4  # the kick moves with a_side and w_z
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_sidespin_kick_stays_finite_for_a_ball_falling_straight_down(dtype):
+    """No velocity along the table, no direction of travel: the kick fades out (value and derivatives finite)
+    instead of dividing by zero, in float32 as in float64."""
+    with jax.enable_x64(dtype == jnp.float64):
+        x = jnp.asarray([0.0, 0.0, -4.0, 50.0, -80.0, 900.0, -0.03, 0.25, 0.01], dtype)
+        out, jac = _flat_speed(x), jax.jacfwd(_flat_speed)(x)
+        assert (
+            out.dtype == dtype
+            and np.all(np.isfinite(np.asarray(out)))
+            and np.all(np.isfinite(np.asarray(jac)))
+        )
+        creeping = _flat_speed(x.at[0].set(1e-6))  # 1 um/s along the table
+        no_kick = _flat_speed(x.at[0].set(1e-6).at[8].set(0.0))
+        assert float(jnp.max(jnp.abs(creeping - no_kick))) <= 0.01 * 900.0 * 1e-6 / ph.KICK_FLOOR * 1.001
+
+
 @pytest.mark.parametrize("model", ["friction", "speed"])
 def test_step_applies_each_model_at_the_located_impact(model):
     """k_d = k_m = 0: a parabola down to the contact height, the model's rebound, a parabola up, sampled on
