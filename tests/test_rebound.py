@@ -1,7 +1,8 @@
 """The rebound models (`BallParams.rebound`) against independent references: the friction model's closed forms
 (pure sliding, pure rolling, angular momentum about the contact point), finite-difference gradients on both
-sides of its sliding/rolling switch, float32, jit/vmap, the step's impact located exactly with each model, the
-JSON form and the calibration's names."""
+sides of its sliding/rolling switch, the speed model's closed form (its sidespin kick across the travel at any
+heading, bounded for a ball falling straight down) and gradients, float32, jit/vmap, the step's impact located
+exactly with each model, the JSON form and the calibration's names."""
 
 import math
 
