@@ -158,6 +158,17 @@ def test_prior_holds_coefficients_that_no_bounce_can_see():
     )
 
 
+def test_prior_holds_the_sidespin_kick_without_spin():
+    # Bounces without spin: the kick multiplies nothing, so its prior alone speaks for it. (120 bounces: the
+    # shape of the recovery test above, one compile for both.)
+    b = _simulated(120, seed=3, spin_scale=0.0)
+    start = ppjax.BallParams(rebound="speed", a_side=0.002).astype(jnp.float64)
+    _, fit = _bounces.fit_rebound(start, b, _bounces.VELOCITY_NAMES["speed"])
+    prior = calibration.PRIORS["a_side"]
+    assert fit.values["a_side"] == pytest.approx(prior.mean, abs=1e-6)
+    assert fit.sigma["a_side"] == pytest.approx(prior.std, rel=1e-3)
+
+
 @pytest.mark.slow  # the tracker and the post-bounce flight fit compile
 def test_bounces_measured_from_captures_recover_the_rebound():
     truth = params_from_dict(dict(TRUTH, k_d=0.14))
