@@ -217,8 +217,9 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     fitted = ppjax.load_params(out)
     assert abs(float(fitted.k_d) / TRUTH["k_d"] - 1) < TOL["k_d"]
     rep = json.loads((tmp_path / "rep.json").read_text())
-    # The free coefficients, and eq. 5's velocity terms, refitted to the measured bounces (by default).
-    velocity = {"a1", "a2", "a3", "a4", "e_z"}
+    # The free coefficients, and the default rebound's velocity terms (the speed model: eq. 5's and its impact
+    # terms), refitted to the measured bounces (by default).
+    velocity = {"a1", "a2", "a3", "a4", "e_z", "e_zv", "a_angle", "a_side"}
     assert set(rep["coefficients"]) == set(calibration.DEFAULT_FREE) | velocity | {"contact_offset"}
     assert rep["rebound_fit"]["n_bounces"] >= 30 and set(rep["rebound_fit"]["values"]) == velocity
     # The contact height, measured on the bounces first: the simulation's rigid contact, to a millimetre.
