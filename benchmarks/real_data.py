@@ -210,18 +210,18 @@ def run_set(key: str, args, say) -> dict | None:
         say(f"  fold {i + 1}/{args.folds}: fit on {train_idx.size}, score {test_idx.size}")
         out = dict(_columns_of(_score(test, frame, plane, chunk, length, True), "defaults", True))
         entry = {}
-        for (
-            model
-        ) in args.rebounds:  # each rebound model fitted alike, scored with the filter its fit measured
+        fits = {}
+        # Each rebound model fitted alike, scored with the filter settings its fit measured.
+        for model in args.rebounds:
             fit, cfg, modes = _fit(
                 train, dataclasses.replace(frame, rebound=model), free_of[model], args, say
             )
+            fits[model] = (fit, cfg, modes)
             entry[model] = {"params": ppjax._params.params_to_dict(fit), "filter": ppjax.config_to_dict(cfg)}
-            tag = f"fitted {LABELS[model]}"
-            out.update(_columns_of(_score(test, fit, plane, chunk, length, False, cfg), tag, False))
-            if model == args.main:
-                main = (fit, cfg, modes, tag)
-        fit, cfg, modes, tag = main
+            arrays = _score(test, fit, plane, chunk, length, False, cfg)
+            out.update(_columns_of(arrays, f"fitted {LABELS[model]}", False))
+        fit, cfg, modes = fits[args.main]
+        tag = f"fitted {LABELS[args.main]}"
         # The spin prior (the spin modes where they predict better), the fusion memory, then the hitting
         # point's covariance scale, chosen on the fitting folds as `calibration fit` chooses them.
         quiet = lambda line: None  # noqa: E731

@@ -156,7 +156,7 @@ def speed_rebound(
     grip = params.a_angle * (sine - SINE_REF)
     vel2, spin2 = _linear(params, vel, spin, params.a1 + grip, params.a2 + grip, e_z)
     across = jnp.stack([-vel[1], vel[0], jnp.zeros_like(vel[0])])  # z x v_h
-    tangential = safe_norm(jnp.stack([vel[0], vel[1], jnp.zeros_like(vel[0])]))
+    tangential = safe_norm(across)  # |z x v_h| = |v_h|
     # Below KICK_FLOOR the direction of travel is undefined: the kick fades out with |v_h| instead of turning
     # on a division by nearly zero (its value and derivatives stay bounded, in float32 too).
     kick = params.a_side * spin[2] / jnp.maximum(tangential, KICK_FLOOR)
