@@ -1,5 +1,6 @@
 """Shared test set-up: float64 available, a `dtype` fixture over float64 and float32, `tree_allclose`, and each
-module's compiled programs released after it (the default set stays under 3 GiB in one process).
+module's compiled programs released after it (the default set stays under 3 GiB in one process), or sooner where
+they near the kernel's limit on memory maps.
 
 How to keep the default run fast (share compiled programs and fixtures, small shapes, `@pytest.mark.slow` for
 end-to-end runs): tests/README.md.
@@ -71,6 +72,27 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+def _memory_maps() -> tuple[int, int] | None:
+    """This process's memory maps and the kernel's limit on them (Linux), else None."""
+    try:
+        with open("/proc/self/maps") as maps, open("/proc/sys/vm/max_map_count") as limit:
+            return sum(1 for _ in maps), int(limit.read())
+    except OSError:
+        return None
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_programs_near_the_map_limit():
+    """Each compiled program holds memory maps until it is released; past the kernel's limit (`vm.max_map_count`,
+    65530 by default) the next compile aborts the process ("Cannot allocate memory" from LLVM), however much
+    memory is free. A module that compiles many programs releases them once it holds half the limit."""
+    yield
+    counts = _memory_maps()
+    if counts is not None and counts[0] > counts[1] // 2:
+        jax.clear_caches()
+        gc.collect()
 
 
 @pytest.fixture(params=[np.float64, np.float32], ids=["float64", "float32"])

@@ -44,8 +44,12 @@ def _leaves(tree, names):
 
 
 def _with(tree, values):
+    """`tree` with some leaves replaced, each cast to the old leaf's dtype and made strongly typed: a weak-typed
+    scalar (`jnp.asarray(0.1)`) would be a new signature for the jitted loss, one more compile of the whole filter
+    per replaced leaf, and each compile's program stays mapped until the module ends."""
     names = list(values)
-    return eqx.tree_at(lambda m: [getattr(m, k) for k in names], tree, [values[k] for k in names])
+    new = [jnp.asarray(values[k], dtype=jnp.asarray(getattr(tree, k)).dtype) for k in names]
+    return eqx.tree_at(lambda m: [getattr(m, k) for k in names], tree, new)
 
 
 def _central(f, x, eps):
