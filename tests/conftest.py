@@ -87,7 +87,8 @@ def _memory_maps() -> tuple[int, int] | None:
 def _release_compiled_programs_near_the_map_limit():
     """Each compiled program holds memory maps until it is released; past the kernel's limit (`vm.max_map_count`,
     65530 by default) the next compile aborts the process ("Cannot allocate memory" from LLVM), however much
-    memory is free. A module that compiles many programs releases them once it holds half the limit."""
+    memory is free. So after any test that leaves the process holding more than half the limit, every compiled
+    program is released (what the module still needs compiles again)."""
     yield
     counts = _memory_maps()
     if counts is not None and counts[0] > counts[1] // 2:
