@@ -70,17 +70,24 @@ def _release_compiled_programs():
     """After each module, drop JAX's compiled programs: modules rarely share shapes, and the executables of the
     whole run held at once would take several GiB."""
     yield
+    _release_compiled()
+
+
+def _release_compiled():
     jax.clear_caches()
     gc.collect()
 
 
-def _memory_maps() -> tuple[int, int] | None:
-    """This process's memory maps and the kernel's limit on them (Linux), else None."""
+def _map_limit() -> int | None:
+    """The kernel's limit on a process's memory maps (Linux), else None."""
     try:
-        with open("/proc/self/maps") as maps, open("/proc/sys/vm/max_map_count") as limit:
-            return sum(1 for _ in maps), int(limit.read())
+        with open("/proc/sys/vm/max_map_count") as limit:
+            return int(limit.read())
     except OSError:
         return None
+
+
+_MAP_LIMIT = _map_limit()
 
 
 @pytest.fixture(autouse=True)
@@ -90,10 +97,11 @@ def _release_compiled_programs_near_the_map_limit():
     memory is free. So after any test that leaves the process holding more than half the limit, every compiled
     program is released (what the module still needs compiles again)."""
     yield
-    counts = _memory_maps()
-    if counts is not None and counts[0] > counts[1] // 2:
-        jax.clear_caches()
-        gc.collect()
+    if _MAP_LIMIT is None:
+        return
+    with open("/proc/self/maps") as maps:
+        if sum(1 for _ in maps) > _MAP_LIMIT // 2:
+            _release_compiled()
 
 
 @pytest.fixture(params=[np.float64, np.float32], ids=["float64", "float32"])
