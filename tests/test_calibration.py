@@ -222,6 +222,10 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     velocity = {"a1", "a2", "a3", "a4", "e_z", "e_zv", "a_angle", "a_side"}
     assert set(rep["coefficients"]) == set(calibration.DEFAULT_FREE) | velocity | {"contact_offset"}
     assert rep["rebound_fit"]["n_bounces"] >= 30 and set(rep["rebound_fit"]["values"]) == velocity
+    # The sidespin kick: the simulation has none, the bounces show none (within 2 sigma of 0), so the hitting
+    # error does not scale it up (no kick choice in the report).
+    kick, kick_sigma = rep["rebound_fit"]["values"]["a_side"], rep["rebound_fit"]["sigma"]["a_side"]
+    assert abs(kick) < 2 * kick_sigma and "kick" not in rep, (kick, kick_sigma)
     # The contact height, measured on the bounces first: the simulation's rigid contact, to a millimetre.
     assert rep["contact_fit"]["n_bounces"] >= 30 and abs(rep["contact_fit"]["offset"]) < 1e-3
     assert float(fitted.contact_offset) == pytest.approx(rep["contact_fit"]["offset"])
