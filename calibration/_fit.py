@@ -1139,8 +1139,9 @@ def _choose_kick(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray
     plane = None if o.plane is None else np.asarray(o.plane, np.float64)
     if plane is not None and plane.ndim == 2:
         plane = plane[p.train[rows]]
+    sigma = result.rebound_fit.sigma["a_side"]
     result.params, result.kick = choose_kick(
-        result.params, result.filter_config, p.fit_set.select(rows), plane
+        result.params, result.filter_config, p.fit_set.select(rows), plane, sigma=sigma
     )
     if result.kick is None:
         return
