@@ -8,8 +8,8 @@ land nearest (docs/calibration.md). So the kick is then chosen like the fusion m
 candidate, the bounce fit's kick times one of `FACTORS`, tracks the fitting trajectories once with the fitted
 file's filter settings, and per lead bin (0.05 to 0.4 s) the median error of the per-capture prediction `H_k`
 (the rebound model's own prediction; the fusion's memory is chosen after it) is divided by the bounce fit
-kick's on the same captures; the score is `_fusion.fusion_score` of these ratios (a gain at
-one lead does not buy a loss at another). The lowest score wins only where `CONFIDENCE` of the bootstrap
+kick's on the same captures; the score is `_fusion.fusion_score` of these ratios (a gain at one
+lead does not buy a loss at another). The lowest score wins only where `CONFIDENCE` of the bootstrap
 draws of the fitting trajectories (`RESAMPLES`, paired across the candidates) score it below the bounce
 fit's kick; otherwise the bounce fit's kick stays. The candidates keep the bounce fit's sign, and a kick the
 bounces do not show (within `SIGNIFICANCE` standard errors of 0) is not scaled up here.
@@ -28,13 +28,8 @@ import ppjax
 from ._evaluate import capture_errors
 from ._fusion import CONFIDENCE, RESAMPLES, _centres, fusion_score
 
-FACTORS = (
-    1.0,
-    1.5,
-    2.0,
-    3.0,
-    4.0,
-)  # candidate kicks, times the bounce fit's (the first: the bounce fit's own)
+# The candidate kicks, times the bounce fit's (the first: the bounce fit's own).
+FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0)
 SIGNIFICANCE = 2.0  # the bounce fit's kick over its standard error, below which it is not scaled
 KICK = ("auto", "off")  # `fit(kick=...)`: choose the kick by the hitting error, or keep the bounce fit's
 
