@@ -14,8 +14,14 @@ median match is taken (the factor that brings the median NEES to chi2(3)'s, 2.37
 NEES that are chi-square shaped but mis-scaled that recovers the scale to ~10%, and on heavy-tailed ones
 (SpinDOE's: the median match alone puts the tail above the band, 79% inside -> 74% on a fitting fold) the
 fraction inside stays the best. Of the growth rates, the one whose best fraction is highest, unless it beats
-the starting rate's by less than `PLATEAU`. Fewer than `MIN_CAPTURES` scored captures keep the starting scale
-and growth.
+the starting rate's by less than `PLATEAU`. Then, at that rate, the covariance's shape
+(`FilterConfig.hit_cov_shape`: standard-deviation factors along the plane's vertical axis, its horizontal axis
+and time, which move no point either): of the factors `SHAPES` on the two spatial axes relative to time
+(normalised to a geometric mean of 1, so the scale keeps the covariance's size), each with its best scale
+factor, the shapes within `PLATEAU` of the best fraction inside, the one nearest the starting shape; it
+replaces the starting shape only where it beats it by more than `PLATEAU`. (On the SpinDOE recordings the
+covariance is too wide across the table and too narrow in time: the shape puts 1-2 points more of the held-out
+NEES inside the band.) Fewer than `MIN_CAPTURES` scored captures keep the starting scale, growth and shape.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax.numpy as jnp
 import numpy as np
 
 import ppjax
@@ -32,6 +39,7 @@ CHI2_3_MEDIAN = 2.365973884375338  # the median of the chi-square distribution w
 GRID = 10.0 ** np.arange(-2.0, 2.0 + 1e-9, 0.005)  # candidate factors on the starting scale
 PLATEAU = 0.005  # fractions inside the band within this of the best count as the best
 GROWTH = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0)  # [1/s], candidate `hit_cov_growth` rates
+SHAPES = 10.0 ** np.arange(-0.6, 0.6 + 1e-9, 0.1)  # candidate factors of each spatial axis relative to time
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +53,8 @@ class ScaleChoice:
     inside: float  # ... with the chosen one
     growth_start: float = 0.0  # the starting file's `hit_cov_growth` [1/s]
     growth: float = 0.0  # the chosen one
+    shape_start: tuple = (1.0, 1.0, 1.0)  # the starting file's `hit_cov_shape`
+    shape: tuple = (1.0, 1.0, 1.0)  # the chosen one
 
     def lines(self) -> list[str]:
         if self.n_captures < MIN_CAPTURES:
@@ -54,7 +64,8 @@ class ScaleChoice:
             ]
         return [
             f"hitting-point covariance scale on {self.n_captures} captures: {self.start:.4g} -> {self.scale:.4g}, "
-            f"growth {self.growth_start:.3g} -> {self.growth:.3g} /s (fused hit NEES inside its 95% band: "
+            f"growth {self.growth_start:.3g} -> {self.growth:.3g} /s, shape (vertical, horizontal, time) "
+            f"{_triple(self.shape_start)} -> {_triple(self.shape)} (fused hit NEES inside its 95% band: "
             f"{self.inside_start:.1%} -> {self.inside:.1%})"
         ]
 
@@ -68,7 +79,13 @@ class ScaleChoice:
             "inside": clean(self.inside),
             "growth_start": self.growth_start,
             "hit_cov_growth": self.growth,
+            "shape_start": list(self.shape_start),
+            "hit_cov_shape": list(self.shape),
         }
+
+
+def _triple(values) -> str:
+    return "(" + ", ".join(f"{v:.3g}" for v in values) + ")"
 
 
 def best_factor(nees: np.ndarray, band: tuple[float, float]) -> tuple[float, float, float]:
@@ -80,7 +97,8 @@ def best_factor(nees: np.ndarray, band: tuple[float, float]) -> tuple[float, flo
     values = values[np.isfinite(values)]
     if not values.size:
         return 1.0, math.nan, math.nan
-    inside = ((values[None, :] >= lo * GRID[:, None]) & (values[None, :] <= hi * GRID[:, None])).mean(axis=1)
+    values = np.sort(values)
+    inside = (np.searchsorted(values, hi * GRID, "right") - np.searchsorted(values, lo * GRID, "left")) / values.size
     best = np.flatnonzero(inside >= inside.max() - PLATEAU)
     median_match = max(np.median(values), 1e-300) / CHI2_3_MEDIAN
     pick = best[np.argmin(np.abs(np.log(GRID[best] / median_match)))]
@@ -89,22 +107,57 @@ def best_factor(nees: np.ndarray, band: tuple[float, float]) -> tuple[float, flo
 
 
 def choose_hit_scale(params, config, traj, plane=None) -> tuple[ppjax.FilterConfig, ScaleChoice]:
-    """`config` with `hit_cov_scale` and `hit_cov_growth` chosen on the trajectories `traj` (see the module
-    docstring), and the choice."""
+    """`config` with `hit_cov_scale`, `hit_cov_growth` and `hit_cov_shape` chosen on the trajectories `traj`
+    (see the module docstring), and the choice."""
     arrays = ppjax.evaluate_set(traj, params, plane=plane, config=config, baselines=(), chunk=len(traj))[
         "arrays"
     ]
     nees = np.asarray(arrays["nees"]["fused"])
     tau = np.clip(arrays["methods"]["fused"][0][..., 3] - arrays["t"], 0.0, config.horizon)
     ok = np.isfinite(nees) & np.isfinite(tau)
+    terms = nees_terms(arrays["hit_axes"]["err"][ok], arrays["hit_axes"]["cov"][ok])
     nees, tau = nees[ok], tau[ok]
     start, growth0 = float(config.hit_cov_scale), float(config.hit_cov_growth)
+    shape0 = np.asarray(config.hit_cov_shape, np.float64)
     band = tuple(ppjax.nees_band(np.ones(1), 3)["band"])
     factor, growth, at_start, at_best = best_factor_and_growth(nees, tau, growth0, band)
+    terms = terms * np.exp((growth0 - growth) * tau)[:, None, None]
+    ratio, factor, at_best = best_shape(terms, band, (factor, at_best))
     if nees.size < MIN_CAPTURES:
-        factor, growth, at_best = 1.0, growth0, at_start
-    choice = ScaleChoice(start, start * factor, int(nees.size), at_start, at_best, growth0, growth)
-    return dataclasses.replace(config, hit_cov_scale=choice.scale, hit_cov_growth=growth), choice
+        factor, growth, ratio, at_best = 1.0, growth0, np.ones(3), at_start
+    shape = shape0 * ratio
+    choice = ScaleChoice(
+        start, start * factor, int(nees.size), at_start, at_best, growth0, growth, tuple(shape0), tuple(shape)
+    )
+    chosen = dataclasses.replace(
+        config, hit_cov_scale=choice.scale, hit_cov_growth=growth, hit_cov_shape=jnp.asarray(shape)
+    )
+    return chosen, choice
+
+
+def nees_terms(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) `e_i e_j (C^-1)_ij` per capture, so that a covariance reshaped to `R C R` (`R =
+    diag(r)`) has the NEES `sum_ij terms_ij / (r_i r_j)`."""
+    err = np.asarray(err, np.float64)
+    return err[:, :, None] * err[:, None, :] * np.linalg.inv(np.asarray(cov, np.float64))
+
+
+def best_shape(terms: np.ndarray, band, unshaped: tuple[float, float]) -> tuple[np.ndarray, float, float]:
+    """`(ratio, factor, inside)`: the shape ratio `r` (3,) on the starting covariance, with its scale factor
+    and fraction inside `band`, of the `SHAPES` grid (see the module docstring); `unshaped` is the unshaped
+    covariance's `(factor, inside)`, kept unless a shape beats it by more than `PLATEAU`."""
+    v, h = np.meshgrid(SHAPES, SHAPES, indexing="ij")
+    ratios = np.stack([v.ravel(), h.ravel(), np.ones(v.size)], axis=-1)
+    ratios /= np.cbrt(ratios.prod(axis=-1, keepdims=True))
+    weights = 1.0 / (ratios[:, :, None] * ratios[:, None, :])  # (S, 3, 3)
+    values = np.einsum("nij,sij->sn", terms, weights)
+    scored = [best_factor(row, band) for row in values]
+    inside = np.array([x[2] for x in scored])
+    if not inside.size or inside.max() <= unshaped[1] + PLATEAU:
+        return np.ones(3), *unshaped
+    near = np.flatnonzero(inside >= inside.max() - PLATEAU)
+    pick = near[np.argmin(np.abs(np.log(ratios[near])).sum(axis=-1))]
+    return ratios[pick], scored[pick][0], float(inside[pick])
 
 
 def best_factor_and_growth(nees, tau, growth0: float, band) -> tuple[float, float, float, float]:

@@ -26,6 +26,7 @@ _EXPORTS = {
     "stack_trajectories": "._data",
     "evaluate_set": "._evaluate",
     "fuse": "._hitting",
+    "plane_axes": "._hitting",
     "predict_hit": "._hitting",
     "LEAD_TIMES": "._metrics",
     "LEAD_WIDTH": "._metrics",
@@ -93,6 +94,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._ekf import ekf_prepared as ekf_prepared
     from ._evaluate import evaluate_set as evaluate_set
     from ._hitting import fuse as fuse
+    from ._hitting import plane_axes as plane_axes
     from ._hitting import predict_hit as predict_hit
     from ._metrics import LEAD_TIMES as LEAD_TIMES
     from ._metrics import LEAD_WIDTH as LEAD_WIDTH

@@ -74,6 +74,13 @@ class FilterConfig(eqx.Module):
       the horizon than the noise levels make it (on the public recordings the fused NEES is too small a few
       tenths of a second ahead and too large at the plane). Default 0 (off); any finite value. `calibration
       fit` chooses it with `hit_cov_scale` (docs/calibration.md).
+    - `hit_cov_shape`: (3,) standard-deviation factors of the covariances `track` and the `Tracker` report,
+      along the plane's vertical axis, its horizontal axis and time (dimensionless, > 0; see `plane_axes`):
+      a reported hit covariance `C` becomes `T C T` with `T` the identity but for these factors along the
+      three axes (the plane's normal keeps its zero variance). Like the growth it moves no predicted point:
+      the fusion runs on the unshaped covariances. Model error is not shaped like the noise levels' covariance
+      (on the SpinDOE recordings the covariance is too wide across the table and too narrow in time).
+      Default (1, 1, 1) (off); `calibration fit` chooses it with the scale and the growth.
 
     **Static options:**
 
@@ -107,6 +114,7 @@ class FilterConfig(eqx.Module):
     fusion_lag: Float[Array, ""] = _leaf(0.0)
     hit_cov_scale: Float[Array, ""] = _leaf(1.0)
     hit_cov_growth: Float[Array, ""] = _leaf(0.0)
+    hit_cov_shape: Float[Array, "3"] = _leaf((1.0, 1.0, 1.0))
     spin_mode: str = eqx.field(static=True, default="state")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)
@@ -151,8 +159,9 @@ _MAY_BE_INF = ("gate", "reset_gap")
 _POSITIVE = ("meas_std", "hit_cov_scale")
 _ANY_SIGN = ("hit_cov_growth",)  # finite, of either sign
 # Leaves that are arrays, written as JSON lists (of lists) of finite numbers: the spin prior's mean (3 numbers,
-# or K lists of 3 for a mixture) and its weights (K positive numbers, 1 for a single mean).
-VECTOR_LEAVES = ("spin_prior_mean", "spin_prior_weight")
+# or K lists of 3 for a mixture), its weights (K positive numbers, 1 for a single mean) and the reported
+# covariance's shape (3 positive numbers).
+VECTOR_LEAVES = ("spin_prior_mean", "spin_prior_weight", "hit_cov_shape")
 
 
 def _is_leaf(name: str) -> bool:
@@ -209,10 +218,11 @@ def _finite_list(value, size: int | None = None) -> list[float] | None:
 
 
 def _check_array(name: str, value, where: str) -> list:
-    if name == "spin_prior_weight":
-        numbers = _finite_list(value)
+    if name in ("spin_prior_weight", "hit_cov_shape"):
+        numbers = _finite_list(value, 3 if name == "hit_cov_shape" else None)
         if numbers is None or not all(v > 0 for v in numbers):
-            raise ValueError(f'{where}"filter"."{name}" must be a list of positive numbers, got {value!r}')
+            size = "3 " if name == "hit_cov_shape" else ""
+            raise ValueError(f'{where}"filter"."{name}" must be a list of {size}positive numbers, got {value!r}')
         return numbers
     rows = value if isinstance(value, list) and value and isinstance(value[0], list) else None
     checked = [_finite_list(r, 3) for r in rows] if rows is not None else [_finite_list(value, 3)]

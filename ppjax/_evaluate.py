@@ -31,6 +31,7 @@ from ._baselines import polynomial_baseline
 from ._metrics import (
     AXES,
     fused_smaller,
+    hit_axes,
     hit_nees,
     lead_time_stats,
     mean4,
@@ -229,9 +230,12 @@ def _track_main(s: _Scope, params, config, chunk, say) -> dict:
             out[key] = _np(getattr(res, key), m)
         tr, pl, bf = truth_safe[rows], s.planes[rows], s.before[rows]
         raw = hit_nees(out["hit_raw"], _np(st.hit_raw_cov, m), tr, pl)
-        fused = hit_nees(out["hit"], _np(st.hit_cov, m), tr, pl)
+        err, cov = hit_axes(out["hit"], _np(st.hit_cov, m), tr, pl)
+        scored = out["fused_valid"] & bf
         out["nees_raw"] = np.where(out["raw_valid"] & bf, raw, np.nan)
-        out["nees_fused"] = np.where(out["fused_valid"] & bf, fused, np.nan)
+        out["nees_fused"] = np.where(scored, nees(err, cov), np.nan)
+        out["axes_err"] = np.where(scored[..., None], err, np.nan)
+        out["axes_cov"] = np.where(scored[..., None, None], cov, np.nan)
         if s.true_state is not None:
             sel = out["accepted"] & out["filtered"] & s.mask_c[rows]
             err = out["state"] - s.true_state[rows][..., :6]
@@ -463,6 +467,11 @@ def _figure_arrays(s: _Scope, main: dict, table: dict, methods: dict, use: np.nd
         "nees": {
             "unfiltered": np.where(use, main["nees_raw"], np.nan),
             "fused": np.where(use, main["nees_fused"], np.nan),
+        },
+        # the fused point's error and covariance (NaN where its NEES is) in the plane's axes (`hit_axes`)
+        "hit_axes": {
+            "err": np.where(use[..., None], main["axes_err"], np.nan),
+            "cov": np.where(use[..., None, None], main["axes_cov"], np.nan),
         },
         "table_unfiltered": table["unfiltered"],
         "table_fused": table["fused"],

@@ -265,3 +265,29 @@ def fuse(
     h_new = jnp.where(fused, h_new, hit)
     c_new = jnp.where(fused, c_new, c_h)
     return jnp.where(valid, h_new, h_bar), jnp.where(valid, c_new, c_bar), fused | valid
+
+
+def plane_axes(normal, xp=jnp):
+    """(..., 3, 4): the rows `v`, `h` and `t` mapping `(x, y, z, t)` to the plane's own coordinates: `v` the
+    world's vertical projected onto the plane (up), `h = v x n` (horizontal in the plane, for a plane that
+    is not horizontal) and time. `normal` (..., 3) is the plane's unit normal; `xp` is `jax.numpy` or `numpy`
+    (the metrics compute in float64 NumPy). For a near-horizontal plane (|n_z| > 0.9) `v` is the world's y
+    projected instead."""
+    n = xp.asarray(normal)
+    up = xp.where(xp.abs(n[..., 2:3]) < 0.9, xp.asarray([0.0, 0.0, 1.0]), xp.asarray([0.0, 1.0, 0.0]))
+    v = up - n * xp.sum(up * n, axis=-1, keepdims=True)
+    v = v / xp.linalg.norm(v, axis=-1, keepdims=True)
+    h = xp.cross(v, n)
+    zeros = xp.zeros(n.shape[:-1] + (1,), n.dtype)
+    spatial = xp.stack([xp.concatenate([v, zeros], axis=-1), xp.concatenate([h, zeros], axis=-1)], axis=-2)
+    time = xp.broadcast_to(xp.asarray([0.0, 0.0, 0.0, 1.0], n.dtype), n.shape[:-1] + (1, 4))
+    return xp.concatenate([spatial, time], axis=-2)
+
+
+def shape_cov(plane: Float[Array, "4"], shape: Float[Array, "3"], cov: Float[Array, "4 4"]) -> Array:
+    """`T cov T` with `T = I + sum_i (shape_i - 1) b_i b_i^T` over the rows `b_i` of `plane_axes`: the standard
+    deviations along the plane's vertical, horizontal and time axes times `shape` (`FilterConfig.hit_cov_shape`);
+    the normal, orthogonal to all three, keeps its variance."""
+    axes = plane_axes(plane[:3])
+    t = jnp.eye(4, dtype=cov.dtype) + jnp.einsum("ki,k,kj->ij", axes, shape - 1.0, axes)
+    return symmetrize(matmul(matmul(t, cov), t))

@@ -6,7 +6,7 @@
   methods have a valid prediction, and reports each method's coverage (valid / all captures of the bin).
 - **Table I** (`table_one`, per trajectory): the standard deviation (ddof 0) of the prediction error in x, y,
   z, t over the given captures where the unfiltered prediction is valid; the fused one on the same captures.
-- **Consistency**: `nees` (squared Mahalanobis distance), `hit_nees` (in the plane's coordinates), and
+- **Consistency**: `nees` (squared Mahalanobis distance), `hit_nees` (in the plane's coordinates, `hit_axes`), and
   `nees_band` (the fraction inside the two-sided chi-square band, `chi2_quantile`).
 - **Spin error** (`spin_errors`) by bins of the true spin magnitude.
 
@@ -19,10 +19,13 @@ import math
 
 import numpy as np
 
+from ._hitting import plane_axes
+
 __all__ = [
     "LEAD_TIMES",
     "LEAD_WIDTH",
     "chi2_quantile",
+    "hit_axes",
     "hit_nees",
     "lead_bins",
     "lead_time_stats",
@@ -112,21 +115,6 @@ def nees_band(values: np.ndarray, dof: int, level: float = 0.95) -> dict:
     }
 
 
-def _plane_basis(normal: np.ndarray) -> np.ndarray:
-    """(..., 3, 4): rows u1, u2 (orthonormal, in the plane) and t, mapping (x, y, z, t) to in-plane
-    coordinates."""
-    n = np.asarray(normal, np.float64)
-    helper = np.where((np.abs(n[..., :1]) < 0.9), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    u1 = np.cross(n, helper)
-    u1 /= np.linalg.norm(u1, axis=-1, keepdims=True)
-    u2 = np.cross(n, u1)
-    basis = np.zeros(n.shape[:-1] + (3, 4))
-    basis[..., 0, :3] = u1
-    basis[..., 1, :3] = u2
-    basis[..., 2, 3] = 1.0
-    return basis
-
-
 def hit_nees(hit: np.ndarray, cov: np.ndarray, truth: np.ndarray, plane: np.ndarray) -> np.ndarray:
     """NEES (3 dof) of hitting points `hit` (N, T, 4) with covariances `cov` (N, T, 4, 4) against `truth` (N,
     4).
@@ -134,10 +122,16 @@ def hit_nees(hit: np.ndarray, cov: np.ndarray, truth: np.ndarray, plane: np.ndar
     Both points lie on the plane and the covariance is singular along its normal, so error and covariance are
     taken in the plane's coordinates (two in-plane axes and time).
     """
-    basis = _plane_basis(np.broadcast_to(plane, (hit.shape[0], 4))[:, :3])[:, None]  # (N, 1, 3, 4)
+    return nees(*hit_axes(hit, cov, truth, plane))
+
+
+def hit_axes(hit: np.ndarray, cov: np.ndarray, truth: np.ndarray, plane: np.ndarray):
+    """`(err, c)`: the errors (N, T, 3) of hitting points `hit` (N, T, 4) against `truth` (N, 4) and their
+    covariances `cov` (N, T, 4, 4) as (N, T, 3, 3), in the plane's vertical, horizontal and time axes
+    (`plane_axes`)."""
+    basis = plane_axes(np.broadcast_to(plane, (hit.shape[0], 4))[:, :3], xp=np)[:, None]  # (N, 1, 3, 4)
     err = np.einsum("ntij,ntj->nti", basis, hit - truth[:, None, :])
-    c = basis @ cov @ np.swapaxes(basis, -1, -2)
-    return nees(err, c)
+    return err, basis @ cov @ np.swapaxes(basis, -1, -2)
 
 
 def table_one(hit_raw, raw_valid, hit, truth, use, min_captures: int = 2):

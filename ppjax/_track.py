@@ -30,7 +30,7 @@ from ._boundary import (
 )
 from ._branch import branch_if
 from ._config import FilterConfig
-from ._hitting import fuse, predict_hit
+from ._hitting import fuse, predict_hit, shape_cov
 from ._kalman import initial_state, predict, update
 from ._params import BallParams
 from ._rows import pad_rows
@@ -179,10 +179,14 @@ def _capture_step(config, params, plane, w0, with_hit, carry, capture, branch=Fa
     raw = _raw_hit(config, params, plane, a, s, with_hit, branch)
     if with_hit:
         fused_hit = _fuse_step(config, plane, carry, s.fresh, raw)
-        growth = (_cov_growth(config, raw[0], s.t_new), _cov_growth(config, fused_hit[0], s.t_new))
-    else:  # Part A alone (`ekf`): no hitting point, nothing to grow
-        fused_hit, growth = (carry.h_bar, carry.c_bar, carry.fused, carry.h_prev), (1.0, 1.0)
-    return _outputs(carry, a, s, t, present, raw, fused_hit, growth)
+        reported = (
+            _reported_cov(config, plane, raw[0], s.t_new, raw[1]),
+            _reported_cov(config, plane, fused_hit[0], s.t_new, fused_hit[1]),
+        )
+    else:  # Part A alone (`ekf`): no hitting point, nothing to report
+        fused_hit = (carry.h_bar, carry.c_bar, carry.fused, carry.h_prev)
+        reported = (raw[1], carry.c_bar)
+    return _outputs(carry, a, s, t, present, raw, fused_hit, reported)
 
 
 def _raw_hit(config, params, plane, a: "_Filtered", s: "_Started", with_hit, branch):
@@ -232,7 +236,7 @@ def _mixture_step(config, params, plane, w0, with_hit, carry: _MixCarry, capture
         a = _filter(cfg, params, c, sane, t, z, present, mode_branch)
         s = _restart_and_start(cfg, params, c, blank, a, t, z, w0, mode_branch)
         raw = _raw_hit(cfg, params, plane, a, s, with_hit, mode_branch)
-        new, out = _outputs(c, a, s, t, present, raw, (c.h_bar, c.c_bar, c.fused, c.h_prev), (1.0, 1.0))
+        new, out = _outputs(c, a, s, t, present, raw, (c.h_bar, c.c_bar, c.fused, c.h_prev), (raw[1], c.c_bar))
         return new, out, s.fresh, a.evidence, s.t_new
 
     modes, outs, fresh, evidence, t_new = jax.vmap(one_mode, axis_name=_MODES)(
@@ -250,9 +254,13 @@ def _mixture_step(config, params, plane, w0, with_hit, carry: _MixCarry, capture
     t_now = jnp.max(t_new)
     if with_hit:
         h_bar, c_bar, fused, h_prev = _fuse_step(config, plane, f, jnp.any(fresh), raw)
-        growth = (_cov_growth(config, hit_raw, t_now), _cov_growth(config, h_bar, t_now))
+        reported = (
+            _reported_cov(config, plane, hit_raw, t_now, c_h),
+            _reported_cov(config, plane, h_bar, t_now, c_bar),
+        )
     else:
-        (h_bar, c_bar, fused, h_prev), growth = (f.h_bar, f.c_bar, f.fused, f.h_prev), (1.0, 1.0)
+        (h_bar, c_bar, fused, h_prev) = (f.h_bar, f.c_bar, f.fused, f.h_prev)
+        reported = (c_h, c_bar)
     best = jnp.argmax(logw)
     dtype = z.dtype
     loglik = jnp.where(jnp.any(outs.accepted), jax.nn.logsumexp(carry.logw + evidence), 0.0)
@@ -266,10 +274,10 @@ def _mixture_step(config, params, plane, w0, with_hit, carry: _MixCarry, capture
         nis=outs.nis[best],
         loglik=loglik,
         hit_raw=hit_raw,
-        hit_raw_cov=c_h * growth[0],
+        hit_raw_cov=reported[0],
         hit_raw_valid=raw[2],
         hit=h_bar,
-        hit_cov=c_bar * growth[1],
+        hit_cov=reported[1],
         hit_valid=fused,
     )
     fusion = f._replace(
@@ -293,11 +301,13 @@ def _moments(w, means, covs, mask):
 _GROWTH_CAP = 30.0
 
 
-def _cov_growth(config: FilterConfig, hit, t) -> Array:
-    """The factor `exp(hit_cov_growth * tau)` on a reported hit covariance, `tau` its time to go in [0,
-    horizon] (see `FilterConfig.hit_cov_growth`)."""
+def _reported_cov(config: FilterConfig, plane, hit, t, cov) -> Array:
+    """The hit covariance `cov` as reported: shaped by `hit_cov_shape` (`shape_cov`) and times
+    `exp(hit_cov_growth * tau)`, `tau` the time to go in [0, horizon] (see `FilterConfig`); the fusion keeps
+    its own."""
     tau = jnp.clip(hit[3] - t, 0.0, config.horizon)
-    return jnp.exp(jnp.clip(config.hit_cov_growth * tau, -_GROWTH_CAP, _GROWTH_CAP))
+    growth = jnp.exp(jnp.clip(config.hit_cov_growth * tau, -_GROWTH_CAP, _GROWTH_CAP))
+    return growth * shape_cov(plane, config.hit_cov_shape.astype(cov.dtype), cov)
 
 
 def _sanitise(carry: _Carry, blank: _Carry):
@@ -426,9 +436,9 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
     )
 
 
-def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hit, growth):
-    """The next carry and this capture's `Step` (its hit covariances multiplied by `growth`, the factors of
-    `_cov_growth` for the prediction and the fused point; the carry keeps the fusion's own)."""
+def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hit, reported):
+    """The next carry and this capture's `Step`, whose hit covariances are `reported` (`_reported_cov` of the
+    prediction's and the fused point's; the carry keeps the fusion's own)."""
     hit_raw, c_h, valid = raw
     h_bar, c_bar, fused, h_prev = fused_hit
     dtype = s.x.dtype
@@ -465,10 +475,10 @@ def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hi
         nis=jnp.where(a.use, a.nis, 0.0),
         loglik=a.loglik,
         hit_raw=hit_raw,
-        hit_raw_cov=c_h * growth[0],
+        hit_raw_cov=reported[0],
         hit_raw_valid=valid,
         hit=h_bar,
-        hit_cov=c_bar * growth[1],
+        hit_cov=reported[1],
         hit_valid=fused,
     )
     return new, out

@@ -127,19 +127,23 @@ def test_hit_covariance_scale_scales_the_covariances_and_moves_no_point(shots, r
     np.testing.assert_array_equal(np.asarray(scaled.hit_valid), np.asarray(base.hit_valid))
 
 
-def test_hit_covariance_growth_multiplies_by_the_time_to_go_and_moves_no_point(shots, results):
+def test_hit_covariance_growth_and_shape_change_what_is_reported_and_move_no_point(shots, results):
     """`hit_cov_growth` multiplies each reported c_h and C_h by `exp(growth tau)`, `tau` the time from the
-    capture to its predicted crossing, and leaves every predicted point where it was (the fusion runs on the
-    covariances without it)."""
+    capture to its predicted crossing; `hit_cov_shape` multiplies their standard deviations along the plane's
+    vertical axis, its horizontal axis and time. On the plane x = 1.67 those are the world's z and y (the x
+    row stays zero), so entry (i, j) is scaled by `d_i d_j` with `d = (1, d_h, d_v, d_t)` over (x, y, z, t).
+    Every predicted point stays where it was (the fusion runs on the covariances without them)."""
     base = results[("state", "float64")].steps
-    grown = _run(shots, "state", np.dtype("float64"), hit_cov_growth=2.5).steps
+    shape = (2.0, 0.5, 3.0)  # vertical, horizontal, time
+    grown = _run(shots, "state", np.dtype("float64"), hit_cov_growth=2.5, hit_cov_shape=shape).steps
     t = np.asarray(shots.t)
+    d = np.array([1.0, shape[1], shape[0], shape[2]])
     for hit, a, b in (
         (base.hit_raw, base.hit_raw_cov, grown.hit_raw_cov),
         (base.hit, base.hit_cov, grown.hit_cov),
     ):
         tau = np.clip(np.asarray(hit)[..., 3] - t, 0.0, ppjax.FilterConfig().horizon)
-        want = np.exp(2.5 * tau)[..., None, None] * np.asarray(a)
+        want = np.exp(2.5 * tau)[..., None, None] * np.outer(d, d) * np.asarray(a)
         np.testing.assert_allclose(np.asarray(b), want, rtol=1e-9, atol=1e-18)
     for a, b in ((base.hit_raw, grown.hit_raw), (base.hit, grown.hit)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-12)

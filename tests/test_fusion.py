@@ -302,3 +302,31 @@ def test_hit_covariance_growth_recovers_a_covariance_too_small_far_ahead():
     assert before < 0.8 and 0.93 <= after <= 0.97, (before, after)
     factor, growth, _, _ = best_factor_and_growth(2.0 * draws, tau, 0.0, band)
     assert growth == 0.0 and abs(np.log(factor / 2.0)) < 0.15
+
+
+def test_hit_covariance_shape_recovers_the_axes_a_covariance_gets_wrong():
+    """Errors drawn with their covariance's standard deviations along (vertical, horizontal, time) times
+    (1, 0.4, 3): the shape found is that ratio (normalised to a geometric mean of 1) to within two steps of
+    its 10^0.1 grid (of the shapes about as good as the best, the one nearest the start is taken), its NEES go back to ~95% inside the band, and errors drawn from their own covariance keep
+    the starting shape. `nees_terms` sums to the NEES."""
+    from calibration._consistency import best_factor, best_shape, nees_terms
+    from ppjax._metrics import nees
+
+    band = tuple(ppjax.nees_band(np.ones(1), 3)["band"])
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(5000, 3, 3))
+    cov = a @ np.swapaxes(a, -1, -2) + 0.5 * np.eye(3)
+    white = rng.normal(size=(5000, 3))
+    err = np.einsum("nij,nj->ni", np.linalg.cholesky(cov), white)
+    terms = nees_terms(err, cov)
+    np.testing.assert_allclose(terms.sum(axis=(1, 2)), nees(err, cov), rtol=1e-10)
+    true = np.array([1.0, 0.4, 3.0])
+    shaped = nees_terms(true * err, cov)
+    unshaped = best_factor(shaped.sum(axis=(1, 2)), band)
+    ratio, factor, inside = best_shape(shaped, band, (unshaped[0], unshaped[2]))
+    want = true / np.cbrt(true.prod())
+    assert np.all(np.abs(np.log10(ratio / want)) <= 0.2 + 1e-9), ratio
+    assert unshaped[2] < 0.9 and 0.93 <= inside <= 0.97, (unshaped, inside)
+    kept = best_factor(terms.sum(axis=(1, 2)), band)
+    ratio, factor, inside = best_shape(terms, band, (kept[0], kept[2]))
+    assert np.all(ratio == 1.0) and factor == kept[0] and inside == kept[2]

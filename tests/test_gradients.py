@@ -135,16 +135,19 @@ def test_grad_of_fused_hit_matches_finite_differences(problem):
         fd[k] = np.asarray(_central(f, v, 1e-6 * v))
     _check_group("FilterConfig", ad, fd)
 
-    # The spin prior mean (a vector leaf, in the frame of each track's first velocity), component by component,
-    # and the reported covariance's growth with the time to go, both away from their default of zero.
-    mean = np.array([100.0, -30.0, 20.0])
-    at = _with(config, {"spin_prior_mean": jnp.asarray(mean), "hit_cov_growth": jnp.asarray(2.0)})
+    # The spin prior mean (a vector leaf, in the frame of each track's first velocity) and the reported
+    # covariance's shape, component by component, and its growth with the time to go, all away from their
+    # defaults.
+    mean, shape = np.array([100.0, -30.0, 20.0]), np.array([1.5, 0.7, 1.2])
+    moved = {"spin_prior_mean": mean, "hit_cov_growth": 2.0, "hit_cov_shape": shape}
+    at = _with(config, {k: jnp.asarray(v) for k, v in moved.items()})
     g_at = grad(params, at, pos)[1]
-    fd_mean = []
-    for i in range(3):
-        f = lambda s, i=i: value(params, _with(at, {"spin_prior_mean": jnp.asarray(mean).at[i].set(s)}), pos)  # noqa: E731
-        fd_mean.append(_central(f, mean[i], 1e-3))
-    _check_group("spin_prior_mean", {"m": np.asarray(g_at.spin_prior_mean)}, {"m": np.asarray(fd_mean)})
+    for name, h in (("spin_prior_mean", 1e-3), ("hit_cov_shape", 1e-6)):
+        fd = []
+        for i in range(3):
+            f = lambda s, i=i: value(params, _with(at, {name: jnp.asarray(moved[name]).at[i].set(s)}), pos)  # noqa: E731
+            fd.append(_central(f, moved[name][i], h))
+        _check_group(name, {"m": np.asarray(getattr(g_at, name))}, {"m": np.asarray(fd)})
     f = lambda s: value(params, _with(at, {"hit_cov_growth": jnp.asarray(s)}), pos)  # noqa: E731
     _check_group(
         "hit_cov_growth", {"g": np.asarray(g_at.hit_cov_growth)}, {"g": np.asarray(_central(f, 2.0, 1e-5))}

@@ -18,6 +18,7 @@ def test_round_trip_with_filter_section(tmp_path):
         rebound_normal_std=0.07,
         spin_prior_mean=(120.0, -15.5, 0.0),
         hit_cov_growth=-1.5,
+        hit_cov_shape=(1.25, 0.5, 2.0),
         gate=math.inf,
         fusion_forget=0.7,
         spin_mode="rls",
@@ -39,6 +40,8 @@ def test_round_trip_with_filter_section(tmp_path):
     assert raw["filter"]["spin_prior_mean"] == [120.0, -15.5, 0.0]  # a vector leaf: a JSON list
     np.testing.assert_allclose(np.asarray(cfg.spin_prior_mean), [120.0, -15.5, 0.0])
     assert float(cfg.hit_cov_growth) == pytest.approx(-1.5)  # of either sign
+    assert raw["filter"]["hit_cov_shape"] == [1.25, 0.5, 2.0]
+    np.testing.assert_allclose(np.asarray(cfg.hit_cov_shape), [1.25, 0.5, 2.0])
     assert cfg.spin_mode == "rls" and cfg.n_init == 4 and cfg.horizon == ppjax.FilterConfig().horizon
     # The command line reads both sections of the same file.
     assert float(_cli._config(str(path)).meas_std) == pytest.approx(0.0031)
@@ -73,6 +76,8 @@ def test_round_trip_with_spin_modes(tmp_path):
             "spin_prior_weight must be 2",
         ),
         ({"spin_prior_weight": (1.0, 1.0)}, "spin_prior_weight must be 1 positive finite number"),
+        ({"hit_cov_shape": (1.0, 0.0, 1.0)}, "hit_cov_shape must be 3 finite numbers > 0"),
+        ({"hit_cov_shape": (1.0, 1.0)}, "hit_cov_shape must be 3 finite numbers > 0"),
     ],
 )
 def test_bad_spin_modes_are_refused_before_tracking(fields, match):
@@ -119,6 +124,7 @@ def test_flat_file_without_filter_gives_default_config(tmp_path):
         ({"hit_cov_growth": "inf"}, '"filter"."hit_cov_growth" must be finite'),
         ({"spin_prior_mean": [100.0, 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         ({"spin_prior_mean": 100.0}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
+        ({"hit_cov_shape": [1.0, -2.0, 1.0]}, '"filter"."hit_cov_shape" must be a list of 3 positive numbers'),
         ({"spin_prior_mean": [1.0, "inf", 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         (
             {"spin_prior_mean": [[1.0, 2.0, 0.0], [1.0, 2.0]]},
