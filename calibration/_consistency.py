@@ -98,7 +98,9 @@ def best_factor(nees: np.ndarray, band: tuple[float, float]) -> tuple[float, flo
     if not values.size:
         return 1.0, math.nan, math.nan
     values = np.sort(values)
-    inside = (np.searchsorted(values, hi * GRID, "right") - np.searchsorted(values, lo * GRID, "left")) / values.size
+    inside = (
+        np.searchsorted(values, hi * GRID, "right") - np.searchsorted(values, lo * GRID, "left")
+    ) / values.size
     best = np.flatnonzero(inside >= inside.max() - PLATEAU)
     median_match = max(np.median(values), 1e-300) / CHI2_3_MEDIAN
     pick = best[np.argmin(np.abs(np.log(GRID[best] / median_match)))]

@@ -248,7 +248,9 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
     if _concrete(growth) and (np.asarray(growth).shape != () or not np.isfinite(growth)):
         raise ValueError(f"config.hit_cov_growth must be a finite scalar [1/s], got {growth}")
     shape = config.hit_cov_shape
-    if _concrete(shape) and (np.shape(shape) != (3,) or not np.all(np.isfinite(shape) & (np.asarray(shape) > 0))):
+    if _concrete(shape) and (
+        np.shape(shape) != (3,) or not np.all(np.isfinite(shape) & (np.asarray(shape) > 0))
+    ):
         raise ValueError(f"config.hit_cov_shape must be 3 finite numbers > 0, got {shape}")
     _check_spin_prior(config)
     forget = config.fusion_forget

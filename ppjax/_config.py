@@ -222,7 +222,9 @@ def _check_array(name: str, value, where: str) -> list:
         numbers = _finite_list(value, 3 if name == "hit_cov_shape" else None)
         if numbers is None or not all(v > 0 for v in numbers):
             size = "3 " if name == "hit_cov_shape" else ""
-            raise ValueError(f'{where}"filter"."{name}" must be a list of {size}positive numbers, got {value!r}')
+            raise ValueError(
+                f'{where}"filter"."{name}" must be a list of {size}positive numbers, got {value!r}'
+            )
         return numbers
     rows = value if isinstance(value, list) and value and isinstance(value[0], list) else None
     checked = [_finite_list(r, 3) for r in rows] if rows is not None else [_finite_list(value, 3)]

@@ -236,7 +236,9 @@ def _mixture_step(config, params, plane, w0, with_hit, carry: _MixCarry, capture
         a = _filter(cfg, params, c, sane, t, z, present, mode_branch)
         s = _restart_and_start(cfg, params, c, blank, a, t, z, w0, mode_branch)
         raw = _raw_hit(cfg, params, plane, a, s, with_hit, mode_branch)
-        new, out = _outputs(c, a, s, t, present, raw, (c.h_bar, c.c_bar, c.fused, c.h_prev), (raw[1], c.c_bar))
+        new, out = _outputs(
+            c, a, s, t, present, raw, (c.h_bar, c.c_bar, c.fused, c.h_prev), (raw[1], c.c_bar)
+        )
         return new, out, s.fresh, a.evidence, s.t_new
 
     modes, outs, fresh, evidence, t_new = jax.vmap(one_mode, axis_name=_MODES)(

@@ -124,7 +124,10 @@ def test_flat_file_without_filter_gives_default_config(tmp_path):
         ({"hit_cov_growth": "inf"}, '"filter"."hit_cov_growth" must be finite'),
         ({"spin_prior_mean": [100.0, 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         ({"spin_prior_mean": 100.0}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
-        ({"hit_cov_shape": [1.0, -2.0, 1.0]}, '"filter"."hit_cov_shape" must be a list of 3 positive numbers'),
+        (
+            {"hit_cov_shape": [1.0, -2.0, 1.0]},
+            '"filter"."hit_cov_shape" must be a list of 3 positive numbers',
+        ),
         ({"spin_prior_mean": [1.0, "inf", 0.0]}, '"filter"."spin_prior_mean" must be a list of 3 finite'),
         (
             {"spin_prior_mean": [[1.0, 2.0, 0.0], [1.0, 2.0]]},
