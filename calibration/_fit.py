@@ -595,7 +595,13 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
     if bounce_stages:
         _fit_rebound_to_bounces(result, p, o, opt.used, say)
     _fit_filter_noise(result, p, o, opt.used, say)
-    if bounce_stages and o.kick == "auto" and result.rebound_fit is not None:
+    # Only the speed rebound has a kick (eq. 5's and the friction model's bounce fits have none to read).
+    if (
+        bounce_stages
+        and o.kick == "auto"
+        and result.rebound_fit is not None
+        and result.params.rebound == "speed"
+    ):
         _choose_kick(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
     say(f"fit done in {result.elapsed_s:.1f} s")
