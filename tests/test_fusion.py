@@ -330,3 +330,21 @@ def test_hit_covariance_shape_recovers_the_axes_a_covariance_gets_wrong():
     kept = best_factor(terms.sum(axis=(1, 2)), band)
     ratio, factor, inside = best_shape(terms, band, (kept[0], kept[2]))
     assert np.all(ratio == 1.0) and factor == kept[0] and inside == kept[2]
+
+
+def test_plane_axes_are_orthonormal_in_the_plane_with_the_vertical_up():
+    """`plane_axes`: three orthonormal rows, the spatial two orthogonal to the normal, the first the world's
+    vertical projected onto the plane (for a plane x = c it is z, and the second y), the same in NumPy and
+    JAX."""
+    normals = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.6, 0.8, 0.0], [0.6, 0.0, 0.8], [0.0, 0.0, 1.0]])
+    axes = ppjax.plane_axes(normals, xp=np)
+    np.testing.assert_allclose(
+        axes @ np.swapaxes(axes, -1, -2), np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-12
+    )
+    np.testing.assert_allclose(np.einsum("nkj,nj->nk", axes[:, :2, :3], normals), 0.0, atol=1e-12)
+    np.testing.assert_allclose(axes[:, 2], np.broadcast_to([0.0, 0.0, 0.0, 1.0], (5, 4)))
+    up = np.abs(normals[:, 2]) < 0.9  # not near-horizontal planes: v is the vertical projected, pointing up
+    v = np.array([0.0, 0.0, 1.0]) - normals[up] * normals[up, 2:3]
+    np.testing.assert_allclose(axes[up, 0, :3], v / np.linalg.norm(v, axis=-1, keepdims=True), atol=1e-12)
+    np.testing.assert_allclose(axes[0, :2, :3], [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(ppjax.plane_axes(jnp.asarray(normals))), axes, atol=1e-6)

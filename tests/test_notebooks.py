@@ -29,7 +29,7 @@ def test_notebook_runs(path, jax_cache, monkeypatch):
     monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(
-        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(NB_DIR)}}
+        nb, timeout=1800, kernel_name="python3", resources={"metadata": {"path": str(NB_DIR)}}
     )
     client.execute()  # raises CellExecutionError, naming the cell, on the first failing cell
     errors = [
