@@ -183,7 +183,7 @@ def _fit_width(traj, kw) -> int:
 
 SPIN_MIXTURE = ("auto", "off")  # `calibrate(spin_mixture=...)`: try the spin modes where found, or not
 
-# The fields the spin prior's choice, the fusion's and the covariance scale's (and growth's) set.
+# The fields the spin prior's choice, the fusion's and the covariance scale's (growth's, shape's) set.
 _TUNED = (
     "spin_prior_mean",
     "spin_prior_weight",
@@ -192,6 +192,7 @@ _TUNED = (
     "fusion_lag",
     "hit_cov_scale",
     "hit_cov_growth",
+    "hit_cov_shape",
 )
 
 
