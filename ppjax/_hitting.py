@@ -274,7 +274,8 @@ def plane_axes(normal, xp=jnp):
     (the metrics compute in float64 NumPy). For a near-horizontal plane (|n_z| > 0.9) `v` is the world's y
     projected instead."""
     n = xp.asarray(normal)
-    up = xp.where(xp.abs(n[..., 2:3]) < 0.9, xp.asarray([0.0, 0.0, 1.0]), xp.asarray([0.0, 1.0, 0.0]))
+    z_up, y_up = xp.asarray([0.0, 0.0, 1.0], n.dtype), xp.asarray([0.0, 1.0, 0.0], n.dtype)
+    up = xp.where(xp.abs(n[..., 2:3]) < 0.9, z_up, y_up)
     v = up - n * xp.sum(up * n, axis=-1, keepdims=True)
     v = v / xp.linalg.norm(v, axis=-1, keepdims=True)
     h = xp.cross(v, n)
@@ -288,6 +289,6 @@ def shape_cov(plane: Float[Array, "4"], shape: Float[Array, "3"], cov: Float[Arr
     """`T cov T` with `T = I + sum_i (shape_i - 1) b_i b_i^T` over the rows `b_i` of `plane_axes`: the standard
     deviations along the plane's vertical, horizontal and time axes times `shape` (`FilterConfig.hit_cov_shape`);
     the normal, orthogonal to all three, keeps its variance."""
-    axes = plane_axes(plane[:3])
+    axes = plane_axes(plane[:3]).astype(cov.dtype)  # a float32 filter stays float32
     t = jnp.eye(4, dtype=cov.dtype) + jnp.einsum("ki,k,kj->ij", axes, shape - 1.0, axes)
     return symmetrize(matmul(matmul(t, cov), t))
