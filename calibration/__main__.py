@@ -154,7 +154,8 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         ("fit", "keep"),
         "fit",
         "the fusion's memory (fusion_forget, fusion_lag) and the hitting point's covariance scale "
-        "(hit_cov_scale): chosen on the fitting trajectories, by the fused against the unfiltered "
+        "(hit_cov_scale, its growth and shape): chosen on the fitting trajectories, by the fused against the "
+        "unfiltered "
         "hitting-point error and by the hit NEES (fit, default), or the starting file's (keep)",
     )
     _choice(
