@@ -155,8 +155,7 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "fit",
         "the fusion's memory (fusion_forget, fusion_lag) and the hitting point's covariance scale "
         "(hit_cov_scale, its growth and shape): chosen on the fitting trajectories, by the fused against the "
-        "unfiltered "
-        "hitting-point error and by the hit NEES (fit, default), or the starting file's (keep)",
+        "unfiltered hitting-point error and by the hit NEES (fit, default), or the starting file's (keep)",
     )
     _choice(
         f,
