@@ -710,7 +710,8 @@ def test_every_rebound_model_is_refitted_to_the_bounces(rebound, truth):
     res = calibration.fit(data, init=start, free="k_d", steps=15, polish=3, holdout=0.0, seed=0)
     assert res.params.rebound == rebound and res.kick is None
     assert res.rebound_fit is not None and set(res.rebound_fit.values) == set(VELOCITY_NAMES[rebound])
-    assert res.contact_fit is not None and abs(res.contact_fit.offset) < 1e-3  # the simulation's rigid contact
+    # The contact height measured on the bounces: the simulation's rigid contact.
+    assert res.contact_fit is not None and abs(res.contact_fit.offset) < 1e-3
     for name, value in truth.items():
         fitted, begun = float(getattr(res.params, name)), float(getattr(start, name))
         assert abs(fitted - value) < 0.5 * abs(begun - value), (name, begun, fitted, value)
