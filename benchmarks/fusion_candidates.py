@@ -26,6 +26,12 @@ old covariance `C'` as the rule sets it):
   `c_h`'s metric): a fused point that lags behind the predictions loses its memory;
 - `horizon p`: `C' = C_bar (tau_then / tau_now)^p`, `tau` the time left to the crossing: an older prediction,
   made further ahead, counts less.
+
+Two rules follow the drift of `H_k` instead of averaging it (where successive changes are correlated, as the
+diagnostic shows on the recorded sets, the newest prediction still lags the truth):
+
+- `trend b`: `H_k + b (H_k - H_(k-3))`, the last three valid changes extrapolated by the factor `b`;
+- `holt (a, b)`: Holt's linear trend (double exponential smoothing) of `H_k`, level weight `a`, trend weight `b`.
 """
 
 from __future__ import annotations
@@ -208,6 +214,49 @@ def rule_horizon(p):
     return old_cov
 
 
+def trend(d, b, lag=3):
+    """`H_k + b (H_k - H_(k-lag))` over the valid predictions since the track (re)started; `H_k` until there
+    are `lag` before it."""
+    H, V = d["hit_raw"], d["raw_valid"]
+    n, steps, _ = H.shape
+    rows = np.arange(n)
+    seen = np.full((n, steps, 4), np.nan)  # the valid predictions in order, since the last restart
+    count = np.zeros(n, int)
+    out = H.copy()
+    for k in range(steps):
+        count = np.where(d["filtered"][:, k], count, 0)
+        v = V[:, k]
+        old = seen[rows, np.maximum(count - lag, 0)]
+        ahead = (count >= lag) & v
+        out[:, k] = np.where(ahead[:, None], H[:, k] + b * (H[:, k] - old), H[:, k])
+        seen[rows, count] = np.where(v[:, None], H[:, k], seen[rows, count])
+        count = count + v
+    return out, V.copy()
+
+
+def holt(d, weights):
+    """Holt's linear trend of the valid `H_k` (level weight `a`, trend weight `b`), restarted with the track;
+    the first prediction starts the level, the second the trend."""
+    a, b = weights
+    H, V = d["hit_raw"], d["raw_valid"]
+    n, steps, _ = H.shape
+    level, slope, count = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros(n, int)
+    out, valid = np.zeros_like(H), np.zeros((n, steps), bool)
+    for k in range(steps):
+        count = np.where(d["filtered"][:, k], count, 0)
+        v, h = V[:, k], H[:, k]
+        first, second = (count == 0)[:, None], (count == 1)[:, None]
+        new_level = np.where(first | second, h, a * h + (1 - a) * (level + slope))
+        new_slope = np.where(
+            first, 0.0, np.where(second, new_level - level, b * (new_level - level) + (1 - b) * slope)
+        )
+        level = np.where(v[:, None], new_level, level)
+        slope = np.where(v[:, None], new_slope, slope)
+        count = count + v
+        out[:, k], valid[:, k] = level, count > 0
+    return out, valid
+
+
 CANDIDATES = {
     "forget": ("f", [1.0, 0.9, 0.7, 0.5, 0.3, 0.2, 0.1, 0.05], lambda d, f: refuse(d, rule_forget(f))),
     "forget, bounce": ("f", [0.9, 0.5, 0.2, 0.05], lambda d, f: refuse(d, rule_forget(f, True))),
@@ -215,6 +264,8 @@ CANDIDATES = {
     "ci": ("-", [None], lambda d, _: refuse(d, lambda st: st["c_bar"], ci=True)),
     "lag": ("k", [0.3, 1.0, 3.0, 10.0], lambda d, k: refuse(d, rule_lag(k))),
     "horizon": ("p", [2.0, 4.0, 8.0, 16.0], lambda d, p: refuse(d, rule_horizon(p))),
+    "trend": ("b", [0.05, 0.1, 0.2, 0.3], trend),
+    "holt": ("(a, b)", [(0.95, 0.3), (0.85, 0.3), (0.85, 0.6), (0.7, 0.6)], holt),
 }
 
 
