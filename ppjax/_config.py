@@ -61,7 +61,7 @@ class FilterConfig(eqx.Module):
       `b` the squared distance of the new prediction H_k from the fused point and `a` that from the previous
       H_k, both in `c_h`'s metric (see `fuse`). Where the H_k scatter around one value it averages them, where
       they drift it follows the newest. Default 0 (off). On the recorded sets 10 keeps the fused median error
-      at the unfiltered one (within 0.01%) at every lead from 0.05 to 0.4 s with a Table I std at or below it;
+      at the unfiltered one (within 0.01%) at every lead from 0.05 to 0.4 s, and its Table I std too;
       on the synthetic set it gives up most of `fusion_forget`'s gain near the plane.
     - `hit_cov_scale`: multiplies Part B's covariance `c_h` (dimensionless, > 0), and so the fused `C_h`: the
       fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
