@@ -1,7 +1,7 @@
 """The rebound fitted to measured bounces (`calibration._bounces`): the residual likelihood against a NumPy
 reference and finite differences, MAP recovery of known coefficients from simulated bounces, the priors
 holding coefficients no bounce can see, the measurement of bounces and of the contact height from captured
-trajectories."""
+trajectories, and every rebound model refitted to the bounces through `calibration.fit`."""
 
 import dataclasses
 import math
@@ -222,3 +222,25 @@ def test_contact_height_measured_where_the_flights_meet():
     assert contact.n_bounces >= 18 and contact.spread < 0.002
     assert contact.offset == pytest.approx(-0.006, abs=max(3 * contact.sigma, 5e-4)), contact
     assert 0 < contact.sigma < 0.001 and abs(contact.offset) <= abs(contact.measured)  # shrunk to the prior
+
+
+@pytest.mark.slow  # two fits, each through the bounce stages
+@pytest.mark.parametrize(
+    "rebound, truth", [("linear", dict(a1=0.45, e_z=0.85)), ("friction", dict(mu=0.15, e_z=0.85))]
+)
+def test_every_rebound_model_is_refitted_to_the_bounces(rebound, truth):
+    # The bounce stages run for each rebound model, not only the default: the contact height and then the
+    # model's own velocity coefficients fitted to the measured bounces, moving them from the defaults most of the
+    # way to the simulation's values (not all of it: the bounce fit reads the filter's spin before the bounce,
+    # which its prior shrinks, and eq. 5's a3 trades with a1); the sidespin kick is the speed model's alone.
+    data = generate(40, params=ppjax.BallParams(rebound=rebound, **truth), seed=11, noise_m=0.002)
+    start = ppjax.BallParams(rebound=rebound)
+    res = calibration.fit(data, init=start, free="k_d", steps=15, polish=3, holdout=0.0, seed=0)
+    assert res.params.rebound == rebound and res.kick is None
+    assert res.rebound_fit is not None
+    assert set(res.rebound_fit.values) == set(_bounces.VELOCITY_NAMES[rebound])
+    # The contact height measured on the bounces: the simulation's rigid contact.
+    assert res.contact_fit is not None and abs(res.contact_fit.offset) < 1e-3
+    for name, value in truth.items():
+        fitted, begun = float(getattr(res.params, name)), float(getattr(start, name))
+        assert abs(fitted - value) < 0.5 * abs(begun - value), (name, begun, fitted, value)
