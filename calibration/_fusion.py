@@ -10,10 +10,11 @@ of the unfiltered `H_k` on the same captures. The score of a candidate is
 
     mean_b log r_b + LOSS_WEIGHT * mean_b max(log r_b, 0)
 
-so a gain at one lead does not buy a loss at another. The lowest score wins (ties: the earlier candidate, the
-starting file's own settings first), but only where the data supports it: resampling the fitting trajectories
-(`RESAMPLES` bootstrap draws, paired across the candidates), the winner must score below the starting
-memory in at least `CONFIDENCE` of the draws; otherwise the starting memory stays. On a dozen trajectories
+so a gain at one lead does not buy a loss at another. A candidate can win only where the data supports it:
+resampling the fitting trajectories (`RESAMPLES` bootstrap draws, paired across the candidates), it must score
+below the starting memory in at least `CONFIDENCE` of the draws. Of the candidates that do, the lowest score
+wins (ties: the earlier candidate, the starting file's own settings first); where none does, the starting
+memory stays (`supported_choice`). On a dozen trajectories
 the per-lead medians move by several percent from one draw to the next, and a choice made on that noise
 would make held-out prediction worse. A large `fusion_lag` makes the fused point follow `H_k` (ratio 1 at
 every lead): the candidates always hold a memory that cannot lose much.
@@ -51,6 +52,7 @@ class FusionChoice:
     n_trajectories: int
     best: int = 0  # the lowest score's candidate
     support: float = math.nan  # fraction of bootstrap draws in which `best` beats the starting memory
+    supports: tuple = ()  # per candidate, that fraction where it was computed (NaN elsewhere)
 
     @property
     def forget(self) -> float:
@@ -72,10 +74,15 @@ class FusionChoice:
             cells = "  ".join("  nan" if not math.isfinite(x) else f"{x:5.3f}" for x in r)
             out.append(f"  {f:6.3g} {k:5.3g}            {cells}  {s:+.4f}{mark}")
         if self.best != self.chosen:
+            kept = (
+                "the starting memory is kept"
+                if not self.chosen
+                else f"({self.forget:g}, {self.lag:g}) beats it in {self.supports[self.chosen]:.0%} and is chosen"
+            )
             out.append(
                 f"  the best ({self.candidates[self.best][0]:g}, {self.candidates[self.best][1]:g}) beats the "
                 f"starting memory in only {self.support:.0%} of {RESAMPLES} resamples of the trajectories (needs "
-                f"{CONFIDENCE:.0%}): the starting memory is kept"
+                f"{CONFIDENCE:.0%}): {kept}"
             )
         if not any(math.isfinite(s) for s in self.scores):
             out.append(
@@ -96,7 +103,8 @@ class FusionChoice:
             "fusion_lag": self.lag,
             "n_trajectories": self.n_trajectories,
             "best": self.best,
-            "support": None if not math.isfinite(self.support) else self.support,
+            "support": clean(self.support),
+            "supports": [clean(x) for x in self.supports],
         }
 
 
@@ -124,6 +132,27 @@ def _support(errors, best: int, seed: int = 0) -> float:
         for r in rows
     ]
     return float(np.mean(wins))
+
+
+def supported_choice(scores, support_of) -> tuple[int, int, tuple[float, ...]]:
+    """`(best, chosen, supports)` of candidates scored `scores`, the first being the start that the others
+    must beat: `best` scores lowest (ties: the earlier); `chosen` is, of the candidates scoring below the start
+    whose bootstrap support `support_of(i)` (the fraction of draws in which `i` beats the start) is at least
+    `CONFIDENCE`, the lowest-scoring one (0, the start, where none is); `supports` holds each candidate's
+    support where it was computed, in order of score until one passes (NaN elsewhere).
+
+    Testing only `best` against the bar would keep the start where the lowest score is a large but noisy
+    gain and another candidate (a smaller step from the start, say) gives a steadier one."""
+    n = len(scores)
+    best = min(range(n), key=lambda i: (scores[i], i))
+    supports = [math.nan] * n
+    for i in sorted(range(1, n), key=lambda i: (scores[i], i)):
+        if not scores[i] < scores[0]:
+            break
+        supports[i] = support_of(i)
+        if supports[i] >= CONFIDENCE:
+            return best, i, tuple(supports)
+    return best, 0, tuple(supports)
 
 
 def fusion_score(ratios) -> float:
@@ -157,9 +186,9 @@ def choose_fusion(params, config, traj, plane=None, candidates=CANDIDATES):
     ]
     ratios = tuple(_ratios(*e) for e in errors)
     scores = tuple(fusion_score(r) for r in ratios)
-    best = min(range(len(tried)), key=lambda i: (scores[i], i))
-    support = _support(errors, best) if best else math.nan
-    chosen = best if best and support >= CONFIDENCE else 0
+    best, chosen, supports = supported_choice(scores, lambda i: _support(errors, i))
     forget, lag = tried[chosen]
-    choice = FusionChoice(tried, _centres(), ratios, scores, chosen, len(traj), best, support)
+    choice = FusionChoice(
+        tried, _centres(), ratios, scores, chosen, len(traj), best, supports[best], supports
+    )
     return dataclasses.replace(config, fusion_forget=forget, fusion_lag=lag), choice

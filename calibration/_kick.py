@@ -9,9 +9,10 @@ candidate, the bounce fit's kick times one of `FACTORS`, tracks the fitting traj
 file's filter settings, and per lead bin (0.05 to 0.4 s) the median error of the per-capture prediction `H_k`
 (the rebound model's own prediction; the fusion's memory is chosen after it) is divided by the bounce fit
 kick's on the same captures; the score is `_fusion.fusion_score` of these ratios (a gain at one
-lead does not buy a loss at another). The lowest score wins only where `CONFIDENCE` of the bootstrap
+lead does not buy a loss at another). A candidate can win only where `CONFIDENCE` of the bootstrap
 draws of the fitting trajectories (`RESAMPLES`, paired across the candidates) score it below the bounce
-fit's kick; otherwise the bounce fit's kick stays. The candidates keep the bounce fit's sign, and a kick the
+fit's kick; of those that do, the lowest score wins, and where none does the bounce fit's kick stays
+(`_fusion.supported_choice`). The candidates keep the bounce fit's sign, and a kick the
 bounces do not show (within `SIGNIFICANCE` standard errors of 0) is not scaled up here.
 """
 
@@ -26,7 +27,7 @@ import numpy as np
 import ppjax
 
 from ._evaluate import capture_errors
-from ._fusion import CONFIDENCE, RESAMPLES, _centres, fusion_score
+from ._fusion import CONFIDENCE, RESAMPLES, _centres, fusion_score, supported_choice
 
 # The candidate kicks, times the bounce fit's (the first: the bounce fit's own).
 FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0)
@@ -37,8 +38,9 @@ KICK = ("auto", "off")  # `fit(kick=...)`: choose the kick by the hitting error,
 @dataclasses.dataclass(frozen=True)
 class KickChoice:
     """The kicks tried (`candidates` [m], the bounce fit's first), each one's per-lead ratios to the bounce
-    fit's and score, the winner `best`, its bootstrap `support` (NaN where the bounce fit's kick wins), the
-    index `chosen` and the number of fitting trajectories."""
+    fit's and score, the lowest score's `best`, its bootstrap `support` (NaN where the bounce fit's kick
+    scores lowest), the index `chosen`, the number of fitting trajectories and each candidate's `supports`
+    (NaN where not computed)."""
 
     candidates: tuple
     leads: tuple
@@ -48,6 +50,7 @@ class KickChoice:
     support: float
     chosen: int
     n_trajectories: int
+    supports: tuple = ()
 
     @property
     def value(self) -> float:
@@ -57,8 +60,14 @@ class KickChoice:
         tried = ", ".join(f"{1e3 * c:.3g} mm: {s:+.3f}" for c, s in zip(self.candidates, self.scores))
         if self.chosen:
             verdict = (
-                f"chosen {1e3 * self.value:.3g} mm (beats the bounce fit's in {self.support:.0%} of draws)"
+                f"chosen {1e3 * self.value:.3g} mm (beats the bounce fit's in {self.supports[self.chosen]:.0%} "
+                "of draws)"
             )
+            if self.best != self.chosen:
+                verdict += (
+                    f"; {1e3 * self.candidates[self.best]:.3g} mm scores lower but beats it in only "
+                    f"{self.support:.0%} (needs {CONFIDENCE:.0%})"
+                )
         elif self.best:
             verdict = (
                 f"the bounce fit's {1e3 * self.value:.3g} mm kept: {1e3 * self.candidates[self.best]:.3g} mm "
@@ -80,6 +89,7 @@ class KickChoice:
             "scores": [clean(s) for s in self.scores],
             "best": self.best,
             "support": clean(self.support),
+            "supports": [clean(x) for x in self.supports],
             "a_side": self.value,
             "n_trajectories": self.n_trajectories,
         }
@@ -123,8 +133,8 @@ def choose_kick(params, config, traj, plane=None, sigma: float = 0.0, factors=FA
     errors = [e for _, e in runs]
     ratios = tuple(_ratios(lead, e, errors[0]) for e in errors)
     scores = tuple(fusion_score(r) if i else 0.0 for i, r in enumerate(ratios))
-    best = min(range(len(candidates)), key=lambda i: (scores[i], i))
-    support = _support(lead, errors, best) if best else math.nan
-    chosen = best if best and support >= CONFIDENCE else 0
-    choice = KickChoice(candidates, _centres(), ratios, scores, best, support, chosen, lead.shape[0])
+    best, chosen, supports = supported_choice(scores, lambda i: _support(lead, errors, i))
+    choice = KickChoice(
+        candidates, _centres(), ratios, scores, best, supports[best], chosen, lead.shape[0], supports
+    )
     return tried[chosen], choice

@@ -1,7 +1,7 @@
 """The speed rebound's sidespin kick chosen by the hitting error (`calibration._kick`): the choice against
-errors made up for each candidate (a clear gain is taken, a gain within the noise is not, a loss at one lead is
-not bought by a gain at another), the tracker's own errors keeping a kick that is the simulation's truth, and
-models without a kick left alone."""
+errors made up for each candidate (a clear gain is taken, a gain within the noise is not, a steady gain is taken
+where a larger one is noisy, a loss at one lead is not bought by a gain at another), the tracker's own errors
+keeping a kick that is the simulation's truth, and models without a kick left alone."""
 
 import dataclasses
 
@@ -61,6 +61,24 @@ def test_kick_choice_keeps_the_start_for_a_gain_within_the_noise(monkeypatch):
     kept, choice = _kick.choose_kick(params, ppjax.FilterConfig(), None)
     assert choice.chosen == 0 and float(kept.a_side) == pytest.approx(0.001), choice
     assert "kept" in choice.lines()[0]
+
+
+def test_kick_choice_takes_a_steady_gain_where_a_larger_one_is_noisy(monkeypatch):
+    # Four times the kick: 20% less error before the bounce on half the trajectories, 10% more on the other
+    # half (the lowest score, but not in 90% of the draws); 1.5 times: 3% less on every one.
+    half = (np.arange(60) < 30)[:, None]
+
+    def factor_of(f, lead):
+        gain = {4.0: np.where(half, 0.8, 1.1), 1.5: 0.97}.get(round(f, 6), 1.0)
+        return np.where(lead > 0.17, gain, 1.0)
+
+    chosen, choice = _kick.choose_kick(_made_up_errors(monkeypatch, factor_of), ppjax.FilterConfig(), None)
+    four, one_half = _kick.FACTORS.index(4.0), _kick.FACTORS.index(1.5)
+    assert choice.best == four and choice.support < _kick.CONFIDENCE, choice
+    assert choice.chosen == one_half and choice.supports[one_half] >= _kick.CONFIDENCE, choice
+    assert float(chosen.a_side) == pytest.approx(0.0015)
+    assert "chosen 1.5 mm" in choice.lines()[0] and "4 mm scores lower" in choice.lines()[0]
+    assert choice.to_json()["supports"][four] == pytest.approx(choice.support)
 
 
 def test_kick_choice_does_not_buy_a_loss_at_one_lead_with_gains_at_others(monkeypatch):
