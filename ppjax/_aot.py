@@ -7,6 +7,10 @@ most of what remains. Where the cache is on, the Tracker's programs and the batc
 (`jax.experimental.serialize_executable`), with what is needed to call them, under a key of everything they
 depend on: the static structure (dtypes, static options), the JAX and jaxlib versions, the device and CPU, and
 the source of ppjax itself. A file that cannot be read (another version, damaged) is ignored and rewritten.
+
+Only a program that XLA compiled in this process is stored (`compile_and_save`). One that JAX's own persistent
+cache supplied serializes, on the CPU, without some of its compiled functions: stored, it loads in the next
+process and fails when run ("NOT_FOUND: Function compare_convert_fusion.18 not found").
 """
 
 from __future__ import annotations
@@ -22,9 +26,10 @@ import jaxlib
 
 from ._atomic import atomic_path
 
-__all__ = ["cache_folder", "load", "save"]
+__all__ = ["cache_folder", "compile_and_save", "load", "save"]
 
 _FORMAT = 2  # bumped when the layout of a stored file changes
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"  # the `jax.monitoring` event of a persistent-cache hit
 
 
 def cache_folder() -> Path | None:
@@ -93,6 +98,26 @@ def save(name: str, key, compiled: dict, extra) -> None:
             tmp.write_bytes(blob)
     except (OSError, TypeError, ValueError, pickle.PicklingError, jax.errors.JaxRuntimeError):
         pass
+
+
+def compile_and_save(name: str, key, lowered: dict, extra) -> dict:
+    """`{name: lowered.compile()}` for the `jax.stages.Lowered` programs in `lowered`, stored under `key` with
+    `extra` (`save`) where XLA compiled every one of them here, not where JAX's persistent cache supplied
+    one (see the module docstring)."""
+    hits = []
+
+    def listen(event: str, **kwargs) -> None:
+        if event == _CACHE_HIT:
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(listen)
+    try:
+        compiled = {k: v.compile() for k, v in lowered.items()}
+    finally:
+        jax.monitoring.unregister_event_listener(listen)
+    if not hits:
+        save(name, key, compiled, extra)
+    return compiled
 
 
 def load(name: str, key):

@@ -576,8 +576,7 @@ def _stored_batch(config, params, plane, spin0, t, pos, mask):
                 config, params = eqx.combine(jax.tree.unflatten(model_tree, model_leaves), static)
                 return _run_batch_impl(config, params, plane, spin0, t, pos, mask, True)
 
-            fn = jax.jit(run_batch).lower(*args).compile()
-            _aot.save("track", key, {"run": fn}, None)
+            fn = _aot.compile_and_save("track", key, {"run": jax.jit(run_batch).lower(*args)}, None)["run"]
         _STORED_BATCH[key] = fn
     return fn(*args)
 
@@ -779,11 +778,11 @@ def _compile_tracker_step(model, key, dtype) -> _TrackerStep:
     model_vec = jax.ShapeDtypeStruct((flat_model.size,), dtype)
     carry_vec = jax.ShapeDtypeStruct((flat_carry.size,), dtype)
     cap_vec = jax.ShapeDtypeStruct((5,), dtype)
-    compiled = {
-        "step": jax.jit(step).lower(model_vec, carry_vec, cap_vec).compile(),
-        "init": jax.jit(init).lower(model_vec).compile(),
+    lowered = {
+        "step": jax.jit(step).lower(model_vec, carry_vec, cap_vec),
+        "init": jax.jit(init).lower(model_vec),
     }
-    _aot.save("tracker", key, compiled, (flat_carry, flat_out))
+    compiled = _aot.compile_and_save("tracker", key, lowered, (flat_carry, flat_out))
     return _TrackerStep(compiled["step"], compiled["init"], flat_model, flat_carry, flat_out)
 
 

@@ -334,6 +334,42 @@ def test_tracker_starts_from_the_stored_program(tmp_path):
     assert warm.stdout == cold.stdout and "True" in cold.stdout
 
 
+TRACK_CODE = """
+import sys
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+import ppjax
+from ppjax._synth import generate
+from ppjax._track import track_concrete
+ppjax.enable_compilation_cache(sys.argv[1])
+data = generate(3, seed=5)
+res = track_concrete(ppjax.BallParams(), data.t, data.pos, data.mask, data.plane)
+print(repr(np.asarray(res.steps.hit[:, -1]).tolist()), np.asarray(res.status).tolist())
+"""
+
+
+def _run_track(folder):
+    return subprocess.run(
+        [sys.executable, "-c", TRACK_CODE, str(folder)], capture_output=True, text=True, env=ENV, timeout=600
+    )
+
+
+@pytest.mark.slow
+def test_batch_program_from_the_jax_cache_is_not_stored(tmp_path):
+    """A batch program that JAX's persistent cache supplied is not written as a stored program: stored, it
+    would load in the next process and fail when run (XLA-CPU: "Function ... not found")."""
+    cold = _run_track(tmp_path)
+    assert cold.returncode == 0, cold.stderr
+    stored = list(tmp_path.glob("ppjax-track-*.aot"))
+    assert len(stored) == 1  # compiled here: stored
+    stored[0].unlink()
+    from_jax_cache, again = _run_track(tmp_path), _run_track(tmp_path)
+    assert from_jax_cache.returncode == 0, from_jax_cache.stderr
+    assert again.returncode == 0, again.stderr  # it would load what the one before it stored
+    assert not list(tmp_path.glob("ppjax-track-*.aot"))
+    assert cold.stdout == from_jax_cache.stdout == again.stdout and cold.stdout.endswith(" [0, 0, 0]\n")
+
+
 # ------------------------------------------------------------------------------------------------------------
 # Friendly data: an NPZ without names
 
