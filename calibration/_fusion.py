@@ -75,7 +75,7 @@ class FusionChoice:
             out.append(f"  {f:6.3g} {k:5.3g}            {cells}  {s:+.4f}{mark}")
         if self.best != self.chosen:
             kept = (
-                "the starting memory is kept"
+                "nor does any other, and the starting memory is kept"
                 if not self.chosen
                 else f"({self.forget:g}, {self.lag:g}) beats it in {self.supports[self.chosen]:.0%} and is chosen"
             )

@@ -70,8 +70,8 @@ class KickChoice:
                 )
         elif self.best:
             verdict = (
-                f"the bounce fit's {1e3 * self.value:.3g} mm kept: {1e3 * self.candidates[self.best]:.3g} mm "
-                f"scores lower but beats it in only {self.support:.0%} of draws (needs {CONFIDENCE:.0%})"
+                f"the bounce fit's {1e3 * self.value:.3g} mm kept: no kick beats it in {CONFIDENCE:.0%} of draws "
+                f"({1e3 * self.candidates[self.best]:.3g} mm scores lowest and beats it in {self.support:.0%})"
             )
         else:
             verdict = f"the bounce fit's {1e3 * self.value:.3g} mm kept (it scores lowest)"
