@@ -14,9 +14,8 @@ so a gain at one lead does not buy a loss at another. A candidate can win only w
 resampling the fitting trajectories (`RESAMPLES` bootstrap draws, paired across the candidates), it must score
 below the starting memory in at least `CONFIDENCE` of the draws. Of the candidates that do, the lowest score
 wins (ties: the earlier candidate, the starting file's own settings first); where none does, the starting
-memory stays (`supported_choice`). On a dozen trajectories
-the per-lead medians move by several percent from one draw to the next, and a choice made on that noise
-would make held-out prediction worse. A large `fusion_lag` makes the fused point follow `H_k` (ratio 1 at
+memory stays (`supported_choice`). On a dozen trajectories the per-lead medians move by several percent from
+one draw to the next, and a choice made on that noise would make held-out prediction worse. A large `fusion_lag` makes the fused point follow `H_k` (ratio 1 at
 every lead): the candidates always hold a memory that cannot lose much.
 """
 
@@ -51,8 +50,13 @@ class FusionChoice:
     chosen: int  # index into candidates
     n_trajectories: int
     best: int = 0  # the lowest score's candidate
-    support: float = math.nan  # fraction of bootstrap draws in which `best` beats the starting memory
-    supports: tuple = ()  # per candidate, that fraction where it was computed (NaN elsewhere)
+    supports: tuple = ()  # per candidate, the fraction of bootstrap draws in which it beats the starting
+    # memory, where it was computed (NaN elsewhere)
+
+    @property
+    def support(self) -> float:
+        """The fraction of bootstrap draws in which `best` beats the starting memory (NaN: not computed)."""
+        return self.supports[self.best] if self.supports else math.nan
 
     @property
     def forget(self) -> float:
@@ -188,7 +192,5 @@ def choose_fusion(params, config, traj, plane=None, candidates=CANDIDATES):
     scores = tuple(fusion_score(r) for r in ratios)
     best, chosen, supports = supported_choice(scores, lambda i: _support(errors, i))
     forget, lag = tried[chosen]
-    choice = FusionChoice(
-        tried, _centres(), ratios, scores, chosen, len(traj), best, supports[best], supports
-    )
+    choice = FusionChoice(tried, _centres(), ratios, scores, chosen, len(traj), best, supports)
     return dataclasses.replace(config, fusion_forget=forget, fusion_lag=lag), choice

@@ -38,19 +38,23 @@ KICK = ("auto", "off")  # `fit(kick=...)`: choose the kick by the hitting error,
 @dataclasses.dataclass(frozen=True)
 class KickChoice:
     """The kicks tried (`candidates` [m], the bounce fit's first), each one's per-lead ratios to the bounce
-    fit's and score, the lowest score's `best`, its bootstrap `support` (NaN where the bounce fit's kick
-    scores lowest), the index `chosen`, the number of fitting trajectories and each candidate's `supports`
-    (NaN where not computed)."""
+    fit's and score, the lowest score's `best`, the index `chosen`, the number of fitting trajectories and
+    each candidate's bootstrap `supports` (NaN where not computed)."""
 
     candidates: tuple
     leads: tuple
     ratios: tuple
     scores: tuple
     best: int
-    support: float
     chosen: int
     n_trajectories: int
-    supports: tuple = ()
+    supports: tuple
+
+    @property
+    def support(self) -> float:
+        """The fraction of bootstrap draws in which `best` beats the bounce fit's kick (NaN where the bounce
+        fit's kick scores lowest)."""
+        return self.supports[self.best]
 
     @property
     def value(self) -> float:
@@ -134,7 +138,5 @@ def choose_kick(params, config, traj, plane=None, sigma: float = 0.0, factors=FA
     ratios = tuple(_ratios(lead, e, errors[0]) for e in errors)
     scores = tuple(fusion_score(r) if i else 0.0 for i, r in enumerate(ratios))
     best, chosen, supports = supported_choice(scores, lambda i: _support(lead, errors, i))
-    choice = KickChoice(
-        candidates, _centres(), ratios, scores, best, supports[best], chosen, lead.shape[0], supports
-    )
+    choice = KickChoice(candidates, _centres(), ratios, scores, best, chosen, lead.shape[0], supports)
     return tried[chosen], choice
