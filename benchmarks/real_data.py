@@ -79,7 +79,7 @@ def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
 def _fit(traj, frame, free, args, say):
     """`calibration.fit` on the fitting folds: the fitted coefficients and the filter settings that come with
     them (the starting ones with the rebound's model error measured on the bounces, `coefficients_config`),
-    the spin modes it found (or None) and the sidespin kick's choice (`_kick.KickChoice`, or None)."""
+    the spin modes it found (or None)."""
     tic = time.perf_counter()
     res = calibration.fit(
         traj, init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0, bounces=args.bounces
@@ -90,10 +90,8 @@ def _fit(traj, frame, free, args, say):
         + f"; rebound_vel_std {float(res.coefficients_config.rebound_vel_std):.3g}"
         + f", rebound_normal_std {float(res.coefficients_config.rebound_normal_std):.3g}"
     )
-    if res.kick is not None:
-        say("    " + res.kick.lines()[0])
     modes = None if res.spin_prior is None else res.spin_prior.modes
-    return res.params, res.coefficients_config, modes, res.kick
+    return res.params, res.coefficients_config, modes
 
 
 def _score(test, params, plane, chunk, length, poly: bool, config=None):
@@ -217,13 +215,11 @@ def run_set(key: str, args, say) -> dict | None:
         fits = {}
         # Each rebound model fitted alike, scored with the filter settings its fit measured.
         for model in args.rebounds:
-            fit, cfg, modes, kick = _fit(
+            fit, cfg, modes = _fit(
                 train, dataclasses.replace(frame, rebound=model), free_of[model], args, say
             )
             fits[model] = (fit, cfg, modes)
             entry[model] = {"params": ppjax._params.params_to_dict(fit), "filter": ppjax.config_to_dict(cfg)}
-            if kick is not None:
-                entry[model]["kick"] = kick.to_json()
             arrays = _score(test, fit, plane, chunk, length, False, cfg)
             out.update(_columns_of(arrays, f"fitted {LABELS[model]}", False))
         fit, cfg, modes = fits[args.main]
@@ -231,11 +227,14 @@ def run_set(key: str, args, say) -> dict | None:
         # The spin prior (the spin modes where they predict better), the fusion memory, then the hitting
         # point's covariance scale, chosen on the fitting folds as `calibration fit` chooses them.
         quiet = lambda line: None  # noqa: E731
-        fused_cfg, choice, scale, spin_choice = _tune(fit, cfg, train, plane, quiet, "", modes)
+        fused_cfg, choice, scale, spin_choice, sidespin = _tune(fit, cfg, train, plane, quiet, "", modes)
         tuned = entry[args.main]
         if modes is not None:
             tuned["spin_modes"] = dict(modes.to_json(), choice=spin_choice.to_json())
             say("    " + modes.lines()[0] + ": " + ("used" if spin_choice.chosen else "not used"))
+        if sidespin is not None:
+            tuned["sidespin"] = sidespin.to_json()
+            say("    " + sidespin.lines()[0])
         tuned["fusion"] = choice.to_json()
         say(f"    fusion chosen on the fitting folds: forget {choice.forget:g}, lag {choice.lag:g}")
         tuned["hit_cov_scale"] = scale.to_json()

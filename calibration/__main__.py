@@ -64,7 +64,6 @@ _PASSED = dict(
     eval_spin="eval_spin",
     noise="noise",
     bounces="bounces",
-    kick="kick",
 )
 
 
@@ -178,12 +177,13 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     )
     _choice(
         f,
-        "--kick",
+        "--sidespin",
         ("auto", "off"),
         "auto",
-        "with the speed rebound fitted to the bounces: choose its sidespin kick a_side by the hitting error of "
-        "the fitting trajectories (the bounce fit's times 1 to 4, kept unless another predicts better with "
-        "bootstrap support; auto, default), or keep the bounce fit's (off)",
+        "choose the sidespin prior's scale (sidespin_prior_scale: Part B predicts, before the bounce, under a "
+        "sidespin prior 1, 3, 10 or 30 times wider) by the hitting error of the fitting trajectories, kept at "
+        "the starting file's unless a wider one predicts better with bootstrap support (auto, default), or "
+        "keep the starting file's (off)",
     )
     f.add_argument(
         "--force",
@@ -223,6 +223,7 @@ def _cmd_fit(args) -> int:
         folds=args.folds,
         fusion=args.fusion,
         spin_mixture=args.spin_mixture,
+        sidespin=args.sidespin,
         say=lambda line: print(line, flush=True),
         prior_weight=_prior_weight(args.prior_weight),
         progress=True,

@@ -31,6 +31,7 @@ import ppjax
 
 from ._coeffs import parse_free
 from ._evaluate import capture_errors
+from ._sidespin import SIDESPIN, choose_sidespin_scale
 
 LEAD_MIN, LEAD_MAX = 0.05, 0.4  # [s]: the bins the rule averages
 KFOLD_BELOW = 60  # trajectories: fewer -> k-fold cross-validation
@@ -183,11 +184,13 @@ def _fit_width(traj, kw) -> int:
 
 SPIN_MIXTURE = ("auto", "off")  # `calibrate(spin_mixture=...)`: try the spin modes where found, or not
 
-# The fields the spin prior's choice, the fusion's and the covariance scale's (growth's, shape's) set.
+# The fields the spin prior's choice, the sidespin prior scale's, the fusion's and the covariance scale's
+# (growth's, shape's) set.
 _TUNED = (
     "spin_prior_mean",
     "spin_prior_weight",
     "spin_prior_std",
+    "sidespin_prior_scale",
     "fusion_forget",
     "fusion_lag",
     "hit_cov_scale",
@@ -196,19 +199,25 @@ _TUNED = (
 )
 
 
-def _tune(params, config, traj, plane, say, what: str, modes=None):
-    """`config` with its spin prior (the spin `modes` where they predict better, `_spin_prior`), its fusion
-    memory (`_fusion`), then its hitting point's covariance scale (`_consistency`), chosen on the fitting
-    trajectories `traj`; and the three choices (the spin prior's None without modes)."""
+def _tune(params, config, traj, plane, say, what: str, modes=None, widen: bool = True):
+    """`config` with its spin prior (the spin `modes` where they predict better, `_spin_prior`), the sidespin
+    prior's scale (`_sidespin`, where `widen`), its fusion memory (`_fusion`), then its hitting point's
+    covariance scale (`_consistency`), chosen on the fitting trajectories `traj`; and the four choices (the
+    spin prior's None without modes, the sidespin's None where not chosen)."""
     from ._consistency import choose_hit_scale
     from ._fusion import choose_fusion
     from ._spin_prior import choose_spin_prior
 
-    say(f"spin prior, fusion memory and covariance scale for {what}:")
+    say(f"spin prior, sidespin prior scale, fusion memory and covariance scale for {what}:")
     spin = None
     if modes is not None:
         config, spin = choose_spin_prior(params, config, modes, traj, plane)
         for line in spin.lines():
+            say(line)
+    sidespin = None
+    if widen:
+        config, sidespin = choose_sidespin_scale(params, config, traj, plane)
+        for line in sidespin.lines() if sidespin is not None else ():
             say(line)
     config, fusion = choose_fusion(params, config, traj, plane)
     for line in fusion.lines():
@@ -216,21 +225,23 @@ def _tune(params, config, traj, plane, say, what: str, modes=None):
     config, scale = choose_hit_scale(params, config, traj, plane)
     for line in scale.lines():
         say(line)
-    return config, fusion, scale, spin
+    return config, fusion, scale, spin, sidespin
 
 
-def _with_fusion(res, traj, plane, fusion: str, say, spin_mixture: str = "auto"):
-    """`res` with the spin prior, fusion memory and covariance scale chosen on its fitting trajectories `traj`
-    (`_tune`), unless `fusion` is `"keep"`: for the fitted file and, on their own, for the fitted coefficients
-    with the starting filter settings (`FitResult.coefficients_config`), so the held-out check scores each as
-    it would be written. `spin_mixture="off"`: the spin modes are not tried (one mean)."""
+def _with_fusion(res, traj, plane, fusion: str, say, spin_mixture: str = "auto", sidespin: str = "auto"):
+    """`res` with the spin prior, the sidespin prior's scale, the fusion memory and the covariance scale chosen
+    on its fitting trajectories `traj` (`_tune`), unless `fusion` is `"keep"`: for the fitted file and, on
+    their own, for the fitted coefficients with the starting filter settings (`FitResult.coefficients_config`),
+    so the held-out check scores each as it would be written. `spin_mixture="off"`: the spin modes are not
+    tried (one mean); `sidespin="off"`: the sidespin prior's scale is kept."""
     if fusion == "keep" or res.filter_config is None:
         return res
     modes = None if res.spin_prior is None or spin_mixture == "off" else res.spin_prior.modes
-    res.filter_config, res.fusion, res.hit_scale, res.spin_choice = _tune(
-        res.params, res.filter_config, traj, plane, say, "the fitted file", modes
+    widen = sidespin == "auto"
+    res.filter_config, res.fusion, res.hit_scale, res.spin_choice, res.sidespin = _tune(
+        res.params, res.filter_config, traj, plane, say, "the fitted file", modes, widen
     )
-    config, fusion_c, scale_c, res.coefficients_spin_choice = _tune(
+    config, fusion_c, scale_c, res.coefficients_spin_choice, _ = _tune(
         res.params,
         res.coefficients_config,
         traj,
@@ -238,6 +249,7 @@ def _with_fusion(res, traj, plane, fusion: str, say, spin_mixture: str = "auto")
         say,
         "the fitted coefficients, starting filter",
         modes,
+        widen,
     )
     res.coefficients_tuning = {n: getattr(config, n) for n in _TUNED}
     res.coefficients_choices = (fusion_c, scale_c)
@@ -251,6 +263,7 @@ def calibrate(
     folds: int = FOLDS,
     fusion: str = "fit",
     spin_mixture: str = "auto",
+    sidespin: str = "auto",
     say=None,
     **fit_kwargs,
 ):
@@ -260,7 +273,8 @@ def calibrate(
     After each fit the fusion's memory is chosen on the fitting trajectories (`fusion="fit"`, see `_fusion`;
     `"keep"`: the starting file's), so the held-out check scores the fitted file as it will be used. With it,
     where the fitted spins form modes, the spin mixture is tried (`spin_mixture="auto"`, see `_spin_prior`;
-    `"off"`: the one spin mean, one filter per track).
+    `"off"`: the one spin mean, one filter per track), and the sidespin prior's scale is chosen by the hitting
+    error (`sidespin="auto"`, see `_sidespin`; `"off"`: the starting file's).
 
     **Arguments:** `data` and `fit_kwargs` as for `fit` (`holdout` is the fraction held out in `"holdout"`
     mode, default 0.2); `validate`: `"auto"` (k-fold below `KFOLD_BELOW` trajectories, else holdout),
@@ -277,6 +291,8 @@ def calibrate(
         raise ValueError(f"fusion must be one of {FUSION}, got {fusion!r}")
     if spin_mixture not in SPIN_MIXTURE:
         raise ValueError(f"spin_mixture must be one of {SPIN_MIXTURE}, got {spin_mixture!r}")
+    if sidespin not in SIDESPIN:
+        raise ValueError(f"sidespin must be one of {SIDESPIN}, got {sidespin!r}")
     if fit_kwargs.get("free") is not None:
         parse_free(fit_kwargs["free"])  # a bad name is an error before the data is looked at
     say = say or (lambda line: None)
@@ -288,7 +304,7 @@ def calibrate(
     if validate == "none":
         res = fit(traj, **fit_kwargs)
         return _with_fusion(
-            res, traj.select(res.train), _held_plane(plane, res.train), fusion, say, spin_mixture
+            res, traj.select(res.train), _held_plane(plane, res.train), fusion, say, spin_mixture, sidespin
         )
     if validate == "holdout":
         kw = dict(fit_kwargs)
@@ -297,7 +313,7 @@ def calibrate(
             raise ValueError("validate='holdout' needs holdout > 0 (or validate='kfold' / 'none')")
         res = fit(traj, **kw)
         res = _with_fusion(
-            res, traj.select(res.train), _held_plane(plane, res.train), fusion, say, spin_mixture
+            res, traj.select(res.train), _held_plane(plane, res.train), fusion, say, spin_mixture, sidespin
         )
         held = traj.select(res.holdout)
         say(f"held-out check on {len(held)} trajectories: the starting and the fitted model files")
@@ -321,7 +337,7 @@ def calibrate(
         say(f"fold {k + 1}/{folds}: fitting {train_rows.size} trajectories, scoring {held_rows.size}")
         res_k = fit(traj.select(train_rows), holdout=0.0, **quiet)
         res_k = _with_fusion(
-            res_k, traj.select(train_rows), _held_plane(plane, train_rows), fusion, say, spin_mixture
+            res_k, traj.select(train_rows), _held_plane(plane, train_rows), fusion, say, spin_mixture, sidespin
         )
         held = traj.select(held_rows)
         p = _held_plane(plane, held_rows)
@@ -334,7 +350,7 @@ def calibrate(
         errs2.append(_pad(e2, width, np.nan))
     say(f"fitting all {n} trajectories")
     res = fit(traj, holdout=0.0, **kw)
-    res = _with_fusion(res, traj, plane, fusion, say, spin_mixture)
+    res = _with_fusion(res, traj, plane, fusion, say, spin_mixture, sidespin)
     res.validation = summarise(
         f"{folds}-fold",
         np.concatenate(leads),

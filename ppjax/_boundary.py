@@ -252,6 +252,9 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
         np.shape(shape) != (3,) or not np.all(np.isfinite(shape) & (np.asarray(shape) > 0))
     ):
         raise ValueError(f"config.hit_cov_shape must be 3 finite numbers > 0, got {shape}")
+    widen = config.sidespin_prior_scale
+    if _concrete(widen) and (np.asarray(widen).shape != () or not (np.isfinite(widen) and widen >= 1)):
+        raise ValueError(f"config.sidespin_prior_scale must be a finite scalar >= 1, got {widen}")
     _check_spin_prior(config)
     forget = config.fusion_forget
     if _concrete(forget):

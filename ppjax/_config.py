@@ -81,6 +81,13 @@ class FilterConfig(eqx.Module):
       the fusion runs on the unshaped covariances. Model error is not shaped like the noise levels' covariance
       (on the SpinDOE recordings the covariance is too wide across the table and too narrow in time).
       Default (1, 1, 1) (off); `calibration fit` chooses it with the scale and the growth.
+    - `sidespin_prior_scale`: before the track has seen a bounce, Part B predicts from the posterior the filter
+      would hold under a sidespin prior this many times wider in variance than `spin_prior_std^2`
+      (dimensionless, >= 1; `widen_sidespin_prior`, docs/model.md). Sidespin shows in the flight only through a
+      small sideways curve, so early in a track the filter's estimate stays near its prior mean: a player's
+      sidespins spread far more widely than the prior that keeps the filter steady, and what the sidespin does
+      at the bounce and after it is then underestimated. Default 1 (the filter's own posterior); `calibration
+      fit` chooses it by the hitting error on the fitting trajectories.
 
     **Static options:**
 
@@ -115,6 +122,7 @@ class FilterConfig(eqx.Module):
     hit_cov_scale: Float[Array, ""] = _leaf(1.0)
     hit_cov_growth: Float[Array, ""] = _leaf(0.0)
     hit_cov_shape: Float[Array, "3"] = _leaf((1.0, 1.0, 1.0))
+    sidespin_prior_scale: Float[Array, ""] = _leaf(1.0)
     spin_mode: str = eqx.field(static=True, default="state")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)
@@ -157,6 +165,7 @@ _DEFAULTS = FilterConfig()
 # Levels that may be infinite (`inf` turns the gate or the reset off), and the one that must be positive.
 _MAY_BE_INF = ("gate", "reset_gap")
 _POSITIVE = ("meas_std", "hit_cov_scale")
+_AT_LEAST_ONE = ("sidespin_prior_scale",)
 _ANY_SIGN = ("hit_cov_growth",)  # finite, of either sign
 # Leaves that are arrays, written as JSON lists (of lists) of finite numbers: the spin prior's mean (3 numbers,
 # or K lists of 3 for a mixture), its weights (K positive numbers, 1 for a single mean) and the reported
@@ -188,6 +197,8 @@ def _check_field(name: str, value, where: str):
             ok, what = v > 0, '> 0 (or "inf")'
         elif name in _POSITIVE:
             ok, what = math.isfinite(v) and v > 0, "finite and > 0"
+        elif name in _AT_LEAST_ONE:
+            ok, what = math.isfinite(v) and v >= 1, "finite and >= 1"
         elif name == "fusion_forget":
             ok, what = 0 < v <= 1, "in (0, 1]"
         elif name in _ANY_SIGN:

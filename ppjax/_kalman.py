@@ -240,3 +240,24 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
     cov6 = jnp.kron(c, eye3)
     x = jnp.concatenate([coef[0], coef[1], spin])
     return x, jax.scipy.linalg.block_diag(cov6, spin_cov)
+
+
+def widen_sidespin_prior(config: FilterConfig, x: Float[Array, "9"], cov: Float[Array, "9 9"], mean_z):
+    """The state and covariance the filter would hold had its sidespin prior (`w_z`, mean `mean_z` [rad/s])
+    been `config.sidespin_prior_scale` times wider in variance than `spin_prior_std^2`.
+
+    Exchanging a Gaussian prior in a linear-Gaussian posterior is a rank-one change of its information,
+    `P'^-1 = P^-1 - d e e^T` with `e` the sidespin's axis and `d = (1 - 1/c) / s^2`, and Sherman-Morrison gives
+    `P' = P + g d (P e)(P e)^T` and `x' = x + g d (P e)(x_z - mean_z)`, `g = 1 / (1 - d P_zz)`: the sidespin
+    moves away from its prior mean by the gain `g`, between 1 (well measured, `P_zz << s^2`) and `c` (not
+    measured at all), and what is correlated with it follows. The spin's random walk can carry `P_zz` past
+    `s^2`; `d` is then taken against `P_zz`, which keeps `g <= c`. A scale of 1 changes nothing; a fixed spin
+    (`P_zz = 0`) neither.
+    """
+    s2 = jnp.maximum(config.spin_prior_std**2, cov[8, 8])
+    d = (1.0 - 1.0 / config.sidespin_prior_scale) / s2
+    g = 1.0 / (1.0 - d * cov[8, 8])
+    col = cov[:, 8]
+    x = x + (g * d * (x[8] - mean_z)) * col
+    cov = symmetrize(cov + (g * d) * col[:, None] * col[None, :])
+    return x, cov

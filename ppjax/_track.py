@@ -31,7 +31,7 @@ from ._boundary import (
 from ._branch import branch_if
 from ._config import FilterConfig
 from ._hitting import fuse, predict_hit, shape_cov
-from ._kalman import initial_state, predict, update
+from ._kalman import initial_state, predict, update, widen_sidespin_prior
 from ._params import BallParams
 from ._rows import pad_rows
 from ._spin import rls_update
@@ -56,6 +56,7 @@ class _Carry(NamedTuple):
     counts: Array  # (5,) used, rejected, missing, out of order, restarts
     ever_valid: Array
     diverged: Array
+    bounced: Array  # the current track has crossed a bounce (`FilterConfig.sidespin_prior_scale`)
 
 
 class Step(NamedTuple):
@@ -115,6 +116,7 @@ def _init_mode_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
         counts=jnp.zeros(5, jnp.int32),
         ever_valid=false,
         diverged=false,
+        bounced=false,
     )
 
 
@@ -176,7 +178,7 @@ def _capture_step(config, params, plane, w0, with_hit, carry, capture, branch=Fa
     carry, sane = _sanitise(carry, blank)
     a = _filter(config, params, carry, sane, t, z, present, branch)
     s = _restart_and_start(config, params, carry, blank, a, t, z, w0, branch)
-    raw = _raw_hit(config, params, plane, a, s, with_hit, branch)
+    raw = _raw_hit(config, params, plane, w0, a, s, with_hit, branch)
     if with_hit:
         fused_hit = _fuse_step(config, plane, carry, s.fresh, raw)
         reported = (
@@ -189,12 +191,22 @@ def _capture_step(config, params, plane, w0, with_hit, carry, capture, branch=Fa
     return _outputs(carry, a, s, t, present, raw, fused_hit, reported)
 
 
-def _raw_hit(config, params, plane, a: "_Filtered", s: "_Started", with_hit, branch):
-    """Part B from the state after this capture: `(H_k, c_h, valid)` (zeros, not valid, without the hit)."""
+def _raw_hit(config, params, plane, w0, a: "_Filtered", s: "_Started", with_hit, branch):
+    """Part B from the state after this capture: `(H_k, c_h, valid)` (zeros, not valid, without the hit).
+    Until the track has crossed a bounce, from the state under the wider sidespin prior of
+    `FilterConfig.sidespin_prior_scale` (`widen_sidespin_prior`): after it, the filter has seen what the
+    sidespin did at the bounce."""
     dtype = s.x.dtype
     if not with_hit:
         return jnp.zeros(4, dtype), jnp.zeros((4, 4), dtype), jnp.zeros((), bool)
-    hit_raw, c_h, valid = predict_hit(config, params, plane, s.x, s.cov, s.t_new, branch=branch)
+    x, cov = s.x, s.cov
+    if config.spin_mode != "fixed":  # a fixed spin is known: no prior to widen
+        # The sidespin's prior mean in the world frame: the travel frame's sidespin axis is z (a given spin: its
+        # own, as `initial_state` takes it).
+        mean_z = jnp.where(jnp.all(w0 == 0), config.spin_prior_mean[1], w0[2]).astype(dtype)
+        wide_x, wide_cov = widen_sidespin_prior(config, x, cov, mean_z)
+        x, cov = jnp.where(s.bounced, x, wide_x), jnp.where(s.bounced, cov, wide_cov)
+    hit_raw, c_h, valid = predict_hit(config, params, plane, x, cov, s.t_new, branch=branch)
     return hit_raw, c_h, valid & s.tracking & (a.accepted | s.start)
 
 
@@ -235,7 +247,7 @@ def _mixture_step(config, params, plane, w0, with_hit, carry: _MixCarry, capture
         c, sane = _sanitise(c, blank)
         a = _filter(cfg, params, c, sane, t, z, present, mode_branch)
         s = _restart_and_start(cfg, params, c, blank, a, t, z, w0, mode_branch)
-        raw = _raw_hit(cfg, params, plane, a, s, with_hit, mode_branch)
+        raw = _raw_hit(cfg, params, plane, w0, a, s, with_hit, mode_branch)
         new, out = _outputs(
             c, a, s, t, present, raw, (c.h_bar, c.c_bar, c.fused, c.h_prev), (raw[1], c.c_bar)
         )
@@ -337,6 +349,7 @@ class _Filtered(NamedTuple):
     nis: Array
     loglik: Array
     evidence: Array  # the innovation's log-likelihood, capped at the gate (`update`)
+    bounced: Array  # the prediction to this capture crossed a bounce
 
 
 def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filtered:
@@ -379,6 +392,7 @@ def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filt
         nis,
         loglik,
         evidence,
+        bounced,
     )
 
 
@@ -398,6 +412,7 @@ class _Started(NamedTuple):
     rejects: Array
     tracking: Array  # the filter runs after this capture
     t_new: Array
+    bounced: Array  # the track running after this capture has crossed a bounce
 
 
 def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtered, t, z, w0, branch):
@@ -433,8 +448,22 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
     cov = jnp.where(start, cov0, cov)
     rejects = jnp.where(fresh, 0, rejects)
     t_new = jnp.where(a.advance | buffer, t, carry.t)
+    bounced = ~fresh & ~start & (carry.bounced | a.bounced)
     return _Started(
-        x, cov, restart, broken, fresh, buffer, buf_t, buf_p, count, start, rejects, count >= n_init, t_new
+        x,
+        cov,
+        restart,
+        broken,
+        fresh,
+        buffer,
+        buf_t,
+        buf_p,
+        count,
+        start,
+        rejects,
+        count >= n_init,
+        t_new,
+        bounced,
     )
 
 
@@ -466,6 +495,7 @@ def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hi
         counts=counts,
         ever_valid=carry.ever_valid | valid,
         diverged=carry.diverged | s.broken,
+        bounced=s.bounced,
     )
     out = Step(
         state=jnp.where(s.tracking, s.x[:6], jnp.zeros(6, dtype)),

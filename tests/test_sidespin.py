@@ -1,0 +1,214 @@
+"""The sidespin prior that Part B predicts under before the bounce (`FilterConfig.sidespin_prior_scale`).
+
+The re-prior itself (`widen_sidespin_prior`) against the exact Gaussian posterior under the wider prior
+(NumPy, float64 and float32), its identities, its gradient against finite differences, and where the tracker
+applies it (before the track has crossed a bounce, not after); then its choice by the hitting error
+(`calibration._sidespin`) against errors made up for each candidate (a clear gain is taken, a gain within the
+noise is not, a steady gain is taken where a larger one is noisy, a loss at one lead is not bought by a gain
+at another) and against the tracker's own errors on a simulated set whose spins its prior fits (kept)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import calibration
+import ppjax
+from calibration import _sidespin
+from ppjax._kalman import widen_sidespin_prior
+from ppjax._synth import generate
+
+S = 50.0  # [rad/s] the prior std of the tests' filters
+
+
+def _posterior(prior_mean, prior_var, h, r, y):
+    """The exact posterior of `x ~ N(prior_mean, diag(prior_var))` given `y = h x + N(0, r)` (NumPy)."""
+    info = np.diag(1.0 / prior_var) + h.T @ np.linalg.solve(r, h)
+    cov = np.linalg.inv(info)
+    mean = cov @ (prior_mean / prior_var + h.T @ np.linalg.solve(r, y))
+    return mean, cov
+
+
+@pytest.fixture(scope="module")
+def linear_case():
+    """A 9-D Gaussian state seen through 5 noisy linear combinations (the sidespin among them, weakly)."""
+    rng = np.random.default_rng(3)
+    h = rng.normal(size=(5, 9))
+    h[:, 8] *= 0.01  # the sidespin barely seen: its posterior stays near its prior
+    r = np.diag(rng.uniform(0.5, 2.0, 5))
+    mean0 = rng.normal(size=9)
+    mean0[8] = 7.0
+    var0 = np.concatenate([rng.uniform(1.0, 4.0, 8), [S**2]])
+    y = rng.normal(size=5) * 3.0
+    return h, r, mean0, var0, y
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+@pytest.mark.parametrize("scale", [1.0, 3.0, 30.0])
+def test_widened_prior_is_the_posterior_under_the_wider_prior(linear_case, dtype, scale):
+    h, r, mean0, var0, y = linear_case
+    x, cov = _posterior(mean0, var0, h, r, y)
+    wide_var = var0.copy()
+    wide_var[8] *= scale
+    want_x, want_cov = _posterior(mean0, wide_var, h, r, y)
+    config = ppjax.FilterConfig(spin_prior_std=S, sidespin_prior_scale=scale).astype(dtype)
+    got_x, got_cov = widen_sidespin_prior(config, jnp.asarray(x, dtype), jnp.asarray(cov, dtype), mean0[8])
+    tol = 1e-9 if dtype == jnp.float64 else 2e-4
+    assert np.allclose(got_x, want_x, rtol=tol, atol=tol * S)
+    assert np.allclose(got_cov, want_cov, rtol=tol, atol=tol * S**2)
+    if scale > 1:  # the sidespin leaves its prior mean, the more the less it was seen
+        assert abs(want_x[8] - mean0[8]) > 1.5 * abs(x[8] - mean0[8])
+
+
+def test_widening_leaves_a_known_spin_and_a_scale_of_one_alone():
+    x = jnp.arange(9.0) * 0.3
+    cov = jnp.eye(9).at[6:, 6:].set(0.0)  # a fixed spin: no spin covariance
+    wide = ppjax.FilterConfig(sidespin_prior_scale=10.0)
+    for config, c in ((wide, cov), (ppjax.FilterConfig(), jnp.eye(9) * 5.0)):
+        x2, c2 = widen_sidespin_prior(config, x, c, 1.0)
+        assert np.array_equal(x2, x) and np.array_equal(c2, c)
+
+
+def test_widening_gain_stays_bounded_past_the_prior():
+    # The spin's random walk can leave P_zz above spin_prior_std^2: the sidespin's gain stays at most the scale.
+    config = ppjax.FilterConfig(spin_prior_std=S, sidespin_prior_scale=10.0).astype(jnp.float64)
+    cov = jnp.eye(9, dtype=jnp.float64).at[8, 8].set(4 * S**2)
+    x = jnp.zeros(9, jnp.float64).at[8].set(20.0)
+    x2, c2 = widen_sidespin_prior(config, x, cov, 0.0)
+    assert float(x2[8]) == pytest.approx(200.0) and float(c2[8, 8]) == pytest.approx(40 * S**2)
+
+
+def test_widening_gradient_matches_finite_differences(linear_case):
+    h, r, mean0, var0, y = linear_case
+    x, cov = (jnp.asarray(a) for a in _posterior(mean0, var0, h, r, y))
+
+    def f(log_scale, x):
+        config = ppjax.FilterConfig(spin_prior_std=S, sidespin_prior_scale=1.0 + jnp.exp(log_scale))
+        x2, c2 = widen_sidespin_prior(config.astype(jnp.float64), x, cov, mean0[8])
+        return jnp.sum(jnp.sin(x2)) + jnp.sum(c2[8]) / S**2
+
+    arg = (jnp.asarray(1.0, jnp.float64), x)
+    grads = jax.grad(f, argnums=(0, 1))(*arg)
+    eps = 1e-6
+    fd_scale = (f(arg[0] + eps, x) - f(arg[0] - eps, x)) / (2 * eps)
+    fd_x = [(f(arg[0], x.at[i].add(eps)) - f(arg[0], x.at[i].add(-eps))) / (2 * eps) for i in range(9)]
+    assert float(grads[0]) == pytest.approx(float(fd_scale), rel=1e-6)
+    assert np.allclose(grads[1], fd_x, rtol=1e-6, atol=1e-9)
+    assert np.allclose(jax.jacfwd(f, argnums=1)(*arg), grads[1], rtol=1e-10, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def shots():
+    """Player-like shots: sidespins up to 400 rad/s against a filter prior of `S`."""
+    truth = ppjax.BallParams(rebound="speed", a_side=0.004).astype(jnp.float64)
+    return truth, generate(48, params=truth, seed=7, noise_m=0.002, spin_max=400.0)
+
+
+def _narrow(scale=1.0):
+    return ppjax.FilterConfig(spin_prior_std=S, sidespin_prior_scale=scale).astype(jnp.float64)
+
+
+def test_tracker_widens_the_prior_before_the_bounce_only(shots):
+    truth, traj = shots
+    few = traj.select(np.arange(8))
+    res = [ppjax.track(truth, few.t, few.pos, few.mask, few.plane, config=_narrow(c)) for c in (1.0, 10.0)]
+    one, wide = (r.steps for r in res)
+    bounce = ppjax.find_bounce(truth, few.t, few.true_state[..., :3], few.mask)
+    j = np.arange(one.hit_raw.shape[1])[None, :]
+    # A track restarted after its bounce has seen none: its prior is widened again.
+    whole = np.asarray(res[0].n_restarts == 0)[:, None]
+    valid = np.asarray(one.hit_raw_valid & wide.hit_raw_valid) & whole
+    after = valid & (j > bounce[:, None] + 1) & (bounce[:, None] >= 0)
+    before = valid & (j < bounce[:, None] - 1)
+    moved = np.linalg.norm(np.asarray(wide.hit_raw - one.hit_raw)[..., :3], axis=-1)
+    assert after.sum() > 50 and before.sum() > 50
+    assert np.max(moved[after]) == 0.0  # the same filter, the same state: the same prediction
+    assert np.median(moved[before]) > 1e-3  # [m]
+    assert np.array_equal(one.state, wide.state)  # Part A is not touched
+
+
+def _made_up_errors(monkeypatch, factor_of, n=60, seed=0):
+    """`capture_errors` replaced: 60 trajectories with one capture per lead bin (0.05 to 0.4 s), lognormal
+    errors for the filter's own posterior, and each candidate's errors those times `factor_of(candidate
+    scale, lead)` (the same draws: paired, as the tracker's are)."""
+    rng = np.random.default_rng(seed)
+    lead = np.tile(np.round(0.05 * np.arange(1, 9), 10), (n, 1))
+    base = 0.02 * np.exp(rng.normal(0.0, 0.5, lead.shape))
+
+    def fake(params, config, traj, plane=None, methods=("unfiltered",)):
+        scale = float(config.sidespin_prior_scale)
+        noise = np.exp(rng.normal(0.0, 0.01, lead.shape)) if scale != 1 else 1.0
+        return lead, base * factor_of(scale, lead) * noise
+
+    monkeypatch.setattr(_sidespin, "capture_errors", fake)
+    return ppjax.BallParams()
+
+
+def test_choice_takes_a_clear_gain_at_the_far_leads(monkeypatch):
+    # Ten times wider: 20% less error before the bounce (leads of 0.2 s and more), the same after it.
+    params = _made_up_errors(monkeypatch, lambda c, lead: np.where((c == 10) & (lead > 0.17), 0.8, 1.0))
+    chosen, choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    assert choice.chosen == choice.best == _sidespin.SCALES.index(10.0)
+    assert choice.support >= _sidespin.CONFIDENCE
+    assert float(chosen.sidespin_prior_scale) == 10.0 and choice.value == 10.0
+    assert choice.scores[0] == 0 and choice.scores[choice.chosen] < 0
+    assert "chosen 10" in choice.lines()[0] and choice.to_json()["sidespin_prior_scale"] == 10.0
+
+
+def test_choice_keeps_one_for_a_gain_within_the_noise(monkeypatch):
+    # Thirty times wider: 0.3% less error, less than the paired draws' scatter.
+    params = _made_up_errors(monkeypatch, lambda c, lead: np.where(c == 30, 0.997, 1.0))
+    kept, choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    assert choice.chosen == 0 and float(kept.sidespin_prior_scale) == 1.0, choice
+    assert "kept" in choice.lines()[0]
+
+
+def test_choice_takes_a_steady_gain_where_a_larger_one_is_noisy(monkeypatch):
+    # Thirty times wider: 20% less error before the bounce on half the trajectories, 10% more on the other
+    # half (the lowest score, but not in 90% of the draws); three times: 3% less on every one.
+    half = (np.arange(60) < 30)[:, None]
+
+    def factor_of(c, lead):
+        gain = {30.0: np.where(half, 0.8, 1.1), 3.0: 0.97}.get(c, 1.0)
+        return np.where(lead > 0.17, gain, 1.0)
+
+    chosen, choice = _sidespin.choose_sidespin_scale(
+        _made_up_errors(monkeypatch, factor_of), ppjax.FilterConfig(), None
+    )
+    thirty, three = _sidespin.SCALES.index(30.0), _sidespin.SCALES.index(3.0)
+    assert choice.best == thirty and choice.support < _sidespin.CONFIDENCE, choice
+    assert choice.chosen == three and choice.supports[three] >= _sidespin.CONFIDENCE, choice
+    assert float(chosen.sidespin_prior_scale) == 3.0
+    assert "chosen 3" in choice.lines()[0] and "30 scores lower" in choice.lines()[0]
+    assert choice.to_json()["supports"][thirty] == pytest.approx(choice.support)
+
+
+def test_choice_does_not_buy_a_loss_at_one_lead_with_gains_at_others(monkeypatch):
+    # Three times wider: 10% better at four leads, 25% worse at the other four (a mean log ratio < 0).
+    params = _made_up_errors(
+        monkeypatch, lambda c, lead: np.where(c == 3, np.where(lead > 0.22, 1.25, 0.85), 1.0)
+    )
+    kept, choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    assert choice.chosen == 0 and choice.scores[_sidespin.SCALES.index(3.0)] > 0, choice
+
+
+def test_no_choice_for_a_fixed_spin():
+    config = ppjax.FilterConfig(spin_mode="fixed")
+    same, choice = _sidespin.choose_sidespin_scale(ppjax.BallParams(), config, None)  # nothing is tracked
+    assert choice is None and same is config
+
+
+@pytest.mark.slow  # four tracks of the set
+def test_tracker_keeps_the_prior_that_fits_the_sidespins(shots):
+    # The simulation's spins are within the default prior's spread (300 rad/s per component): a wider prior
+    # only adds noise, the tracker's own errors say so, and the filter's own posterior stays.
+    truth, traj = shots
+    config = ppjax.FilterConfig().astype(jnp.float64)
+    kept, choice = _sidespin.choose_sidespin_scale(truth, config, traj)
+    assert choice.chosen == 0 and float(kept.sidespin_prior_scale) == 1.0, choice
+    assert all(s > 0 for s in choice.scores[1:]), choice.scores
+
+
+def test_option_checked():
+    with pytest.raises(ValueError, match="sidespin must be one of"):
+        calibration.calibrate(None, sidespin="sometimes")  # checked before the data is looked at
