@@ -79,7 +79,7 @@ def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
 def _fit(traj, frame, free, args, say):
     """`calibration.fit` on the fitting folds: the fitted coefficients and the filter settings that come with
     them (the starting ones with the rebound's model error measured on the bounces, `coefficients_config`),
-    the spin modes it found (or None)."""
+    the spin modes it found (or None) and the sidespin kick's choice (`_kick.KickChoice`, or None)."""
     tic = time.perf_counter()
     res = calibration.fit(
         traj, init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0, bounces=args.bounces
@@ -90,8 +90,10 @@ def _fit(traj, frame, free, args, say):
         + f"; rebound_vel_std {float(res.coefficients_config.rebound_vel_std):.3g}"
         + f", rebound_normal_std {float(res.coefficients_config.rebound_normal_std):.3g}"
     )
+    if res.kick is not None:
+        say("    " + res.kick.lines()[0])
     modes = None if res.spin_prior is None else res.spin_prior.modes
-    return res.params, res.coefficients_config, modes
+    return res.params, res.coefficients_config, modes, res.kick
 
 
 def _score(test, params, plane, chunk, length, poly: bool, config=None):
@@ -215,11 +217,13 @@ def run_set(key: str, args, say) -> dict | None:
         fits = {}
         # Each rebound model fitted alike, scored with the filter settings its fit measured.
         for model in args.rebounds:
-            fit, cfg, modes = _fit(
+            fit, cfg, modes, kick = _fit(
                 train, dataclasses.replace(frame, rebound=model), free_of[model], args, say
             )
             fits[model] = (fit, cfg, modes)
             entry[model] = {"params": ppjax._params.params_to_dict(fit), "filter": ppjax.config_to_dict(cfg)}
+            if kick is not None:
+                entry[model]["kick"] = kick.to_json()
             arrays = _score(test, fit, plane, chunk, length, False, cfg)
             out.update(_columns_of(arrays, f"fitted {LABELS[model]}", False))
         fit, cfg, modes = fits[args.main]

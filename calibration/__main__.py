@@ -64,6 +64,7 @@ _PASSED = dict(
     eval_spin="eval_spin",
     noise="noise",
     bounces="bounces",
+    kick="kick",
 )
 
 
@@ -174,6 +175,15 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "where the flights before and after them meet (contact_offset), then the rebound's velocity "
         "coefficients and model error, each bounce on its own (the filter before it, a flight fit after it) "
         "(auto, default), or off",
+    )
+    _choice(
+        f,
+        "--kick",
+        ("auto", "off"),
+        "auto",
+        "with the speed rebound fitted to the bounces: choose its sidespin kick a_side by the hitting error of "
+        "the fitting trajectories (the bounce fit's times 1 to 4, kept unless another predicts better with "
+        "bootstrap support; auto, default), or keep the bounce fit's (off)",
     )
     _choice(
         f,

@@ -83,6 +83,7 @@ from ._coeffs import (
 )
 from ._data import before_first_low, initial_states, known_spin, prepare, split
 from ._evaluate import HitErrors, hit_errors, planes_for, reference_crossings
+from ._kick import KICK, choose_kick
 from ._losses import EKFLikelihood, HitLoss, TrajectoryFit
 from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
@@ -151,6 +152,7 @@ class FitResult:
     hit_scale: object = None  # a `_consistency.ScaleChoice`, chosen with the fusion
     rebound_fit: object = None  # a `_bounces.ReboundFit` where the rebound was fitted to the set's bounces
     contact_fit: object = None  # a `_bounces.ContactFit` where the contact height was measured on them
+    kick: object = None  # a `_kick.KickChoice` where the sidespin kick was chosen by the hitting error
     spin_prior: object = None  # a `_spin_prior.SpinPrior` where the set's typical spin was measured
     # The fusion memory and covariance scale chosen for the fitted coefficients with the starting filter
     # settings (`FilterConfig` field -> value; see `coefficients_config`), and the choices themselves.
@@ -429,6 +431,9 @@ class FitOptions:
       usable ones; `"off"`: the loss's fit alone. The spin at the impact is the filter's estimate, not a known spin: the coefficients
       are the best prediction from what a tracker that estimates the spin knows. For a tracker that is given
       the spin, `"off"` keeps the loss's (physical) fit.
+    - `kick`: `"auto"` (default): where the speed rebound's sidespin kick was fitted to the bounces, it is then
+      chosen by the hitting error of the fitting trajectories' predictions (`_kick`: the bounce fit's kick
+      times 1 to 4, kept unless another predicts better with bootstrap support); `"off"`: the bounce fit's.
     - `min_width`: pad the fitted arrays to at least this many samples per trajectory, so that fits of
       different subsets of one set (cross-validation folds) share one compilation.
     """
@@ -461,6 +466,7 @@ class FitOptions:
     min_width: int = 0
     leads: Sequence[float] | str = (0.1, 0.2, 0.3)
     bounces: str = "auto"
+    kick: str = "auto"
 
     def checked(self) -> FitOptions:
         """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""
@@ -468,6 +474,8 @@ class FitOptions:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if self.bounces not in BOUNCES:
             raise ValueError(f"bounces must be one of {BOUNCES}, got {self.bounces!r}")
+        if self.kick not in KICK:
+            raise ValueError(f"kick must be one of {KICK}, got {self.kick!r}")
         if self.robust not in ("huber", "cauchy", "l2"):
             raise ValueError(f"robust must be 'huber', 'cauchy' or 'l2', got {self.robust!r}")
         w = self.prior_weight
@@ -588,6 +596,14 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
     if bounce_stages:
         _fit_rebound_to_bounces(result, p, o, opt.used, say)
     _fit_filter_noise(result, p, o, opt.used, say)
+    # Only the speed rebound has a kick (eq. 5's and the friction model's bounce fits have none to read).
+    if (
+        bounce_stages
+        and o.kick == "auto"
+        and result.rebound_fit is not None
+        and result.params.rebound == "speed"
+    ):
+        _choose_kick(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
     say(f"fit done in {result.elapsed_s:.1f} s")
     if p.held.size:
@@ -1120,6 +1136,29 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used:
             "; ".join(["fitted to the bounces"] + [edges[n]] * bool(edges[n])),
             PRIORS[n].mean if weight else math.nan,
             PRIORS[n].std if weight else math.nan,
+        )
+
+
+def _choose_kick(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
+    """The speed rebound's sidespin kick chosen by the hitting error of the trajectories the fit used, tracked
+    with the fitted file's filter settings (`_kick`)."""
+    rows = np.flatnonzero(used)
+    plane = None if o.plane is None else np.asarray(o.plane, np.float64)
+    if plane is not None and plane.ndim == 2:
+        plane = plane[p.train[rows]]
+    sigma = result.rebound_fit.sigma["a_side"]
+    result.params, result.kick = choose_kick(
+        result.params, result.filter_config, p.fit_set.select(rows), plane, sigma=sigma
+    )
+    if result.kick is None:
+        return
+    for line in result.kick.lines():
+        say(line)
+    if result.kick.chosen:
+        bounce = result.coefficients["a_side"]
+        note = f"chosen by the hitting error (bounces: {bounce.after:.3g})"
+        result.coefficients["a_side"] = dataclasses.replace(
+            bounce, after=result.kick.value, flag="; ".join(x for x in (bounce.flag, note) if x)
         )
 
 

@@ -105,6 +105,8 @@ def format_report(res) -> str:
         lines.extend(res.spin_prior.lines())
     if getattr(res, "rebound_fit", None) is not None:
         lines.extend(res.rebound_fit.lines())
+    if getattr(res, "kick", None) is not None:
+        lines.extend(res.kick.lines())
     for label, (before, after) in res.evaluations.items():
         lines.extend(_holdout_lines(label, before, after))
     if getattr(res, "spin_choice", None) is not None:
@@ -165,6 +167,8 @@ def to_json(res) -> dict:
         out["spin_prior"] = res.spin_prior.to_json()
     if getattr(res, "rebound_fit", None) is not None:
         out["rebound_fit"] = res.rebound_fit.to_json()
+    if getattr(res, "kick", None) is not None:
+        out["kick"] = res.kick.to_json()
     if getattr(res, "spin_choice", None) is not None:
         out["spin_modes_choice"] = res.spin_choice.to_json()
     if getattr(res, "sidespin", None) is not None:

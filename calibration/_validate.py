@@ -337,7 +337,13 @@ def calibrate(
         say(f"fold {k + 1}/{folds}: fitting {train_rows.size} trajectories, scoring {held_rows.size}")
         res_k = fit(traj.select(train_rows), holdout=0.0, **quiet)
         res_k = _with_fusion(
-            res_k, traj.select(train_rows), _held_plane(plane, train_rows), fusion, say, spin_mixture, sidespin
+            res_k,
+            traj.select(train_rows),
+            _held_plane(plane, train_rows),
+            fusion,
+            say,
+            spin_mixture,
+            sidespin,
         )
         held = traj.select(held_rows)
         p = _held_plane(plane, held_rows)

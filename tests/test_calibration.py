@@ -226,6 +226,8 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     # error does not scale it up (no kick choice in the report).
     kick, kick_sigma = rep["rebound_fit"]["values"]["a_side"], rep["rebound_fit"]["sigma"]["a_side"]
     assert abs(kick) < 2 * kick_sigma and "kick" not in rep, (kick, kick_sigma)
+    # The sidespin prior's scale, chosen by the hitting error on the fitting trajectories, is in the report.
+    assert rep["sidespin_prior_scale"]["candidates"][0] == 1.0, rep["sidespin_prior_scale"]
     # The contact height, measured on the bounces first: the simulation's rigid contact, to a millimetre.
     assert rep["contact_fit"]["n_bounces"] >= 30 and abs(rep["contact_fit"]["offset"]) < 1e-3
     assert float(fitted.contact_offset) == pytest.approx(rep["contact_fit"]["offset"])

@@ -127,6 +127,20 @@ def test_tracker_widens_the_prior_before_the_bounce_only(shots):
     assert np.array_equal(one.state, wide.state)  # Part A is not touched
 
 
+def test_tracker_streams_the_widened_predictions_as_track(shots):
+    truth, traj = shots
+    tr = traj.select(np.arange(1, 3))
+    config = _narrow(10.0)
+    res = ppjax.track(truth, tr.t, tr.pos, tr.mask, tr.plane, config=config).steps
+    tracker = ppjax.Tracker(truth, tr.plane, config=config, dtype=jnp.float64)
+    for i in range(2):
+        tracker.reset()
+        for j in np.flatnonzero(tr.mask[i]):
+            pred = tracker.update(tr.t[i, j], tr.pos[i, j])
+            assert bool(pred.valid) == bool(res.hit_valid[i, j])
+            np.testing.assert_allclose(np.asarray(pred.hit), np.asarray(res.hit[i, j]), rtol=1e-9, atol=1e-9)
+
+
 def _made_up_errors(monkeypatch, factor_of, n=60, seed=0):
     """`capture_errors` replaced: 60 trajectories with one capture per lead bin (0.05 to 0.4 s), lognormal
     errors for the filter's own posterior, and each candidate's errors those times `factor_of(candidate
