@@ -322,11 +322,13 @@ def test_x64_is_restored_after_fit_api():
 
 def test_the_written_file_keeps_every_setting_the_tuning_chooses():
     """The file written with the starting filter settings takes each tuned field (`_validate._TUNED`): every
-    array leaf of the spin prior, the fusion and the reported covariance, the ones `_tune` may change."""
+    array leaf of the spin prior (the sidespin's scale too), the fusion and the reported covariance, the ones
+    `_tune` may change."""
     from calibration._validate import _TUNED
     from ppjax._config import CONFIG_NAMES, _is_leaf
 
-    tuned = {n for n in CONFIG_NAMES if _is_leaf(n) and n.startswith(("spin_prior_", "fusion_", "hit_cov_"))}
+    prefixes = ("spin_prior_", "sidespin_prior_", "fusion_", "hit_cov_")
+    tuned = {n for n in CONFIG_NAMES if _is_leaf(n) and n.startswith(prefixes)}
     assert tuned == set(_TUNED)
 
 
