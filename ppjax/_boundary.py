@@ -253,8 +253,10 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
     ):
         raise ValueError(f"config.hit_cov_shape must be 3 finite numbers > 0, got {shape}")
     widen = config.sidespin_prior_scale
-    if _concrete(widen) and (np.asarray(widen).shape != () or not (np.isfinite(widen) and widen >= 1)):
-        raise ValueError(f"config.sidespin_prior_scale must be a finite scalar >= 1, got {widen}")
+    if _concrete(widen):  # NumPy only: a JAX comparison inside a `jit` trace would be traced
+        arr = np.asarray(widen)
+        if arr.shape != () or not (np.isfinite(arr) and arr >= 1):
+            raise ValueError(f"config.sidespin_prior_scale must be a finite scalar >= 1, got {widen}")
     _check_spin_prior(config)
     forget = config.fusion_forget
     if _concrete(forget):

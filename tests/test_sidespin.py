@@ -15,6 +15,7 @@ import pytest
 import calibration
 import ppjax
 from calibration import _sidespin
+from ppjax._config import config_from_dict
 from ppjax._kalman import widen_sidespin_prior
 from ppjax._synth import generate
 
@@ -226,3 +227,19 @@ def test_tracker_keeps_the_prior_that_fits_the_sidespins(shots):
 def test_option_checked():
     with pytest.raises(ValueError, match="sidespin must be one of"):
         calibration.calibrate(None, sidespin="sometimes")  # checked before the data is looked at
+
+
+def test_scale_checked_at_the_boundary_and_kept_by_the_model_file(tmp_path):
+    with pytest.raises(ValueError, match="sidespin_prior_scale must be a finite scalar >= 1"):
+        ppjax.track(
+            ppjax.BallParams(),
+            np.zeros((1, 4)),
+            np.zeros((1, 4, 3)),
+            plane=np.array([1.0, 0.0, 0.0, 1.0]),
+            config=_narrow(0.5),
+        )
+    with pytest.raises(ValueError, match='"sidespin_prior_scale" must be finite and >= 1'):
+        config_from_dict({"sidespin_prior_scale": 0.9})
+    path = tmp_path / "model.json"
+    ppjax.save_params(ppjax.BallParams(), path, config=_narrow(3.0))
+    assert float(ppjax.load_config(path).sidespin_prior_scale) == 3.0
