@@ -128,6 +128,7 @@ def test_tracker_widens_the_prior_before_the_bounce_only(shots):
     assert np.array_equal(one.state, wide.state)  # Part A is not touched
 
 
+@pytest.mark.slow  # the Tracker's own compile
 def test_tracker_streams_the_widened_predictions_as_track(shots):
     truth, traj = shots
     tr = traj.select(np.arange(1, 3))
