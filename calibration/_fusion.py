@@ -138,6 +138,32 @@ def _support(errors, best: int, seed: int = 0) -> float:
     return float(np.mean(wins))
 
 
+def candidate_ratios(lead, err, err0) -> tuple[float, ...]:
+    """Per lead bin: a candidate's median error `err` over the first candidate's `err0`, on the captures both
+    score (NaN: no capture). For choices scored by the per-capture prediction `H_k` (`_kick`, `_sidespin`)."""
+    out = []
+    for c in _centres():
+        ok = (
+            np.isfinite(lead)
+            & (np.abs(lead - c) <= ppjax.LEAD_WIDTH / 2)
+            & np.isfinite(err)
+            & np.isfinite(err0)
+            & (err0 > 0)
+        )
+        out.append(float(np.median(err[ok]) / np.median(err0[ok])) if ok.any() else math.nan)
+    return tuple(out)
+
+
+def candidate_support(lead, errors, best: int, seed: int = 0) -> float:
+    """The fraction of bootstrap draws of the trajectories (rows of `lead` and of each of `errors`) in which
+    candidate `best`'s `candidate_ratios` against candidate 0 score below 0."""
+    n = lead.shape[0]
+    rows = np.random.default_rng(seed).integers(0, n, (RESAMPLES, n))
+    return float(
+        np.mean([fusion_score(candidate_ratios(lead[r], errors[best][r], errors[0][r])) < 0 for r in rows])
+    )
+
+
 def supported_choice(scores, support_of) -> tuple[int, int, tuple[float, ...]]:
     """`(best, chosen, supports)` of candidates scored `scores`, the first being the start that the others
     must beat: `best` scores lowest (ties: the earlier); `chosen` is, of the candidates scoring below the start

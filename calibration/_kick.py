@@ -10,7 +10,7 @@ file's filter settings, and per lead bin (0.05 to 0.4 s) the median error of the
 (the rebound model's own prediction; the fusion's memory is chosen after it) is divided by the bounce fit
 kick's on the same captures; the score is `_fusion.fusion_score` of these ratios (a gain at one
 lead does not buy a loss at another). A candidate can win only where `CONFIDENCE` of the bootstrap
-draws of the fitting trajectories (`RESAMPLES`, paired across the candidates) score it below the bounce
+draws of the fitting trajectories (`_fusion.RESAMPLES`, paired across the candidates) score it below the bounce
 fit's kick; of those that do, the lowest score wins, and where none does the bounce fit's kick stays
 (`_fusion.supported_choice`). The candidates keep the bounce fit's sign, and a kick the
 bounces do not show (within `SIGNIFICANCE` standard errors of 0) is not scaled up here.
@@ -22,12 +22,9 @@ import dataclasses
 import math
 
 import jax.numpy as jnp
-import numpy as np
-
-import ppjax
 
 from ._evaluate import capture_errors
-from ._fusion import CONFIDENCE, RESAMPLES, _centres, fusion_score, supported_choice
+from ._fusion import CONFIDENCE, _centres, candidate_ratios, candidate_support, fusion_score, supported_choice
 
 # The candidate kicks, times the bounce fit's (the first: the bounce fit's own).
 FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0)
@@ -99,29 +96,6 @@ class KickChoice:
         }
 
 
-def _ratios(lead, err, err0) -> tuple[float, ...]:
-    """Per lead bin: the median error over the bounce fit kick's median error, on the captures both score."""
-    out = []
-    for c in _centres():
-        ok = (
-            np.isfinite(lead)
-            & (np.abs(lead - c) <= ppjax.LEAD_WIDTH / 2)
-            & np.isfinite(err)
-            & np.isfinite(err0)
-            & (err0 > 0)
-        )
-        out.append(float(np.median(err[ok]) / np.median(err0[ok])) if ok.any() else math.nan)
-    return tuple(out)
-
-
-def _support(lead, errors, best: int, seed: int = 0) -> float:
-    """The fraction of bootstrap draws of the trajectories in which candidate `best` scores below 0 (the
-    bounce fit's kick)."""
-    n = lead.shape[0]
-    rows = np.random.default_rng(seed).integers(0, n, (RESAMPLES, n))
-    return float(np.mean([fusion_score(_ratios(lead[r], errors[best][r], errors[0][r])) < 0 for r in rows]))
-
-
 def choose_kick(params, config, traj, plane=None, sigma: float = 0.0, factors=FACTORS):
     """`(params, KickChoice)`: `params` with the kick that predicts best on the fitting trajectories `traj`
     (see the module docstring), tracked with `config`; `(params, None)` where the model has no kick
@@ -135,8 +109,8 @@ def choose_kick(params, config, traj, plane=None, sigma: float = 0.0, factors=FA
     runs = [capture_errors(p, config, traj, plane, methods=("unfiltered",)) for p in tried]
     lead = runs[0][0]
     errors = [e for _, e in runs]
-    ratios = tuple(_ratios(lead, e, errors[0]) for e in errors)
+    ratios = tuple(candidate_ratios(lead, e, errors[0]) for e in errors)
     scores = tuple(fusion_score(r) if i else 0.0 for i, r in enumerate(ratios))
-    best, chosen, supports = supported_choice(scores, lambda i: _support(lead, errors, i))
+    best, chosen, supports = supported_choice(scores, lambda i: candidate_support(lead, errors, i))
     choice = KickChoice(candidates, _centres(), ratios, scores, best, chosen, lead.shape[0], supports)
     return tried[chosen], choice

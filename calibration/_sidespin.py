@@ -11,7 +11,7 @@ the filter's own posterior) tracks the fitting trajectories once, and per lead b
 error of the per-capture prediction `H_k` (the fusion's memory is chosen after it) is divided by the first
 candidate's on the same captures; the score is `_fusion.fusion_score` of these ratios (a gain at one lead does
 not buy a loss at another). A candidate can win only where `CONFIDENCE` of the bootstrap draws of the fitting
-trajectories (`RESAMPLES`, paired across the candidates) score it below the filter's own posterior; of those
+trajectories (`_fusion.RESAMPLES`, paired across the candidates) score it below the filter's own posterior; of those
 that do, the lowest score wins, and where none does the scale stays 1 (`_fusion.supported_choice`). A fixed
 spin (`spin_mode="fixed"`) has no prior to widen.
 """
@@ -22,12 +22,9 @@ import dataclasses
 import math
 
 import jax.numpy as jnp
-import numpy as np
-
-import ppjax
 
 from ._evaluate import capture_errors
-from ._fusion import CONFIDENCE, RESAMPLES, _centres, fusion_score, supported_choice
+from ._fusion import CONFIDENCE, _centres, candidate_ratios, candidate_support, fusion_score, supported_choice
 
 # The candidate widenings of the sidespin prior's variance (the first: none).
 SCALES = (1.0, 3.0, 10.0, 30.0)
@@ -95,29 +92,6 @@ class SidespinChoice:
         }
 
 
-def _ratios(lead, err, err0) -> tuple[float, ...]:
-    """Per lead bin: the median error over the first candidate's median error, on the captures both score."""
-    out = []
-    for c in _centres():
-        ok = (
-            np.isfinite(lead)
-            & (np.abs(lead - c) <= ppjax.LEAD_WIDTH / 2)
-            & np.isfinite(err)
-            & np.isfinite(err0)
-            & (err0 > 0)
-        )
-        out.append(float(np.median(err[ok]) / np.median(err0[ok])) if ok.any() else math.nan)
-    return tuple(out)
-
-
-def _support(lead, errors, best: int, seed: int = 0) -> float:
-    """The fraction of bootstrap draws of the trajectories in which candidate `best` scores below 0 (the
-    first candidate)."""
-    n = lead.shape[0]
-    rows = np.random.default_rng(seed).integers(0, n, (RESAMPLES, n))
-    return float(np.mean([fusion_score(_ratios(lead[r], errors[best][r], errors[0][r])) < 0 for r in rows]))
-
-
 def choose_sidespin_scale(params, config, traj, plane=None, scales=SCALES):
     """`(config, SidespinChoice)`: `config` with the `sidespin_prior_scale` that predicts best on the fitting
     trajectories `traj` (see the module docstring); `(config, None)` for a fixed spin. The candidates are
@@ -130,8 +104,8 @@ def choose_sidespin_scale(params, config, traj, plane=None, scales=SCALES):
     runs = [capture_errors(params, c, traj, plane, methods=("unfiltered",)) for c in tried]
     lead = runs[0][0]
     errors = [e for _, e in runs]
-    ratios = tuple(_ratios(lead, e, errors[0]) for e in errors)
+    ratios = tuple(candidate_ratios(lead, e, errors[0]) for e in errors)
     scores = tuple(fusion_score(r) if i else 0.0 for i, r in enumerate(ratios))
-    best, chosen, supports = supported_choice(scores, lambda i: _support(lead, errors, i))
+    best, chosen, supports = supported_choice(scores, lambda i: candidate_support(lead, errors, i))
     choice = SidespinChoice(candidates, _centres(), ratios, scores, best, chosen, lead.shape[0], supports)
     return tried[chosen], choice
