@@ -224,7 +224,9 @@ def _prior_weight(text: str):
         raise ValueError(f"--prior-weight must be 'auto' or a number, got {text!r}") from None
 
 
-def _cmd_fit(args) -> int:
+def run_fit(args, say, progress: bool = True):
+    """What `fit` does with its parsed `args`, but the printing: `calibrate`, then the model file written to
+    `args.out`. **Returns:** `(FitResult, written)`, `written` as `FitResult.save` returns it."""
     from ._validate import calibrate
 
     res = calibrate(
@@ -234,12 +236,16 @@ def _cmd_fit(args) -> int:
         fusion=args.fusion,
         spin_mixture=args.spin_mixture,
         sidespin=args.sidespin,
-        say=lambda line: print(line, flush=True),
+        say=say,
         prior_weight=_prior_weight(args.prior_weight),
-        progress=True,
+        progress=progress,
         **{kw: getattr(args, dest) for kw, dest in _PASSED.items()},
     )
-    written = res.save(args.out, force=args.force)
+    return res, res.save(args.out, force=args.force)
+
+
+def _cmd_fit(args) -> int:
+    res, written = run_fit(args, lambda line: print(line, flush=True))
     print()
     print(res.report())
     what = {
