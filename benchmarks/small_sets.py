@@ -96,7 +96,7 @@ def run_rate(key: str, traj, rate, args, say) -> dict:
         rows = np.random.default_rng([args.seed, d]).permutation(len(sub))[:n_need]
         fit_set, score_set = sub.select(np.sort(rows[: args.n_fit])), sub.select(np.sort(rows[args.n_fit :]))
         say(
-            f"  {key} at {rate} Hz, draw {d + 1}/{args.draws}: calibrate on {args.n_fit}, score {args.n_score}"
+            f"  {key} at {_rate(rate)}, draw {d + 1}/{args.draws}: calibrate on {args.n_fit}, score {args.n_score}"
         )
         tic = time.perf_counter()
         with tempfile.TemporaryDirectory() as folder:
@@ -136,13 +136,17 @@ def _fmt(x) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
+def _rate(rate: str) -> str:
+    return "the native rate" if rate == "native" else f"{rate} Hz"
+
+
 def _cm(x) -> str:
     return "-" if x is None else f"{100 * x:.2f}"
 
 
 def format_rate(res: dict) -> str:
     cols, poly = res["columns"], res["against_polynomial"]
-    rate = res["rate"] if res["rate"] == "native" else f"{res['rate']} Hz"
+    rate = _rate(res["rate"])
     lines = [
         f"### {res['set']}, {rate} (median interval {1e3 * res['median_dt']:.1f} ms): calibrated on "
         f"{res['n_fit']}, scored on {res['n_score']}, {len(res['draws'])} draws pooled [cm]",

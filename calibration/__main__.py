@@ -89,7 +89,10 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--init", help="starting model JSON (also the frame: table height and extent; its filter section)"
     )
     f.add_argument(
-        "--free", default=None, help="comma-separated coefficients to fit (default k_d,k_m,a1,a2,b1,b2,e_z)"
+        "--free",
+        default=None,
+        help="comma-separated coefficients to fit (default k_d,k_m,a1,a2,b1,b2,e_z; where no spin is known "
+        "k_d,a1,a2,e_z)",
     )
     _choice(
         f,

@@ -384,7 +384,9 @@ class FitOptions:
     - `init`: the starting `BallParams` (or a JSON path); it also carries the frame: table height and extent.
     - `free`: names to fit (tuple or "k_d,k_m,..."); default `k_d, k_m, a1, a2, b1, b2, e_z` (with
       `init.rebound="friction"`: `k_d, k_m, e_z, mu`; `"speed"`: the same as eq. 5's, its `e_zv, a_angle,
-      a_side` refitted with the rest of the rebound to the measured bounces). The noise levels `meas_std,
+      a_side` refitted with the rest of the rebound to the measured bounces); where no spin is known and the
+      spins are fitted freely, the default leaves out the spin-only coefficients (`k_m, b1, b2`: they keep
+      the starting file's values, as the report's notes say). The noise levels `meas_std,
       accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be free with `loss="nll"` or `"hit"`.
     - `loss`: `"fit"` (trajectory fit, robust), `"nll"` (EKF innovation likelihood) or `"hit"` (the error of
       the fused hitting point at `leads` [s] before each reference crossing, through the tracker with the
@@ -636,6 +638,18 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
     spin_mode = o.spin_mode if o.spin_mode is not None else ("prior" if any_known else "free")
     if spin_mode not in ("prior", "fixed", "free"):
         raise ValueError(f"spin_mode must be 'prior', 'fixed' or 'free', got {spin_mode!r}")
+    notes = []
+    if o.free is None and spin_mode == "free":
+        # With no spin known, each trajectory's fitted spin scales with 1 / k_m: only the bounce's spin terms,
+        # themselves free, separate them, and a misfit there runs k_m off (to 2x its prior on 17 launcher
+        # shots at 60 Hz, benchmarks/small_sets.py). The default leaves the spin-only coefficients alone.
+        kept = [n for n in free if n in SPIN_NAMES]
+        free = tuple(n for n in free if n not in SPIN_NAMES)
+        if kept:
+            notes.append(
+                f"no spin is known: {', '.join(kept)} not fitted, kept as in the starting file (confounded "
+                "with the fitted spins; --free fits them anyway)"
+            )
     base_config = o.config
     if base_config is None:
         base_config = ppjax.FilterConfig(gate=math.inf, spin_mode="fixed" if any_known else "rls")
@@ -664,6 +678,7 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
         prior=dict(prior_mean=prior_mean, prior_scale=math.sqrt(weight0) / prior_std),
         weight0=weight0,
         t_start=t_start,
+        notes=notes,
     )
 
 

@@ -108,6 +108,22 @@ def test_prepare_orders_and_initial_states_track_the_truth(synthetic):
 
 
 # ---------------------------------------------------------------------------------------------------------------
+
+
+def test_default_free_leaves_the_spin_terms_alone_where_no_spin_is_known(synthetic):
+    # Without a known spin the fitted spins scale with 1 / k_m: the default does not fit the spin-only
+    # coefficients and says so; a known spin, or an explicit list, fits them.
+    from calibration._fit import FitOptions, _prepare_problem
+
+    sub = synthetic.select(np.arange(4))
+    blind = _prepare_problem(sub, FitOptions(spin_source="none"))
+    assert blind.spin_mode == "free"
+    assert blind.free == ("k_d", "a1", "a2", "e_z")
+    assert any("k_m, b1, b2 not fitted" in n for n in blind.notes)
+    seen = _prepare_problem(sub, FitOptions())
+    assert seen.free == calibration.DEFAULT_FREE and not seen.notes
+    chosen = _prepare_problem(sub, FitOptions(spin_source="none", free="k_d,k_m"))
+    assert chosen.free == ("k_d", "k_m") and not chosen.notes
 # Recovery (the "done when"), uncertainty, report
 
 
