@@ -107,9 +107,6 @@ def test_prepare_orders_and_initial_states_track_the_truth(synthetic):
     assert len(held) == 2 and not set(train) & set(held)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-
-
 def test_default_free_leaves_the_spin_terms_alone_where_no_spin_is_known(synthetic):
     # Without a known spin the fitted spins scale with 1 / k_m: the default does not fit the spin-only
     # coefficients and says so; a known spin, or an explicit list, fits them.
@@ -124,6 +121,9 @@ def test_default_free_leaves_the_spin_terms_alone_where_no_spin_is_known(synthet
     assert seen.free == calibration.DEFAULT_FREE and not seen.notes
     chosen = _prepare_problem(sub, FitOptions(spin_source="none", free="k_d,k_m"))
     assert chosen.free == ("k_d", "k_m") and not chosen.notes
+
+
+# ---------------------------------------------------------------------------------------------------------------
 # Recovery (the "done when"), uncertainty, report
 
 
