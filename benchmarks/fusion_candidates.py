@@ -36,7 +36,6 @@ diagnostic shows on the recorded sets, the newest prediction still lags the trut
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -52,6 +51,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import ppjax  # noqa: E402
+from benchmarks.real_data import data_parser  # noqa: E402
 from ppjax import _metrics, _report, _truth  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)
@@ -337,10 +337,7 @@ def held_out(d, name, fn, values):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
+    parser = data_parser(__doc__)
     parser.add_argument("--synthetic", default=str(ROOT / "data" / "synthetic_200hz.npz"))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fusion_candidates.json"))
     args = parser.parse_args(argv)

@@ -289,13 +289,17 @@ def format_set(res: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+def data_parser(doc: str) -> argparse.ArgumentParser:
+    """The command line of a script on the recorded sets: its docstring as the description, and `--data`."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
         "--data", default=str(ROOT.parent / "shared" / "data"), help="folder of the recorded sets"
     )
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = data_parser(__doc__)
     parser.add_argument("--sets", default=",".join(SETS), help=f"which of {', '.join(SETS)}")
     parser.add_argument("--folds", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)

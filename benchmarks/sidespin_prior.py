@@ -13,7 +13,6 @@ and the polynomial baseline predict (as `real_data.py` pools them). The numbers 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -30,7 +29,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is an application
 
 import ppjax  # noqa: E402
-from benchmarks.real_data import _folds  # noqa: E402
+from benchmarks.real_data import _folds, data_parser  # noqa: E402
 from ppjax._config import config_from_dict  # noqa: E402
 from ppjax._params import params_from_dict  # noqa: E402
 
@@ -108,12 +107,7 @@ def format_table(out: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "--data", default=str(ROOT.parent / "shared" / "data"), help="folder of the recorded sets"
-    )
+    parser = data_parser(__doc__)
     parser.add_argument(
         "--results",
         nargs="*",

@@ -20,7 +20,6 @@ file's fused median over the frame file's at each lead.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import json
@@ -39,7 +38,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # the command line's precision; this script is an application
 
 import ppjax  # noqa: E402
-from benchmarks.real_data import LEADS, SETS, _columns_of, _pool, _score  # noqa: E402
+from benchmarks.real_data import LEADS, SETS, _columns_of, _pool, _score, data_parser  # noqa: E402
 from calibration.__main__ import build_parser, run_fit  # noqa: E402
 from ppjax._report import to_json  # noqa: E402
 
@@ -168,12 +167,7 @@ def format_rate(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "--data", default=str(ROOT.parent / "shared" / "data"), help="folder of the recorded sets"
-    )
+    parser = data_parser(__doc__)
     parser.add_argument("--sets", default=",".join(SETS), help=f"which of {', '.join(SETS)}")
     parser.add_argument("--rates", default="native,60", help="capture rates: 'native' or Hz, comma-separated")
     parser.add_argument(
