@@ -82,11 +82,14 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
     f.add_argument(
         "--out",
         required=True,
-        help='output model JSON: the ball parameters and a "filter" section (ppjax.load_params, '
-        "ppjax.load_config, --params); the starting model where the fitted one is worse held-out",
+        help='output model JSON: the ball parameters and a "filter" section (ppjax.load_model, '
+        "--params); the starting model where the fitted one is worse held-out",
     )
     f.add_argument(
-        "--init", help="starting model JSON (also the frame: table height and extent; its filter section)"
+        "--params",
+        "--init",
+        dest="init",
+        help="starting model file (also the frame: table height and extent; its filter section)",
     )
     f.add_argument(
         "--free",

@@ -25,6 +25,9 @@ _EXPORTS = {
     "save_trajectories": "._data",
     "stack_trajectories": "._data",
     "evaluate_set": "._evaluate",
+    "Model": "._model",
+    "load_model": "._model",
+    "save_model": "._model",
     "fuse": "._hitting",
     "plane_axes": "._hitting",
     "predict_hit": "._hitting",
@@ -100,6 +103,9 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._metrics import LEAD_WIDTH as LEAD_WIDTH
     from ._metrics import lead_bins as lead_bins
     from ._metrics import nees_band as nees_band
+    from ._model import Model as Model
+    from ._model import load_model as load_model
+    from ._model import save_model as save_model
     from ._params import BallParams as BallParams
     from ._params import load_params as load_params
     from ._params import save_params as save_params

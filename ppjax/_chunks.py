@@ -37,6 +37,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 from ._config import FilterConfig
+from ._model import Model
 from ._params import BallParams
 from ._rows import pad_rows
 
@@ -51,7 +52,7 @@ _ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, KeyError, ValueError, O
 TRACK_KEYS = ("state", "spin", "hit_raw", "hit", "hit_cov", "hit_valid", "status")  # `track`'s results
 # What `track_to_npz` writes besides them: the input's names, times and mask, the status as codes, the planes
 # (per row) and the params used, so that the file describes itself.
-TRACK_DESCRIPTION_KEYS = ("names", "t", "mask", "status_code", "status_names", "plane", "params")
+TRACK_DESCRIPTION_KEYS = ("names", "t", "mask", "status_code", "status_names", "plane", "model")
 
 
 def chunk_bounds(n: int, chunk: int) -> Iterator[tuple[int, int]]:
@@ -374,14 +375,15 @@ def map_chunks(
 
 
 def track_to_npz(
-    params: BallParams,
+    model: Model | BallParams,
     rows: _Rows,
     out: str | os.PathLike,
     *,
     plane=None,
-    config: FilterConfig = FilterConfig(),
+    config: FilterConfig | None = None,
     chunk: int = DEFAULT_CHUNK,
     dtype=np.float64,
+    use_measured_spin: bool = False,
 ) -> dict[str, int]:
     """`track` over every row of `rows` (`open_rows`), chunk by chunk, into the NPZ `out`.
 
@@ -389,18 +391,21 @@ def track_to_npz(
     results `state` (N, T, 6), `spin` (N, T, 3), `hit_raw` (N, T, 4), `hit` (N, T, 4), `hit_cov`
     (N, T, 4, 4), `hit_valid` (N, T); `status` (N,) as names and `status_code` (N,) int8 as codes
     (`status_names` (4,): `STATUS_NAMES`, the name of each code); `plane` (N, 4), the plane each row was
-    tracked against. And `params` (), the `BallParams` used as JSON text (the `--params` format). The plane is
-    `plane` if given, else the set's own; a measured spin in the set is the spin prior (NaN rows: 0). One
-    compile for all chunks.
+    tracked against. And `model` (), the whole model used (`Model`: ball and filter) as the model file's JSON
+    text: `load_model` reads it back from the NPZ, and it reproduces the run. The plane is `plane` if given,
+    else the set's own. Every shot starts from the model's spin prior; with `use_measured_spin`, a measured spin
+    in the set is its prior (`measured_spin`). One compile for all chunks. `model` and `config` as for
+    `track`.
 
     **Returns:** the number of trajectories with each status.
     """
-    import json
-
     import jax
 
-    from ._params import params_to_dict
+    from ._data import measured_spin
+    from ._model import NPZ_KEY, model_json, resolve_model
     from ._track import STATUS_NAMES, track_concrete, validate_plane
+
+    params, config = resolve_model(model, config)
 
     if plane is not None:
         plane = validate_plane(plane)
@@ -412,7 +417,7 @@ def track_to_npz(
         per_row = True
     else:
         raise ValueError("the set has no hitting plane; pass one (nx, ny, nz, d)")
-    has_spin = rows.has("spin")
+    has_spin = use_measured_spin and rows.has("spin")
     names = np.asarray(STATUS_NAMES)
     counts = dict.fromkeys(STATUS_NAMES, 0)
 
@@ -421,7 +426,7 @@ def track_to_npz(
         if per_row:
             d["plane"] = rows.read("plane", start, stop)
         if has_spin:
-            d["spin"] = np.nan_to_num(rows.read("spin", start, stop).astype(np.float64))
+            d["spin"] = measured_spin(rows.read("spin", start, stop))
         return d
 
     def run(d):
@@ -460,6 +465,6 @@ def track_to_npz(
     # Padding rows: no captures (mask False, t 0, pos 0), spin 0; a per-row plane and the names repeat the
     # last real row.
     pad = {"t": 0.0, "pos": 0.0, "mask": False, "spin": 0.0, "plane": None, "names": None}
-    extra = {"status_names": names, "params": np.asarray(json.dumps(params_to_dict(params)))}
+    extra = {"status_names": names, NPZ_KEY: np.asarray(model_json(Model(params, config)))}
     map_chunks(run, read, rows.n, out, chunk=chunk, pad=pad, on_chunk=count, extra=extra)
     return counts

@@ -50,17 +50,11 @@ def _plane(text: str) -> list[float]:
     return _floats(text, 4, "--plane (nx,ny,nz,d)")
 
 
-def _params(path):
-    from ._params import BallParams, load_params
+def _model(path):
+    """The whole model of the file `--params` (ball and filter; defaults for what it does not hold)."""
+    from ._model import Model, load_model
 
-    return BallParams() if path is None else load_params(path)
-
-
-def _config(path):
-    """The filter settings of the model file `--params` (its "filter" object; defaults without one)."""
-    from ._config import FilterConfig, load_config
-
-    return FilterConfig() if path is None else load_config(path)
+    return Model() if path is None else load_model(path)
 
 
 def _cmd_simulate(args) -> int:
@@ -69,7 +63,7 @@ def _cmd_simulate(args) -> int:
 
     traj = generate(
         args.n,
-        params=_params(args.params),
+        params=_model(args.params).params,
         seed=args.seed,
         rate_hz=args.rate_hz,
         noise_m=args.noise_m,
@@ -105,21 +99,21 @@ def _cmd_track(args) -> int:
     """
     from ._chunks import open_rows, track_to_npz
 
-    params, config = _params(args.params), _config(args.params)
+    model = _model(args.params)
     with open_rows(args.input) as rows:
         n = rows.n
         if args.plane is None and rows.shared_plane is None and not rows.has("plane"):
             raise ValueError(f"{args.input}: the set has no hitting plane; pass --plane nx,ny,nz,d")
-        counts = track_to_npz(params, rows, args.out, plane=args.plane, config=config, chunk=args.chunk)
+        counts = track_to_npz(
+            model,
+            rows,
+            args.out,
+            plane=args.plane,
+            chunk=args.chunk,
+            use_measured_spin=args.spin == "measured",
+        )
     print(f"wrote {args.out}: {n} trajectories, status {counts}")
     return 0
-
-
-def _known_spin(traj):
-    """A measured spin where the set has one (NaN rows -> 0), as the prior of the spin estimate."""
-    import numpy as np
-
-    return None if traj.spin is None else np.nan_to_num(traj.spin)
 
 
 def _baselines(text: str) -> tuple[str, ...]:
@@ -143,7 +137,7 @@ def _cmd_evaluate(args) -> int:
     from ._evaluate import evaluate_set
     from ._report import format_report
 
-    params, config = _params(args.params), _config(args.params)
+    model = _model(args.params)
     baselines = _baselines(args.baselines)
     results = []
     for k, path in enumerate(args.inputs):
@@ -151,9 +145,9 @@ def _cmd_evaluate(args) -> int:
         name = Path(path).stem if Path(path).is_file() else Path(path).name
         res = evaluate_set(
             traj,
-            params,
+            model,
             plane=args.plane,
-            config=config,
+            use_measured_spin=args.spin == "measured",
             chunk=args.chunk,
             baselines=baselines,
             progress=not args.quiet,
@@ -181,6 +175,16 @@ def _cmd_calibrate(args) -> int:
     from calibration.__main__ import _cmd_fit
 
     return _cmd_fit(args)
+
+
+def _add_spin_argument(parser) -> None:
+    parser.add_argument(
+        "--spin",
+        choices=("none", "measured"),
+        default="none",
+        help="the tracker's spin prior per shot: the model's (none, default), or the set's measured spin "
+        "(index.csv, the NPZ spin; shots without one: the model's)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -213,8 +217,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     trk.add_argument("input", help="an NPZ set, a CSV, or a folder of CSVs")
     trk.add_argument("--out", required=True, help="output NPZ")
-    trk.add_argument("--params", help='model JSON: BallParams, and FilterConfig in its "filter" object')
+    trk.add_argument(
+        "--params",
+        help='model file: JSON of BallParams and FilterConfig (its "filter" object), or the NPZ of an earlier '
+        "ppjax track run (its model record)",
+    )
     trk.add_argument("--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: the set's own)")
+    _add_spin_argument(trk)
     trk.add_argument(
         "--chunk",
         type=_positive_int,
@@ -232,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: the set's own, else the plane rule)"
     )
+    _add_spin_argument(ev)
     ev.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR (matplotlib)")
     ev.add_argument("--json", metavar="OUT", help="write every number to this JSON file")
     ev.add_argument("--baselines", default="poly,nospin,oracle", help="subset of poly,nospin,oracle")
@@ -259,7 +269,8 @@ TRACK_OUTPUT = """output NPZ (N trajectories, T captures; load with numpy.load):
   status (N,) str             ok, too_short, no_crossing or diverged (status_code (N,): 0-3;
                               status_names: the names in code order)
   plane (N, 4)                the hitting plane used per trajectory, nx, ny, nz, d
-  params ()                   the model parameters used, as JSON text (the --params file format)"""
+  model ()                    the whole model used (ball and filter), as the model file's JSON text:
+                              --params OUT.npz reads it back"""
 
 
 # What bad input (arguments, files) can raise: a corrupt zip member surfaces as zlib.error, BadZipFile or

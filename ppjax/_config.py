@@ -49,7 +49,8 @@ class FilterConfig(eqx.Module):
       (SpinDOE: 0.50 vs 0.11 m/s, docs/calibration.md); `calibration fit` measures both on the bounces.
     - `gate`: chi-square gate on the innovation's squared Mahalanobis distance (3 dof); 16.27 keeps 99.9% of good
       captures. `inf` turns gating off.
-    - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion).
+    - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion); so does a
+      capture older than the last measured one by as much (a clock that jumped back).
     - `fusion_forget`: fading memory of the hitting-point fusion, in (0, 1]; 1 is eq. 15 as in the paper (see
       `fuse`). Default 0.9: on the synthetic yardstick (benchmarks/yardstick.py) it makes the fused point more
       accurate than the unfiltered one 0.1 and 0.2 s before the crossing (not at 0.3 s, before the bounce), where

@@ -111,6 +111,25 @@ class LoadReport:
         return "; ".join(parts)
 
 
+def measured_spin(spin) -> np.ndarray | None:
+    """The `spin=` rows for `track` from a set's measured spin (`Trajectories.spin`: the NPZ `spin`,
+    index.csv's `x_spin, y_spin, z_spin`), where the tracker is to use it.
+
+    The one rule for a measured spin: the tracker (`track`, `Tracker`, `evaluate_set`, the command line, the
+    choices `calibrate` makes by the hitting error) starts every shot from the model's spin prior
+    (`FilterConfig.spin_prior_mean`, or its spin modes), as a robot without a spin sensor does, unless it is
+    given a spin: `spin=` in Python, `--spin measured` on the command line. A given spin is that shot's prior
+    mean (with `spin_mode="fixed"`: the spin used); a shot without one (a NaN row here) is given 0, which
+    means none. `calibrate`'s fit of the coefficients is the one other use of a measured spin (`--spin`).
+    `None` (no spin in the set) stays `None`.
+    """
+    if spin is None:
+        return None
+    spin = np.asarray(spin, np.float64)
+    known = np.all(np.isfinite(spin), axis=-1, keepdims=True)
+    return np.where(known, spin, 0.0)
+
+
 def _optional_array(value, dtype) -> np.ndarray | None:
     return None if value is None else np.asarray(value, dtype=dtype)
 

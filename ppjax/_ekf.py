@@ -14,6 +14,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._boundary import Batch, prepare, validate_model
 from ._config import FilterConfig
+from ._model import Model, resolve_model
 from ._params import BallParams
 from ._track import OK, TOO_SHORT, Step, _core_args, _run_batch
 
@@ -31,12 +32,12 @@ class EKFResult(NamedTuple):
 
 
 def ekf(
-    params: BallParams,
+    model: Model | BallParams,
     t: ArrayLike,  # (N, T) capture times [s]
     pos: ArrayLike,  # (N, T, 3) captured positions [m]
     mask: ArrayLike | None = None,  # (N, T) bool
     *,
-    config: FilterConfig = FilterConfig(),
+    config: FilterConfig | None = None,
     spin: ArrayLike | None = None,  # (3,) or (N, 3) [rad/s]
 ) -> EKFResult:
     """Part A alone over a batch: filtered states and covariances at every capture (spin as in `config`).
@@ -45,12 +46,14 @@ def ekf(
     with respect to `params`, `config`'s noise levels and `pos`). `status` is `"ok"` once the filter started,
     `"too_short"` otherwise.
     """
+    params, config = resolve_model(model, config)
     validate_model(params, config)
     return ekf_prepared(params, prepare(t, pos, mask, spin=spin), config=config)
 
 
-def ekf_prepared(params: BallParams, batch: Batch, *, config: FilterConfig = FilterConfig()) -> EKFResult:
+def ekf_prepared(model: Model | BallParams, batch: Batch, *, config: FilterConfig | None = None) -> EKFResult:
     """`ekf`'s computation on a prepared batch (`prepare`): the pure core, as `track_prepared` is for `track`."""
+    params, config = resolve_model(model, config)
     out, status, _ = _run_batch(*_core_args(params, config, batch), False)
     return _ekf_result(out, status)
 

@@ -208,9 +208,9 @@ def _cut_at_crossing(s: _Scope, traj, params, min_length: int) -> None:
         s.true_state = np.concatenate([true_state, np.zeros((n, t_eff - true_state.shape[1], 6))], axis=1)
 
 
-def _track_main(s: _Scope, params, config, chunk, say) -> dict:
-    """The tracker under evaluation, on every trajectory. Covariances are reduced chunk by chunk to NEES
-    values, so that a big set never holds them all."""
+def _track_main(s: _Scope, params, config, spin, chunk, say) -> dict:
+    """The tracker under evaluation, on every trajectory (`spin`: the set's measured spin priors, or None).
+    Covariances are reduced chunk by chunk to NEES values, so that a big set never holds them all."""
     truth_safe = s.truth_safe
 
     def reduce_main(res, rows):
@@ -250,7 +250,7 @@ def _track_main(s: _Scope, params, config, chunk, say) -> dict:
         s.mask_c,
         s.planes,
         config,
-        None,
+        spin,
         reduce_main,
         chunk=chunk,
         say=say,
@@ -481,7 +481,7 @@ def _figure_arrays(s: _Scope, main: dict, table: dict, methods: dict, use: np.nd
 
 def evaluate_set(
     traj,
-    params,
+    model,
     *,
     plane=None,
     config=None,
@@ -491,17 +491,21 @@ def evaluate_set(
     name: str = "",
     n_examples: int = 3,
     min_length: int = 0,
+    use_measured_spin: bool = False,
 ) -> dict:
     """Evaluate the tracker on one set of trajectories (see the module docstring for every rule).
 
     **Arguments:**
 
     - `traj`: a `Trajectories` (synthetic with `true_hit`, or real).
-    - `params`: the `BallParams` of the set's frame (table geometry); on synthetic sets also the oracle's
-      truth.
+    - `model`: the evaluated `Model` (`load_model`), or its `BallParams` alone with `config`. Its
+      `BallParams` hold the set's frame (table geometry); on synthetic sets also the oracle's truth.
     - `plane`: (4,) or (N, 4) hitting plane; default the set's own, else `plane_rule`.
-    - `config`: the `FilterConfig` of the evaluated tracker (default `FilterConfig()`); each track starts
-      from its spin prior (`spin_prior_mean`, or its spin modes), not from a measured spin.
+    - `config`: the `FilterConfig` of the evaluated tracker, with `BallParams` only (default
+      `FilterConfig()`).
+    - `use_measured_spin`: give the tracker the set's measured spin (`Trajectories.spin`) as each shot's spin
+      prior (`measured_spin`); default False: every shot starts from the model's spin prior, as a tracker
+      without a spin sensor does (the rule of `track`, `Tracker` and the command line).
     - `chunk`: trajectories per `track` call.
     - `baselines`: any of `"poly"` (polynomial fit), `"nospin"` (the EKF without spin), `"oracle"` (true spin
       and coefficients; synthetic sets only).
@@ -512,10 +516,11 @@ def evaluate_set(
 
     **Returns:** a dict: `summary` (JSON-ready: every number) and `arrays` (NumPy arrays for the figures).
     """
-    from ._config import FilterConfig
+    from ._data import measured_spin
+    from ._model import resolve_model
     from ._params import params_to_dict
 
-    config = FilterConfig() if config is None else config
+    params, config = resolve_model(model, config)
     say = _progress_printer(progress)
     s = _scope(traj, name)
     _place_planes(s, traj, params, plane)
@@ -525,7 +530,8 @@ def evaluate_set(
         f"{s.label}: {s.n} trajectories, T = {s.t_eff} (of {s.t.shape[1]}), plane from {s.plane_source}, "
         f"scored against the {s.reference}"
     )
-    main = _track_main(s, params, config, chunk, say)
+    spin = measured_spin(traj.spin) if use_measured_spin else None
+    main = _track_main(s, params, config, spin, chunk, say)
     table, table_post = _tables(s, main)
     use = _use(s)
     methods = _methods(s, traj, params, config, main, baselines, chunk, say)

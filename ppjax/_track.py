@@ -32,6 +32,7 @@ from ._branch import branch_if
 from ._config import FilterConfig
 from ._hitting import fuse, predict_hit, shape_cov
 from ._kalman import initial_state, predict, update, widen_sidespin_prior
+from ._model import Model, resolve_model
 from ._params import BallParams
 from ._rows import pad_rows
 from ._spin import rls_update
@@ -86,7 +87,8 @@ class TrackResult(NamedTuple):
     n_used: Int[Array, " N"]
     n_rejected: Int[Array, " N"]  # by the chi-square gate
     n_missing: Int[Array, " N"]  # present captures without a finite position
-    n_out_of_order: Int[Array, " N"]  # dropped: older than the last one (or its repeat while initialising)
+    # dropped: older than the last one (or its repeat while initialising), by at most `reset_gap`
+    n_out_of_order: Int[Array, " N"]
     n_restarts: Int[Array, " N"]
 
 
@@ -341,7 +343,7 @@ class _Filtered(NamedTuple):
     tracking: Array  # the filter was running before this capture
     runaway: Array
     in_order: Array
-    since_seen: Array  # more than `reset_gap` since the last measured capture
+    since_seen: Array  # more than `reset_gap` from the last measured capture, either way
     advance: Array  # the filter predicts to this capture
     use: Array  # ... and updates with it
     accepted: Array
@@ -363,7 +365,9 @@ def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filt
     runaway = tracking & ~sane
     dt = jnp.where(jnp.isfinite(t), t - carry.t, 0.0)
     in_order = (dt >= 0) | (carry.count == 0)
-    since_seen = t - carry.t_seen > config.reset_gap
+    # Back as well as forward: a capture from more than `reset_gap` before the last measured one is no late frame
+    # of this ball but a clock that jumped back (a smaller step back is a late frame, dropped as out of order).
+    since_seen = jnp.abs(t - carry.t_seen) > config.reset_gap
     advance = tracking & in_order & jnp.isfinite(t) & present & ~since_seen & ~runaway
     dt_go = jnp.where(advance, dt, 0.0)
     x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go, branch=branch)
@@ -419,9 +423,10 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
     """Restarts (a long gap, too many rejections in a row, a non-finite filter), then the buffer of captures
     until the least-squares initialisation, which starts the filter."""
     n_init = config.n_init
-    # A long gap since the last measured capture ends the track (or a half-filled initialisation): this capture
-    # starts the next one. Missing captures in between do not hide the gap.
-    gap = a.measured & a.in_order & (carry.count > 0) & a.since_seen
+    # A long gap from the last measured capture ends the track (or a half-filled initialisation), and so does a
+    # clock that jumped back by more than `reset_gap`: this capture starts the next one, and the fusion starts
+    # over (no hit of the old clock stays valid). Missing captures in between do not hide the gap.
+    gap = a.measured & (carry.count > 0) & a.since_seen
     rejects = jnp.where(a.accepted, 0, carry.rejects + a.rejected.astype(jnp.int32))
     broken = a.runaway | (a.tracking & ~_sane(a.x, a.cov))
     restart = gap | a.runaway | (a.measured & a.tracking & ((rejects >= config.max_rejects) | broken))
@@ -642,41 +647,46 @@ def _core_args(params: BallParams, config: FilterConfig, batch: Batch) -> tuple:
     return (*model, batch.plane, batch.spin, batch.t, batch.pos, batch.mask)
 
 
-def track_prepared(params: BallParams, batch: Batch, *, config: FilterConfig = FilterConfig()) -> TrackResult:
+def track_prepared(
+    model: Model | BallParams, batch: Batch, *, config: FilterConfig | None = None
+) -> TrackResult:
     """`track`'s computation on a prepared batch: the pure core, a JAX function of arrays and modules.
 
-    It works the same under `jax.jit`, `jax.grad`, `jax.jacfwd`/`jacrev` and `jax.vmap`, with respect to
-    `params`, `config`'s noise levels and `batch.pos` (the captures); what to differentiate when fitting to the
-    hitting point. `batch` comes from `prepare` (concrete data, validated once, outside the transformation).
-    Hitting times come back in the input's clock (`batch.t0` added back), as from `track`.
+    It works the same under `jax.jit`, `jax.grad`, `jax.jacfwd`/`jacrev` and `jax.vmap`, with respect to the
+    model's leaves (`params`, `config`'s noise levels) and `batch.pos` (the captures); what to differentiate
+    when fitting to the hitting point. `batch` comes from `prepare` (concrete data, validated once, outside the
+    transformation). Hitting times come back in the input's clock (`batch.t0` added back), as from `track`.
     """
+    params, config = resolve_model(model, config)
     out, status, counts = _run_batch(*_core_args(params, config, batch), True)
     return _result(_on_input_clock(out, batch.t0), status, counts)
 
 
 def track(
-    params: BallParams,
+    model: Model | BallParams,
     t: ArrayLike,  # (N, T) capture times [s]
     pos: ArrayLike,  # (N, T, 3) captured positions [m]
     mask: ArrayLike | None = None,  # (N, T) bool
     plane: ArrayLike | None = None,  # (4,) or (N, 4)
     *,
-    config: FilterConfig = FilterConfig(),
+    config: FilterConfig | None = None,
     spin: ArrayLike | None = None,  # (3,) or (N, 3) [rad/s]
 ) -> TrackResult:
     """Run the whole algorithm over a batch of trajectories: EKF, spin, hitting point and its fusion.
 
     **Arguments:**
 
-    - `params`: the ball model.
+    - `model`: a `Model` (`load_model`), or its `BallParams` alone (then `config` gives the filter settings,
+      default `FilterConfig()`).
     - `t`: (N, T) capture times [s], ascending within a trajectory (any clock; each trajectory is processed on its
       own clock from its first capture, and hitting times come back in the input's clock).
     - `pos`: (N, T, 3) captured positions [m]; NaN/inf entries count as missing captures. Its dtype sets the
       computation's dtype.
     - `mask`: (N, T) bool, True where a capture exists (padding False). Default: all True.
     - `plane`: (4,) or (N, 4) hitting plane `nx, ny, nz, d` (n.p = d, crossed along +n).
-    - `config`: a `FilterConfig`.
-    - `spin`: (3,) or (N, 3) spin [rad/s]: the prior mean (`"rls"`, `"state"`) or the value used (`"fixed"`).
+    - `config`: a `FilterConfig`, with `BallParams` only (a `Model` holds its own).
+    - `spin`: (3,) or (N, 3) a measured spin [rad/s]: each shot's prior mean (`"rls"`, `"state"`) or the value
+      used (`"fixed"`); a zero row means none known: the model's `spin_prior_mean` (see `measured_spin`).
 
     **Returns:** a `TrackResult` of JAX arrays: every input row gets an output row, with its `status` (see
     `STATUS_NAMES`); hitting times in float64 when x64 is on (with it off JAX has no float64: for a clock far
@@ -688,18 +698,20 @@ def track(
     """
     if plane is None:
         raise ValueError("track needs a hitting plane (nx, ny, nz, d)")
+    params, config = resolve_model(model, config)
     validate_model(params, config)
     return track_prepared(params, prepare(t, pos, mask, plane, spin=spin), config=config)
 
 
 def track_concrete(
-    params: BallParams, t, pos, mask=None, plane=None, *, config: FilterConfig = FilterConfig(), spin=None
+    model: Model | BallParams, t, pos, mask=None, plane=None, *, config: FilterConfig | None = None, spin=None
 ) -> TrackResult:
     """`track` for concrete (NumPy) inputs only, as the command line runs it: the same results, from a
     program compiled ahead of time and, where the persistent compilation cache is on, loaded from disk in a
     new process (no tracing). Not for use under `jit`/`grad`/`vmap`: use `track` there."""
     if plane is None:
         raise ValueError("track needs a hitting plane (nx, ny, nz, d)")
+    params, config = resolve_model(model, config)
     validate_model(params, config)
     batch = prepare(t, pos, mask, plane, spin=spin)
     out, status, counts = _stored_batch(*_core_args(params, config, batch))
@@ -835,8 +847,9 @@ class Tracker:
     (`enable_compilation_cache`), the compiled step is kept on disk, and a new process's first Tracker loads it
     instead of tracing and compiling (benchmarks/bench_compile_memory.py measures both). Times are kept
     relative to the first capture after `reset` (as `track` does), so float32 keeps its precision; the
-    origin moves up to the latest capture whenever it falls more than `REANCHOR_S` behind (a tracker left
-    running without `reset`), and the hit time comes back in float64, so any clock (Unix time, say) works.
+    origin moves to the latest capture whenever it lies more than `REANCHOR_S` from it (a tracker left
+    running without `reset`, or a clock that jumped back), and the hit time comes back in float64, so any clock
+    (Unix time, say) works.
     What `update` returns is on the host (NumPy): nothing waits on the device afterwards. The step is one ball's,
     so it branches (`lax.cond`) where the batch selects: no bounce arithmetic on steps that cannot reach the
     table.
@@ -848,16 +861,18 @@ class Tracker:
 
     **Arguments:**
 
-    - `params`, `plane`, `config`, `spin`: as for `track` (one trajectory).
+    - `model`, `plane`, `config`, `spin`: as for `track` (one trajectory): a `Model` (`load_model`), or its
+      `BallParams` with `config`; `spin` (3,) a measured spin [rad/s], the shot's prior (zero: none known).
     - `dtype`: computation dtype (default: float64 when x64 is enabled, else float32).
     """
 
     def __init__(
-        self, params: BallParams, plane, *, config: FilterConfig = FilterConfig(), spin=None, dtype=None
+        self, model: Model | BallParams, plane, *, config: FilterConfig | None = None, spin=None, dtype=None
     ):
         self.dtype = jax.dtypes.canonicalize_dtype(dtype or jnp.float64)
         if self.dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
             raise ValueError(f"dtype must be float32 or float64, got {np.dtype(dtype)}")
+        params, config = resolve_model(model, config)
         validate_model(params, config)
         plane = validate_plane(plane)
         if plane.shape != (4,):
@@ -873,7 +888,12 @@ class Tracker:
         )
         self.reset()
 
-    REANCHOR_S = 10.0  # [s] the relative clock's origin moves up once it lies this far behind a capture
+    REANCHOR_S = 10.0  # [s] the relative clock's origin moves to a capture once it lies this far from it
+
+    @property
+    def model(self) -> Model:
+        """The `Model` this tracker runs (in its dtype)."""
+        return Model(self.params, self.config)
 
     @property
     def _carry(self) -> _Carry | _MixCarry:
@@ -898,7 +918,9 @@ class Tracker:
         """Process one capture at time `t` [s] (any clock) at position `pos` (3,) [m].
 
         A NaN position or `present=False` is a missing capture (pure predict); a capture older than the last
-        one is dropped. **Returns:** the current `Prediction`.
+        one is dropped, unless it is older than the last measured one by more than `reset_gap` (the clock
+        jumped back): that one starts a new track, as a long gap forward does. **Returns:** the current
+        `Prediction`.
         """
         try:
             t = float(t)
@@ -912,7 +934,7 @@ class Tracker:
         present = bool(present)
         if self._t0 is None and present:
             self._t0 = t
-        elif present and t - self._t0 > self.REANCHOR_S:
+        elif present and abs(t - self._t0) > self.REANCHOR_S:
             self._reanchor(t)
         rel = t - (self._t0 if self._t0 is not None else t)
         cap = np.array([rel, *pos, float(present)], self.dtype)

@@ -3,8 +3,11 @@
 import json
 import math
 
+import equinox as eqx
+import jax
 import numpy as np
 import pytest
+from conftest import types_unchecked
 
 import ppjax
 from ppjax import _cli
@@ -43,9 +46,10 @@ def test_round_trip_with_filter_section(tmp_path):
     assert raw["filter"]["hit_cov_shape"] == [1.25, 0.5, 2.0]
     np.testing.assert_allclose(np.asarray(cfg.hit_cov_shape), [1.25, 0.5, 2.0])
     assert cfg.spin_mode == "rls" and cfg.n_init == 4 and cfg.horizon == ppjax.FilterConfig().horizon
-    # The command line reads both sections of the same file.
-    assert float(_cli._config(str(path)).meas_std) == pytest.approx(0.0031)
-    assert float(_cli._params(str(path)).k_d) == pytest.approx(0.121)
+    # The command line reads both sections of the same file, as one model.
+    model = _cli._model(str(path))
+    assert float(model.config.meas_std) == pytest.approx(0.0031)
+    assert float(model.params.k_d) == pytest.approx(0.121)
 
 
 def test_round_trip_with_spin_modes(tmp_path):
@@ -149,3 +153,75 @@ def test_bad_filter_section_names_file_and_key(tmp_path, section, match):
         ppjax.load_config(path)
     assert str(path) in str(info.value)
     assert float(ppjax.load_params(path).k_d) == pytest.approx(0.13)  # the ball section is unaffected
+
+
+# ------------------------------------------------------------------------------------------------------------
+# One model: `Model` = BallParams + FilterConfig, one file, taken whole by every entry point
+
+
+def test_model_round_trips_whole(tmp_path):
+    """`save_model` then `load_model` gives the same model, both sections, spin modes included; the file is
+    the one `load_params` and `load_config` read."""
+    model = ppjax.load_model("data/params_mpi.json")
+    assert ppjax.load_config("data/params_mpi.json").spin_prior_mean.shape == (4, 3)
+    path = tmp_path / "model.json"
+    ppjax.save_model(model, path)
+    back = ppjax.load_model(path)
+    assert bool(eqx.tree_equal(back, model))
+    assert bool(eqx.tree_equal(ppjax.load_params(path), model.params))
+    assert bool(eqx.tree_equal(ppjax.load_config(path), model.config))
+    assert bool(eqx.tree_equal(ppjax.Model(), ppjax.Model(ppjax.BallParams(), ppjax.FilterConfig())))
+
+
+def test_model_is_a_pytree_of_its_two_parts():
+    """A `Model` flattens to its parts' leaves (so it goes through `jit`, `grad`, `vmap`) and casts whole."""
+    model = ppjax.Model(ppjax.BallParams(k_d=0.12), ppjax.FilterConfig(meas_std=0.003))
+    leaves = jax.tree.leaves(model)
+    assert len(leaves) == len(jax.tree.leaves(model.params)) + len(jax.tree.leaves(model.config))
+    cast = model.astype(np.float32)
+    assert {leaf.dtype for leaf in jax.tree.leaves(cast)} == {np.dtype(np.float32)}
+    assert cast.config.spin_mode == model.config.spin_mode  # static options stay
+    doubled = jax.jit(lambda m: jax.tree.map(lambda x: 2 * x, m))(model)
+    assert float(doubled.params.k_d) == pytest.approx(0.24)
+
+
+def test_model_or_params_with_config_not_both():
+    """A `Model` holds its settings: a `config=` beside it is refused, not silently preferred to one of them;
+    anything else is a type error naming what was given."""
+    with pytest.raises(TypeError, match="not both"):
+        ppjax.Tracker(ppjax.Model(), [1.0, 0.0, 0.0, 1.0], config=ppjax.FilterConfig())
+    with pytest.raises(TypeError, match="not both"):
+        ppjax.track(
+            ppjax.Model(),
+            np.zeros((1, 3)),
+            np.zeros((1, 3, 3)),
+            plane=np.array([1.0, 0, 0, 1]),
+            config=ppjax.FilterConfig(),
+        )
+    with (
+        types_unchecked(),
+        pytest.raises(TypeError, match="expected a ppjax.Model or ppjax.BallParams, got dict"),
+    ):
+        ppjax.ekf({"k_d": 0.1}, np.zeros((1, 3)), np.zeros((1, 3, 3)))
+
+
+def test_load_model_reads_a_track_output_record(tmp_path):
+    """The NPZ of `ppjax track` records the model it ran: `load_model` reads it back; an NPZ without the record
+    (a trajectory set) is refused by name."""
+    model = ppjax.Model(ppjax.BallParams(e_z=0.88), ppjax.FilterConfig(fusion_forget=0.5, spin_mode="rls"))
+    out = tmp_path / "pred.npz"
+    np.savez(
+        out,
+        model=np.asarray(json.dumps({**_params_dict(model), "filter": ppjax.config_to_dict(model.config)})),
+    )
+    assert bool(eqx.tree_equal(ppjax.load_model(out), model.astype(np.float64)))
+    bare = tmp_path / "set.npz"
+    np.savez(bare, t=np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="not a ppjax track output"):
+        ppjax.load_model(bare)
+
+
+def _params_dict(model):
+    from ppjax._params import params_to_dict
+
+    return params_to_dict(model.params)

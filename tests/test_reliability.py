@@ -17,6 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -174,6 +175,8 @@ def apply_fault(kind, row, k, rng):
         t, p, m = t[keep], p[keep], m[keep]
     elif kind == "long_gap":  # longer than reset_gap: the rest comes later
         t[k:] += rng.uniform(0.3, 2.0)
+    elif kind == "clock_back":  # the clock jumps back by more than reset_gap: the rest comes earlier
+        t[k:] -= rng.uniform(0.3, 2.0)
     elif kind == "outlier":  # a 1 m jump
         p[k] += _unit(rng)
     elif kind == "burst":  # six 1 m jumps in a row: more than max_rejects
@@ -527,8 +530,12 @@ def test_cli_track_writes_every_row_in_order(capsys, tmp_path, set_file, clean_b
         assert z["status_names"].tolist() == list(STATUS_NAMES)
         np.testing.assert_array_equal(z["status_names"][z["status_code"]], z["status"])
         np.testing.assert_allclose(z["plane"], np.broadcast_to(PLANE, (N_ROWS, 4)))
-        assert json.loads(z["params"][()]) == params_to_dict(PARAMS)
+        # The whole model used, ball and filter: the record reads back as the model that ran.
+        recorded = json.loads(z["model"][()])
+        assert {k: v for k, v in recorded.items() if k != "filter"} == params_to_dict(PARAMS)
+        assert recorded["filter"] == ppjax.config_to_dict(ppjax.FilterConfig())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npz"]
+    assert bool(eqx.tree_equal(ppjax.load_model(out), ppjax.Model(PARAMS)))
 
 
 def _fail_midway(exc):
@@ -539,6 +546,42 @@ def _fail_midway(exc):
         raise exc
 
     return copy
+
+
+def test_cli_track_reproduces_from_its_own_record(capsys, tmp_path, set_file, clean_batch):
+    """`--params` given a track output reruns its whole model (ball and filter): the same predictions; and the
+    one rule for a measured spin: the set's spin reaches the tracker only with `--spin measured`, as `spin=`
+    does in Python."""
+    (t, pos, mask), _ = clean_batch
+    model = ppjax.Model(ppjax.BallParams(e_z=0.87), ppjax.FilterConfig(fusion_forget=0.6, accel_std=0.8))
+    model_file = tmp_path / "model.json"
+    ppjax.save_model(model, model_file)
+    spin = np.tile([[150.0, -40.0, 0.0]], (N_ROWS, 1))
+    spin[0] = np.nan  # a shot without a measured spin: the model's prior
+    names = np.arange(N_ROWS).astype(str)
+    with_spin = tmp_path / "spin.npz"
+    traj = ppjax.Trajectories(t=t, pos=pos, mask=mask, names=names, plane=PLANE, spin=spin)
+    ppjax.save_trajectories(traj, with_spin)
+    first, again, measured = (tmp_path / f"{k}.npz" for k in ("first", "again", "measured"))
+    for args in (
+        (str(with_spin), "--params", str(model_file), "--out", str(first)),
+        (str(with_spin), "--params", str(first), "--out", str(again)),
+        (str(with_spin), "--params", str(model_file), "--spin", "measured", "--out", str(measured)),
+    ):
+        rc, _, err = run_cli(capsys, "track", *args)
+        assert rc == 0, err
+    want = ppjax.track(model, t, pos, mask, PLANE)
+    want_spin = ppjax.track(model, t, pos, mask, PLANE, spin=np.nan_to_num(spin))
+    with np.load(first) as a, np.load(again) as b, np.load(measured) as m:
+        assert a["model"][()] == b["model"][()]
+        for key in ("hit", "hit_cov", "hit_valid", "state", "spin"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+        np.testing.assert_array_equal(a["hit_valid"], want.steps.hit_valid)
+        np.testing.assert_allclose(a["hit"], want.steps.hit, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(m["hit_valid"], want_spin.steps.hit_valid)
+        np.testing.assert_allclose(m["hit"], want_spin.steps.hit, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(m["hit"][0], a["hit"][0])  # no measured spin: as without --spin
+        assert not np.array_equal(m["hit"][1:], a["hit"][1:])
 
 
 @pytest.mark.parametrize(
@@ -603,6 +646,7 @@ FAULT_TABLE = {
     "two captures swapped": (_fault("swap"), OK, lambda L: (L - 3, 0, 0, 1, 0), True),
     "100 ms gap": (_fault("gap", 20), OK, lambda L: (L - 2, 0, 0, 0, 0), True),
     "gap > reset_gap (0.3-2 s)": (_fault("long_gap"), OK, lambda L: (L - 4, 0, 0, 0, 1), True),
+    "clock back > reset_gap (0.3-2 s)": (_fault("clock_back"), OK, lambda L: (L - 4, 0, 0, 0, 1), True),
     "1 m outlier": (_fault("outlier"), OK, lambda L: (L - 3, 1, 0, 0, 0), True),
     "1e6 m position": (_fault("huge"), OK, lambda L: (L - 3, 1, 0, 0, 0), True),
     "six 1 m outliers in a row": (_fault("burst"), OK, lambda L: (None, None, 0, 0, None), True),
