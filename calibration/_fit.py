@@ -356,18 +356,18 @@ def _edge_note(c, value: float) -> str:
 EVAL_SPIN = ("auto", "fixed", "default", "both")
 
 
-def _eval_configs(eval_spin, eval_config, known, measured):
+def _eval_configs(eval_spin, eval_config, known):
     """The tracker settings the held-out error is scored with: `[(label, config, spin), ...]`.
 
     - "spin fixed at the known spin": `spin_mode="fixed"` at the spin the fit knew (measured or synthetic
       truth), so that the coefficients, not the spin estimate, decide the prediction;
-    - "default tracker": `FilterConfig()` (spin estimated in the EKF state) with the set's measured spin, if
-      any, as its prior (what `ppjax track` does), never a synthetic truth.
+    - "default tracker": `FilterConfig()` (spin estimated in the EKF state) from the model's spin prior, as
+      `ppjax track` runs it (a measured spin reaches the tracker only where asked for: `--spin measured`).
     """
     if eval_spin not in EVAL_SPIN:
         raise ValueError(f"eval_spin must be one of {EVAL_SPIN}, got {eval_spin!r}")
     fixed = ("tracker with the spin fixed at the known spin", ppjax.FilterConfig(spin_mode="fixed"), known)
-    default = ("default tracker (spin estimated)", eval_config or ppjax.FilterConfig(), measured)
+    default = ("default tracker (spin estimated)", eval_config or ppjax.FilterConfig(), None)
     if eval_spin == "fixed" and known is None:
         raise ValueError("eval_spin='fixed' needs a known spin")
     if eval_spin == "fixed" or (eval_spin == "auto" and known is not None):
@@ -1208,7 +1208,7 @@ def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> 
     changed = set(result.noise) - {"nll_before", "nll_after"}
     changed |= {n for n in p.free if n in NOISE_BOUNDS}
     changed |= set(result.measured_filter())
-    for label, ec, spin_ec in _eval_configs(o.eval_spin, o.eval_config, spin_held, held_set.spin):
+    for label, ec, spin_ec in _eval_configs(o.eval_spin, o.eval_config, spin_held):
         ec_fit = dataclasses.replace(ec, **{n: getattr(result.filter_config, n) for n in changed})
         say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")
         before = hit_errors(p.params0, held_set, plane_held, config=ec, spin=spin_ec)
