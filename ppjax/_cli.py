@@ -188,7 +188,10 @@ def _add_spin_argument(parser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="ppjax", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"ppjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="generate a synthetic set of shots with ground truth (NPZ)")

@@ -73,7 +73,7 @@ HELP_CODE = """
 import sys
 from ppjax import _cli
 from calibration import __main__ as cal
-for argv in (["--help"], ["track", "--help"], ["evaluate", "--help"], ["simulate", "--help"],
+for argv in (["--help"], ["--version"], ["track", "--help"], ["evaluate", "--help"], ["simulate", "--help"],
              ["calibrate", "--help"], ["frobnicate"], ["track"], ["evaluate", "x", "--rows", "-1"]):
     try:
         _cli.main(argv)
@@ -93,9 +93,10 @@ def test_help_and_bad_arguments_never_import_jax():
     assert proc.returncode == 0, proc.stderr
     codes = [line[3:] for line in proc.stdout.splitlines() if line.startswith("@@ ")]
     assert codes == [
-        "--help 0", "track 0", "evaluate 0", "simulate 0", "calibrate 0", "frobnicate 2", "track 2",
-        "evaluate 2", "calibration 0", "heavy []",
+        "--help 0", "--version 0", "track 0", "evaluate 0", "simulate 0", "calibrate 0", "frobnicate 2",
+        "track 2", "evaluate 2", "calibration 0", "heavy []",
     ]  # fmt: skip
+    assert "ppjax 0." in proc.stdout  # --version
     assert "usage: ppjax calibrate" in proc.stdout and "status_code" in proc.stdout  # track's output layout
     assert "Traceback" not in proc.stderr
 
