@@ -8,6 +8,7 @@ agree by construction.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -44,6 +45,7 @@ OK, TOO_SHORT, NO_CROSSING, DIVERGED = range(4)
 class _Carry(NamedTuple):
     t: Array  # time of the last capture the filter has reached
     t_seen: Array  # time of the last measured capture (the reset gap is timed from it)
+    z_seen: Array  # (3,) its position (an exact repeat of both, a frame delivered twice, is dropped)
     x: Array  # (9,) joint state: position, velocity, spin
     cov: Array  # (9, 9)
     buf_t: Array  # (n_init,) captures waiting for the initialisation
@@ -87,7 +89,8 @@ class TrackResult(NamedTuple):
     n_used: Int[Array, " N"]
     n_rejected: Int[Array, " N"]  # by the chi-square gate
     n_missing: Int[Array, " N"]  # present captures without a finite position
-    # dropped: older than the last one (or its repeat while initialising), by at most `reset_gap`
+    # dropped: older than the last one by at most `reset_gap`, an exact repeat of the last measured one, or its
+    # timestamp repeated while initialising
     n_out_of_order: Int[Array, " N"]
     n_restarts: Int[Array, " N"]
 
@@ -105,6 +108,7 @@ def _init_mode_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
     return _Carry(
         t=jnp.asarray(t0, dtype),
         t_seen=jnp.asarray(t0, dtype),
+        z_seen=jnp.zeros(3, dtype),
         x=jnp.zeros(9, dtype).at[6:].set(w0),
         cov=jax.scipy.linalg.block_diag(jnp.eye(6, dtype=dtype), _spin_prior_cov(config, dtype)),
         buf_t=jnp.zeros(config.n_init, dtype),
@@ -368,7 +372,9 @@ def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filt
     # Back as well as forward: a capture from more than `reset_gap` before the last measured one is no late frame
     # of this ball but a clock that jumped back (a smaller step back is a late frame, dropped as out of order).
     since_seen = jnp.abs(t - carry.t_seen) > config.reset_gap
-    advance = tracking & in_order & jnp.isfinite(t) & present & ~since_seen & ~runaway
+    # A frame delivered twice is dropped: a second update with the same measurement would count it twice.
+    repeat = (carry.count > 0) & (t == carry.t_seen) & jnp.all(z == carry.z_seen)
+    advance = tracking & in_order & jnp.isfinite(t) & present & ~since_seen & ~runaway & ~repeat
     dt_go = jnp.where(advance, dt, 0.0)
     x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go, branch=branch)
     use = advance & measured
@@ -417,6 +423,7 @@ class _Started(NamedTuple):
     tracking: Array  # the filter runs after this capture
     t_new: Array
     bounced: Array  # the track running after this capture has crossed a bounce
+    z_seen: Array  # the position of the last measured capture, this one where used or buffered
 
 
 def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtered, t, z, w0, branch):
@@ -454,6 +461,7 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
     rejects = jnp.where(fresh, 0, rejects)
     t_new = jnp.where(a.advance | buffer, t, carry.t)
     bounced = ~fresh & ~start & (carry.bounced | a.bounced)
+    z_seen = jnp.where(a.use | buffer, z, carry.z_seen)
     return _Started(
         x,
         cov,
@@ -469,6 +477,7 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
         count >= n_init,
         t_new,
         bounced,
+        z_seen,
     )
 
 
@@ -479,7 +488,7 @@ def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hi
     h_bar, c_bar, fused, h_prev = fused_hit
     dtype = s.x.dtype
     # A measured capture is used (or rejected) by the update, buffered for a start, or dropped: older than the
-    # last one, or a repeated timestamp while the filter initialises.
+    # last one, an exact repeat of the last measured one, or a repeated timestamp while the filter initialises.
     dropped = a.measured & ~a.use & ~s.buffer
     counts = carry.counts + jnp.stack(
         [a.accepted | s.start, a.rejected, present & ~a.measured, dropped, s.restart]
@@ -487,6 +496,7 @@ def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hi
     new = _Carry(
         t=s.t_new,
         t_seen=jnp.where(a.use | s.buffer, t, carry.t_seen),
+        z_seen=s.z_seen,
         x=s.x,
         cov=s.cov,
         buf_t=s.buf_t,
@@ -774,6 +784,8 @@ class _TrackerStep(NamedTuple):
 
 
 _TRACKER_STEPS: dict = {}  # (dtype, tree structure and leaf shapes of params, config, plane, spin) -> _TrackerStep
+# Trackers built in several threads at once (one per camera or robot) compile a step once and share it.
+_TRACKER_STEPS_LOCK = threading.Lock()
 _status_jit = jax.jit(_status)  # a handful of ops: eagerly, ~10 ms a call
 
 
@@ -786,15 +798,17 @@ def _tracker_step(params, config, plane, spin, dtype) -> _TrackerStep:
     # The leaves' shapes too: a spin mixture's (K, 3) mean has the tree of a single (3,) one.
     shapes = tuple(np.shape(leaf) for leaf in jax.tree.leaves(model))
     key = (np.dtype(dtype).name, jax.tree.structure(model), shapes)
-    if key not in _TRACKER_STEPS:
-        stored = _aot.load("tracker", key)
-        if stored is not None:
-            fns, (flat_carry, flat_out) = stored  # NamedTuple trees; the model's (modules) is rebuilt here
-            flat_model = _Flat(model, dtype)
-            _TRACKER_STEPS[key] = _TrackerStep(fns["step"], fns["init"], flat_model, flat_carry, flat_out)
-        else:
-            _TRACKER_STEPS[key] = _compile_tracker_step(model, key, dtype)
-    return _TRACKER_STEPS[key]
+    with _TRACKER_STEPS_LOCK:
+        if key not in _TRACKER_STEPS:
+            stored = _aot.load("tracker", key)
+            if stored is not None:
+                # NamedTuple trees; the model's (modules) is rebuilt here
+                fns, (flat_carry, flat_out) = stored
+                flat_model = _Flat(model, dtype)
+                _TRACKER_STEPS[key] = _TrackerStep(fns["step"], fns["init"], flat_model, flat_carry, flat_out)
+            else:
+                _TRACKER_STEPS[key] = _compile_tracker_step(model, key, dtype)
+        return _TRACKER_STEPS[key]
 
 
 def _compile_tracker_step(model, key, dtype) -> _TrackerStep:

@@ -164,6 +164,8 @@ def apply_fault(kind, row, k, rng):
         t = np.insert(t, k, t[k])
         p = np.insert(p, k, p[k] + rng.normal(0, 0.002, 3), axis=0)
         m = np.insert(m, k, True)
+    elif kind == "repeat":  # a frame delivered twice: the same time and position
+        t, p, m = np.insert(t, k, t[k]), np.insert(p, k, p[k], axis=0), np.insert(m, k, m[k])
     elif kind == "stale":  # an old capture delivered late: out of order
         j = max(k - int(rng.integers(1, 6)), 0)
         t, p, m = np.insert(t, k, t[j]), np.insert(p, k, p[j], axis=0), np.insert(m, k, m[j])
@@ -642,6 +644,7 @@ FAULT_TABLE = {
     "0.24 s of NaN positions": (_fault("occlusion", 20), OK, lambda L: (L - 26, 0, 24, 0, 0), True),
     "masked capture inside": (_fault("dropped"), OK, lambda L: (L - 2, 0, 0, 0, 0), True),
     "duplicated timestamp": (_fault("duplicate"), OK, lambda L: (L - 2, 0, 0, 0, 0), True),
+    "frame delivered twice": (_fault("repeat"), OK, lambda L: (L - 3, 0, 0, 1, 0), True),
     "stale capture (out of order)": (_fault("stale"), OK, lambda L: (L - 3, 0, 0, 1, 0), True),
     "two captures swapped": (_fault("swap"), OK, lambda L: (L - 3, 0, 0, 1, 0), True),
     "100 ms gap": (_fault("gap", 20), OK, lambda L: (L - 2, 0, 0, 0, 0), True),
