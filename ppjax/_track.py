@@ -812,6 +812,32 @@ def _tracker_step(params, config, plane, spin, dtype) -> _TrackerStep:
 
 
 def _compile_tracker_step(model, key, dtype) -> _TrackerStep:
+    fns = _flat_tracker_fns(model, dtype)
+    model_vec = jax.ShapeDtypeStruct((fns.model.size,), dtype)
+    carry_vec = jax.ShapeDtypeStruct((fns.carry.size,), dtype)
+    cap_vec = jax.ShapeDtypeStruct((5,), dtype)
+    lowered = {
+        "step": jax.jit(fns.step).lower(model_vec, carry_vec, cap_vec),
+        "init": jax.jit(fns.init).lower(model_vec),
+    }
+    compiled = _aot.compile_and_save("tracker", key, lowered, (fns.carry, fns.out))
+    return _TrackerStep(compiled["step"], compiled["init"], fns.model, fns.carry, fns.out)
+
+
+class _FlatTrackerFns(NamedTuple):
+    """The Tracker's step and a new track's carry as traceable functions of packed vectors, with the packings
+    of their arguments and results (`_flat_tracker_fns`)."""
+
+    step: Callable  # (model, carry, capture) vectors -> (carry, Step) vectors; capture: t, x, y, z, present
+    init: Callable  # model vector -> the carry vector of a new track
+    model: _Flat
+    carry: _Flat
+    out: _Flat
+
+
+def _flat_tracker_fns(model, dtype) -> _FlatTrackerFns:
+    """The functions `_compile_tracker_step` compiles, for `model = (params, config, plane, spin)` in `dtype`,
+    uncompiled: for a program that embeds the Tracker's step (the frozen predictor, `_export`)."""
     params, config, plane, spin = model
     flat_model = _Flat(model, dtype)
     carry = _init_carry(config, 0.0, spin, dtype)
@@ -831,15 +857,7 @@ def _compile_tracker_step(model, key, dtype) -> _TrackerStep:
         _, config, _, w0 = flat_model.unpack(model_vec)
         return flat_carry.pack(_init_carry(config, 0.0, w0, dtype))
 
-    model_vec = jax.ShapeDtypeStruct((flat_model.size,), dtype)
-    carry_vec = jax.ShapeDtypeStruct((flat_carry.size,), dtype)
-    cap_vec = jax.ShapeDtypeStruct((5,), dtype)
-    lowered = {
-        "step": jax.jit(step).lower(model_vec, carry_vec, cap_vec),
-        "init": jax.jit(init).lower(model_vec),
-    }
-    compiled = _aot.compile_and_save("tracker", key, lowered, (flat_carry, flat_out))
-    return _TrackerStep(compiled["step"], compiled["init"], flat_model, flat_carry, flat_out)
+    return _FlatTrackerFns(step, init, flat_model, flat_carry, flat_out)
 
 
 def _shift_clock(c: _Carry | _MixCarry, shift) -> _Carry | _MixCarry:
