@@ -30,11 +30,11 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is an application
 
-import calibration  # noqa: E402
 import ppjax  # noqa: E402
-from calibration._data import prepare  # noqa: E402
-from calibration._evaluate import capture_errors  # noqa: E402
-from calibration._validate import _pad, summarise  # noqa: E402
+from ppjax import calibration  # noqa: E402
+from ppjax.calibration._data import prepare  # noqa: E402
+from ppjax.calibration._evaluate import capture_errors  # noqa: E402
+from ppjax.calibration._validate import _pad, summarise  # noqa: E402
 
 SETS = {  # folder, frame file, plane (None: the rule of `ppjax evaluate`), free coefficients (as real_data.py)
     "spindoe": ("spindoe", "data/frame_spindoe.json", None, "k_d,k_m,e_z,a2,a4"),

@@ -43,10 +43,10 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is an application
 
-import calibration  # noqa: E402
 import ppjax  # noqa: E402
-from calibration._validate import _tune  # noqa: E402
+from ppjax import calibration  # noqa: E402
 from ppjax._report import to_json  # noqa: E402
+from ppjax.calibration._validate import _tune  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._metrics.LEAD_WIDTH`
 AXES = ("x", "y", "z", "t")

@@ -55,10 +55,10 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import calibration  # noqa: E402
 import ppjax  # noqa: E402
-from calibration import _bounces  # noqa: E402
-from calibration._evaluate import planes_for, pre_bounce_index, reference_crossings  # noqa: E402
+from ppjax import calibration  # noqa: E402
+from ppjax.calibration import _bounces  # noqa: E402
+from ppjax.calibration._evaluate import planes_for, pre_bounce_index, reference_crossings  # noqa: E402
 
 DATA = Path(os.environ.get("PPJAX_DATA", ROOT.parent / "shared" / "data"))
 SETS = {

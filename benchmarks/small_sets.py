@@ -4,7 +4,7 @@ A user records a few dozen shots, often with a slower camera, calibrates on some
 default options and tracks the others. This script repeats that on the recorded sets under `--data`: for
 each set, each capture rate of `--rates` (`native`, or a rate in Hz: every trajectory thinned to the capture
 nearest each tick of that clock, so the jitter of the recording stays) and each of `--draws` random draws,
-`--n-fit` trajectories are calibrated exactly as `python -m calibration fit IN --init FRAME --out P.json`
+`--n-fit` trajectories are calibrated exactly as `python -m ppjax.calibration fit IN --init FRAME --out P.json`
 does it (its own parser's defaults, the set's frame file and plane as in `real_data.py`), and `--n-score`
 other trajectories are tracked with the frame file and with the model file the command wrote (the better
 of the starting and the fitted files by its own held-out check).
@@ -39,8 +39,8 @@ jax.config.update("jax_enable_x64", True)  # the command line's precision; this 
 
 import ppjax  # noqa: E402
 from benchmarks.real_data import LEADS, SETS, _columns_of, _pool, _score, data_parser  # noqa: E402
-from calibration.__main__ import build_parser, run_fit  # noqa: E402
 from ppjax._report import to_json  # noqa: E402
+from ppjax.calibration.__main__ import build_parser, run_fit  # noqa: E402
 
 FILES = ["frame file fused", "frame file unfiltered", "written file fused", "written file unfiltered"]
 
@@ -60,7 +60,7 @@ def thin(traj: ppjax.Trajectories, rate: float) -> ppjax.Trajectories:
 
 
 def _calibrate(fit_set, frame_file: str, plane, folder: Path, say):
-    """`python -m calibration fit` on `fit_set` with its default options: the model file's path and which
+    """`python -m ppjax.calibration fit` on `fit_set` with its default options: the model file's path and which
     file it wrote, with the held-out check's scores."""
     data, out = folder / "fit.npz", folder / "model.json"
     ppjax.save_trajectories(fit_set, data)

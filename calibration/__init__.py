@@ -2,7 +2,7 @@
 
 It builds on `ppjax` (which never imports it). Two losses: a robust trajectory fit with per-trajectory initial
 state and spin, and the EKF's innovation likelihood; Adam (optax) then a Gauss-Newton / Newton polish; an
-uncertainty and an identifiability flag for every fitted coefficient. See `fit`, and `python -m calibration
+uncertainty and an identifiability flag for every fitted coefficient. See `fit`, and `python -m ppjax.calibration
 fit` (or `ppjax calibrate`).
 
 The names below are imported from their modules on first use, so that the command line's `--help` does not
@@ -35,7 +35,7 @@ __all__ = sorted(_EXPORTS)
 def __getattr__(name: str):
     module = _EXPORTS.get(name)
     if module is None:
-        raise AttributeError(f"module 'calibration' has no attribute {name!r}")
+        raise AttributeError(f"module 'ppjax.calibration' has no attribute {name!r}")
     value = getattr(importlib.import_module(module, __name__), name)
     globals()[name] = value
     return value

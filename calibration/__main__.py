@@ -1,4 +1,5 @@
-"""`python -m calibration fit IN [IN ...] --out P.json ...`: calibrate the ball model on trajectory sets."""
+"""`python -m ppjax.calibration fit IN [IN ...] --out P.json ...` (= `ppjax calibrate`): calibrate the ball
+model on trajectory sets."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ FIT_HELP = "fit coefficients to trajectory sets and write a params JSON"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m calibration", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m ppjax.calibration", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     add_fit_arguments(sub.add_parser("fit", help=FIT_HELP, description=FIT_HELP))
     return parser
@@ -73,7 +74,7 @@ def _choice(f: argparse.ArgumentParser, flag: str, choices: tuple, default, text
 
 
 def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The options of a fit (`python -m calibration fit`, `ppjax calibrate`): defined here only.
+    """The options of a fit (`python -m ppjax.calibration fit`, `ppjax calibrate`): defined here only.
 
     Cheap: nothing is imported beyond the standard library until the command runs (`_cmd_fit`)."""
     f.add_argument(
@@ -89,6 +90,7 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--params",
         "--init",
         dest="init",
+        metavar="MODEL",
         help="starting model file (also the frame: table height and extent; its filter section)",
     )
     f.add_argument(
@@ -274,6 +276,16 @@ def _cmd_fit(args) -> int:
         write_text_atomic(args.json, json.dumps(to_json(res), indent=2))
         print(f"wrote {args.json}")
     return 0
+
+
+def register(sub) -> None:
+    """Add `calibrate` to the `ppjax` command line (its `ppjax.commands` entry point): `fit` under its
+    user-facing name. The command line checks the options and sets JAX up before it runs."""
+    cal = sub.add_parser(
+        "calibrate", help=FIT_HELP, description=f"{FIT_HELP} (= python -m ppjax.calibration fit)"
+    )
+    add_fit_arguments(cal)
+    cal.set_defaults(func=_cmd_fit)
 
 
 def main(argv: list[str] | None = None) -> int:

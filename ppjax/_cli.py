@@ -170,13 +170,6 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
-def _cmd_calibrate(args) -> int:
-    """`python -m calibration fit`, under its user-facing name."""
-    from calibration.__main__ import _cmd_fit
-
-    return _cmd_fit(args)
-
-
 def _add_spin_argument(parser) -> None:
     parser.add_argument(
         "--spin",
@@ -253,12 +246,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--quiet", action="store_true", help="no progress on stderr")
     ev.set_defaults(func=_cmd_evaluate)
 
-    from calibration.__main__ import FIT_HELP, add_fit_arguments  # argparse only: JAX comes with the command
-
-    cal = sub.add_parser("calibrate", help=FIT_HELP, description=f"{FIT_HELP} (= python -m calibration fit)")
-    add_fit_arguments(cal)
-    cal.set_defaults(func=_cmd_calibrate)
+    _add_plugin_commands(sub)
     return parser
+
+
+# Packages built on ppjax add commands here (`ppjax calibrate` comes from `ppjax.calibration`): each entry point
+# names a function `register(subparsers)` that adds its subcommand (argparse only, so that `--help` stays fast)
+# with `set_defaults(func=...)`. The library itself imports none of them.
+COMMANDS_GROUP = "ppjax.commands"
+
+
+def _add_plugin_commands(sub) -> None:
+    from importlib.metadata import entry_points
+
+    for entry in sorted(entry_points(group=COMMANDS_GROUP), key=lambda e: e.name):
+        entry.load()(sub)
 
 
 TRACK_OUTPUT = """output NPZ (N trajectories, T captures; load with numpy.load):

@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import calibration
 import ppjax
-from calibration import _bounces
+from ppjax import calibration
 from ppjax._params import params_from_dict
 from ppjax._synth import generate
+from ppjax.calibration import _bounces
 
 TRUTH = dict(a1=0.72, a2=0.78, a3=0.004, a4=-0.003, e_z=0.93)
 NAMES = _bounces.VELOCITY_NAMES["linear"]

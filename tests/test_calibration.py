@@ -18,11 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import calibration
 import ppjax
-from calibration import _coeffs, _data, _sim
+from ppjax import calibration
 from ppjax._params import params_from_dict
 from ppjax._synth import generate
+from ppjax.calibration import _coeffs, _data, _sim
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
@@ -110,7 +110,7 @@ def test_prepare_orders_and_initial_states_track_the_truth(synthetic):
 def test_default_free_leaves_the_spin_terms_alone_where_no_spin_is_known(synthetic):
     # Without a known spin the fitted spins scale with 1 / k_m: the default does not fit the spin-only
     # coefficients and says so; a known spin, or an explicit list, fits them.
-    from calibration._fit import FitOptions, _prepare_problem
+    from ppjax.calibration._fit import FitOptions, _prepare_problem
 
     sub = synthetic.select(np.arange(4))
     blind = _prepare_problem(sub, FitOptions(spin_source="none"))
@@ -199,7 +199,7 @@ def test_flags_rebound_terms_without_bounces_and_spin_terms_without_spin(synthet
 
 @pytest.mark.slow  # a full fit, end to end
 def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
-    from calibration.__main__ import main
+    from ppjax.calibration.__main__ import main
 
     path = tmp_path / "syn.npz"
     ppjax.save_trajectories(synthetic, path)
@@ -290,7 +290,7 @@ def test_nll_loss_fits_drag_and_camera_noise():
 
 
 def test_cli_fit_rejects_frozen_geometry_before_any_work(tmp_path, capsys):
-    from calibration.__main__ import main
+    from ppjax.calibration.__main__ import main
 
     path = tmp_path / "syn.npz"
     t = np.arange(10) * 0.01
@@ -340,8 +340,8 @@ def test_the_written_file_keeps_every_setting_the_tuning_chooses():
     """The file written with the starting filter settings takes each tuned field (`_validate._TUNED`): every
     array leaf of the spin prior (the sidespin's scale too), the fusion and the reported covariance, the ones
     `_tune` may change."""
-    from calibration._validate import _TUNED
     from ppjax._config import CONFIG_NAMES, _is_leaf
+    from ppjax.calibration._validate import _TUNED
 
     prefixes = ("spin_prior_", "sidespin_prior_", "fusion_", "hit_cov_")
     tuned = {n for n in CONFIG_NAMES if _is_leaf(n) and n.startswith(prefixes)}
@@ -354,7 +354,7 @@ def test_the_written_file_keeps_every_setting_the_tuning_chooses():
 
 def test_prior_blocks_are_the_prior_terms_derivatives():
     # The Gauss-Newton blocks of the prior are J^T J and J^T r of the prior loss, through the same transform.
-    from calibration import _losses, _priors
+    from ppjax.calibration import _losses, _priors
 
     free = ("k_d", "e_z", "b1", "a4")
     start = {"k_d": 0.15, "e_z": 0.95, "b1": -0.2, "a4": -0.01}
@@ -381,7 +381,7 @@ def test_prior_blocks_are_the_prior_terms_derivatives():
 
 
 def test_docs_carry_the_prior_table():
-    from calibration._priors import markdown_table
+    from ppjax.calibration._priors import markdown_table
 
     text = (ROOT / "docs" / "calibration.md").read_text()
     assert "## Priors" in text and markdown_table() in text
@@ -461,7 +461,7 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
 
 def _scored(**errors):
     """A held-out check from per-capture errors at five leads (the 0.45 s bin is outside the rule)."""
-    from calibration._validate import summarise
+    from ppjax.calibration._validate import summarise
 
     lead = np.array([[0.05, 0.1, 0.2, 0.3, 0.45]])
     rows = {k: np.array([v]) for k, v in errors.items()}
@@ -500,7 +500,7 @@ def test_worse_fit_writes_the_starting_file(recovery, tmp_path):
     assert float(ppjax.load_params(tmp_path / "c.json").k_d) == pytest.approx(float(recovery.params.k_d))
     assert float(ppjax.load_config(tmp_path / "c.json").meas_std) == pytest.approx(0.001)
     # Where the rebound was fitted to the bounces, its measured error comes with the coefficients.
-    from calibration._bounces import ReboundFit
+    from ppjax.calibration._bounces import ReboundFit
 
     bounced = dataclasses.replace(mixed, rebound_fit=ReboundFit({}, {}, 0.3, 0.1, 2.0, 1.0, 40, 2))
     assert bounced.save(tmp_path / "d.json") == "coefficients"
@@ -524,7 +524,7 @@ def hit_set(synthetic):
 
 
 def test_hit_batch_scores_the_capture_nearest_each_lead(hit_set):
-    from calibration._fit import LEAD_TOL, hit_batch
+    from ppjax.calibration._fit import LEAD_TOL, hit_batch
 
     prepared, index, ref, use = hit_batch(hit_set, HIT_TRUTH, HIT_LEADS)
     index, ref, use = np.asarray(index), np.asarray(ref), np.asarray(use)
@@ -542,8 +542,8 @@ def test_hit_batch_scores_the_capture_nearest_each_lead(hit_set):
 
 
 def _hit_problem(hit_set, free=("k_d", "e_z")):
-    from calibration._fit import hit_batch
-    from calibration._losses import HitLoss
+    from ppjax.calibration._fit import hit_batch
+    from ppjax.calibration._losses import HitLoss
 
     params = HIT_TRUTH.astype(jnp.float64)
     start = {n: float(getattr(params, n)) for n in free}
@@ -560,7 +560,7 @@ def _hit_problem(hit_set, free=("k_d", "e_z")):
 
 @pytest.mark.slow  # forward mode through the whole tracker: minutes to compile on two cores
 def test_hit_loss_gradient_matches_central_differences(hit_set):
-    from calibration import _solve
+    from ppjax.calibration import _solve
 
     with jax.enable_x64(True):
         prob, u, batch = _hit_problem(hit_set)
@@ -596,8 +596,8 @@ def test_hit_loss_recovers_drag_and_restitution(hit_set):
 
 
 def test_cli_options_are_the_fit_options():
-    from calibration.__main__ import _PASSED, build_parser
-    from calibration._fit import FitOptions
+    from ppjax.calibration.__main__ import _PASSED, build_parser
+    from ppjax.calibration._fit import FitOptions
 
     args = build_parser().parse_args(
         ["fit", "in.npz", "--out", "p.json", "--loss", "hit", "--leads", "0.1,0.25"]
@@ -615,8 +615,8 @@ def test_spin_prior_is_the_median_spin_in_the_travel_frame():
     """Shots in random directions sharing a topspin and a sidespin (and random spin about the travel): the prior
     mean recovers both to within the median's error and sets the axial part to 0; the frame is the inverse of
     the tracker's (`spin_in_travel_frame`); a small prior spread shrinks it; too few trajectories give none."""
-    from calibration._spin_prior import MIN_TRAJECTORIES, measure_spin_prior, travel_components
     from ppjax._kalman import spin_in_travel_frame
+    from ppjax.calibration._spin_prior import MIN_TRAJECTORIES, measure_spin_prior, travel_components
 
     rng = np.random.default_rng(4)
     n = 60
@@ -647,7 +647,7 @@ def test_spin_modes_recover_a_launchers_settings():
     """Fitted spins from three launcher settings (backspin, none, topspin: 40, 25 and 15 shots, each spread 15
     rad/s): three modes at the settings' medians with their shares, the within-mode std from the spread
     (times `MODE_STD_FACTOR`, at least `MIN_MODE_STD`); one setting alone gives none."""
-    from calibration._spin_prior import MIN_MODE_STD, MODE_STD_FACTOR, spin_modes
+    from ppjax.calibration._spin_prior import MIN_MODE_STD, MODE_STD_FACTOR, spin_modes
 
     rng = np.random.default_rng(5)
     settings = np.array([[-450.0, -20.0], [-40.0, 20.0], [330.0, -10.0]])
@@ -690,7 +690,7 @@ def test_spin_modes_are_chosen_where_the_shots_have_two_settings():
     predict the hitting point far better than the single mean between them, so `choose_spin_prior` takes
     them; where every shot is topspin, the same modes gain nothing over the setting's own mean, and the
     single mean stays."""
-    from calibration._spin_prior import SpinModes, choose_spin_prior
+    from ppjax.calibration._spin_prior import SpinModes, choose_spin_prior
 
     params, plane = ppjax.BallParams(), np.array([1.0, 0.0, 0.0, 0.2])
     modes = SpinModes(((350.0, 0.0, 0.0), (-350.0, 0.0, 0.0)), (0.5, 0.5), 50.0, ())

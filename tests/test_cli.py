@@ -72,7 +72,7 @@ def no_work(monkeypatch):
 HELP_CODE = """
 import sys
 from ppjax import _cli
-from calibration import __main__ as cal
+from ppjax.calibration import __main__ as cal
 for argv in (["--help"], ["--version"], ["track", "--help"], ["evaluate", "--help"], ["simulate", "--help"],
              ["calibrate", "--help"], ["frobnicate"], ["track"], ["evaluate", "x", "--rows", "-1"]):
     try:
@@ -198,7 +198,7 @@ def test_evaluate_json_keeps_the_sets_done_when_a_later_one_fails(capsys, tmp_pa
 
 
 # ------------------------------------------------------------------------------------------------------------
-# ppjax calibrate = python -m calibration fit
+# ppjax calibrate = python -m ppjax.calibration fit
 
 
 def _options(parser):
@@ -206,7 +206,7 @@ def _options(parser):
 
 
 def test_calibrate_has_the_options_of_calibration_fit(capsys, tmp_path, monkeypatch):
-    from calibration import __main__ as cal
+    from ppjax.calibration import __main__ as cal
 
     def subparser(parser, name):
         return next(
@@ -225,6 +225,36 @@ def test_calibrate_has_the_options_of_calibration_fit(capsys, tmp_path, monkeypa
     assert rc == 0, err
     assert seen["inputs"] == [str(data)] and seen["steps"] == 5 and seen["loss"] == "fit"
     assert seen["spin_mixture"] == "auto"
+
+
+def test_calibration_is_a_layer_on_top_of_the_library(tmp_path):
+    """No module of ppjax imports the calibration package (its command comes in through an entry point), and
+    the package installs as `ppjax.calibration`, under no generic top-level name."""
+    for path in (ROOT / "ppjax").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            assert not any(n.split(".")[:1] == ["calibration"] or "calibration" in n for n in names), path
+    try:
+        from importlib.metadata import distribution
+
+        entry = [e for e in distribution("ppjax").entry_points if e.group == _cli.COMMANDS_GROUP]
+    except Exception:  # a checkout that is not pip-installed: no entry points, no installed layout
+        pytest.skip("ppjax is not installed (pip install -e .): no entry points to check")
+    assert [e.value for e in entry] == ["ppjax.calibration.__main__:register"]
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import ppjax.calibration\ntry:\n import calibration\nexcept ImportError:\n print('none')",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,  # away from the checkout: only what is installed
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == "none", proc.stderr
 
 
 # ------------------------------------------------------------------------------------------------------------

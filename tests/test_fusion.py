@@ -222,7 +222,7 @@ def test_tracker_reanchoring_keeps_the_lagged_fusion():
 
 
 def test_fusion_score_counts_a_loss_more_than_a_gain():
-    from calibration._fusion import LOSS_WEIGHT, fusion_score
+    from ppjax.calibration._fusion import LOSS_WEIGHT, fusion_score
 
     assert fusion_score([1.0, 1.0, float("nan")]) == 0.0
     assert fusion_score([0.8, 0.9]) == pytest.approx(np.mean(np.log([0.8, 0.9])))
@@ -237,7 +237,7 @@ def test_fusion_score_counts_a_loss_more_than_a_gain():
 def test_fusion_choice_on_a_synthetic_set():
     """On simulated shots the per-capture predictions scatter around the crossing, so averaging them helps: the
     chosen memory beats the unfiltered prediction; the lag-driven memory follows the predictions (ratio 1)."""
-    from calibration._fusion import choose_fusion
+    from ppjax.calibration._fusion import choose_fusion
 
     shots = ppjax.load_trajectories(Path(__file__).resolve().parents[1] / "data" / "synthetic_200hz.npz")
     shots = shots.select(range(24))
@@ -258,7 +258,7 @@ def test_fusion_choice_on_a_synthetic_set():
 
 def test_fusion_choice_needs_support_from_resampled_trajectories():
     """A memory that wins on every trajectory is supported; one that wins by noise is not."""
-    from calibration._fusion import RESAMPLES, _support
+    from ppjax.calibration._fusion import RESAMPLES, _support
 
     rng = np.random.default_rng(0)
     n, t = 20, 40
@@ -277,7 +277,7 @@ def test_hit_covariance_scale_recovers_the_factor_of_a_misscaled_covariance():
     """Hit NEES of a covariance `f` times too small are `f` chi2(3) draws: the scale found is `f` to ~10% (the
     fraction inside the band is flat near its best, and the two-sided 95% band is not where chi2(3) is densest,
     so its best lies a little above the true scale), and puts ~95% of them back inside the band."""
-    from calibration._consistency import best_factor
+    from ppjax.calibration._consistency import best_factor
 
     band = tuple(ppjax.nees_band(np.ones(1), 3)["band"])
     draws = np.random.default_rng(0).chisquare(3, 4000)
@@ -292,7 +292,7 @@ def test_hit_covariance_growth_recovers_a_covariance_too_small_far_ahead():
     """Hit NEES of a covariance `f exp(g tau)` times too small, `tau` the time to go: the growth found is `g`
     (on its grid) with the factor `f` to ~15%, and the fraction inside the band goes back to ~95%; NEES that
     are only mis-scaled keep the starting rate."""
-    from calibration._consistency import best_factor_and_growth
+    from ppjax.calibration._consistency import best_factor_and_growth
 
     band = tuple(ppjax.nees_band(np.ones(1), 3)["band"])
     rng = np.random.default_rng(1)
@@ -309,8 +309,8 @@ def test_hit_covariance_shape_recovers_the_axes_a_covariance_gets_wrong():
     (1, 0.4, 3): the shape found is that ratio (normalised to a geometric mean of 1) to within two steps of
     its 10^0.1 grid (of the shapes about as good as the best, the one nearest the start is taken), its NEES go back to ~95% inside the band, and errors drawn from their own covariance keep
     the starting shape. `nees_terms` sums to the NEES."""
-    from calibration._consistency import best_factor, best_shape, nees_terms
     from ppjax._metrics import nees
+    from ppjax.calibration._consistency import best_factor, best_shape, nees_terms
 
     band = tuple(ppjax.nees_band(np.ones(1), 3)["band"])
     rng = np.random.default_rng(2)

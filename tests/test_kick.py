@@ -9,10 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import calibration
 import ppjax
-from calibration import _kick
+from ppjax import calibration
 from ppjax._synth import generate
+from ppjax.calibration import _kick
 
 KICK = 0.004  # [m], the simulation's sidespin kick
 

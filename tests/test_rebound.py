@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import calibration
 import ppjax
-from calibration import _coeffs
 from ppjax import _physics as ph
+from ppjax import calibration
 from ppjax._params import BallParams, params_from_dict, params_to_dict
+from ppjax.calibration import _coeffs
 
 R = 0.02
 MASS = 0.0027  # cancels out; kept so that the references read as impulses and momenta

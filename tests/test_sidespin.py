@@ -12,12 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import calibration
 import ppjax
-from calibration import _sidespin
+from ppjax import calibration
 from ppjax._config import config_from_dict
 from ppjax._kalman import widen_sidespin_prior
 from ppjax._synth import generate
+from ppjax.calibration import _sidespin
 
 S = 50.0  # [rad/s] the prior std of the tests' filters
 
