@@ -52,8 +52,8 @@ LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._metrics.L
 AXES = ("x", "y", "z", "t")
 
 # The recorded sets: folder under --data, frame file, plane (None: the rule of `ppjax evaluate`), and per rebound
-# model the free coefficients of its trajectory fit (those the calibration commands of docs/calibration.md free for
-# the set; each model's own rebound coefficients are then refitted to the bounces).
+# model the free coefficients of its trajectory fit (those the calibration commands of docs/calibration.md, *The
+# shipped models*, free for the set; each model's own rebound coefficients are then refitted to the bounces).
 SETS = {
     "spindoe": (
         "spindoe",

@@ -1,6 +1,6 @@
 """Part B's wider sidespin prior against a larger sidespin kick, held out on SpinDOE's folds.
 
-The table of docs/calibration.md, *The sidespin prior chosen by the hitting error*. For each fold of the given
+The table of benchmarks/results/sidespin_prior.md. For each fold of the given
 `benchmarks/real_data.py` results (`--results`: the fold splits of their seeds), the fold's fitted speed-model
 file as the results hold it (`fitted[i]["speed"]`: the coefficients and the filter settings fitted on the other
 fold) with the bounce fit's kick (`kick.candidates[0]`) predicts the held-out fold, for each variant of

@@ -3,8 +3,9 @@ CLI.
 
 The recovery test (slow, as are the CLI fit and the likelihood fit: each a full fit) makes a synthetic set with
 known, perturbed coefficients (one bounce per trajectory, 2 mm noise), starts 20% off and checks per-coefficient
-tolerances. It fits 48 trajectories to keep the suite short; the 200-trajectory run of docs/calibration.md gives
-the same picture with ~2x smaller uncertainties.
+tolerances. It fits 48 trajectories to keep the suite short; the 200-trajectory run of docs/calibration.md
+(*Synthetic recovery*; its report in benchmarks/results/shipped_models.md) gives the same picture with ~2x smaller
+uncertainties.
 """
 
 import dataclasses
