@@ -2,7 +2,8 @@
 
 Part B's covariance `c_h` comes from the filter's state covariance and the noise levels. On recorded data it is
 the wrong size at the plane (model error is not white noise: on the public recordings, with the default noise
-levels, the fused point's hit NEES has a median of 0.3-1.1 where a consistent one has 2.37).
+levels, the fused point's hit NEES runs well below the 2.37 median of a consistent one;
+benchmarks/results/shipped_models.md).
 The fusion is unchanged by a common scale of its covariances, so a scale `s` moves no predicted point and
 divides every hit NEES by `s`. Over the captures before the crossing of the fitting trajectories (those
 `ppjax evaluate` scores), the scale chosen puts the most of the fused point's NEES inside the two-sided 95%
@@ -10,18 +11,19 @@ chi-square band (3 dof: the two in-plane axes and the time), on a log grid of fa
 starting scale, for each growth rate of `GROWTH` (`FilterConfig.hit_cov_growth`: the covariance of a
 prediction `tau` seconds ahead of its crossing times `exp(growth tau)`, which moves no point either). The
 fraction inside is flat near its best, so of the factors within `PLATEAU` of the best the one nearest the
-median match is taken (the factor that brings the median NEES to chi2(3)'s, 2.37): on
-NEES that are chi-square shaped but mis-scaled that recovers the scale to ~10%, and on heavy-tailed ones
-(SpinDOE's: the median match alone puts the tail above the band, 79% inside -> 74% on a fitting fold) the
-fraction inside stays the best. Of the growth rates, the one whose best fraction is highest, unless it beats
-the starting rate's by less than `PLATEAU`. Then, at that rate, the covariance's shape
+median match is taken (the factor that brings the median NEES to chi2(3)'s, 2.37): on NEES that are chi-square
+shaped but mis-scaled that recovers the scale, and on heavy-tailed ones (SpinDOE's, where the median match
+alone puts the tail above the band) the fraction inside stays the best (both measured:
+benchmarks/results/design_choices.md). Of the growth rates, the one whose best fraction is highest, unless it
+beats the starting rate's by less than `PLATEAU`. Then, at that rate, the covariance's shape
 (`FilterConfig.hit_cov_shape`: standard-deviation factors along the plane's vertical axis, its horizontal axis
 and time, which move no point either): of the factors `SHAPES` on the two spatial axes relative to time
 (normalised to a geometric mean of 1, so the scale keeps the covariance's size), each with its best scale
 factor, the shapes within `PLATEAU` of the best fraction inside, the one nearest the starting shape; it
 replaces the starting shape only where it beats it by more than `PLATEAU`. (On the SpinDOE recordings the
-covariance is too wide across the table and too narrow in time: the shape puts 1-2 points more of the held-out
-NEES inside the band.) Fewer than `MIN_CAPTURES` scored captures keep the starting scale, growth and shape.
+covariance is too wide across the table and too narrow in time, and the shape puts more of the held-out NEES
+inside the band: benchmarks/results/real_data.md.) Fewer than `MIN_CAPTURES` scored captures keep the starting
+scale, growth and shape.
 """
 
 from __future__ import annotations

@@ -30,7 +30,8 @@ With `loss="hit"` the loss is the error of the tracker's fused hitting point at 
 trajectory's reference crossing (`_losses.HitLoss`: the set's truth, else the crossing interpolated from the
 captures), through `ppjax.track_prepared` with the model file's filter settings; Levenberg-Marquardt on the
 coefficients (and any free noise level) with the Jacobian by forward mode, one tangent per coefficient (reverse
-mode through the whole tracker takes minutes longer to compile), the same two uncertainties.
+mode through the whole tracker is far slower to compile: benchmarks/results/hit_loss.md), the same two
+uncertainties.
 
 With `loss="nll"` the loss is the EKF's innovation negative log-likelihood (no nuisances; the filter's noise
 levels can be free too), Adam then damped Newton (Hessian by central differences of the gradient), the same two
@@ -641,8 +642,8 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
     notes = []
     if o.free is None and spin_mode == "free":
         # With no spin known, each trajectory's fitted spin scales with 1 / k_m: only the bounce's spin terms,
-        # themselves free, separate them, and a misfit there runs k_m off (to 2x its prior on 17 launcher
-        # shots at 60 Hz, benchmarks/small_sets.py). The default leaves the spin-only coefficients alone.
+        # themselves free, separate them, and a misfit there runs k_m off (on small launcher sets:
+        # benchmarks/results/small_sets.md). The default leaves the spin-only coefficients alone.
         kept = [n for n in free if n in SPIN_NAMES]
         free = tuple(n for n in free if n not in SPIN_NAMES)
         if kept:

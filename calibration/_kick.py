@@ -3,17 +3,17 @@
 The bounce fit (`_bounces`) measures the kick against the filter's sidespin at the last capture before each
 bounce. A prediction made a tenth of a second or more before the bounce rests on an earlier spin estimate, and
 what moves its hitting point across the plane is the kick times that estimate. On the recorded player shots
-the bounce fit's kick (about 1 mm) is a third to a half of the one whose predictions made before the bounce
-land nearest (docs/calibration.md). So the kick is then chosen like the fusion memory (`_fusion`): each
-candidate, the bounce fit's kick times one of `FACTORS`, tracks the fitting trajectories once with the fitted
-file's filter settings, and per lead bin (0.05 to 0.4 s) the median error of the per-capture prediction `H_k`
-(the rebound model's own prediction; the fusion's memory is chosen after it) is divided by the bounce fit
-kick's on the same captures; the score is `_fusion.fusion_score` of these ratios (a gain at one
-lead does not buy a loss at another). A candidate can win only where `CONFIDENCE` of the bootstrap
-draws of the fitting trajectories (`_fusion.RESAMPLES`, paired across the candidates) score it below the bounce
-fit's kick; of those that do, the lowest score wins, and where none does the bounce fit's kick stays
-(`_fusion.supported_choice`). The candidates keep the bounce fit's sign, and a kick the
-bounces do not show (within `SIGNIFICANCE` standard errors of 0) is not scaled up here.
+the bounce fit's kick is smaller than the one whose predictions made before the bounce land nearest
+(benchmarks/results/real_data.md, *The sidespin kick varied by hand*). So the kick is then chosen like the
+fusion memory (`_fusion`): each candidate, the bounce fit's kick times one of `FACTORS`, tracks the fitting
+trajectories once with the fitted file's filter settings, and per lead bin (0.05 to 0.4 s) the median error of
+the per-capture prediction `H_k` (the rebound model's own prediction; the fusion's memory is chosen after it)
+is divided by the bounce fit kick's on the same captures; the score is `_fusion.fusion_score` of these ratios
+(a gain at one lead does not buy a loss at another). A candidate can win only where `CONFIDENCE` of the
+bootstrap draws of the fitting trajectories (`_fusion.RESAMPLES`, paired across the candidates) score it below
+the bounce fit's kick; of those that do, the lowest score wins, and where none does the bounce fit's kick
+stays (`_fusion.supported_choice`). The candidates keep the bounce fit's sign, and a kick the bounces do not
+show (within `SIGNIFICANCE` standard errors of 0) is not scaled up here.
 """
 
 from __future__ import annotations

@@ -4,9 +4,9 @@ After the coefficients are fitted, the tracker's own filter (`ppjax.ekf` with th
 gate included) is run over the fitted trajectories, and its innovation log-likelihood plus the noise levels'
 priors (`_priors.PRIORS`) is maximised by a coordinate search on a logarithmic grid: a few rounds, each level
 in turn over factors of `GRID_SPAN` around its current value, the span shrinking each round. Forward runs
-only (one compile; the levels are array leaves): no reverse mode through the filter, which takes minutes to
-compile on a small CPU, and a search is indifferent to the likelihood's kinks where the gate admits or
-rejects a capture.
+only (one compile; the levels are array leaves): no reverse mode through the filter, which is slow to compile
+(benchmarks/results/hit_loss.md), and a search is indifferent to the likelihood's kinks where the gate admits
+or rejects a capture.
 """
 
 from __future__ import annotations

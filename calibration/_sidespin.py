@@ -4,8 +4,8 @@ error it gives.
 Sidespin shows in a flight only through a small sideways curve, so before the bounce the filter's estimate of
 it stays near its prior mean; a player's sidespins spread far more widely than the prior that keeps the filter
 steady (`spin_prior_std`), and what the sidespin does at the bounce (the speed rebound's kick) and after it is
-then underestimated: on the recorded player shots predictions 0.3 s ahead land a quarter nearer with a prior
-ten times wider in variance (docs/calibration.md). How much wider is a property of the data, so the
+then underestimated: on the recorded player shots predictions 0.3 s ahead land nearer with a wider prior
+(benchmarks/results/sidespin_prior.md). How much wider is a property of the data, so the
 calibration chooses it like the fusion memory (`_fusion`): each candidate scale of `SCALES` (the first, 1:
 the filter's own posterior) tracks the fitting trajectories once, and per lead bin (0.05 to 0.4 s) the median
 error of the per-capture prediction `H_k` (the fusion's memory is chosen after it) is divided by the first

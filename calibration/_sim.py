@@ -1,9 +1,9 @@
 """The simulation the trajectory fit runs: one `ppjax.step` per sample interval, on a grid without long gaps.
 
 This is `ppjax.simulate(..., n_steps=1)`: the same RK4 step with the impact located inside it, in one `lax.scan`
-(whose reverse-mode gradient is about 40% cheaper on CPU than nested scans). Intervals longer than
-`max_interval` (dropped frames) are split beforehand by `refine_grid`, which inserts masked sample times, so no
-single RK4 step is long (RK4 at 10 ms is accurate to ~1e-6 m over a trajectory).
+(whose reverse-mode gradient is cheaper on CPU than nested scans: benchmarks/results/design_choices.md).
+Intervals longer than `max_interval` (dropped frames) are split beforehand by `refine_grid`, which inserts
+masked sample times, so no single RK4 step is long (RK4's error per step length: docs/model.md, section 1).
 """
 
 from __future__ import annotations

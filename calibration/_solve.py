@@ -442,8 +442,8 @@ def _irls(prob, z):
 
 # Second derivatives of the EKF likelihood by central differences of its (jitted) gradient, and per-trajectory
 # scores by central differences of the per-trajectory losses: no second compile of the filter's reverse mode
-# (forward-over-reverse through the EKF takes minutes to compile on a small CPU). The step is 1e-4 in the
-# unconstrained coordinates (a 0.01% change of a coefficient): the error is ~1e-8 relative in float64.
+# (forward-over-reverse through the EKF is slow to compile: benchmarks/results/hit_loss.md). The step is 1e-4
+# in the unconstrained coordinates (a 0.01% change of a coefficient): the error is ~1e-8 relative in float64.
 FD_STEP = 1e-4
 
 

@@ -11,15 +11,15 @@ Inputs stream as well: `open_rows` reads an NPZ member by member and row block b
 it goes) when the set is larger than `load_limit` bytes; smaller sets (and CSV input) go through
 `load_trajectories`, with its checks and repairs.
 
-**Memory bound** (what is resident at any time, besides the JAX runtime and the compiled program, ~0.3-0.5
-GB):
+**Memory bound** (what is resident at any time, besides the JAX runtime and the compiled program):
 
 - one chunk of inputs, `chunk * T * 5 * 8` bytes (t, pos, mask; float64), read by `open_rows`;
-- one chunk of `track`'s results with XLA's temporaries, about `chunk * T * 2.4 kB` in float64 (measured in
-  benchmarks/bench_compile_memory.py; the results alone are ~0.8 kB per capture, every `Step` field);
+- one chunk of `track`'s results with XLA's temporaries, a few times the results alone (~0.8 kB per capture,
+  every `Step` field, in float64; the measured size per capture: benchmarks/results/design_choices.md);
 - one copy block (`COPY_BLOCK`, 16 MiB) while the NPZ is assembled.
 
-With the default `chunk=1024` and T = 200 captures: ~0.5 GB above the runtime, whatever the number of rows.
+With the default `chunk=1024` the bound does not grow with the number of rows (the peak measured:
+docs/performance.md, section 4).
 Disk: the uncompressed outputs once in the temporary folder, plus the compressed NPZ.
 """
 

@@ -46,41 +46,44 @@ class FilterConfig(eqx.Module):
     - `rebound_vel_std`, `rebound_normal_std`, `rebound_spin_std`: model error of the rebound, added at each
       bounce: of the velocity along the table (each horizontal axis) [m/s], of the velocity normal to it
       [m/s], of each spin component [rad/s]. Real bounces scatter far more along the table than off it
-      (SpinDOE: 0.50 vs 0.11 m/s, docs/calibration.md); `calibration fit` measures both on the bounces.
+      (the values per set: docs/calibration.md, *The shipped models*); `calibration fit` measures both on the
+      bounces.
     - `gate`: chi-square gate on the innovation's squared Mahalanobis distance (3 dof); 16.27 keeps 99.9% of good
       captures. `inf` turns gating off.
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion); so does a
       capture older than the last measured one by as much (a clock that jumped back).
     - `fusion_forget`: fading memory of the hitting-point fusion, in (0, 1]; 1 is eq. 15 as in the paper (see
-      `fuse`). Default 0.9: on the synthetic yardstick (benchmarks/yardstick.py) it makes the fused point more
-      accurate than the unfiltered one 0.1 and 0.2 s before the crossing (not at 0.3 s, before the bounce), where
-      the paper's 1.0 makes it less accurate at every lead time. On the recorded sets it is the other way round
-      (benchmarks/fusion_candidates.py, held-out): successive H_k there move like a random walk, so any memory
-      lags; 0.9 is up to 1.5x the unfiltered median error 0.05-0.1 s ahead, 0.05 within 3.4% of it.
+      `fuse`). Default 0.9: on the synthetic yardstick it makes the fused point more accurate than the
+      unfiltered one 0.1 and 0.2 s before the crossing (not at 0.3 s, before the bounce), where the paper's
+      1.0 makes it less accurate 0.2 and 0.3 s ahead (benchmarks/results/yardstick.md). On the recorded sets
+      it is the other way round: successive H_k there move like a random walk, so any memory lags behind them
+      (benchmarks/results/fusion_candidates.md).
     - `fusion_lag`: fading memory from the fused point's lag behind the predictions (dimensionless, >= 0; 0
       turns it off): before each fusion the old covariance is also multiplied by `exp(min(lag b / a, 20))`, with
       `b` the squared distance of the new prediction H_k from the fused point and `a` that from the previous
       H_k, both in `c_h`'s metric (see `fuse`). Where the H_k scatter around one value it averages them, where
       they drift it follows the newest. Default 0 (off). On the recorded sets 10 keeps the fused median error
-      at the unfiltered one (within 0.01%) at every lead from 0.05 to 0.4 s, and its Table I std too;
-      on the synthetic set it gives up most of `fusion_forget`'s gain near the plane.
+      at the unfiltered one at every lead from 0.05 to 0.4 s, and its Table I std too; on the synthetic set it
+      gives up most of `fusion_forget`'s gain near the plane (benchmarks/results/real_data.md,
+      fusion_candidates.md).
     - `hit_cov_scale`: multiplies Part B's covariance `c_h` (dimensionless, > 0), and so the fused `C_h`: the
       fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
       covariance the noise levels give); `calibration fit` sets it from the hit NEES on the fitting
-      trajectories (on the public recordings it chose 0.09-1.3: docs/calibration.md).
+      trajectories (the values it chose on the public recordings: docs/calibration.md, *The shipped models*).
     - `hit_cov_growth`: how the covariances `track` and the `Tracker` report grow with the time to go [1/s]:
       the hitting point's `c_h` and fused `C_h` of a prediction `tau` seconds before its predicted crossing
       are multiplied by `exp(hit_cov_growth * tau)` (`tau` in [0, horizon]). The fusion runs on the
       unmultiplied ones, so no predicted point moves. Model error that is not white noise grows faster with
       the horizon than the noise levels make it (on the public recordings the fused NEES is too small a few
-      tenths of a second ahead and too large at the plane). Default 0 (off); any finite value. `calibration
-      fit` chooses it with `hit_cov_scale` (docs/calibration.md).
+      tenths of a second ahead and too large at the plane: benchmarks/results/shipped_models.md). Default 0
+      (off); any finite value. `calibration fit` chooses it with `hit_cov_scale` (docs/calibration.md).
     - `hit_cov_shape`: (3,) standard-deviation factors of the covariances `track` and the `Tracker` report,
       along the plane's vertical axis, its horizontal axis and time (dimensionless, > 0; see `plane_axes`):
       a reported hit covariance `C` becomes `T C T` with `T` the identity but for these factors along the
       three axes (the plane's normal keeps its zero variance). Like the growth it moves no predicted point:
       the fusion runs on the unshaped covariances. Model error is not shaped like the noise levels' covariance
-      (on the SpinDOE recordings the covariance is too wide across the table and too narrow in time).
+      (on the SpinDOE recordings the covariance is too wide across the table and too narrow in time:
+      benchmarks/results/shipped_models.md).
       Default (1, 1, 1) (off); `calibration fit` chooses it with the scale and the growth.
     - `sidespin_prior_scale`: before the track has seen a bounce, Part B predicts from the posterior the filter
       would hold under a sidespin prior this many times wider in variance than `spin_prior_std^2`
@@ -94,16 +97,17 @@ class FilterConfig(eqx.Module):
 
     - `spin_mode`: `"state"` (default: spin in the EKF state, beyond the paper), `"rls"` (the paper: spin by
       recursive least squares on the filtered velocities), `"fixed"` (spin held at the given value: zero, a
-      measured spin, or the truth). On the synthetic yardstick "state" is 1.0-1.7x the batch-fit error where
-      "rls" is 2.6-5.7x (benchmarks/yardstick.py).
+      measured spin, or the truth). On the synthetic yardstick "state" comes close to the error of a batch fit
+      to every capture, and "rls" stays far from it (benchmarks/results/yardstick.md).
     - `n_init`: captures used by the least-squares initialisation (>= 2).
     - `max_step`, `n_substeps`: the integration step [s] and the steps per capture interval (Part A): whole
       steps of `max_step` then a partial one, or `n_substeps` equal steps for a longer interval. Default 1: at
-      200 Hz one 5 ms step; a 10 ms interval is one step, 4e-9 m off a fine integration.
+      200 Hz one 5 ms step; a 10 ms interval is one step, still close to a fine integration (the errors per
+      step length: docs/model.md, section 1).
     - `hit_step`, `horizon`: the integration step of the hitting-point prediction [s] and how far ahead it looks.
     - `hit_cov_steps`: steps of the covariance propagation to the crossing (Part B, eq. 13), >= 2: half of them
       before the first bounce and half after, with one more short step across it. Default 2: the predicted
-      standard deviations 0.8% off a fine integration at the 90th percentile (benchmarks/bench_accuracy.py).
+      standard deviations stay close to a fine integration's (docs/performance.md, section 5).
     - `max_rejects`: this many gated captures in a row restart the track.
     """
 

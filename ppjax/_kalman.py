@@ -43,8 +43,9 @@ def transition(
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`).
 
-    `impact=False` is for a step known to hold no impact: the flight alone (`joint_flight`), ~4x cheaper under
-    `jacfwd` than the bounce-aware `step`, which it equals where there is no impact.
+    `impact=False` is for a step known to hold no impact: the flight alone (`joint_flight`), several times
+    cheaper under `jacfwd` than the bounce-aware `step` (benchmarks/results/design_choices.md), which it
+    equals where there is no impact.
     """
     if not impact:
         return joint_flight(params, x, h), jnp.zeros((), bool)

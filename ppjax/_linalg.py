@@ -1,11 +1,11 @@
 """Linear algebra on the filter's tiny matrices (3x3 to 9x9), written as plain elementwise arithmetic.
 
-Why not `@`: under `vmap` over thousands of trajectories XLA's CPU backend lowers a batched product of 3x3 to 9x9
-matrices to a batched-GEMM kernel whose per-matrix cost is several times the few flops it does, and which cuts
-the surrounding loop fusion apart. The same product unrolled over its inner dimension is a chain of
-multiply-adds that fuses with its neighbours: measured on 1,000 trajectories, the 6x6 covariance product
-`A P A^T` went from 1.07 to 0.26 us per trajectory and step. (Vector dot products stay `jnp.vdot`: unrolled, XLA
-fuses them into every consumer and recomputes them there, which made the primal RK4 step 4x slower.)
+Why not `@`: under `vmap` over thousands of trajectories XLA's CPU backend lowers a batched product of 3x3 to
+9x9 matrices to a batched-GEMM kernel whose per-matrix cost is several times the few flops it does, and which
+cuts the surrounding loop fusion apart. The same product unrolled over its inner dimension is a chain of
+multiply-adds that fuses with its neighbours, and runs several times faster (the measurement:
+benchmarks/results/design_choices.md). (Vector dot products stay `jnp.vdot`: unrolled, XLA fuses them into
+every consumer and recomputes them there, which made the primal RK4 step much slower.)
 """
 
 from __future__ import annotations

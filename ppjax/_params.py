@@ -59,8 +59,8 @@ class BallParams(eqx.Module):
     - `table_height`: z of the table surface [m], 0.
     - `contact_offset`: where the rebound takes place relative to the rigid contact `table_height +
       ball_radius` [m], default 0. A real bounce is no rigid reflection: the ball deforms over a contact of
-      about a millisecond, so the free flights before and after it meet a few millimetres lower (5-7 mm on the
-      public recordings, which `calibration fit` measures: docs/calibration.md).
+      about a millisecond, so the free flights before and after it meet a few millimetres lower, which
+      `calibration fit` measures (the public recordings' values: docs/calibration.md, *The shipped models*).
     - `table_x`, `table_y`: the table's extent [min, max] along x and y [m]: 2.74 m x 1.525 m centred at the
       origin. The ball bounces only inside; outside it falls through.
     - `net_height`: height of the net above the table surface [m], 0.1525. The net stands across the middle of the

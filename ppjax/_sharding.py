@@ -89,9 +89,8 @@ def _host(x, n: int, gather: bool):
 def _sharded_run_batch(config, params, plane, spin, t, pos, mask, *, mesh, with_hit):
     """`_run_batch` on each device's own rows (`shard_map`): every device runs its shard block by block, as
     `track` does on one device. Left to XLA's partitioner (`jit` of `_run_batch` with the rows' sharding in),
-    the blocks cut across the devices' shards: the same numbers at 0.76-0.85x the speed on 2 host devices
-    (`benchmarks/sharding_modes.py`, two runs: 119,079 vs 157,384 and 132,418 vs 155,530 captures/s,
-    1,000 x 200, float64)."""
+    the blocks cut across the devices' shards: the same numbers, more slowly (`benchmarks/sharding_modes.py`
+    measures both; its runs: benchmarks/results/design_choices.md)."""
     rows = P(mesh.axis_names[0])
     args = (config, params, plane, spin, t, pos, mask)
     specs = tuple(jax.tree.map(lambda _: P() if i < 2 else rows, a) for i, a in enumerate(args))

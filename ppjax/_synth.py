@@ -28,7 +28,8 @@ TRUTH_STEP = 0.001
 SCREEN_SPACING = 0.005
 # How long a candidate is followed before it is rejected for not reaching the plane [s].
 HORIZON = 1.5
-# Candidates simulated per round of the rejection sampler (a fixed size: one compilation). About 30% are kept.
+# Candidates simulated per round of the rejection sampler (a fixed size: one compilation; the share kept:
+# benchmarks/results/design_choices.md).
 BATCH = 1024
 # Rounds of the rejection sampler before `generate` gives up.
 MAX_ROUNDS = 50
