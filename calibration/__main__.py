@@ -24,9 +24,13 @@ FIT_HELP = "fit coefficients to trajectory sets and write a params JSON"
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ppjax._cli import DefaultsHelpFormatter
+
     parser = argparse.ArgumentParser(prog="python -m ppjax.calibration", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    add_fit_arguments(sub.add_parser("fit", help=FIT_HELP, description=FIT_HELP))
+    add_fit_arguments(
+        sub.add_parser("fit", help=FIT_HELP, description=FIT_HELP, formatter_class=DefaultsHelpFormatter)
+    )
     return parser
 
 
@@ -39,7 +43,7 @@ _NUMBERS = (
     ("--seed", int, 0, "seed of the held-out split"),
     ("--delta", float, 3.0, "robust threshold in noise units (hit: in cm)"),
     ("--meas-std", float, 0.002, "camera noise the residuals are scaled by [m]"),
-    ("--spin-std", float, 30.0, "std of the spin prior [rad/s]"),
+    ("--known-spin-std", float, 30.0, "std of the known spin's prior in the fit [rad/s]"),
     ("--trim", float, 10.0, "leave out trajectories with loss over TRIM x the median (0: keep all)"),
     ("--folds", int, 5, "k of the k-fold check"),
 )
@@ -59,8 +63,8 @@ _PASSED = dict(
     delta="delta",
     meas_std="meas_std",
     spin_source="spin",
-    spin_mode="spin_mode",
-    spin_std="spin_std",
+    spin_mode="known_spin_use",
+    spin_std="known_spin_std",
     trim="trim",
     eval_spin="eval_spin",
     noise="noise",
@@ -96,7 +100,7 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
     f.add_argument(
         "--free",
         default=None,
-        help="comma-separated coefficients to fit (default k_d,k_m,a1,a2,b1,b2,e_z; where no spin is known "
+        help="comma-separated coefficients to fit (default: k_d,k_m,a1,a2,b1,b2,e_z; where no spin is known "
         "k_d,a1,a2,e_z)",
     )
     _choice(
@@ -104,14 +108,12 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--loss",
         ("fit", "nll", "hit"),
         "fit",
-        "fit: robust trajectory fit (default); nll: EKF innovation likelihood; hit: error of the fused "
+        "fit: robust trajectory fit; nll: EKF innovation likelihood; hit: error of the fused "
         "hitting point at --leads through the tracker",
     )
-    f.add_argument(
-        "--leads", default="0.1,0.2,0.3", help="leads [s] the hit loss scores (default 0.1,0.2,0.3)"
-    )
+    f.add_argument("--leads", default="0.1,0.2,0.3", help="leads [s] the hit loss scores")
     for flag, kind, default, text in _NUMBERS:
-        f.add_argument(flag, type=kind, default=default, help=f"{text} (default {default:g})")
+        f.add_argument(flag, type=kind, default=default, help=text)
     f.add_argument(
         "--plane",
         type=_plane,
@@ -126,20 +128,26 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "tracker spin for the held-out error: fixed at the known spin, the default tracker "
         "(spin estimated), both, or auto (fixed where a spin is known)",
     )
-    f.add_argument("--robust", choices=("huber", "cauchy", "l2"), default="huber")
+    f.add_argument(
+        "--robust",
+        choices=("huber", "cauchy", "l2"),
+        default="huber",
+        help="robust loss of the trajectory fit",
+    )
     _choice(
         f,
         "--spin",
         ("auto", "measured", "truth", "none"),
         "auto",
-        "known spin: the set's measured one, a synthetic set's truth, or none (default auto)",
+        "known spin of the fit: the set's measured one, a synthetic set's truth, or none (auto: measured, "
+        "else truth)",
     )
     _choice(
         f,
-        "--spin-mode",
+        "--known-spin-use",
         ("prior", "fixed", "free"),
         None,
-        "how the known spin enters the fit (default prior if known, else free)",
+        "how the known spin enters the fit (default: prior where one is known, else free)",
     )
     _add_check_arguments(f)
     f.set_defaults(func=_cmd_fit)
@@ -151,19 +159,19 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     _choice(
         f,
         "--validate",
-        ("auto", "kfold", "holdout", "none"),
+        ("auto", "kfold", "holdout", "off"),
         "auto",
         "held-out check of the fitted file against the starting one: k-fold below 60 trajectories, "
-        "else the --holdout split (auto, default), or none",
+        "else the --holdout split (auto), or off",
     )
     _choice(
         f,
         "--fusion",
-        ("fit", "keep"),
-        "fit",
+        ("auto", "off"),
+        "auto",
         "the fusion's memory (fusion_forget, fusion_lag) and the hitting point's covariance scale "
         "(hit_cov_scale, its growth and shape): chosen on the fitting trajectories, by the fused against the "
-        "unfiltered hitting-point error and by the hit NEES (fit, default), or the starting file's (keep)",
+        "unfiltered hitting-point error and by the hit NEES (auto), or the starting file's (off)",
     )
     _choice(
         f,
@@ -171,7 +179,7 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         ("auto", "off"),
         "auto",
         "where the fitted spins form clusters (a launcher's settings), try them as spin modes, one filter per "
-        "mode, kept where they predict better on the fitting trajectories (auto, default), or keep one spin "
+        "mode, kept where they predict better on the fitting trajectories (auto), or keep one spin "
         "prior mean (off: one filter per track)",
     )
     _choice(
@@ -182,7 +190,7 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "measure the set's bounces with the trajectory fit, where there are at least 10: the contact height "
         "where the flights before and after them meet (contact_offset), then the rebound's velocity "
         "coefficients and model error, each bounce on its own (the filter before it, a flight fit after it) "
-        "(auto, default), or off",
+        "(auto), or off",
     )
     _choice(
         f,
@@ -191,7 +199,7 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "auto",
         "with the speed rebound fitted to the bounces: choose its sidespin kick a_side by the hitting error of "
         "the fitting trajectories (the bounce fit's times 1 to 4, kept unless another predicts better with "
-        "bootstrap support; auto, default), or keep the bounce fit's (off)",
+        "bootstrap support; auto), or keep the bounce fit's (off)",
     )
     _choice(
         f,
@@ -200,19 +208,22 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "auto",
         "choose the sidespin prior's scale (sidespin_prior_scale: Part B predicts, before the bounce, under a "
         "sidespin prior 1, 3, 10 or 30 times wider) by the hitting error of the fitting trajectories, kept at "
-        "the starting file's unless a wider one predicts better with bootstrap support (auto, default), or "
+        "the starting file's unless a wider one predicts better with bootstrap support (auto), or "
         "keep the starting file's (off)",
     )
-    f.add_argument(
-        "--force",
-        action="store_true",
-        help="write the fitted file even where the held-out check finds it worse than the starting one",
+    _choice(
+        f,
+        "--write",
+        ("best", "fitted"),
+        "best",
+        "the model written to --out: the best of the held-out check (best), or the fitted one even where the "
+        "check finds it worse than the starting one (fitted)",
     )
     f.add_argument(
         "--prior-weight",
         default="auto",
-        help="weight of the coefficients' priors (0: none, maximum likelihood; default auto: the residual "
-        "variance factor)",
+        help="weight of the coefficients' priors (0: none, maximum likelihood; auto: the residual variance "
+        "factor)",
     )
     f.add_argument(
         "--noise",
@@ -220,7 +231,7 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         help="filter noise levels fitted for the model file's filter section (EKF likelihood; 'none': keep "
         "the starting file's)",
     )
-    f.add_argument("--json", help="also write the whole report as JSON here")
+    f.add_argument("--report", "--json", dest="json", metavar="JSON", help="also write the whole report here")
 
 
 def _prior_weight(text: str):
@@ -239,9 +250,9 @@ def run_fit(args, say, progress: bool = True):
 
     res = calibrate(
         args.inputs,
-        validate=args.validate,
+        validate="none" if args.validate == "off" else args.validate,
         folds=args.folds,
-        fusion=args.fusion,
+        fusion={"auto": "fit", "off": "keep"}[args.fusion],
         spin_mixture=args.spin_mixture,
         sidespin=args.sidespin,
         say=say,
@@ -249,7 +260,7 @@ def run_fit(args, say, progress: bool = True):
         progress=progress,
         **{kw: getattr(args, dest) for kw, dest in _PASSED.items()},
     )
-    return res, res.save(args.out, force=args.force)
+    return res, res.save(args.out, force=args.write == "fitted")
 
 
 def _cmd_fit(args) -> int:
@@ -263,9 +274,9 @@ def _cmd_fit(args) -> int:
     }[written]
     if res.validation is not None and written != "fitted":
         verdict = "predicts worse held-out" if res.validation.worse else "is not the best held-out"
-        print(f"\nthe fitted model {verdict}: wrote {what} to {args.out} (--force: the fitted one)")
+        print(f"\nthe fitted model {verdict}: wrote {what} to {args.out} (--write fitted: the fitted one)")
     elif res.validation is not None and res.validation.worse:
-        print(f"\nthe fitted model predicts worse held-out; --force: wrote it to {args.out} anyway")
+        print(f"\nthe fitted model predicts worse held-out; --write fitted: wrote it to {args.out} anyway")
     else:
         print(f"\nwrote {what} to {args.out}")
     if args.json:
@@ -281,8 +292,13 @@ def _cmd_fit(args) -> int:
 def register(sub) -> None:
     """Add `calibrate` to the `ppjax` command line (its `ppjax.commands` entry point): `fit` under its
     user-facing name. The command line checks the options and sets JAX up before it runs."""
+    from ppjax._cli import DefaultsHelpFormatter
+
     cal = sub.add_parser(
-        "calibrate", help=FIT_HELP, description=f"{FIT_HELP} (= python -m ppjax.calibration fit)"
+        "calibrate",
+        help=FIT_HELP,
+        description=f"{FIT_HELP} (= python -m ppjax.calibration fit)",
+        formatter_class=DefaultsHelpFormatter,
     )
     add_fit_arguments(cal)
     cal.set_defaults(func=_cmd_fit)

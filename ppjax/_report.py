@@ -84,7 +84,7 @@ def _table_one_lines(t1: dict, rows: int) -> list[str]:
     for r in t1["rows"][:rows]:
         out.append(line(r["name"][len(prefix) :][-14:], r["n"], r["unfiltered"], r["fused"]))
     if len(t1["rows"]) > rows:
-        out.append(f"{'...':>14} ({len(t1['rows']) - rows} more rows in --json)")
+        out.append(f"{'...':>14} ({len(t1['rows']) - rows} more rows in --report)")
     if t1["rows"]:
         out.append(line("mean", "", t1["mean"]["unfiltered"], t1["mean"]["fused"]))
         out.append(line("median", "", t1["median"]["unfiltered"], t1["median"]["fused"]))
@@ -169,5 +169,5 @@ def _account_lines(cap: dict, tr: dict) -> list[str]:
         prefix = _common_folder([e["name"] for e in tr["left_out"]])
         shown = ", ".join(e["name"][len(prefix) :] for e in tr["left_out"][:20])
         more = " ..." if len(tr["left_out"]) > 20 else ""
-        out.append(f"  {prefix}{{{shown}{more}}} (each with its reason in --json)")
+        out.append(f"  {prefix}{{{shown}{more}}} (each with its reason in --report)")
     return out

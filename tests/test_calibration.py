@@ -485,7 +485,7 @@ def test_held_out_rule_finds_the_worse_file_and_the_best():
 
 @pytest.mark.slow  # a full fit (the `recovery` fixture)
 def test_worse_fit_writes_the_starting_file(recovery, tmp_path):
-    # The file the rule chooses is the one written (--force: the fitted one).
+    # The file the rule chooses is the one written (--write fitted: the fitted one).
     worse = dataclasses.replace(recovery, validation=_scored(initial=GOOD, fitted=BAD))
     assert worse.save(tmp_path / "a.json") == "initial"
     assert float(ppjax.load_params(tmp_path / "a.json").k_d) == pytest.approx(float(recovery.init_params.k_d))
