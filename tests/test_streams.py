@@ -324,3 +324,23 @@ def test_trackers_built_in_threads_compile_once(tracker, monkeypatch):
         th.join()
     assert len(built) == 4 and len(calls) == 1
     assert all(b._compiled is tracker._compiled for b in built)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Soak (benchmarks/soak_tracker.py, short)
+# ------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow  # 1e4 captures per dtype
+def test_soak_short(tracker, monkeypatch):
+    """1e4 captures through one Tracker, with drop-outs and every fault of the soak: no valid output and no
+    filtered state is non-finite, and the resident memory stays flat after the first window."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import soak_tracker
+
+    balls = soak_tracker.load_balls(ROOT / "data" / "synthetic_200hz.npz")
+    out = soak_tracker.soak(tracker, balls, 10_000, window=2_000, fault_prob=0.5, seed=1)
+    assert out["captures"] == 10_000 and set(out["faults"]) == {"none", *soak_tracker.FAULTS}
+    assert out["nonfinite_valid_outputs"] == 0 and out["nonfinite_filtered_states"] == 0
+    assert out["valid_predictions"] > 5_000
+    assert out["rss_growth_after_first_window_mib"] < 32
