@@ -65,7 +65,7 @@ def test_robot_loop_never_commits_an_invalid_or_stale_prediction(robot_loop, two
 
 def test_robot_loop_in_real_time(robot_loop):
     """Two balls on two streams replayed at their capture times (the loop sleeps to each): the first (spun at 578
-    rad/s, it crosses 1.1 m sideways; still 5 cm uncertain 0.1 s ahead) is not committed to, the second is,
-    within 3 cm."""
+    rad/s, it crosses 1.1 m sideways) stays too uncertain to commit to, the second is committed to, within
+    3 cm."""
     out = robot_loop.main(["--balls", "2", "--streams", "2", "--realtime"])
     assert [c["ball"] for c in out["commits"]] == [1] and out["commits"][0]["error_m"] < 0.03
