@@ -25,6 +25,7 @@ _EXPORTS = {
     "save_trajectories": "._data",
     "stack_trajectories": "._data",
     "evaluate_set": "._evaluate",
+    "export_predictor": "._export",
     "Model": "._model",
     "load_model": "._model",
     "save_model": "._model",
@@ -96,6 +97,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._ekf import ekf as ekf
     from ._ekf import ekf_prepared as ekf_prepared
     from ._evaluate import evaluate_set as evaluate_set
+    from ._export import export_predictor as export_predictor
     from ._hitting import fuse as fuse
     from ._hitting import plane_axes as plane_axes
     from ._hitting import predict_hit as predict_hit

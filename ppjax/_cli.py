@@ -7,6 +7,7 @@ once): JAX, the model and the data loaders are imported inside the commands.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import zipfile
@@ -180,6 +181,49 @@ def _add_spin_argument(parser) -> None:
     )
 
 
+def _cmd_export(args) -> int:
+    """The frozen predictor: the Tracker's step with the model inside, for a program with JAX alone."""
+    from ._export import export_predictor
+
+    folder = export_predictor(_model(args.input), args.plane, args.out_dir, dtype=args.dtype)
+    files = ", ".join(sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")))
+    print(
+        f"wrote {folder}: {files} ({args.dtype}); run it with examples/frozen_predictor.py {folder} CAPTURES"
+    )
+    return 0
+
+
+def _add_export_parser(sub) -> None:
+    exp = sub.add_parser(
+        "export",
+        help="write the frozen predictor: the streaming step as files a program with JAX alone runs",
+        description="Export the Tracker's step for MODEL and the plane (jax.export, and compiled for this "
+        "machine) into DIR: a program with jax and numpy, without ppjax, loads and runs it "
+        "(examples/frozen_predictor.py, docs/export.md).",
+    )
+    exp.add_argument("input", metavar="MODEL", help="model file (JSON), or the NPZ of a ppjax track run")
+    exp.add_argument("--plane", type=_plane, required=True, help="hitting plane nx,ny,nz,d")
+    exp.add_argument(
+        "--dtype",
+        choices=("float64", "float32"),
+        default="float64",
+        help="computation dtype (default float64)",
+    )
+    exp.add_argument("--out", dest="out_dir", metavar="DIR", required=True, help="output folder (created)")
+    exp.set_defaults(func=_cmd_export)
+
+
+def _check_export(args) -> None:
+    """`export`'s options beyond the common checks: a model file (not a folder), a plane, a writable folder."""
+    if Path(args.input).is_dir():
+        raise ValueError(f"{args.input}: a folder, not a model file")
+    if not all(math.isfinite(v) for v in args.plane) or not any(args.plane[:3]):
+        raise ValueError(
+            f"--plane {','.join(map(str, args.plane))}: needs finite numbers and a nonzero normal"
+        )
+    _need_output(args.out_dir, "--out", folder=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -246,6 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--quiet", action="store_true", help="no progress on stderr")
     ev.set_defaults(func=_cmd_evaluate)
 
+    _add_export_parser(sub)
     _add_plugin_commands(sub)
     return parser
 
@@ -345,6 +390,8 @@ def check_options(args) -> None:
     if args.command == "evaluate" and args.plots:
         _need_output(args.plots, "--plots", folder=True)
         _need_matplotlib()
+    if args.command == "export":
+        _check_export(args)
 
 
 def _start_jax() -> None:
