@@ -1,5 +1,8 @@
 """Which coefficients can be fitted, the range each must stay in, and the map to unconstrained variables.
 
+The ranges are not stated here: each is the one declared with its field in ppjax (`ppjax._fields.Range`),
+which validation and the model file read too.
+
 Every free coefficient `c` is optimised as an unconstrained number `u`:
 
 - a positive coefficient (`k_d`, `k_m`, `g`, `a3`, `b4`, the noise levels) as `c = s * softplus(u)`, with the
@@ -28,37 +31,34 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# name -> ("positive" | "negative" | "interval", lo, hi)
-BALL_BOUNDS: dict[str, tuple[str, float, float]] = {
-    "k_d": ("positive", 0.0, math.inf),
-    "k_m": ("positive", 0.0, math.inf),
-    "g": ("positive", 0.0, math.inf),
-    "a1": ("interval", 0.0, 1.0),
-    "a2": ("interval", 0.0, 1.0),
-    "a3": ("positive", 0.0, math.inf),
-    "a4": ("negative", -math.inf, 0.0),
-    "b1": ("interval", -1.0, 1.0),
-    "b2": ("interval", -1.0, 1.0),
-    "b3": ("negative", -math.inf, 0.0),
-    "b4": ("positive", 0.0, math.inf),
-    "e_z": ("interval", 0.0, 1.0),
-    "e_w": ("interval", 0.0, 1.2),
-    # The other rebound models' coefficients (`BallParams.rebound`): friction, and the impact's slopes.
-    "mu": ("positive", 0.0, math.inf),
-    "e_zv": ("interval", -0.2, 0.2),
-    "a_angle": ("interval", -1.0, 1.0),
-    "a_side": ("interval", -0.01, 0.01),
-    # Where the rebound takes place: `bounces="auto"` measures it, `--free contact_offset` fits it.
-    "contact_offset": ("interval", -0.03, 0.03),
-}
+import ppjax
+from ppjax._fields import field_range
+
+
+def _bounds(cls, name: str) -> tuple[str, float, float]:
+    """A fitted coefficient's kind and bounds, from the range declared with its field (`ppjax._fields`): a
+    half-line from 0 is "positive" or "negative" (a softplus of a relative step), a finite interval is one
+    (a sigmoid); the fit stays strictly inside."""
+    rng = field_range(cls, name)
+    if rng.lo == 0.0 and math.isinf(rng.hi):
+        return ("positive", 0.0, math.inf)
+    if rng.hi == 0.0 and math.isinf(rng.lo):
+        return ("negative", -math.inf, 0.0)
+    if not (math.isfinite(rng.lo) and math.isfinite(rng.hi)):
+        raise ValueError(f"{name}: its declared range {rng} is no interval a fit can keep it in")
+    return ("interval", rng.lo, rng.hi)
+
+
+# The ball's coefficients a fit may free: name -> ("positive" | "negative" | "interval", lo, hi). The other
+# rebound models' coefficients come with them (friction `mu`, the speed model's slopes and kick), and
+# `contact_offset` (`bounces="auto"` measures it, `--free contact_offset` fits it).
+_FITTABLE_BALL = ("k_d", "k_m", "g", "a1", "a2", "a3", "a4", "b1", "b2", "b3", "b4", "e_z", "e_w")
+_FITTABLE_BALL += ("mu", "e_zv", "a_angle", "a_side", "contact_offset")
+BALL_BOUNDS: dict[str, tuple[str, float, float]] = {n: _bounds(ppjax.BallParams, n) for n in _FITTABLE_BALL}
 # Noise levels of the filter (FilterConfig leaves); only the EKF likelihood loss can fit them.
+_FITTABLE_NOISE = ("meas_std", "accel_std", "rebound_vel_std", "rebound_normal_std", "rebound_spin_std")
 NOISE_BOUNDS: dict[str, tuple[str, float, float]] = {
-    "meas_std": ("positive", 0.0, math.inf),
-    "accel_std": ("positive", 0.0, math.inf),
-    "rebound_vel_std": ("positive", 0.0, math.inf),
-    "rebound_normal_std": ("positive", 0.0, math.inf),
-    "rebound_spin_std": ("positive", 0.0, math.inf),
-    "spin_std": ("positive", 0.0, math.inf),
+    n: _bounds(ppjax.FilterConfig, n) for n in (*_FITTABLE_NOISE, "spin_std")
 }
 _LINEAR = ("a1", "a2", "a3", "a4", "b1", "b2", "b3", "b4", "e_z", "e_w")
 REBOUND_NAMES = _LINEAR + ("mu", "e_zv", "a_angle", "a_side")

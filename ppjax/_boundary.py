@@ -13,7 +13,6 @@ float64 for concrete times (so that Unix-time clocks lose nothing when x64 is of
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import jax
@@ -22,7 +21,8 @@ import numpy as np
 from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float
 
-from ._config import NOISE_NAMES, FilterConfig
+from ._config import FilterConfig
+from ._fields import field_range, range_error
 from ._params import BallParams
 
 # Part A alone needs a plane that is never crossed.
@@ -206,63 +206,33 @@ def _as_array(x, name: str) -> np.ndarray:
         raise ValueError(f"{name} is not a rectangular numeric array: {err}") from None
 
 
-# FilterConfig leaves that must be finite and >= 0 (`_CONFIG_POSITIVE` > 0); `gate` and `reset_gap` > 0, inf
-# allowed.
-_CONFIG_MAY_BE_INF = ("gate", "reset_gap")
-_CONFIG_POSITIVE = ("meas_std", "hit_cov_scale")
-_CONFIG_NONNEGATIVE = tuple(n for n in NOISE_NAMES if n not in _CONFIG_POSITIVE) + ("fusion_lag",)
+# The shapes of the model's array fields; every other field is a scalar. The spin prior's mean (3,) or (K, 3)
+# and its weights (K,) are checked together (`_check_spin_prior`).
+_FIELD_SHAPES = {"table_x": (2,), "table_y": (2,), "hit_cov_shape": (3,)}
+_SPIN_PRIOR = ("spin_prior_mean", "spin_prior_weight")
 
 
 def validate_model(params: BallParams, config: FilterConfig) -> None:
-    """Check the concrete leaves of `params` and `config` (traced ones, under `jax.grad`, are skipped).
+    """Check the concrete leaves of `params` and `config` (traced ones, under `jax.grad`, are skipped): each
+    field's shape, and its values against the range declared with the field (`ppjax._fields`).
 
-    **Raises:** `ValueError` naming the field: a wrong shape, a non-finite coefficient, a NaN, negative or
-    zero noise level (`gate` and `reset_gap` may be `inf`), a `fusion_forget` outside (0, 1].
+    **Raises:** `ValueError` naming the field: a wrong shape, a value outside its range (a NaN, a negative
+    noise level, a `fusion_forget` outside (0, 1], ...; `gate` and `reset_gap` may be `inf`).
     """
-    for name, value in vars(params).items():
-        if not _concrete(value) or name == "rebound":  # a static model name, checked by BallParams itself
-            continue
-        arr = np.asarray(value)
-        want = (2,) if name in ("table_x", "table_y") else ()
-        if arr.shape != want:
-            raise ValueError(f"params.{name} must have shape {want}, got {arr.shape}")
-        if not np.issubdtype(arr.dtype, np.number) or not np.all(np.isfinite(arr)):
-            raise ValueError(f"params.{name} is not finite: {value}")
-    for name in _CONFIG_NONNEGATIVE + _CONFIG_POSITIVE + _CONFIG_MAY_BE_INF:
-        value = getattr(config, name)
-        if not _concrete(value):
-            continue
-        arr = np.asarray(value)
-        if arr.shape != ():
-            raise ValueError(f"config.{name} must be a scalar, got shape {arr.shape}")
-        v = float(arr)
-        if name in _CONFIG_MAY_BE_INF:
-            ok, what = v > 0, "> 0 (inf allowed)"  # NaN fails
-        elif name in _CONFIG_POSITIVE:
-            ok, what = math.isfinite(v) and v > 0, "finite and > 0"
-        else:
-            ok, what = math.isfinite(v) and v >= 0, "finite and >= 0"
-        if not ok:
-            raise ValueError(f"config.{name} must be {what}, got {v}")
-    growth = config.hit_cov_growth
-    if _concrete(growth) and (np.asarray(growth).shape != () or not np.isfinite(growth)):
-        raise ValueError(f"config.hit_cov_growth must be a finite scalar [1/s], got {growth}")
-    shape = config.hit_cov_shape
-    if _concrete(shape) and (
-        np.shape(shape) != (3,) or not np.all(np.isfinite(shape) & (np.asarray(shape) > 0))
-    ):
-        raise ValueError(f"config.hit_cov_shape must be 3 finite numbers > 0, got {shape}")
-    widen = config.sidespin_prior_scale
-    if _concrete(widen):  # NumPy only: a JAX comparison inside a `jit` trace would be traced
-        arr = np.asarray(widen)
-        if arr.shape != () or not (np.isfinite(arr) and arr >= 1):
-            raise ValueError(f"config.sidespin_prior_scale must be a finite scalar >= 1, got {widen}")
+    for owner, module in (("params", params), ("config", config)):
+        for name, value in vars(module).items():
+            if field_range(type(module), name) is None or not _concrete(value) or name in _SPIN_PRIOR:
+                continue  # a static option (checked by the module itself), or traced
+            arr = np.asarray(value)
+            want = _FIELD_SHAPES.get(name, ())
+            if arr.shape != want:
+                raise ValueError(f"{owner}.{name} must have shape {want}, got {arr.shape}")
+            if not np.issubdtype(arr.dtype, np.number):
+                raise ValueError(f"{owner}.{name} must be numbers, got {value}")
+            problem = range_error(type(module), name, arr)  # NumPy only: nothing traced under a `jit`
+            if problem is not None:
+                raise ValueError(f"{owner}.{name} {problem}")
     _check_spin_prior(config)
-    forget = config.fusion_forget
-    if _concrete(forget):
-        arr = np.asarray(forget)
-        if arr.shape != () or not (0.0 < float(arr) <= 1.0):  # NaN fails
-            raise ValueError(f"config.fusion_forget must be a scalar in (0, 1], got {forget}")
 
 
 def _check_spin_prior(config) -> None:
@@ -270,14 +240,19 @@ def _check_spin_prior(config) -> None:
     mean, weight = config.spin_prior_mean, config.spin_prior_weight
     if _concrete(mean):
         arr = np.asarray(mean)
-        if arr.shape[-1:] != (3,) or arr.ndim not in (1, 2) or arr.size == 0 or not np.all(np.isfinite(arr)):
+        if (
+            arr.shape[-1:] != (3,)
+            or arr.ndim not in (1, 2)
+            or arr.size == 0
+            or range_error(FilterConfig, "spin_prior_mean", arr)
+        ):
             raise ValueError(
                 f"config.spin_prior_mean must be 3 finite numbers [rad/s], or (K, 3) for K spin modes, got {mean}"
             )
         modes = 1 if arr.ndim == 1 else arr.shape[0]
         if _concrete(weight):
             w = np.asarray(weight)
-            if w.shape != (modes,) or not np.all(np.isfinite(w) & (w > 0)):
+            if w.shape != (modes,) or range_error(FilterConfig, "spin_prior_weight", w):
                 raise ValueError(
                     f"config.spin_prior_weight must be {modes} positive finite number(s), one per spin mode, "
                     f"got {weight}"

@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._fields import ANY, NONNEGATIVE, POSITIVE, Range, number_field, range_error
+
 SPIN_MODES = ("rls", "state", "fixed")
-
-
-def _leaf(default):
-    return eqx.field(converter=jnp.asarray, default=default)
+# A gate or a reset that `inf` turns off.
+_OR_INF = Range(lo=0.0, lo_open=True, inf_ok=True)
 
 
 class FilterConfig(eqx.Module):
@@ -111,23 +111,23 @@ class FilterConfig(eqx.Module):
     - `max_rejects`: this many gated captures in a row restart the track.
     """
 
-    meas_std: Float[Array, ""] = _leaf(0.002)
-    accel_std: Float[Array, ""] = _leaf(0.5)
-    spin_std: Float[Array, ""] = _leaf(5.0)
-    spin_prior_std: Float[Array, ""] = _leaf(300.0)
-    spin_prior_mean: Float[Array, "3"] | Float[Array, "K 3"] = _leaf((0.0, 0.0, 0.0))
-    spin_prior_weight: Float[Array, " K"] = _leaf((1.0,))
-    rebound_vel_std: Float[Array, ""] = _leaf(0.05)
-    rebound_normal_std: Float[Array, ""] = _leaf(0.05)
-    rebound_spin_std: Float[Array, ""] = _leaf(30.0)
-    gate: Float[Array, ""] = _leaf(16.27)
-    reset_gap: Float[Array, ""] = _leaf(0.25)
-    fusion_forget: Float[Array, ""] = _leaf(0.9)
-    fusion_lag: Float[Array, ""] = _leaf(0.0)
-    hit_cov_scale: Float[Array, ""] = _leaf(1.0)
-    hit_cov_growth: Float[Array, ""] = _leaf(0.0)
-    hit_cov_shape: Float[Array, "3"] = _leaf((1.0, 1.0, 1.0))
-    sidespin_prior_scale: Float[Array, ""] = _leaf(1.0)
+    meas_std: Float[Array, ""] = number_field(0.002, POSITIVE)
+    accel_std: Float[Array, ""] = number_field(0.5, NONNEGATIVE)
+    spin_std: Float[Array, ""] = number_field(5.0, NONNEGATIVE)
+    spin_prior_std: Float[Array, ""] = number_field(300.0, NONNEGATIVE)
+    spin_prior_mean: Float[Array, "3"] | Float[Array, "K 3"] = number_field((0.0, 0.0, 0.0), ANY)
+    spin_prior_weight: Float[Array, " K"] = number_field((1.0,), POSITIVE)
+    rebound_vel_std: Float[Array, ""] = number_field(0.05, NONNEGATIVE)
+    rebound_normal_std: Float[Array, ""] = number_field(0.05, NONNEGATIVE)
+    rebound_spin_std: Float[Array, ""] = number_field(30.0, NONNEGATIVE)
+    gate: Float[Array, ""] = number_field(16.27, _OR_INF)
+    reset_gap: Float[Array, ""] = number_field(0.25, _OR_INF)
+    fusion_forget: Float[Array, ""] = number_field(0.9, Range(0.0, 1.0, lo_open=True))
+    fusion_lag: Float[Array, ""] = number_field(0.0, NONNEGATIVE)
+    hit_cov_scale: Float[Array, ""] = number_field(1.0, POSITIVE)
+    hit_cov_growth: Float[Array, ""] = number_field(0.0, ANY)
+    hit_cov_shape: Float[Array, "3"] = number_field((1.0, 1.0, 1.0), POSITIVE)
+    sidespin_prior_scale: Float[Array, ""] = number_field(1.0, Range(lo=1.0))
     spin_mode: str = eqx.field(static=True, default="state")
     n_init: int = eqx.field(static=True, default=3)
     max_step: float = eqx.field(static=True, default=0.005)
@@ -167,11 +167,6 @@ CONFIG_NAMES: tuple[str, ...] = tuple(FilterConfig.__dataclass_fields__)
 # The noise levels (the first group of `FilterConfig`'s fields): every leaf named as a standard deviation.
 NOISE_NAMES: tuple[str, ...] = tuple(n for n in CONFIG_NAMES if n.endswith("_std"))
 _DEFAULTS = FilterConfig()
-# Levels that may be infinite (`inf` turns the gate or the reset off), and the one that must be positive.
-_MAY_BE_INF = ("gate", "reset_gap")
-_POSITIVE = ("meas_std", "hit_cov_scale")
-_AT_LEAST_ONE = ("sidespin_prior_scale",)
-_ANY_SIGN = ("hit_cov_growth",)  # finite, of either sign
 # Leaves that are arrays, written as JSON lists (of lists) of finite numbers: the spin prior's mean (3 numbers,
 # or K lists of 3 for a mixture), its weights (K positive numbers, 1 for a single mean) and the reported
 # covariance's shape (3 positive numbers).
@@ -198,20 +193,9 @@ def _check_field(name: str, value, where: str):
         v = _number(value)
         if v is None or math.isnan(v):
             raise ValueError(f'{where}"filter"."{name}" must be a number, got {value!r}')
-        if name in _MAY_BE_INF:
-            ok, what = v > 0, '> 0 (or "inf")'
-        elif name in _POSITIVE:
-            ok, what = math.isfinite(v) and v > 0, "finite and > 0"
-        elif name in _AT_LEAST_ONE:
-            ok, what = math.isfinite(v) and v >= 1, "finite and >= 1"
-        elif name == "fusion_forget":
-            ok, what = 0 < v <= 1, "in (0, 1]"
-        elif name in _ANY_SIGN:
-            ok, what = math.isfinite(v), "finite"
-        else:
-            ok, what = math.isfinite(v) and v >= 0, "finite and >= 0"
-        if not ok:
-            raise ValueError(f'{where}"filter"."{name}" must be {what}, got {value!r}')
+        problem = range_error(FilterConfig, name, v)
+        if problem is not None:
+            raise ValueError(f'{where}"filter"."{name}" {problem}')
         return v
     if isinstance(default, str):
         if not isinstance(value, str):
@@ -236,7 +220,7 @@ def _finite_list(value, size: int | None = None) -> list[float] | None:
 def _check_array(name: str, value, where: str) -> list:
     if name in ("spin_prior_weight", "hit_cov_shape"):
         numbers = _finite_list(value, 3 if name == "hit_cov_shape" else None)
-        if numbers is None or not all(v > 0 for v in numbers):
+        if numbers is None or range_error(FilterConfig, name, numbers) is not None:
             size = "3 " if name == "hit_cov_shape" else ""
             raise ValueError(
                 f'{where}"filter"."{name}" must be a list of {size}positive numbers, got {value!r}'

@@ -13,19 +13,19 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._atomic import write_text_atomic
+from ._fields import ANY, NONNEGATIVE, NONPOSITIVE, POSITIVE, Range, number_field, range_error
 
 REBOUND_MODELS = ("linear", "friction", "speed")
-
-
-def _scalar(default):
-    return eqx.field(converter=jnp.asarray, default=default)
 
 
 class BallParams(eqx.Module):
     """Coefficients of the flight (eq. 1-2) and rebound (eq. 5-6) models, and the table geometry.
 
     Every field but `rebound` (static) is an array leaf, so a `BallParams` can be differentiated (calibration) and
-    vmapped. Frame: z up, the table surface at `table_height`; spin in rad/s. The defaults describe a standard ball
+    vmapped. Each number's range is declared once, with its field (a `Range` in its metadata, e.g. `a1` in
+    [0, 1], `a4` <= 0: the friction model's signs, docs/model.md): `validate_model`, the model file and the
+    calibration's bounds all read that declaration. Frame: z up, the table surface at `table_height`; spin in
+    rad/s. The defaults describe a standard ball
     on a standard table centred at the origin with its long side along x.
 
     **Arguments:**
@@ -67,29 +67,29 @@ class BallParams(eqx.Module):
       table's longer side.
     """
 
-    k_d: Float[Array, ""] = _scalar(default=0.13)
-    k_m: Float[Array, ""] = _scalar(default=1e-3)
-    g: Float[Array, ""] = _scalar(default=9.81)
-    a1: Float[Array, ""] = _scalar(default=0.6)
-    a2: Float[Array, ""] = _scalar(default=0.6)
-    a3: Float[Array, ""] = _scalar(default=0.008)
-    a4: Float[Array, ""] = _scalar(default=-0.008)
-    b1: Float[Array, ""] = _scalar(default=0.4)
-    b2: Float[Array, ""] = _scalar(default=0.4)
-    b3: Float[Array, ""] = _scalar(default=-30.0)
-    b4: Float[Array, ""] = _scalar(default=30.0)
-    e_z: Float[Array, ""] = _scalar(default=0.9)
-    e_w: Float[Array, ""] = _scalar(default=1.0)
-    mu: Float[Array, ""] = _scalar(default=0.25)
-    e_zv: Float[Array, ""] = _scalar(default=0.0)
-    a_angle: Float[Array, ""] = _scalar(default=0.0)
-    a_side: Float[Array, ""] = _scalar(default=0.0)
-    ball_radius: Float[Array, ""] = _scalar(default=0.02)
-    table_height: Float[Array, ""] = _scalar(default=0.0)
-    contact_offset: Float[Array, ""] = _scalar(default=0.0)
-    table_x: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-1.37, 1.37))
-    table_y: Float[Array, "2"] = eqx.field(converter=jnp.asarray, default=(-0.7625, 0.7625))
-    net_height: Float[Array, ""] = _scalar(default=0.1525)
+    k_d: Float[Array, ""] = number_field(0.13, NONNEGATIVE)
+    k_m: Float[Array, ""] = number_field(1e-3, NONNEGATIVE)
+    g: Float[Array, ""] = number_field(9.81, NONNEGATIVE)
+    a1: Float[Array, ""] = number_field(0.6, Range(0.0, 1.0))
+    a2: Float[Array, ""] = number_field(0.6, Range(0.0, 1.0))
+    a3: Float[Array, ""] = number_field(0.008, NONNEGATIVE)
+    a4: Float[Array, ""] = number_field(-0.008, NONPOSITIVE)
+    b1: Float[Array, ""] = number_field(0.4, Range(-1.0, 1.0))
+    b2: Float[Array, ""] = number_field(0.4, Range(-1.0, 1.0))
+    b3: Float[Array, ""] = number_field(-30.0, NONPOSITIVE)
+    b4: Float[Array, ""] = number_field(30.0, NONNEGATIVE)
+    e_z: Float[Array, ""] = number_field(0.9, Range(0.0, 1.0))
+    e_w: Float[Array, ""] = number_field(1.0, Range(0.0, 1.2))
+    mu: Float[Array, ""] = number_field(0.25, NONNEGATIVE)
+    e_zv: Float[Array, ""] = number_field(0.0, Range(-0.2, 0.2))
+    a_angle: Float[Array, ""] = number_field(0.0, Range(-1.0, 1.0))
+    a_side: Float[Array, ""] = number_field(0.0, Range(-0.01, 0.01))
+    ball_radius: Float[Array, ""] = number_field(0.02, POSITIVE)
+    table_height: Float[Array, ""] = number_field(0.0, ANY)
+    contact_offset: Float[Array, ""] = number_field(0.0, Range(-0.03, 0.03))
+    table_x: Float[Array, "2"] = number_field((-1.37, 1.37), ANY)
+    table_y: Float[Array, "2"] = number_field((-0.7625, 0.7625), ANY)
+    net_height: Float[Array, ""] = number_field(0.1525, NONNEGATIVE)
     rebound: str = eqx.field(static=True, default="speed")
 
     def __check_init__(self):
@@ -125,6 +125,9 @@ def _check_value(name: str, value, source: str):
         return [float(v) for v in value]
     if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
         raise ValueError(f"{where}parameter {name!r} must be a finite number, got {value!r}")
+    problem = range_error(BallParams, name, value)
+    if problem is not None:
+        raise ValueError(f"{where}parameter {name!r} {problem}")
     return float(value)
 
 

@@ -5,6 +5,7 @@ import math
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import types_unchecked
@@ -80,8 +81,8 @@ def test_round_trip_with_spin_modes(tmp_path):
             "spin_prior_weight must be 2",
         ),
         ({"spin_prior_weight": (1.0, 1.0)}, "spin_prior_weight must be 1 positive finite number"),
-        ({"hit_cov_shape": (1.0, 0.0, 1.0)}, "hit_cov_shape must be 3 finite numbers > 0"),
-        ({"hit_cov_shape": (1.0, 1.0)}, "hit_cov_shape must be 3 finite numbers > 0"),
+        ({"hit_cov_shape": (1.0, 0.0, 1.0)}, "hit_cov_shape must be finite and > 0, got \\[1.0, 0.0, 1.0\\]"),
+        ({"hit_cov_shape": (1.0, 1.0)}, "hit_cov_shape must have shape \\(3,\\)"),
     ],
 )
 def test_bad_spin_modes_are_refused_before_tracking(fields, match):
@@ -225,3 +226,49 @@ def _params_dict(model):
     from ppjax._params import params_to_dict
 
     return params_to_dict(model.params)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Each number's range, declared once with its field, read by validation, the model file and the calibration
+
+
+def _outside(rng):
+    """A value just outside a declared range (None where the range is the whole real line)."""
+    if math.isfinite(rng.lo):
+        return rng.lo - 1e-3 * max(1.0, abs(rng.lo))
+    if math.isfinite(rng.hi):
+        return rng.hi + 1e-3 * max(1.0, abs(rng.hi))
+    return None
+
+
+@pytest.mark.parametrize("cls", [ppjax.BallParams, ppjax.FilterConfig], ids=["params", "config"])
+def test_every_range_is_read_from_its_declaration(tmp_path, cls):
+    """For every declared range: a value just outside it is refused by `validate_model` and by the model file,
+    both naming the field, and the calibration's bounds of a fittable field are that range."""
+    from ppjax._boundary import validate_model
+    from ppjax._fields import field_range
+    from ppjax.calibration._coeffs import BALL_BOUNDS, NOISE_BOUNDS
+
+    bounds = BALL_BOUNDS if cls is ppjax.BallParams else NOISE_BOUNDS
+    checked = 0
+    for name in cls.__dataclass_fields__:
+        rng = field_range(cls, name)
+        bad = None if rng is None else _outside(rng)
+        if bad is None or name in ("spin_prior_weight", "hit_cov_shape", "table_x", "table_y"):
+            continue  # no bound to cross, or a vector (its own messages: test_bad_filter_section...)
+        default = np.asarray(getattr(cls(), name))
+        obj = eqx.tree_at(lambda m: getattr(m, name), cls(), jnp.full(default.shape, bad))
+        with pytest.raises(ValueError, match=rf"\.{name} must be"):
+            validate_model(obj, ppjax.FilterConfig()) if cls is ppjax.BallParams else validate_model(
+                ppjax.BallParams(), obj
+            )
+        path = tmp_path / f"{name}.json"
+        section = {name: bad} if cls is ppjax.BallParams else {"filter": {name: bad}}
+        path.write_text(json.dumps(section))
+        with pytest.raises(ValueError, match=name):
+            ppjax.load_model(path)
+        if name in bounds:
+            lo, hi = bounds[name][1:]
+            assert (lo, hi) == (rng.lo, rng.hi), name
+        checked += 1
+    assert checked >= (15 if cls is ppjax.BallParams else 10)
