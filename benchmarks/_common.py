@@ -1,8 +1,8 @@
 """What the benchmarks share: the captures, the machine's description and peak, timing, tables and JSON.
 
-The captures: 1,000 shots from `ppjax._synth.generate` (seed 0: launch from behind the near end, drag +
+The captures: 1,000 shots from `ppjax.simulate` (seed 0: launch from behind the near end, drag +
 Magnus, one bounce on the far half), each flown for `T` captures at 200 Hz (5 ms apart) from its launch by
-`ppjax.simulate` (RK4 steps of 1 ms, the bounce located inside its step), observed with 2 mm Gaussian noise
+`ppjax.integrate` (RK4 steps of 1 ms, the bounce located inside its step), observed with 2 mm Gaussian noise
 per axis. For N > 1,000 the shots repeat with fresh noise. Every capture is present (no padding), so each of
 the N x T captures is one measurement update for every filter. The shots are cached in `$PPJAX_BENCH_CACHE`
 (default: the system's temporary folder), never in the repository.
@@ -57,9 +57,9 @@ def _shots(seed: int = 0):
     if cache.exists():
         with np.load(cache) as d:
             return d["state0"], d["spin0"]
-    from ppjax._synth import generate
+    import ppjax
 
-    traj = generate(N_SHOTS, seed=seed, rate_hz=RATE_HZ, noise_m=NOISE_M)
+    traj = ppjax.simulate(N_SHOTS, seed=seed, rate_hz=RATE_HZ, noise_m=NOISE_M)
     state0, spin0 = traj.true_state[:, 0], traj.true_spin
     cache.parent.mkdir(parents=True, exist_ok=True)
     np.savez(cache, state0=state0, spin0=spin0)
@@ -78,7 +78,9 @@ def captures(n: int, length: int = 200, *, seed: int = 0, dtype=np.float64) -> d
     with jax.enable_x64(True):  # the truth in float64, whatever the run's dtype
         params = ppjax.BallParams().astype(jnp.float64)
         fly = jax.jit(
-            jax.vmap(lambda s, w: ppjax.simulate(params, s, w, jnp.asarray(times), max_step=0.001, n_steps=5))
+            jax.vmap(
+                lambda s, w: ppjax.integrate(params, s, w, jnp.asarray(times), max_step=0.001, n_steps=5)
+            )
         )
         truth = np.asarray(fly(jnp.asarray(state0, jnp.float64), jnp.asarray(spin0, jnp.float64))[0])
     reps = -(-n // N_SHOTS)

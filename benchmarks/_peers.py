@@ -14,7 +14,7 @@ the rebound), nor gate outliers, nor handle missing captures: they do less work 
   `predict_x` overridden by the RK4 step, `F` set to the step's Jacobian before each predict).
 - `dynamax_ekf`: `dynamax.nonlinear_gaussian_ssm.extended_kalman_filter` under `jax.vmap` and `jax.jit`, the
   dynamics a JAX function of the state (its Jacobian by `jax.jacfwd`, as dynamax does); `bounce=True` gives it
-  ppjax's own bounce-aware `ppjax.step` as the dynamics instead (the identical physical model).
+  ppjax's own bounce-aware `ppjax.step_with_bounce` as the dynamics instead (the identical physical model).
 """
 
 from __future__ import annotations
@@ -180,7 +180,7 @@ def dynamax_ekf(dt: float, dtype, bounce: bool = False):
         x0 = jnp.concatenate([pos[0], (pos[1] - pos[0]) / h])
         var = jnp.asarray([MEAS_STD**2] * 3 + [2 * MEAS_STD**2 / dt**2 + 1.0] * 3, dtype)
         if bounce:
-            dynamics = lambda x: ppjax.step(params, x, w, h)[0]
+            dynamics = lambda x: ppjax.step_with_bounce(params, x, w, h)[0]
         else:
             dynamics = lambda x: jax_flight_step(x, w, h)
         model = ParamsNLGSSM(

@@ -1,6 +1,6 @@
 """Question 5: the cost of accuracy. Hitting-point error against the integration steps, and what each costs.
 
-Shots from `ppjax._synth.generate` (`--n` of them, seed 2, 200 Hz, 2 mm noise, 5% of the captures dropped, so
+Shots from `ppjax.simulate` (`--n` of them, seed 2, 200 Hz, 2 mm noise, 5% of the captures dropped, so
 some intervals are 10-15 ms), tracked by `ppjax.track` under one `FilterConfig` per row, varying one setting
 at a time around the shipped default: Part A's `max_step` / `n_substeps`, Part B's `hit_step` (and
 `hit_cov_steps`). Two errors of the point per row:
@@ -36,7 +36,6 @@ import numpy as np
 jax = C.setup_jax()
 
 import ppjax  # noqa: E402
-from ppjax._synth import generate  # noqa: E402
 
 LEADS = (0.3, 0.2, 0.1)
 
@@ -110,7 +109,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out")
     args = ap.parse_args()
-    traj = generate(args.n, seed=2, rate_hz=200.0, noise_m=0.002, drop_prob=0.05)
+    traj = ppjax.simulate(args.n, seed=2, rate_hz=200.0, noise_m=0.002, drop_prob=0.05)
     params = ppjax.BallParams()
     captures = int(traj.mask.sum())
     print(traj.describe())

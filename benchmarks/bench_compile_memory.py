@@ -70,11 +70,12 @@ def child(entry: str, dname: str, n: int, length: int, chunk: int, cache: str | 
         fn = lambda: ppjax.ekf(params, d["t"], d["pos"], d["mask"], config=cfg, spin=d["spin"])
     elif entry == "track":
         fn = lambda: ppjax.track(params, d["t"], d["pos"], d["mask"], d["plane"], spin=d["spin"])
-    elif entry == "track_chunked":
-        from ppjax import _chunks
-
-        src = _chunks._rows_of_arrays({k: d[k] for k in ("t", "pos", "mask", "plane", "spin")})
-        fn = lambda: _chunks.track_to_npz(params, src, tmp / "out.npz", chunk=chunk, dtype=dtype)
+    elif entry == "track_chunked":  # what `ppjax track` runs: the set read from an NPZ, results to an NPZ
+        source = tmp / "set.npz"
+        names = [str(i) for i in range(n)]
+        traj = ppjax.Trajectories(t=d["t"], pos=d["pos"], mask=d["mask"], names=names, plane=d["plane"])
+        ppjax.save_trajectories(traj, source)
+        fn = lambda: ppjax.track_file(params, source, tmp / "out.npz", chunk=chunk, dtype=dtype)
     elif entry == "tracker":  # construction compiles the step (ahead of time), then the first update
         fn = lambda: ppjax.Tracker(params, d["plane"], dtype=dtype).update(0.0, d["pos"][0, 0])
     else:
@@ -159,7 +160,7 @@ def startup_rows(dtypes, n: int, length: int) -> list[dict]:
         )
         env = {**os.environ, "PPJAX_CACHE_DIR": str(Path(tmp) / "cache"), "PPJAX_NO_CACHE": ""}
         env["PYTHONPATH"] = str(C.HERE.parent) + os.pathsep + env.get("PYTHONPATH", "")
-        cli = [sys.executable, "-m", "ppjax._cli"]
+        cli = [sys.executable, "-m", "ppjax"]
         track = [*cli, "track", str(data), "--out", str(Path(tmp) / "out.npz")]
         for run in ("first", "second"):
             rows.append({"entry": "ppjax track (CLI)", "dtype": "float64", "n": n, "length": length,

@@ -29,18 +29,22 @@ jax = C.setup_jax(x64=C.wants_x64(sys.argv))  # float32 runs in its own process 
 import jax.numpy as jnp  # noqa: E402
 
 import ppjax  # noqa: E402
-from ppjax._track import _capture_step, _init_carry  # noqa: E402
 
 
-def ppjax_flops_per_update(config, dtype, with_hit=False) -> dict:
-    """Arithmetic of one capture step of `ppjax.ekf` (`with_hit=False`) or `ppjax.track` (`True`)."""
-    cfg = config.astype(dtype)
-    params = ppjax.BallParams().astype(dtype)
-    w0 = jnp.zeros(3, dtype)
-    plane = jnp.asarray(C.PLANE, dtype)
-    carry = _init_carry(cfg, 0.0, w0, dtype)
-    cap = (jnp.asarray(0.005, dtype), jnp.zeros(3, dtype), jnp.asarray(True))
-    return _flops.count(lambda c, x: _capture_step(cfg, params, plane, w0, with_hit, c, x), carry, cap)
+def ppjax_flops_per_update(config, dtype) -> dict:
+    """Arithmetic of one capture step of `ppjax.ekf`: `ekf_prepared` counted on one trajectory of three
+    captures, less the count on two (the rest of the program, start and results, is the same in both)."""
+    model = ppjax.Model(ppjax.BallParams(), config)
+
+    def count(length):
+        t = np.arange(length) * C.DT
+        pos = np.zeros((1, length, 3))
+        pos[..., 0] = 5.0 * t  # a ball moving along x; any positions give the same count
+        batch = ppjax.prepare(t[None].astype(dtype), pos.astype(dtype), spin=np.zeros((1, 3), dtype))
+        return _flops.count(lambda b: ppjax.ekf_prepared(model, b), batch)
+
+    longer, shorter = count(3), count(2)
+    return {key: longer[key] - shorter[key] for key in longer}
 
 
 def rmse(states, truth, start=3, filtered=None) -> float:
@@ -96,7 +100,7 @@ def main():
         entries["dynamax EKF (vmap)"] = lambda: dyn(pos_j, spin_j)
         if not args.no_extra:
             dyn_b = _peers.dynamax_ekf(dt, dtype, bounce=True)
-            entries["dynamax EKF + ppjax.step"] = lambda: dyn_b(pos_j, spin_j)
+            entries["dynamax EKF + ppjax.step_with_bounce"] = lambda: dyn_b(pos_j, spin_j)
         entries["NumPy EKF (vectorised)"] = lambda: _peers.numpy_ekf(pos, spin, dt)
 
         first, best, outs = {}, {name: np.inf for name in entries}, {}

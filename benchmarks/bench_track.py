@@ -3,8 +3,8 @@ fusion).
 
 The captures are those of bench_ekf.py (`_common.captures`); `FilterConfig()` as shipped, the true spin as the
 spin prior, the hitting plane x = 1.67 m. Rows: `ppjax.track` in one call; the same through the chunked path
-(`ppjax._chunks.track_to_npz`: chunks of `--chunk` rows, results streamed to a compressed NPZ on disk);
-and, with `--sharded`, `ppjax._sharding.sharded_track` over 2 host devices
+(`ppjax.track_file`, what `ppjax track` runs: the set read from an NPZ, `--chunk` rows at a time, the results
+streamed to a compressed NPZ on disk); and, with `--sharded`, `ppjax.sharded_track` over 2 host devices
 (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, in a subprocess that times one-device `track` beside
 it).
 
@@ -29,7 +29,6 @@ import numpy as np
 jax = C.setup_jax(x64=C.wants_x64(sys.argv))
 
 import ppjax  # noqa: E402
-from ppjax import _chunks  # noqa: E402
 
 
 def run_part(args) -> list[dict]:
@@ -40,13 +39,11 @@ def run_part(args) -> list[dict]:
     captures = args.n * args.length
     rows = []
     if args.sharded_child:
-        from ppjax._sharding import sharded_track
-
         fns = {
             "ppjax.track (1 device)": lambda: ppjax.track(
                 params, d["t"], d["pos"], d["mask"], d["plane"], spin=d["spin"]
             ),
-            f"sharded_track ({jax.device_count()} devices)": lambda: sharded_track(
+            f"sharded_track ({jax.device_count()} devices)": lambda: ppjax.sharded_track(
                 params, d["t"], d["pos"], d["mask"], d["plane"], spin=d["spin"]
             ),
         }
@@ -58,11 +55,14 @@ def run_part(args) -> list[dict]:
         }
         if args.chunk:
             tmp = Path(tempfile.mkdtemp())
-            src = _chunks._rows_of_arrays(
-                {"t": d["t"], "pos": d["pos"], "mask": d["mask"], "plane": d["plane"], "spin": d["spin"]}
+            source = tmp / "set.npz"
+            names = [str(i) for i in range(args.n)]
+            ppjax.save_trajectories(
+                ppjax.Trajectories(t=d["t"], pos=d["pos"], mask=d["mask"], names=names, plane=d["plane"]),
+                source,
             )
-            fns[f"track_to_npz (chunks of {args.chunk}, to disk)"] = lambda: _chunks.track_to_npz(
-                params, src, tmp / "out.npz", chunk=args.chunk, dtype=dtype
+            fns[f"track_file (chunks of {args.chunk}, NPZ to NPZ)"] = lambda: ppjax.track_file(
+                params, source, tmp / "out.npz", chunk=args.chunk, dtype=dtype
             )
     first = {}
     best = {k: np.inf for k in fns}

@@ -45,10 +45,9 @@ jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is
 
 import ppjax  # noqa: E402
 from ppjax import calibration  # noqa: E402
-from ppjax._report import to_json  # noqa: E402
 from ppjax.calibration._validate import _tune  # noqa: E402
 
-LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax._metrics.LEAD_WIDTH`
+LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax.LEAD_WIDTH`
 AXES = ("x", "y", "z", "t")
 
 # The recorded sets: folder under --data, frame file, plane (None: the rule of `ppjax evaluate`), and per rebound
@@ -221,7 +220,9 @@ def run_set(key: str, args, say) -> dict | None:
                 train, dataclasses.replace(frame, rebound=model), free_of[model], args, say
             )
             fits[model] = (fit, cfg, modes)
-            entry[model] = {"params": ppjax._params.params_to_dict(fit), "filter": ppjax.config_to_dict(cfg)}
+            ball = ppjax.model_to_dict(ppjax.Model(fit, cfg))  # the model file's object: ball, "filter"
+            filter_settings = ball.pop("filter")
+            entry[model] = {"params": ball, "filter": filter_settings}
             if kick is not None:
                 entry[model]["kick"] = kick.to_json()
             arrays = _score(test, fit, plane, chunk, length, False, cfg)
@@ -361,7 +362,7 @@ def main(argv=None) -> int:
         return 1
     meta = {"command": " ".join(sys.argv), "elapsed_s": time.perf_counter() - tic, "config": "FilterConfig()"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(to_json({"meta": meta, "sets": results}), indent=1) + "\n")
+    Path(args.out).write_text(json.dumps(ppjax.json_ready({"meta": meta, "sets": results}), indent=1) + "\n")
     say(f"wrote {args.out} ({meta['elapsed_s']:.0f} s)")
     return 0
 

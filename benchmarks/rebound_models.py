@@ -38,6 +38,7 @@ Writes `benchmarks/results/rebound_models.json` and prints the tables.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -106,10 +107,7 @@ def impact_before(params, traj, windows):
 
 
 def _model_params(base, model, values):
-    return ppjax.BallParams(
-        **{**{k: getattr(base, k) for k in ppjax._params.PARAM_NAMES if k != "rebound"}, **values},
-        rebound=model,
-    )
+    return dataclasses.replace(base, **values, rebound=model)
 
 
 def nll_terms(base, model, values, log_q, vw, p_cov, v2, c_post):

@@ -30,8 +30,6 @@ jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is
 
 import ppjax  # noqa: E402
 from benchmarks.real_data import _folds, data_parser  # noqa: E402
-from ppjax._config import config_from_dict  # noqa: E402
-from ppjax._params import params_from_dict  # noqa: E402
 
 LEADS = tuple(round(0.05 * k, 2) for k in range(1, 9))  # bin centres [s], bins of `ppjax.LEAD_WIDTH`
 # (label, factor on the bounce fit's kick, sidespin_prior_scale)
@@ -48,8 +46,8 @@ RESULTS = ("real_data_spindoe_seed1.json", "real_data_spindoe_seed2.json")
 
 def _fold_errors(test, entry, chunk, length):
     """Per variant, `(lead, error, valid)` of every capture of the held-out fold `test`."""
-    params = params_from_dict(entry["params"])
-    config = config_from_dict(entry["filter"])
+    model = ppjax.model_from_dict({**entry["params"], "filter": entry["filter"]})
+    params, config = model.params, model.config
     kick = entry["kick"]["candidates"][0] if "kick" in entry else float(params.a_side)
     out = []
     for _, factor, scale in VARIANTS:

@@ -39,7 +39,6 @@ jax.config.update("jax_enable_x64", True)  # the command line's precision; this 
 
 import ppjax  # noqa: E402
 from benchmarks.real_data import LEADS, SETS, _columns_of, _pool, _score, data_parser  # noqa: E402
-from ppjax._report import to_json  # noqa: E402
 from ppjax.calibration.__main__ import build_parser, run_fit  # noqa: E402
 
 FILES = ["frame file fused", "frame file unfiltered", "written file fused", "written file unfiltered"]
@@ -207,7 +206,7 @@ def main(argv=None) -> int:
         return 1
     meta = {"command": " ".join(sys.argv), "elapsed_s": time.perf_counter() - tic}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(to_json({"meta": meta, "sets": results}), indent=1) + "\n")
+    Path(args.out).write_text(json.dumps(ppjax.json_ready({"meta": meta, "sets": results}), indent=1) + "\n")
     say(f"wrote {args.out} ({meta['elapsed_s']:.0f} s)")
     return 0
 

@@ -24,7 +24,6 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import ppjax  # noqa: E402
-from ppjax._synth import generate  # noqa: E402
 
 LEADS = (0.1, 0.2, 0.3)
 
@@ -49,7 +48,7 @@ def batch_fit_hits(params, config, traj, cutoffs, iters=8):
         theta = jnp.concatenate([zm - v0 * tm, v0, jnp.zeros(3)])
 
         def resid(theta):
-            states, _ = ppjax.simulate(params, theta[:6], theta[6:], t_rel)
+            states, _ = ppjax.integrate(params, theta[:6], theta[6:], t_rel)
             r = jnp.where(use[:, None], (states[:, :3] - z) / sigma, 0.0)
             return jnp.concatenate([r.ravel(), theta[6:] / prior])
 
@@ -86,7 +85,7 @@ def main(argv=None):
     ap.add_argument("--forget", type=float, default=None, help="FilterConfig.fusion_forget")
     args = ap.parse_args(argv)
 
-    traj = generate(args.n, seed=args.seed, rate_hz=200.0, noise_m=0.002)
+    traj = ppjax.simulate(args.n, seed=args.seed, rate_hz=200.0, noise_m=0.002)
     params = ppjax.BallParams().astype(jnp.float64)
     truth = traj.true_hit
     rows, out = [], {"n": args.n, "seed": args.seed, "leads_s": LEADS}

@@ -201,7 +201,7 @@ def _post_arrays(traj, windows):
 
 
 def _post_residuals(params, x, t, pos, mask):
-    states, _ = ph.simulate(params, x[:6], x[6:], t, max_step=0.01, n_steps=1)
+    states, _ = ph.integrate(params, x[:6], x[6:], t, max_step=0.01, n_steps=1)
     r = jnp.where(mask[:, None], states[:, :3] - pos, 0.0).reshape(-1)
     return jnp.concatenate([r, x[6:] / SPIN_PRIOR_POST * 0.002])  # the prior in units of a 2 mm residual
 
@@ -270,7 +270,7 @@ def _meeting_heights(flight, x_pre, t_pre, x_post, t_post):
     one fitted after it (at `t_post[:, 0]`) meet, between the two captures either side; and whether they do."""
 
     def one(xa, ta, xb, tb):
-        end, _ = ph.simulate(flight, xa[:6], xa[6:], ta, max_step=0.01, n_steps=1)
+        end, _ = ph.integrate(flight, xa[:6], xa[6:], ta, max_step=0.01, n_steps=1)
         t_last, t_first = ta[-1], tb[0]
         grid = t_last + (t_first - t_last) * jnp.linspace(0.0, 1.0, MEET_GRID, dtype=xa.dtype)
         za = jax.vmap(lambda g: ph.flight_step(flight, end[-1], xa[6:], g - t_last)[2])(grid)

@@ -1,9 +1,11 @@
-"""The simulation the trajectory fit runs: one `ppjax.step` per sample interval, on a grid without long gaps.
+"""The simulation the trajectory fit runs: one `ppjax.step_with_bounce` per sample interval, on a grid without
+long gaps.
 
-This is `ppjax.simulate(..., n_steps=1)`: the same RK4 step with the impact located inside it, in one `lax.scan`
-(whose reverse-mode gradient is cheaper on CPU than nested scans: benchmarks/results/design_choices.md).
-Intervals longer than `max_interval` (dropped frames) are split beforehand by `refine_grid`, which inserts
-masked sample times, so no single RK4 step is long (RK4's error per step length: docs/model.md, section 1).
+This is `ppjax.integrate(..., n_steps=1)`: the same RK4 step with the impact located inside it, in one
+`lax.scan` (whose reverse-mode gradient is cheaper on CPU than nested scans:
+benchmarks/results/design_choices.md). Intervals longer than `max_interval` (dropped frames) are split
+beforehand by `refine_grid`, which inserts masked sample times, so no single RK4 step is long (RK4's error
+per step length: docs/model.md, section 1).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import ppjax
 def simulate_grid(params, state0, spin0, times):
     """States (T, 6) and spins (T, 3) at `times` from `state0`, `spin0` at `times[0]`, and whether it
     bounced."""
-    states, spins, bounced = ppjax.simulate(params, state0, spin0, times, n_steps=1, bounces=True)
+    states, spins, bounced = ppjax.integrate(params, state0, spin0, times, n_steps=1, bounces=True)
     return states, spins, jnp.any(bounced)
 
 

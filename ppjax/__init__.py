@@ -16,6 +16,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "Batch": "._boundary",
     "prepare": "._boundary",
+    "track_file": "._chunks",
     "FilterConfig": "._config",
     "config_to_dict": "._config",
     "load_config": "._config",
@@ -29,6 +30,8 @@ _EXPORTS = {
     "Model": "._model",
     "load_model": "._model",
     "save_model": "._model",
+    "model_from_dict": "._model",
+    "model_to_dict": "._model",
     "fuse": "._hitting",
     "plane_axes": "._hitting",
     "predict_hit": "._hitting",
@@ -42,12 +45,19 @@ _EXPORTS = {
     "acceleration": "._physics",
     "euler_step": "._physics",
     "flight_step": "._physics",
+    "integrate": "._physics",
     "propagate": "._physics",
     "rebound": "._physics",
-    "simulate": "._physics",
-    "step": "._physics",
+    "step_with_bounce": "._physics",
+    "plot_hit_predictions": "._plots",
+    "plot_lead_time_errors": "._plots",
+    "plot_positions": "._plots",
+    "save_figures": "._plots",
+    "format_report": "._report",
+    "json_ready": "._report",
     "sharded_ekf": "._sharding",
     "sharded_track": "._sharding",
+    "simulate": "._synth",
     "crossing_from_captures": "._truth",
     "find_bounce": "._truth",
     "plane_rule": "._truth",
@@ -85,6 +95,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._boundary import Batch as Batch
     from ._boundary import prepare as prepare
     from ._cache import enable_compilation_cache as enable_compilation_cache
+    from ._chunks import track_file as track_file
     from ._config import FilterConfig as FilterConfig
     from ._config import config_to_dict as config_to_dict
     from ._config import load_config as load_config
@@ -107,6 +118,8 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._metrics import nees_band as nees_band
     from ._model import Model as Model
     from ._model import load_model as load_model
+    from ._model import model_from_dict as model_from_dict
+    from ._model import model_to_dict as model_to_dict
     from ._model import save_model as save_model
     from ._params import BallParams as BallParams
     from ._params import load_params as load_params
@@ -114,12 +127,19 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._physics import acceleration as acceleration
     from ._physics import euler_step as euler_step
     from ._physics import flight_step as flight_step
+    from ._physics import integrate as integrate
     from ._physics import propagate as propagate
     from ._physics import rebound as rebound
-    from ._physics import simulate as simulate
-    from ._physics import step as step
+    from ._physics import step_with_bounce as step_with_bounce
+    from ._plots import plot_hit_predictions as plot_hit_predictions
+    from ._plots import plot_lead_time_errors as plot_lead_time_errors
+    from ._plots import plot_positions as plot_positions
+    from ._plots import save_figures as save_figures
+    from ._report import format_report as format_report
+    from ._report import json_ready as json_ready
     from ._sharding import sharded_ekf as sharded_ekf
     from ._sharding import sharded_track as sharded_track
+    from ._synth import simulate as simulate
     from ._track import STATUS_NAMES as STATUS_NAMES
     from ._track import Prediction as Prediction
     from ._track import Step as Step

@@ -9,7 +9,7 @@ from jaxtyping import Array, Bool
 
 def branch_if(branch: bool | str | tuple[str, ...], pred: Bool[Array, ""], needed, otherwise):
     """`needed()`, or `otherwise()` where `pred` is False: the caller makes sure that where `pred` is False its
-    own results do not depend on which of the two ran. By `branch` (see `step`): `False` runs `needed` alone;
+    own results do not depend on which of the two ran. By `branch` (see `step_with_bounce`): `False` runs `needed` alone;
     `True` branches on `pred` (one trajectory); a vmapped axis's name (or a tuple of nested ones: a batch's rows
     and a spin mixture's modes) branches on `pred` for any ball of those axes (the reduced predicate is the same
     for every ball, so under vmap the cond stays a branch).

@@ -41,7 +41,15 @@ from ._model import Model
 from ._params import BallParams
 from ._rows import pad_rows
 
-__all__ = ["DEFAULT_CHUNK", "NpzRows", "chunk_bounds", "map_chunks", "open_rows", "track_to_npz"]
+__all__ = [
+    "DEFAULT_CHUNK",
+    "NpzRows",
+    "chunk_bounds",
+    "map_chunks",
+    "open_rows",
+    "track_file",
+    "track_to_npz",
+]
 
 DEFAULT_CHUNK = 1024
 COPY_BLOCK = 16 << 20  # bytes copied at a time into the NPZ
@@ -468,3 +476,43 @@ def track_to_npz(
     extra = {"status_names": names, NPZ_KEY: np.asarray(model_json(Model(params, config)))}
     map_chunks(run, read, rows.n, out, chunk=chunk, pad=pad, on_chunk=count, extra=extra)
     return counts
+
+
+def track_file(
+    model: Model | BallParams,
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    plane=None,
+    config: FilterConfig | None = None,
+    chunk: int = DEFAULT_CHUNK,
+    dtype=np.float64,
+    use_measured_spin: bool = False,
+) -> dict[str, int]:
+    """`track` over every trajectory of the set at `source` (NPZ, CSV or a folder of CSVs), `chunk` rows at a
+    time, into the NPZ `out`: what `ppjax track` runs. Memory stays bounded by the chunk, not the set (this
+    module's docstring gives the bound); `out` appears whole or not at all.
+
+    The NPZ describes itself: per trajectory `names`, the input's `t` and `mask`, the results `state`, `spin`,
+    `hit_raw`, `hit`, `hit_cov`, `hit_valid`, `status` (names) and `status_code`, and the `plane` it was
+    tracked against; and `model`, the model used (`load_model(out)` reads it back). The plane is `plane` if
+    given, else the set's own. Every shot starts from the model's spin prior; with `use_measured_spin`, from a
+    spin the set records. `model` and `config` as for `track`.
+
+    **Returns:** the number of trajectories with each status (`STATUS_NAMES`).
+
+    **Raises:** `ValueError` naming `source` when it cannot be read or has no plane and none is given.
+    """
+    with open_rows(source) as rows:
+        if plane is None and rows.shared_plane is None and not rows.has("plane"):
+            raise ValueError(f"{source}: the set has no hitting plane; pass plane=(nx, ny, nz, d)")
+        return track_to_npz(
+            model,
+            rows,
+            out,
+            plane=plane,
+            config=config,
+            chunk=chunk,
+            dtype=dtype,
+            use_measured_spin=use_measured_spin,
+        )

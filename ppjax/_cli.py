@@ -60,9 +60,9 @@ def _model(path):
 
 def _cmd_simulate(args) -> int:
     from ._data import save_trajectories
-    from ._synth import generate
+    from ._synth import simulate
 
-    traj = generate(
+    traj = simulate(
         args.n,
         params=_model(args.params).params,
         seed=args.seed,

@@ -41,7 +41,7 @@ from ._metrics import (
     spin_errors,
     table_one,
 )
-from ._report import to_json
+from ._report import json_ready
 from ._truth import FAR, PLANE_DELAY, crossing_from_captures, find_bounce, long_axis, plane_rule
 
 __all__ = ["evaluate_set", "run_chunks"]
@@ -554,4 +554,7 @@ def evaluate_set(
         "consistency": _consistency(s, main, use),
         "spin": _spin_summary(s, traj, main),
     }
-    return {"summary": to_json(summary), "arrays": _figure_arrays(s, main, table, methods, use, n_examples)}
+    return {
+        "summary": json_ready(summary),
+        "arrays": _figure_arrays(s, main, table, methods, use, n_examples),
+    }

@@ -52,7 +52,7 @@ def predict_hit(
     the covariance needs far less integration accuracy than the point. With `v` the velocity at the crossing, a
     state error moves the crossing by `dt = -n.dp / n.v` and `dp_hit = dp + v dt`, which gives the (4, 4)
     covariance `c_h` of `(x, y, z, t)` (rank 3: the point stays on the plane), times `config.hit_cov_scale`.
-    `branch`: see `step`.
+    `branch`: see `step_with_bounce`.
 
     **Returns:** `(hit, c_h, valid)`: `hit` = x, y, z [m], t [s] (`t` plus the time to the plane); invalid (and
     zeroed) when the ball does not reach the plane within the horizon, hits the net, or drops below the table

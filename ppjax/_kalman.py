@@ -41,10 +41,11 @@ def transition(
     branch: bool | str | tuple[str, ...] = False,
     impact: bool = True,
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
-    """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see `step`).
+    """One step of length `h` of the joint state; returns `(x', bounced)` (`branch`: see
+    `step_with_bounce`).
 
     `impact=False` is for a step known to hold no impact: the flight alone (`joint_flight`), several times
-    cheaper under `jacfwd` than the bounce-aware `step` (benchmarks/results/design_choices.md), which it
+    cheaper under `jacfwd` than the bounce-aware `step_with_bounce` (benchmarks/results/design_choices.md), which it
     equals where there is no impact.
     """
     if not impact:
@@ -132,7 +133,7 @@ def predict(
     config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool | str | tuple[str, ...] = False
 ):
     """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step (`branch`: see
-    `step`).
+    `step_with_bounce`).
 
     **Returns:** `(x, cov, bounced)`: whether the ball bounced on the way.
     """

@@ -52,13 +52,18 @@ def resolve_model(model: Model | BallParams, config: FilterConfig | None) -> tup
 
 
 def model_to_dict(model: Model) -> dict:
-    """The model file's JSON object: every `BallParams` field, and the `FilterConfig` under `"filter"`."""
+    """The model file's JSON object: every `BallParams` field, and the `FilterConfig` under `"filter"`
+    (`model_from_dict` reads it back; `save_model` writes it to a file)."""
+    if not isinstance(model, Model):
+        raise TypeError(f"expected a ppjax.Model, got {type(model).__name__}")
     return {**params_to_dict(model.params), FILTER_KEY: config_to_dict(model.config)}
 
 
 def model_from_dict(values: dict, source: str = "") -> Model:
     """A `Model` from the model file's JSON object; defaults for whatever it does not hold. **Raises:**
     `ValueError` naming `source` and the key at fault."""
+    if not isinstance(values, dict):
+        raise TypeError(f"expected the model file's JSON object (a dict), got {type(values).__name__}")
     ball = {k: v for k, v in values.items() if k != FILTER_KEY}
     return Model(params_from_dict(ball, source), config_from_dict(values.get(FILTER_KEY, {}), source))
 

@@ -231,7 +231,7 @@ def impact_guess(
     params: BallParams, state: Float[Array, "6"], spin: Float[Array, "3"], dt: Float[Array, ""]
 ) -> tuple[Bool[Array, ""], Float[Array, ""]]:
     """Whether the ball comes down to the table's height within `dt` over the table (give or take a margin:
-    `step` checks the extent at the located impact), and when: the root of its height to third order in time
+    `step_with_bounce` checks the extent at the located impact), and when: the root of its height to third order in time
     (`dt` when there is none)."""
     z0, vz = state[2] - contact_height(params), state[5]
     accel = lambda v: acceleration(params, v, spin)
@@ -252,7 +252,7 @@ def impact_guess(
     tau = jnp.where(sunk, 0.0, tau)
     # A ball that comes down beside the table falls through: its step is the flight alone. Most such steps are
     # balls past the table's end (2.7 of the 3.7 per bench_ekf trajectory), and a batch branches on any of its
-    # balls (`step`). The margin bounds the horizontal flight's departure from a straight line over the
+    # balls (`step_with_bounce`). The margin bounds the horizontal flight's departure from a straight line over the
     # step, 0.5 |a| dt^2, twice over (|a| by the sum of the components), plus the ball's radius.
     xy = state[:2] + tau * state[3:5]
     margin = params.ball_radius + (jnp.abs(a0[0]) + jnp.abs(a0[1])) * dt**2
@@ -270,7 +270,7 @@ def _over_table(params: BallParams, xy: Float[Array, "2"], margin=0.0) -> Bool[A
     )
 
 
-def step(
+def step_with_bounce(
     params: BallParams,
     state: Float[Array, "6"],
     spin: Float[Array, "3"],
@@ -308,7 +308,7 @@ def joint_step(
     *,
     branch: bool | str | tuple[str, ...] = False,
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
-    """`step` on the joint vector `[state, spin]`. Its branch takes and returns that one buffer, so no kernels of
+    """`step_with_bounce` on the joint vector `[state, spin]`. Its branch takes and returns that one buffer, so no kernels of
     their own cut it into state and spin before the branch and join them after (`ekf` float64 +9-10%)."""
     crossing, tau0 = impact_guess(params, x[:6], x[6:], dt)
 
@@ -325,7 +325,7 @@ def joint_flight(params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""])
 
 
 def _step_with_impact(params, state, spin, dt, crossing, tau0, branch=False):
-    """`step` from `impact_guess`'s `(crossing, tau0)`; with no bounce, exactly one `flight_step` over `dt`.
+    """`step_with_bounce` from `impact_guess`'s `(crossing, tau0)`; with no bounce, exactly one `flight_step` over `dt`.
 
     The rebound is a branch of its own (`branch_if`): beyond skipping it where no ball bounced, its result is
     then a buffer, where XLA's CPU backend otherwise recomputes the rebound (and the event's derivative) inside
@@ -374,16 +374,16 @@ def propagate(
     max_step: float = 0.005,
     n_steps: int = 4,
 ) -> tuple[Float[Array, "6"], Float[Array, "3"], Bool[Array, ""]]:
-    """Propagate over `dt` seconds by `step`s of at most `max_step` (see `step_lengths`).
+    """Propagate over `dt` seconds by `step_with_bounce` steps of at most `max_step` (see `step_lengths`).
 
     **Returns:** state and spin after `dt`, and whether the ball bounced on the way.
     """
-    if n_steps == 1:  # one step: no inner scan (a nested scan makes `simulate`'s reverse mode ~40% dearer)
-        return step(params, state, spin, step_lengths(dt, max_step, 1)[0])
+    if n_steps == 1:  # one step: no inner scan (a nested scan makes `integrate`'s reverse mode ~40% dearer)
+        return step_with_bounce(params, state, spin, step_lengths(dt, max_step, 1)[0])
 
     def body(carry, h):
         s, w, b = carry
-        s, w, bounced = step(params, s, w, h)
+        s, w, bounced = step_with_bounce(params, s, w, h)
         return (s, w, b | bounced), None
 
     (state, spin, bounced), _ = lax.scan(
@@ -392,7 +392,7 @@ def propagate(
     return state, spin, bounced
 
 
-def simulate(
+def integrate(
     params: BallParams,
     state0: Float[ArrayLike, "6"],
     spin0: Float[ArrayLike, "3"],
@@ -405,7 +405,8 @@ def simulate(
     tuple[Float[Array, "T 6"], Float[Array, "T 3"]]
     | tuple[Float[Array, "T 6"], Float[Array, "T 3"], Bool[Array, " T-1"]]
 ):
-    """Simulate a ball from `state0`, `spin0` at `times[0]` and sample it at every time in `times`.
+    """Integrate one ball's flight from `state0`, `spin0` at `times[0]`, sampled at every time in `times`
+    (synthetic shots with their captures and truth: `simulate`).
 
     **Arguments:**
 
@@ -414,7 +415,7 @@ def simulate(
     - `spin0`: (3,) initial spin [rad/s].
     - `times`: (T,) ascending sample times [s].
     - `max_step`, `n_steps`: each interval is integrated in `n_steps` RK4 steps of at most `max_step` [s]
-      (`n_steps=1`: one `step` per interval, however long).
+      (`n_steps=1`: one `step_with_bounce` per interval, however long).
     - `bounces`: also return (T - 1,) bool, whether the ball bounced in each interval.
 
     **Returns:** `(states, spins)`, (T, 6) and (T, 3), with `states[0] = state0` (and the bounces, with

@@ -1,5 +1,6 @@
-"""Figures of an evaluation (`evaluate_set`'s result): the paper's Fig. 3 and Fig. 4, and the error
-against lead time. Needs matplotlib (the `plot` extra); imported only when figures are asked for.
+"""Figures of an evaluation (`evaluate_set`'s result): the paper's Fig. 3 (`plot_positions`) and Fig. 4
+(`plot_hit_predictions`), and the error against lead time (`plot_lead_time_errors`); `save_figures` writes them
+all as PNGs. Needs matplotlib (the `plot` extra); imported only when figures are asked for.
 """
 
 from __future__ import annotations
@@ -27,9 +28,12 @@ def _plt():
     return plt
 
 
-def fig3(arrays: dict, i: int, title: str = ""):
+def plot_positions(arrays: dict, i: int, title: str = ""):
     """Paper Fig. 3: captured vs filtered positions of trajectory `i`, x, y, z against time, and below them
-    the size of the error (against the truth on synthetic sets, else the captured-minus-filtered residual)."""
+    the size of the error (against the truth on synthetic sets, else the captured-minus-filtered residual).
+
+    `arrays` is `evaluate_set(...)["arrays"]`, `i` a row of the set (`arrays["examples"]` lists a few).
+    **Returns:** the matplotlib figure."""
     plt = _plt()
     t, pos, mask = arrays["t"][i], arrays["pos"][i], arrays["mask"][i]
     state, filt = arrays["state"][i], arrays["filtered"][i] & mask
@@ -65,17 +69,17 @@ def fig3(arrays: dict, i: int, title: str = ""):
     return fig
 
 
-def fig4_panels(plane) -> list[int]:
-    """The components of the hitting point Fig. 4 shows: x, y, z and t, less a position axis the plane is
+def hit_panels(plane) -> list[int]:
+    """The components of the hitting point `plot_hit_predictions` shows: x, y, z and t, less a position axis the plane is
     perpendicular to (on such a plane that coordinate is the plane's offset at every capture: a flat line)."""
     normal = np.asarray(plane, np.float64)[:3]
     return [k for k in range(3) if abs(normal[k]) < 1 - 1e-9] + [3]
 
 
-def fig4(arrays: dict, i: int, title: str = ""):
+def plot_hit_predictions(arrays: dict, i: int, title: str = ""):
     """Paper Fig. 4: the hitting point predicted at each capture of trajectory `i`, unfiltered vs fused, and
     the reference crossing (the true one, or the one interpolated from the captures), against the time left
-    to the crossing."""
+    to the crossing. `arrays`, `i` as for `plot_positions`. **Returns:** the matplotlib figure."""
     plt = _plt()
     hit_raw, raw_valid = arrays["methods"]["unfiltered"]
     hit, fused_valid = arrays["methods"]["fused"]
@@ -84,7 +88,7 @@ def fig4(arrays: dict, i: int, title: str = ""):
     truth = arrays["truth"][i]
     reference = arrays.get("reference", "true crossing")
     r, f = use & raw_valid[i], use & fused_valid[i]
-    panels = fig4_panels(arrays["plane"][i])
+    panels = hit_panels(arrays["plane"][i])
     fig, axes = plt.subplots(len(panels), 1, figsize=(6.4, 1.9 * len(panels)), sharex=True)
     for k, ax in zip(panels, axes):
         lab = ("x [m]", "y [m]", "z [m]", "t [s]")[k]
@@ -105,9 +109,9 @@ def fig4(arrays: dict, i: int, title: str = ""):
     return fig
 
 
-def lead_time_figure(summary: dict, title: str = ""):
+def plot_lead_time_errors(summary: dict, title: str = ""):
     """Median (solid) and 90th percentile (dashed) of the position and time errors against lead time, per
-    method."""
+    method. `summary` is `evaluate_set(...)["summary"]`. **Returns:** the matplotlib figure."""
     plt = _plt()
     lt = summary["lead_time"]
     lead = np.asarray(lt["lead_times"])
@@ -135,10 +139,13 @@ def lead_time_figure(summary: dict, title: str = ""):
 
 def save_figures(result: dict, folder, prefix: str = "") -> list[Path]:
     """Write Fig. 3 and Fig. 4 for the example trajectories and the lead-time figure as PNGs into `folder`
-    (each file all or nothing).
+    (each file all or nothing; names `<prefix>_fig3_<name>.png`, `<prefix>_fig4_<name>.png`,
+    `<prefix>_lead_time.png`): what `ppjax evaluate --plots` writes. `result` is `evaluate_set`'s result.
 
     **Returns:** the paths written.
     """
+    if not isinstance(result, dict) or not {"arrays", "summary"} <= set(result):
+        raise TypeError("save_figures takes the result of evaluate_set (a dict with 'summary' and 'arrays')")
     plt = _plt()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -157,7 +164,7 @@ def save_figures(result: dict, folder, prefix: str = "") -> list[Path]:
 
     for i in arrays["examples"]:
         tag = str(arrays["names"][i]).replace("/", "_")
-        save(fig3(arrays, int(i)), f"fig3_{tag}")
-        save(fig4(arrays, int(i)), f"fig4_{tag}")
-    save(lead_time_figure(summary), "lead_time")
+        save(plot_positions(arrays, int(i)), f"fig3_{tag}")
+        save(plot_hit_predictions(arrays, int(i)), f"fig4_{tag}")
+    save(plot_lead_time_errors(summary), "lead_time")
     return written

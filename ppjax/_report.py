@@ -1,5 +1,5 @@
 """The text report of an evaluation (`format_report`, the CLI's units: cm and ms) and its JSON form
-(`to_json`: every number SI)."""
+(`json_ready`: every number SI)."""
 
 from __future__ import annotations
 
@@ -9,17 +9,18 @@ import numpy as np
 
 from ._metrics import AXES
 
-__all__ = ["format_report", "to_json"]
+__all__ = ["format_report", "json_ready"]
 
 
-def to_json(obj):
-    """`obj` with NumPy scalars and arrays as Python numbers and lists, non-finite floats as None."""
+def json_ready(obj):
+    """`obj` with NumPy scalars and arrays as Python numbers and lists, non-finite floats as None: what
+    `json.dumps` writes as strict JSON (`evaluate_set`'s summary is already in this form)."""
     if isinstance(obj, dict):
-        return {str(k): to_json(v) for k, v in obj.items()}
+        return {str(k): json_ready(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [to_json(v) for v in obj]
+        return [json_ready(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return to_json(obj.tolist())
+        return json_ready(obj.tolist())
     if isinstance(obj, (np.bool_, bool)):
         return bool(obj)
     if isinstance(obj, (np.integer, int)):
@@ -53,8 +54,13 @@ def _common_folder(names) -> str:
 
 
 def format_report(summary: dict, rows: int = 11) -> str:
-    """The text report of one set: Table I (its first `rows` rows, mean, median), the lead-time table,
-    consistency, spin error, and the account of trajectories and captures."""
+    """The text report of one set, as `ppjax evaluate` prints it: Table I (its first `rows` rows, mean,
+    median), the lead-time table, consistency, spin error, and the account of trajectories and captures.
+
+    `summary` is `evaluate_set(...)["summary"]`.
+    """
+    if not isinstance(summary, dict) or not {"table1", "lead_time", "trajectories"} <= set(summary):
+        raise TypeError("format_report takes the summary of an evaluation: evaluate_set(...)['summary']")
     s = summary
     tr = s["trajectories"]
     plane = s["plane"].get("plane") or s["plane"]["source"]

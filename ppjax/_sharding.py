@@ -89,7 +89,7 @@ def _host(x, n: int, gather: bool):
 def _sharded_run_batch(config, params, plane, spin, t, pos, mask, *, mesh, with_hit):
     """`_run_batch` on each device's own rows (`shard_map`): every device runs its shard block by block, as
     `track` does on one device. Left to XLA's partitioner (`jit` of `_run_batch` with the rows' sharding in),
-    the blocks cut across the devices' shards: the same numbers, more slowly (`benchmarks/sharding_modes.py`
+    the blocks cut across the devices' shards: the same numbers, more slowly (`tools/sharding_modes.py`
     measures both; its runs: benchmarks/results/design_choices.md)."""
     rows = P(mesh.axis_names[0])
     args = (config, params, plane, spin, t, pos, mask)

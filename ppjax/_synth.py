@@ -1,10 +1,10 @@
 """Synthetic shots with ground truth: launched from behind one end, over the net, one bounce on the far half.
 
 The shots come from vectorised rejection sampling: a batch of random launches is simulated with
-`ppjax._physics.simulate` (vmapped; RK4 steps of at most 1 ms, the impact located inside its step) and the
+`integrate` (vmapped; RK4 steps of at most 1 ms, the impact located inside its step) and the
 launches that meet every condition are kept, in the order drawn, until there are `n`. All randomness comes
 from `numpy.random.default_rng(seed)`, so a seed gives the same set every time. The work is done in float64
-(x64 is switched on inside `generate` and restored after).
+(x64 is switched on inside `simulate` and restored after).
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import numpy as np
 
 from ._data import Trajectories
 from ._params import BallParams
-from ._physics import _derivative, flight_step, simulate, solve_event_time
+from ._physics import _derivative, flight_step, integrate, solve_event_time
 from ._truth import first_up_crossing
 
-__all__ = ["default_plane", "generate"]
+__all__ = ["default_plane", "simulate"]
 
 # Longest integration step of the ground truth [s].
 TRUTH_STEP = 0.001
@@ -31,7 +31,7 @@ HORIZON = 1.5
 # Candidates simulated per round of the rejection sampler (a fixed size: one compilation; the share kept:
 # benchmarks/results/design_choices.md).
 BATCH = 1024
-# Rounds of the rejection sampler before `generate` gives up.
+# Rounds of the rejection sampler before `simulate` gives up.
 MAX_ROUNDS = 50
 # Newton iterations that locate a crossing inside one sample interval (from the secant guess; each one squares
 # the relative error, ~1e-3 after the guess over 5 ms).
@@ -119,11 +119,11 @@ def _sample_launches(rng: np.random.Generator, m: int, params: BallParams, spin_
 
 
 def _simulate_many(params, states, spins, times, max_step, n_steps):
-    """vmap of `simulate` over launches; `times` shared (T,) or one row per launch (m, T)."""
+    """vmap of `integrate` over launches; `times` shared (T,) or one row per launch (m, T)."""
     time_axis = None if times.ndim == 1 else 0
 
     def one(state, spin, t):
-        return simulate(params, state, spin, t, max_step=max_step, n_steps=n_steps)
+        return integrate(params, state, spin, t, max_step=max_step, n_steps=n_steps)
 
     return jax.vmap(one, in_axes=(0, 0, time_axis))(states, spins, times)
 
@@ -215,13 +215,13 @@ def _draw_shots(n, params, plane, spin_max, rng, spacing, n_steps):
             break
     if total < n:
         raise ValueError(
-            f"generate: only {total} of {n} launches met the conditions in {tried} candidates; "
+            f"simulate: only {total} of {n} launches met the conditions in {tried} candidates; "
             "check the plane and the table geometry"
         )
     return tuple(np.concatenate(parts) for parts in zip(*kept))
 
 
-def generate(
+def simulate(
     n: int,
     *,
     params: BallParams | None = None,

@@ -174,9 +174,9 @@ def _sane(x, cov) -> Bool[Array, ""]:
 def _capture_step(config, params, plane, w0, with_hit, carry, capture, branch=False):
     """Process one capture `(t, z, present)`: predict, gate, update, spin, restarts, start, hitting point, fusion.
 
-    `branch` (see `step`) skips the bounce's arithmetic with `lax.cond`s where no impact is possible: `True` for
-    one trajectory (the `Tracker`), the vmapped axis's name for a batch (`_run_batch`). A spin mixture's carry
-    (`_MixCarry`) runs `_mixture_step`."""
+    `branch` (see `step_with_bounce`) skips the bounce's arithmetic with `lax.cond`s where no impact is
+    possible: `True` for one trajectory (the `Tracker`), the vmapped axis's name for a batch (`_run_batch`). A
+    spin mixture's carry (`_MixCarry`) runs `_mixture_step`."""
     if _spin_mixture(config):
         return _mixture_step(config, params, plane, w0, with_hit, carry, capture, branch)
     t, z, present = capture
@@ -555,7 +555,8 @@ def _status(carry: _Carry | _MixCarry) -> Int[Array, ""]:
 # branch below: 340k at 128-256 for `ekf`, 56k at 1,024 for `track`).
 BLOCK_ROWS = {"track": 1024, "ekf": 128}
 
-# The name of the vmapped batch axis: a block's steps branch on all of its balls at once (`step`'s `branch`).
+# The name of the vmapped batch axis: a block's steps branch on all of its balls at once (`step_with_bounce`'s
+# `branch`).
 _ROWS = "rows"
 
 # The per-capture outputs `ekf` returns: the scan does not store the others.

@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import calibration
+from ppjax import calibration, simulate
 from ppjax._params import params_from_dict
-from ppjax._synth import generate
 from ppjax.calibration import _bounces
 
 TRUTH = dict(a1=0.72, a2=0.78, a3=0.004, a4=-0.003, e_z=0.93)
@@ -172,7 +171,7 @@ def test_prior_holds_the_sidespin_kick_without_spin():
 @pytest.mark.slow  # the tracker and the post-bounce flight fit compile
 def test_bounces_measured_from_captures_recover_the_rebound():
     truth = params_from_dict(dict(TRUTH, k_d=0.14))
-    traj = generate(40, params=truth, seed=11, noise_m=0.001, spin_max=300.0)
+    traj = simulate(40, params=truth, seed=11, noise_m=0.001, spin_max=300.0)
     # One trajectory's last five captures before its bounce 0.3 m off along x: the gate rejects them and the
     # track restarts, so no filter runs at the bounce and that bounce is left out (not measured from zeros).
     row, pre, _ = _bounces.bounce_windows(truth, traj)[0]
@@ -216,7 +215,7 @@ def test_contact_height_measured_where_the_flights_meet():
     # Shots simulated with the rebound 6 mm below the rigid contact, measured from a model with it at the
     # rigid one: the flights fitted before and after each bounce meet at the simulation's contact.
     truth = params_from_dict(dict(TRUTH, contact_offset=-0.006))
-    traj = generate(24, params=truth, seed=5, noise_m=0.001, spin_max=200.0)
+    traj = simulate(24, params=truth, seed=5, noise_m=0.001, spin_max=200.0)
     rigid = dataclasses.replace(truth, contact_offset=jnp.asarray(0.0))
     contact = _bounces.measure_contact(rigid, traj, _bounces.bounce_windows(rigid, traj))
     assert contact.n_bounces >= 18 and contact.spread < 0.002
@@ -233,7 +232,7 @@ def test_every_rebound_model_is_refitted_to_the_bounces(rebound, truth):
     # model's own velocity coefficients fitted to the measured bounces, moving them from the defaults most of the
     # way to the simulation's values (not all of it: the bounce fit reads the filter's spin before the bounce,
     # which its prior shrinks, and eq. 5's a3 trades with a1); the sidespin kick is the speed model's alone.
-    data = generate(40, params=ppjax.BallParams(rebound=rebound, **truth), seed=11, noise_m=0.002)
+    data = simulate(40, params=ppjax.BallParams(rebound=rebound, **truth), seed=11, noise_m=0.002)
     start = ppjax.BallParams(rebound=rebound)
     res = calibration.fit(data, init=start, free="k_d", steps=15, polish=3, holdout=0.0, seed=0)
     assert res.params.rebound == rebound and res.kick is None

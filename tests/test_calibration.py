@@ -20,9 +20,8 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import calibration
+from ppjax import calibration, simulate
 from ppjax._params import params_from_dict
-from ppjax._synth import generate
 from ppjax.calibration import _coeffs, _data, _sim
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +37,7 @@ TOL = dict(k_d=0.03, k_m=0.03, e_z=0.02, a1=0.05, a2=0.05, b1=0.05, b2=0.05)
 
 @pytest.fixture(scope="module")
 def synthetic():
-    return generate(60, params=params_from_dict(TRUTH), seed=3, noise_m=0.002)
+    return simulate(60, params=params_from_dict(TRUTH), seed=3, noise_m=0.002)
 
 
 @pytest.fixture(scope="module")
@@ -80,12 +79,12 @@ def test_parse_free_rejects_unknown_and_frozen_geometry():
         _coeffs.parse_free(["k_d", "k_d"])
 
 
-def test_grid_simulation_matches_ppjax_simulate_and_refines_gaps():
+def test_grid_simulation_matches_ppjax_integrate_and_refines_gaps():
     params = ppjax.BallParams().astype(jnp.float64)
     state0 = jnp.array([-1.5, 0.1, 0.25, 6.0, 0.2, 1.0])
     spin0 = jnp.array([50.0, -300.0, 100.0])
     times = jnp.linspace(0.0, 0.6, 121)
-    ref, ref_spin = ppjax.simulate(params, state0, spin0, times, max_step=0.01, n_steps=1)
+    ref, ref_spin = ppjax.integrate(params, state0, spin0, times, max_step=0.01, n_steps=1)
     got, got_spin, bounced = _sim.simulate_grid(params, state0, spin0, times)
     np.testing.assert_allclose(got, ref, atol=1e-12)
     np.testing.assert_allclose(got_spin, ref_spin, atol=1e-9)
@@ -260,7 +259,7 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
 def test_nll_loss_fits_drag_and_camera_noise():
     # The EKF likelihood, differentiated through the filter; it also fits the camera noise. Small: the filter's
     # reverse mode takes long to compile.
-    data = generate(6, seed=2, noise_m=0.003)
+    data = simulate(6, seed=2, noise_m=0.003)
     n = 60
     data = ppjax.Trajectories(
         t=data.t[:, :n],
@@ -391,7 +390,7 @@ def test_docs_carry_the_prior_table():
 @pytest.fixture(scope="module")
 def no_spin():
     # No spin anywhere: the spin retentions b1, b2 act on nothing (eq. 6 with w = 0), so no data can see them.
-    return generate(10, seed=4, noise_m=0.002, spin_max=0.0)
+    return simulate(10, seed=4, noise_m=0.002, spin_max=0.0)
 
 
 @pytest.mark.slow  # a full MAP fit
@@ -427,7 +426,7 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     # small set: the fitted file (coefficients and filter noise) predicts held-out hitting points no worse than
     # the defaults it started from, and the better one is written.
     truth = params_from_dict(dict(k_d=0.14, e_z=0.94, a1=0.68, a2=0.66, b1=0.45, b2=0.35, k_m=1.1e-3))
-    data = generate(15, params=truth, seed=5, noise_m=0.002)
+    data = simulate(15, params=truth, seed=5, noise_m=0.002)
     res = calibration.calibrate(data, steps=30, polish=6)
     v = res.validation
     assert v.mode == "5-fold" and v.n_held == 15
@@ -675,7 +674,7 @@ def _spin_setting_shots(topspins, seed):
         for top in topspins:
             state0 = [-1.6, rng.uniform(-0.3, 0.3), 0.3, rng.uniform(4.5, 5.5), rng.uniform(-0.3, 0.3), 2.0]
             spin0 = [rng.normal(0.0, 15.0), top + rng.normal(0.0, 15.0), rng.normal(0.0, 15.0)]
-            states, _ = ppjax.simulate(params, np.array(state0), np.array(spin0), times)
+            states, _ = ppjax.integrate(params, np.array(state0), np.array(spin0), times)
             states = np.asarray(states)
             keep = np.cumsum(states[:, 0] > 0.2) <= 2  # two captures past the plane, for its crossing
             t.append(times)

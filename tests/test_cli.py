@@ -370,11 +370,11 @@ import sys
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 import ppjax
-from ppjax._synth import generate
+from ppjax import simulate
 from ppjax._track import track_concrete
 ppjax.enable_compilation_cache(sys.argv[1])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # JAX caches it however fast it compiles
-data = generate(3, seed=5)
+data = simulate(3, seed=5)
 res = track_concrete(ppjax.BallParams(), data.t, data.pos, data.mask, data.plane)
 print(repr(np.asarray(res.steps.hit[:, -1]).tolist()), np.asarray(res.status).tolist())
 """

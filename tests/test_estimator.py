@@ -8,7 +8,7 @@ from conftest import DTYPE_F32_SLOW, DTYPE_IDS
 from scipy import stats
 
 import ppjax
-from ppjax._synth import generate
+from ppjax import simulate
 from ppjax._track import validate_plane
 
 N = 24
@@ -17,7 +17,7 @@ PLANE = np.array([1.0, 0.0, 0.0, 1.67])
 
 @pytest.fixture(scope="module")
 def shots():
-    return generate(N, seed=11, rate_hz=200.0, noise_m=0.002, spin_max=600.0)
+    return simulate(N, seed=11, rate_hz=200.0, noise_m=0.002, spin_max=600.0)
 
 
 def _run(shots, mode, dtype, **kw):
@@ -168,7 +168,7 @@ def test_spin_is_recovered_where_observable(shots, results, mode, tol):
     """After the bounce, the component of the spin perpendicular to the velocity is estimated."""
     # The true spin after the bounce: every shot re-simulated with the model over its row of timestamps (in one
     # compiled program: the padding after the last capture repeats its time), read at the last capture.
-    sim = jax.jit(jax.vmap(lambda s, w, t: ppjax.simulate(ppjax.BallParams(), s, w, t)[1]))
+    sim = jax.jit(jax.vmap(lambda s, w, t: ppjax.integrate(ppjax.BallParams(), s, w, t)[1]))
     true_spins = np.asarray(sim(shots.true_state[:, 0], shots.true_spin, shots.t))
     s = results[(mode, "float64")].steps
     errs, mags = [], []
@@ -191,7 +191,7 @@ def test_invalid_predictions_are_flagged_never_numbers(shots):
     times = np.arange(0.0, 0.4, 0.005)
     net_ball = np.array([-1.5, 0.0, 0.15, 6.0, 0.0, -0.2])  # low and flat: into the net
     short_ball = np.array([-1.5, 0.0, 0.3, 1.5, 0.0, 0.0])  # slow: bounces twice and never reaches x = 1.67
-    states = [np.asarray(ppjax.simulate(params, s, np.zeros(3), times)[0]) for s in (net_ball, short_ball)]
+    states = [np.asarray(ppjax.integrate(params, s, np.zeros(3), times)[0]) for s in (net_ball, short_ball)]
     # The two balls in the first rows of a batch of the shape of `shots` (the rest empty): the program of `results`.
     t, pos, mask = np.zeros(shots.t.shape), np.zeros(shots.pos.shape), np.zeros(shots.mask.shape, bool)
     n = len(times)
@@ -207,7 +207,7 @@ def test_invalid_predictions_are_flagged_never_numbers(shots):
 @pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_hit_lies_on_the_plane_and_matches_the_truth_without_noise():
     """From exact states the crossing is located inside the step (not on the step grid): sub-mm, sub-0.1 ms."""
-    tr = generate(4, seed=3, noise_m=0.0)
+    tr = simulate(4, seed=3, noise_m=0.0)
     cfg = ppjax.FilterConfig(spin_mode="fixed", meas_std=1e-5, accel_std=1e-3)
     res = ppjax.track(ppjax.BallParams(), tr.t, tr.pos, tr.mask, tr.plane, config=cfg, spin=tr.true_spin)
     s = res.steps
@@ -459,7 +459,7 @@ def test_covariances_stay_positive_definite_in_float32_over_long_tracks():
     """A 2 s track at 500 Hz in float32: every state covariance is symmetric positive definite."""
     params = ppjax.BallParams(table_height=-100.0)  # no table: 2 s of flight
     t = np.arange(0.0, 2.0, 0.002)
-    states, _ = ppjax.simulate(
+    states, _ = ppjax.integrate(
         params, np.array([0.0, 0.0, 20.0, 8.0, 1.0, 10.0]), np.array([0.0, 50.0, 0.0]), t
     )
     rng = np.random.default_rng(1)

@@ -271,8 +271,8 @@ def test_run_chunks_pads_to_one_shape(monkeypatch):
     assert out["status"].tolist() == [1] * n
 
 
-def test_to_json_replaces_non_finite():
-    got = _report.to_json(
+def test_json_ready_replaces_non_finite():
+    got = _report.json_ready(
         {"a": np.float64("nan"), "b": [np.int64(3), np.inf], "c": np.array([1.5, 2.5]), "d": np.bool_(1)}
     )
     assert got == {"a": None, "b": [3, None], "c": [1.5, 2.5], "d": True}
@@ -285,14 +285,14 @@ def test_to_json_replaces_non_finite():
 
 @pytest.fixture(scope="module")
 def evaluated(tmp_path_factory):
+    from ppjax import simulate
     from ppjax._cli import main
-    from ppjax._synth import generate
 
     folder = tmp_path_factory.mktemp("evaluate")
     path = folder / "tiny.npz"
     shipped = Path(__file__).resolve().parents[1] / "data" / "synthetic_200hz.npz"
     # Four shots of the shipped set (no simulation to compile), else four new ones.
-    traj = ppjax.load_trajectories(shipped).select(range(4)) if shipped.exists() else generate(4, seed=3)
+    traj = ppjax.load_trajectories(shipped).select(range(4)) if shipped.exists() else simulate(4, seed=3)
     ppjax.save_trajectories(traj, path)
     # A second set of the same shape (no new compile): every input is evaluated on its own.
     ppjax.save_trajectories(traj.select([1, 0, 3, 2]), folder / "again.npz")
@@ -363,12 +363,12 @@ def test_report_names_its_reference_and_prints_positions_in_cm(evaluated):
     assert "scored against: interpolated crossing" in _report.format_report(real, rows=0)
 
 
-def test_fig4_leaves_out_the_axis_the_plane_is_perpendicular_to():
-    from ppjax._plots import fig4_panels
+def test_hit_panels_leave_out_the_axis_the_plane_is_perpendicular_to():
+    from ppjax._plots import hit_panels
 
-    assert fig4_panels([1.0, 0.0, 0.0, 1.67]) == [1, 2, 3]  # x is the plane's offset: flat
-    assert fig4_panels([0.0, -1.0, 0.0, 0.5]) == [0, 2, 3]
-    assert fig4_panels([0.6, 0.8, 0.0, 1.0]) == [0, 1, 2, 3]  # oblique: no coordinate is constant
+    assert hit_panels([1.0, 0.0, 0.0, 1.67]) == [1, 2, 3]  # x is the plane's offset: flat
+    assert hit_panels([0.0, -1.0, 0.0, 0.5]) == [0, 2, 3]
+    assert hit_panels([0.6, 0.8, 0.0, 1.0]) == [0, 1, 2, 3]  # oblique: no coordinate is constant
 
 
 @pytest.mark.slow  # `ppjax evaluate` end to end: every method's filter compiled

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import calibration
-from ppjax._synth import generate
+from ppjax import calibration, simulate
 from ppjax.calibration import _kick
 
 KICK = 0.004  # [m], the simulation's sidespin kick
@@ -20,7 +19,7 @@ KICK = 0.004  # [m], the simulation's sidespin kick
 @pytest.fixture(scope="module")
 def shots():
     truth = ppjax.BallParams(rebound="speed", a_side=KICK).astype(jnp.float64)
-    return truth, generate(48, params=truth, seed=7, noise_m=0.002, spin_max=400.0)
+    return truth, simulate(48, params=truth, seed=7, noise_m=0.002, spin_max=400.0)
 
 
 def _with_kick(params, value):

@@ -14,9 +14,8 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import _chunks
+from ppjax import _chunks, simulate
 from ppjax._cli import main as cli_main
-from ppjax._synth import generate
 
 BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
 N = 10
@@ -54,7 +53,7 @@ def assert_close(a, b):
 
 @pytest.fixture(scope="module")
 def shots():
-    return generate(N, seed=5, rate_hz=200.0, noise_m=0.002, drop_prob=0.05)
+    return simulate(N, seed=5, rate_hz=200.0, noise_m=0.002, drop_prob=0.05)
 
 
 @pytest.fixture(scope="module")
@@ -160,13 +159,23 @@ def test_streamed_input_equals_loaded_input(set_path, tmp_path):
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
     with _chunks.open_rows(set_path) as rows:  # small: through load_trajectories
         assert not rows.streamed
-        _chunks.track_to_npz(ppjax.BallParams(), rows, a, chunk=CHUNK)
+    ppjax.track_file(ppjax.BallParams(), set_path, a, chunk=CHUNK)  # what `ppjax track` runs: loaded
     with _chunks.open_rows(set_path, load_limit=0) as rows:  # streamed from the NPZ, row block by row block
         assert rows.streamed
         _chunks.track_to_npz(ppjax.BallParams(), rows, b, chunk=CHUNK)
     with np.load(a) as x, np.load(b) as y:
         for key in x.files:
             np.testing.assert_array_equal(x[key], y[key])
+
+
+def test_track_file_without_a_plane_fails_before_any_work(shots, tmp_path):
+    path = tmp_path / "no_plane.npz"
+    ppjax.save_trajectories(
+        ppjax.Trajectories(t=shots.t, pos=shots.pos, mask=shots.mask, names=shots.names), path
+    )
+    with compiles() as names, pytest.raises(ValueError, match=r"no_plane\.npz: the set has no hitting plane"):
+        ppjax.track_file(ppjax.Model(), path, tmp_path / "out.npz")
+    assert not [n for n in names if "run_batch" in n] and not (tmp_path / "out.npz").exists()
 
 
 def test_npz_rows_streams_row_blocks(tmp_path):

@@ -14,9 +14,9 @@ from jax.flatten_util import ravel_pytree
 from ppjax import _physics as ph
 from ppjax._params import BallParams, params_to_dict
 
-# One jitted simulate, shared by the tests: calls with the same shapes, dtypes and step options reuse one
+# One jitted integrate, shared by the tests: calls with the same shapes, dtypes and step options reuse one
 # compilation (parameter values are arguments, not constants).
-sim = jax.jit(ph.simulate, static_argnames=("max_step", "n_steps"))
+sim = jax.jit(ph.integrate, static_argnames=("max_step", "n_steps"))
 
 # 1 s at 200 Hz: the grid of most tests (one compilation per dtype).
 TIMES = np.arange(201) * 0.005
@@ -212,7 +212,7 @@ def test_reference_shots_bounce(shots):
     assert np.all(states[:, -1, 2] < -0.5)
 
 
-def test_simulate_defaults_match_reference(dtype, shots):
+def test_integrate_defaults_match_reference(dtype, shots):
     s0, w0, ref, _ = shots
     params = BallParams()
     err = max(
@@ -221,14 +221,14 @@ def test_simulate_defaults_match_reference(dtype, shots):
         )
         for i in range(len(s0))
     )
-    print(f"\nsimulate defaults (5 ms), {np.dtype(dtype).name}: max position error {err:.2e} m")
+    print(f"\nintegrate defaults (5 ms), {np.dtype(dtype).name}: max position error {err:.2e} m")
     # The requirement is 1 mm; measured ~2e-10 m in float64 and ~2e-6 m in float32 (rounding).
     assert err < 1e-3
     assert err < (1e-8 if dtype == np.float64 else 1e-4)
 
 
 @pytest.mark.parametrize("max_step", [0.01, 0.02])
-def test_simulate_step_sizes_match_reference(shots, max_step):
+def test_integrate_step_sizes_match_reference(shots, max_step):
     s0, w0, ref, _ = shots
     every = round(max_step / 0.005)
     times = TIMES[::every]
@@ -238,7 +238,7 @@ def test_simulate_step_sizes_match_reference(shots, max_step):
         )
         for i in range(len(s0))
     )
-    print(f"\nsimulate max_step={max_step}: max position error {err:.2e} m")
+    print(f"\nintegrate max_step={max_step}: max position error {err:.2e} m")
     # RK4 error ~ h^4: measured 3.5e-9 m at 10 ms, 5.6e-8 m at 20 ms (float64).
     assert err < 1e-3
     assert err < 1e-6
@@ -358,7 +358,7 @@ def test_step_jacobian_across_bounce_matches_finite_differences():
     dt = jnp.asarray(0.01)
 
     def f(state, spin, dt, theta):
-        s, w, bounced = ph.step(unravel(theta), state, spin, dt)
+        s, w, bounced = ph.step_with_bounce(unravel(theta), state, spin, dt)
         return jnp.concatenate([s, w]), bounced
 
     f_jit = jax.jit(f)
@@ -388,9 +388,9 @@ def test_step_jacobian_across_bounce_matches_finite_differences():
 @pytest.mark.slow  # compile-bound: the step with and without its branches
 @pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)  # float32 (another heavy compile): slow
 def test_branching_step_is_the_same_step(dtype):
-    """`step(branch=True)` (a `lax.cond` that skips the bounce's arithmetic when no impact is possible) gives the
-    same state, spin, bounce flag and Jacobian as the select-both form, one state at a time and under vmap; so
-    does `branch="rows"` under `vmap(..., axis_name="rows")` (the batch's form)."""
+    """`step_with_bounce(branch=True)` (a `lax.cond` that skips the bounce's arithmetic when no impact is
+    possible) gives the same state, spin, bounce flag and Jacobian as the select-both form, one state at a
+    time and under vmap; so does `branch="rows"` under `vmap(..., axis_name="rows")` (the batch's form)."""
     params = BallParams().astype(dtype)
     states = _arr(
         [
@@ -409,7 +409,7 @@ def test_branching_step_is_the_same_step(dtype):
 
     def f(branch):
         def one(state):
-            s, w, bounced = ph.step(params, state, spin, dt, branch=branch)
+            s, w, bounced = ph.step_with_bounce(params, state, spin, dt, branch=branch)
             return jnp.concatenate([s, w]), bounced
 
         jac_one = jax.jacfwd(lambda s: one(s)[0])
@@ -437,7 +437,7 @@ def test_branching_step_is_the_same_step(dtype):
     # table. All five rows: the bounce path for every ball; the free flight alone: the flight branch; the edge row
     # alone: the bounce path, its rebound branch not taken.
     def one_of_batch(state):
-        s, w, bounced = ph.step(params, state, spin, dt, branch="rows")
+        s, w, bounced = ph.step_with_bounce(params, state, spin, dt, branch="rows")
         return jnp.concatenate([s, w]), bounced
 
     jac_of_batch = jax.jacfwd(lambda s: one_of_batch(s)[0])
@@ -468,7 +468,7 @@ def test_gradients_finite_and_continuous_in_sampling_phase(dtype, shots):
     assert t_impact < t_end - 2 * h
 
     def final(params, state0, times):
-        states, spins = ph.simulate(params, state0, spin0, times)
+        states, spins = ph.integrate(params, state0, spin0, times)
         return jnp.concatenate([states[-1], spins[-1]])
 
     @eqx.filter_jit
@@ -518,14 +518,14 @@ def test_gradients_finite_and_continuous_in_sampling_phase(dtype, shots):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def test_simulate_vmap_1000_one_compile(shots):
+def test_integrate_vmap_1000_one_compile(shots):
     """One compilation for 1000 trajectories, reused for new states and new parameter values (float64: the
     dtype is followed under vmap as without it, and each dtype would cost another compilation)."""
 
     @jax.jit
     @eqx.debug.assert_max_traces(max_traces=1)
     def batch(params, states, spins, times):
-        return jax.vmap(ph.simulate, in_axes=(None, 0, 0, None))(params, states, spins, times)
+        return jax.vmap(ph.integrate, in_axes=(None, 0, 0, None))(params, states, spins, times)
 
     ref_s0, ref_w0, ref, _ = shots
     s0, w0 = random_shots(1000, seed=1)

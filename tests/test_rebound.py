@@ -287,7 +287,7 @@ def test_step_applies_each_model_at_the_located_impact(model):
         v2, w2 = (
             np.asarray(x) for x in ph.rebound(params.astype(jnp.float64), jnp.asarray(v_hit), jnp.asarray(w0))
         )
-        states, spins = ph.simulate(
+        states, spins = ph.integrate(
             params.astype(jnp.float64), jnp.asarray(s0), jnp.asarray(w0), jnp.asarray(times)
         )
     if model == "friction":
@@ -352,10 +352,10 @@ def test_calibration_knows_each_models_coefficients():
 def test_calibration_recovers_the_friction_coefficient():
     """Synthetic shots bounced by the friction model (mu = 0.18, e_z = 0.92), fitted from mu = 0.25, e_z = 0.9
     with the true spin as the prior: the trajectory fit moves both to the truth."""
-    from ppjax._synth import generate
+    from ppjax import simulate
 
     truth = BallParams(rebound="friction", mu=0.18, e_z=0.92)
-    data = generate(16, params=truth, seed=5, noise_m=0.002)
+    data = simulate(16, params=truth, seed=5, noise_m=0.002)
     init = BallParams(rebound="friction")
     res = calibration.fit(data, init=init, free="e_z,mu", steps=40, polish=10, bounces="off")
     assert res.params.rebound == "friction"

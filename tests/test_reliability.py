@@ -55,15 +55,15 @@ F32_TOL = {"pos": 1e-5, "vel": 1e-3, "hit_pos": 1e-4, "hit_t": 1e-4, "std_rel": 
 
 
 def _shipped_shots():
-    """Clean synthetic shots at 100 Hz: the shipped 200 Hz set, every other capture (else `generate`)."""
+    """Clean synthetic shots at 100 Hz: the shipped 200 Hz set, every other capture (else `simulate`)."""
     path = ROOT / "data" / "synthetic_200hz.npz"
     if path.exists():
         d = ppjax.load_trajectories(path)
         step = 2
     else:  # pragma: no cover - the set is shipped
-        from ppjax._synth import generate
+        from ppjax import simulate
 
-        d = generate(24, seed=7, rate_hz=RATE_HZ)
+        d = simulate(24, seed=7, rate_hz=RATE_HZ)
         step = 1
     shots = []
     for i in range(len(d)):
@@ -87,7 +87,7 @@ def _special_shots():
     times = np.arange(80) / RATE_HZ
     states = np.array([v[0] for v in launches.values()])
     spins = np.array([v[1] for v in launches.values()])
-    sim = jax.jit(jax.vmap(lambda s, w: ppjax.simulate(PARAMS, s, w, times)[0]))
+    sim = jax.jit(jax.vmap(lambda s, w: ppjax.integrate(PARAMS, s, w, times)[0]))
     out = np.asarray(sim(states, spins))
     rng = np.random.default_rng(0)
     return [
@@ -947,7 +947,7 @@ def long_track32():
     """2 s at 500 Hz in float32 (1000 captures, a ball beside the table) through a Tracker: every Step."""
     t = np.arange(1000) / 500.0
     launch, spin = np.array([-1.5, 2.0, 3.0, 3.0, 0.0, 8.0]), np.array([0.0, 50.0, 0.0])
-    states, _ = ppjax.simulate(PARAMS, launch, spin, t)
+    states, _ = ppjax.integrate(PARAMS, launch, spin, t)
     z = np.asarray(states)[:, :3] + np.random.default_rng(4).normal(0, 0.002, (len(t), 3))
     tracker = ppjax.Tracker(PARAMS, PLANE, dtype=np.float32)  # a new one shares the compiled step
     preds = [tracker.update(tk, zk) for tk, zk in zip(t, z)]

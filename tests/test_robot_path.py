@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import _cli
-from ppjax._synth import generate
+from ppjax import _cli, simulate
 
 MODEL = Path(__file__).resolve().parents[1] / "data" / "params_mpi.json"
 PLANE = np.array([1.0, 0.0, 0.0, 2.0])  # the MPI set's hitting plane
@@ -24,7 +23,7 @@ N_SHOTS = 3
 def test_track_command_and_tracker_agree_on_a_calibrated_model(tmp_path, capsys):
     model = ppjax.load_model(MODEL)
     assert model.config.spin_prior_mean.shape == (4, 3)  # the case with spin modes
-    shots = generate(N_SHOTS, params=model.params, seed=3, rate_hz=180.0, spin_max=300.0, plane=PLANE)
+    shots = simulate(N_SHOTS, params=model.params, seed=3, rate_hz=180.0, spin_max=300.0, plane=PLANE)
     shots_file, out = tmp_path / "shots.npz", tmp_path / "pred.npz"
     ppjax.save_trajectories(shots, shots_file)
     assert _cli.main(["track", str(shots_file), "--params", str(MODEL), "--out", str(out)]) == 0

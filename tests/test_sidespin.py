@@ -13,10 +13,9 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import calibration
+from ppjax import calibration, simulate
 from ppjax._config import config_from_dict
 from ppjax._kalman import widen_sidespin_prior
-from ppjax._synth import generate
 from ppjax.calibration import _sidespin
 
 S = 50.0  # [rad/s] the prior std of the tests' filters
@@ -102,7 +101,7 @@ def test_widening_gradient_matches_finite_differences(linear_case):
 def shots():
     """Player-like shots: sidespins up to 400 rad/s against a filter prior of `S`."""
     truth = ppjax.BallParams(rebound="speed", a_side=0.004).astype(jnp.float64)
-    return truth, generate(48, params=truth, seed=7, noise_m=0.002, spin_max=400.0)
+    return truth, simulate(48, params=truth, seed=7, noise_m=0.002, spin_max=400.0)
 
 
 def _narrow(scale=1.0):

@@ -71,7 +71,7 @@ def _stream(tracker, t, pos, present=None, *, reset=True) -> Run:
 def _simulate(state0, n, seed=0):
     """A simulated ball (no spin) sampled at 200 Hz from t = 0, with 2 mm noise: (t, noisy pos, true states)."""
     t = np.arange(n) / RATE_HZ
-    states = np.asarray(ppjax.simulate(MODEL.params, np.asarray(state0, float), np.zeros(3), t)[0])
+    states = np.asarray(ppjax.integrate(MODEL.params, np.asarray(state0, float), np.zeros(3), t)[0])
     rng = np.random.default_rng(seed)
     return t, states[:, :3] + rng.normal(0, 0.002, (n, 3)), states
 
@@ -87,7 +87,7 @@ def test_second_bounce(tracker):
     launch = [-1.2, 0.0, 0.3, 5.5, 0.0, -2.0]
     t, pos, _ = _simulate(launch, 194)
     full = np.r_[t, 0.97]  # one sample past the plane
-    states, _, bounced = ppjax.simulate(MODEL.params, np.asarray(launch), np.zeros(3), full, bounces=True)
+    states, _, bounced = ppjax.integrate(MODEL.params, np.asarray(launch), np.zeros(3), full, bounces=True)
     assert np.flatnonzero(np.asarray(bounced)).tolist() == [22, 121]  # two bounces before the plane
     truth = _crossing(full, np.asarray(states))
     run = _stream(tracker, t, pos)
@@ -120,7 +120,7 @@ def test_net_hit(tracker, kind):
     hit_net = states[k].copy()
     hit_net[3:5] = 0.0 if kind == "stop" else -0.3 * hit_net[3:5]
     hit_net[5] = min(hit_net[5], 0.0)
-    rest = np.asarray(ppjax.simulate(MODEL.params, hit_net, np.zeros(3), t[k:])[0])[:, :3]
+    rest = np.asarray(ppjax.integrate(MODEL.params, hit_net, np.zeros(3), t[k:])[0])[:, :3]
     pos[k:] = rest + np.random.default_rng(1).normal(0, 0.002, rest.shape)
     run = _stream(tracker, t, pos)
     assert run.valid[k - 1]  # the prediction before the net

@@ -1,12 +1,12 @@
-"""ppjax._synth.generate: the truth against an independent NumPy re-simulation, the shot conditions, the
+"""ppjax.simulate: the truth against an independent NumPy re-simulation, the shot conditions, the
 noise, determinism, and the jitter, drop and outlier options."""
 
 import numpy as np
 import pytest
 from test_physics import np_rk4, reference
 
+from ppjax import simulate
 from ppjax._params import BallParams, params_to_dict
-from ppjax._synth import generate
 
 N = 24
 FINE = 0.0005  # the re-simulation's sample spacing [s]; every 10th sample is a 200 Hz capture time
@@ -17,7 +17,7 @@ NET_TOP = CONTACT + P["net_height"]
 
 @pytest.fixture(scope="module")
 def base():
-    return generate(N, seed=0)
+    return simulate(N, seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -117,19 +117,19 @@ def test_position_noise(base):
 def test_deterministic_for_a_seed(base):
     # Same seed: the same set, and a smaller set is a prefix of a larger one (shots kept in the order drawn,
     # one capture stream per shot).
-    small = generate(6, seed=0)
+    small = simulate(6, seed=0)
     length = small.t.shape[1]
     for key in ("t", "pos", "mask", "true_state"):
         np.testing.assert_array_equal(getattr(small, key), getattr(base, key)[:6, :length])
     assert not base.mask[:6, length:].any()
     for key in ("true_spin", "true_hit", "names"):
         np.testing.assert_array_equal(getattr(small, key), getattr(base, key)[:6])
-    other = generate(6, seed=1)
+    other = simulate(6, seed=1)
     assert not np.allclose(other.true_hit, base.true_hit[:6])
 
 
 def test_drop_and_outlier_options(base):
-    noisy = generate(N, seed=0, drop_prob=0.2, outlier_prob=0.1)
+    noisy = simulate(N, seed=0, drop_prob=0.2, outlier_prob=0.1)
     # The same shots and the same truth: only the captures change.
     np.testing.assert_array_equal(noisy.true_hit, base.true_hit)
     np.testing.assert_array_equal(noisy.true_state, base.true_state)
@@ -153,7 +153,7 @@ def test_drop_and_outlier_options(base):
 
 
 def test_timestamp_jitter():
-    tr = generate(6, seed=2, jitter_s=0.001)
+    tr = simulate(6, seed=2, jitter_s=0.001)
     for i in range(len(tr)):
         t = tr.t[i, tr.mask[i]]
         assert np.all(np.diff(t) >= 0) and t[0] >= 0 and t[-1] <= tr.true_hit[i, 3]
@@ -166,13 +166,13 @@ def test_timestamp_jitter():
 
 def test_invalid_arguments():
     with pytest.raises(ValueError):
-        generate(0)
+        simulate(0)
     with pytest.raises(ValueError):
-        generate(2, drop_prob=1.5)
+        simulate(2, drop_prob=1.5)
     with pytest.raises(ValueError):
-        generate(2, plane=[0.0, 0.0, 0.0, 1.0])
+        simulate(2, plane=[0.0, 0.0, 0.0, 1.0])
     with pytest.raises(ValueError):
-        generate(2, rate_hz=-1.0)
+        simulate(2, rate_hz=-1.0)
 
 
 def test_cli_simulate_writes_a_loadable_set(tmp_path, capsys):
@@ -183,6 +183,6 @@ def test_cli_simulate_writes_a_loadable_set(tmp_path, capsys):
     assert main(["simulate", "--n", "3", "--out", str(out), "--seed", "0"]) == 0
     assert "3 trajectories" in capsys.readouterr().out
     loaded = load_trajectories(out)
-    direct = generate(3, seed=0)
+    direct = simulate(3, seed=0)
     for key in ("t", "pos", "mask", "true_state", "true_spin", "true_hit", "plane"):
         np.testing.assert_array_equal(getattr(loaded, key), getattr(direct, key))

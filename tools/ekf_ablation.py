@@ -6,15 +6,18 @@ the measurement update; without the propagation; without both. What is left in t
 bookkeeping (gating, restarts, the initialisation buffer, the outputs per capture), not the filter's arithmetic.
 Not a peer comparison: a profile for whoever optimises the step next.
 
-    python benchmarks/ekf_ablation.py --n 2048
+    python tools/ekf_ablation.py --n 2048
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
-import _common as C
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))  # the benchmarks' captures
+import _common as C  # noqa: E402
 
 jax = C.setup_jax(True)
 import jax.numpy as jnp  # noqa: E402

@@ -9,7 +9,7 @@ error, mean over the trajectories) against `H_k`'s. A diagnostic beside them: ho
 capture (the median size of a 1-capture and of a 5-capture change; a random walk gives a ratio of sqrt(5), noise
 around a fixed value 1), which says whether any averaging of successive `H_k` can help.
 
-    python benchmarks/fusion_candidates.py --data ../shared/data
+    python tools/fusion_candidates.py --data ../shared/data
 
 Candidates (`H_bar`, `C_bar` the fused point and covariance; each fuses by `K = C' (C' + c_h)^-1` with the
 old covariance `C'` as the rule sets it):
@@ -52,7 +52,7 @@ jax.config.update("jax_enable_x64", True)
 
 import ppjax  # noqa: E402
 from benchmarks.real_data import data_parser  # noqa: E402
-from ppjax import _metrics, _report, _truth  # noqa: E402
+from ppjax import _metrics, _truth  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)
 SETS = {  # name: (path under --data or in the repository, params file, plane or None for the rule)
@@ -378,7 +378,7 @@ def main(argv=None) -> int:
         results[name] = rec
     meta = {"command": " ".join(sys.argv), "elapsed_s": time.perf_counter() - tic}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(_report.to_json({"meta": meta, "sets": results}), indent=1) + "\n")
+    Path(args.out).write_text(json.dumps(ppjax.json_ready({"meta": meta, "sets": results}), indent=1) + "\n")
     print(f"\nwrote {args.out} ({meta['elapsed_s']:.0f} s)", file=sys.stderr)
     return 0
 

@@ -3,7 +3,7 @@
 (`shard_map`: each device runs `_run_batch` on its own rows); one device beside them. Same numbers (the hits
 agree to rounding); the captures per second decide which `sharded_track` uses.
 
-    python benchmarks/sharding_modes.py
+    python tools/sharding_modes.py
 """
 
 import os
@@ -12,9 +12,9 @@ import time
 from pathlib import Path
 
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"  # before JAX starts
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))  # the benchmarks' captures
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
