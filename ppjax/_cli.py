@@ -15,6 +15,22 @@ import zlib
 from pathlib import Path
 
 
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default (where it has one that is not None and the help does not
+    already say it): one style for every command, the plugins' too."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        shown = "%(default)" in text or "default" in text.lower()
+        if action.default not in (None, False, argparse.SUPPRESS) and not shown and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
+class _RawEpilogDefaultsFormatter(DefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in the help, the epilog (a table) as written."""
+
+
 def _floats(text: str, n: int, what: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",")]
@@ -27,24 +43,23 @@ def _floats(text: str, n: int, what: str) -> list[float]:
     return values
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
-    return value
+def _int_at_least(lowest: int, what: str):
+    """An argparse type: an integer `>= lowest`, else an error saying it must be `what`."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = lowest - 1
+        if value < lowest:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
-    return value
+_positive_int = _int_at_least(1, "a positive integer")
+_count = _int_at_least(0, "a whole number >= 0")
 
 
 def _plane(text: str) -> list[float]:
@@ -196,6 +211,7 @@ def _cmd_export(args) -> int:
 def _add_export_parser(sub) -> None:
     exp = sub.add_parser(
         "export",
+        formatter_class=DefaultsHelpFormatter,
         help="write the frozen predictor: the streaming step as files a program with JAX alone runs",
         description="Export the Tracker's step for MODEL and the plane (jax.export, and compiled for this "
         "machine) into DIR: a program with jax and numpy, without ppjax, loads and runs it "
@@ -207,7 +223,7 @@ def _add_export_parser(sub) -> None:
         "--dtype",
         choices=("float64", "float32"),
         default="float64",
-        help="computation dtype (default float64)",
+        help="computation dtype",
     )
     exp.add_argument("--out", dest="out_dir", metavar="DIR", required=True, help="output folder (created)")
     exp.set_defaults(func=_cmd_export)
@@ -231,10 +247,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ppjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    sim = sub.add_parser("simulate", help="generate a synthetic set of shots with ground truth (NPZ)")
+    sim = sub.add_parser(
+        "simulate",
+        help="generate a synthetic set of shots with ground truth (NPZ)",
+        formatter_class=DefaultsHelpFormatter,
+    )
     sim.add_argument("--n", type=int, default=200, help="number of trajectories")
     sim.add_argument("--out", required=True, help="output NPZ")
-    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--seed", type=int, default=0, help="random seed")
     sim.add_argument("--rate-hz", type=float, default=200.0, help="camera rate [Hz]")
     sim.add_argument("--noise-m", type=float, default=0.002, help="position noise std per axis [m]")
     sim.add_argument("--spin-max", type=float, default=600.0, help="largest spin magnitude [rad/s]")
@@ -243,7 +263,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--outlier-prob", type=float, default=0.0, help="probability that a capture is an outlier"
     )
-    sim.add_argument("--params", help="BallParams JSON (default: the sourced defaults)")
+    sim.add_argument(
+        "--params",
+        metavar="MODEL",
+        help="model file: the ball coefficients of the truth (default: the sourced defaults)",
+    )
     sim.add_argument(
         "--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: behind the far table end)"
     )
@@ -253,12 +277,13 @@ def build_parser() -> argparse.ArgumentParser:
         "track",
         help="run the tracker over a trajectory set and write its predictions (NPZ)",
         epilog=TRACK_OUTPUT,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_RawEpilogDefaultsFormatter,
     )
     trk.add_argument("input", help="an NPZ set, a CSV, or a folder of CSVs")
     trk.add_argument("--out", required=True, help="output NPZ")
     trk.add_argument(
         "--params",
+        metavar="MODEL",
         help='model file: JSON of BallParams and FilterConfig (its "filter" object), or the NPZ of an earlier '
         "ppjax track run (its model record)",
     )
@@ -268,22 +293,30 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk",
         type=_positive_int,
         default=1024,
-        help="trajectories per chunk: bounds the memory (default 1024)",
+        help="trajectories per chunk: bounds the memory",
     )
     trk.set_defaults(func=_cmd_track)
 
-    ev = sub.add_parser("evaluate", help="Table I, error vs lead time, consistency, spin error")
+    ev = sub.add_parser(
+        "evaluate",
+        help="Table I, error vs lead time, consistency, spin error",
+        formatter_class=DefaultsHelpFormatter,
+    )
     ev.add_argument("inputs", nargs="+", metavar="IN", help="NPZ sets, CSVs or CSV folders")
     ev.add_argument(
         "--params",
-        help='model JSON: BallParams (the table frame; the truth on synthetic sets), FilterConfig in "filter"',
+        metavar="MODEL",
+        help='model file: BallParams (the table frame; the truth on synthetic sets), FilterConfig in "filter"; '
+        "or the NPZ of a ppjax track run",
     )
     ev.add_argument(
         "--plane", type=_plane, help="hitting plane nx,ny,nz,d (default: the set's own, else the plane rule)"
     )
     _add_spin_argument(ev)
     ev.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR (matplotlib)")
-    ev.add_argument("--json", metavar="OUT", help="write every number to this JSON file")
+    ev.add_argument(
+        "--report", "--json", dest="json", metavar="JSON", help="write every number to this JSON file"
+    )
     ev.add_argument("--baselines", default="poly,nospin,oracle", help="subset of poly,nospin,oracle")
     ev.add_argument("--chunk", type=_positive_int, default=1024, help="trajectories per track call")
     ev.add_argument("--rows", type=_count, default=11, help="Table I rows to print")
