@@ -230,7 +230,7 @@ def test_option_checked():
 
 
 def test_scale_checked_at_the_boundary_and_kept_by_the_model_file(tmp_path):
-    with pytest.raises(ValueError, match="sidespin_prior_scale must be a finite scalar >= 1"):
+    with pytest.raises(ValueError, match="sidespin_prior_scale must be finite and >= 1"):
         ppjax.track(
             ppjax.BallParams(),
             np.zeros((1, 4)),
