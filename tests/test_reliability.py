@@ -285,8 +285,8 @@ MALFORMED = {
     "spin NaN": (_with(spin=lambda s: [np.nan, 0.0, 0.0]), r"spin is not finite"),
     "spin row inf": (_with(spin=lambda s: [[0.0, 0.0, 0.0], [0.0, np.inf, 0.0]]), r"spin of trajectory 1"),
     "spin shape": (_with(spin=lambda s: [1.0, 2.0]), r"spin must have shape \(3,\) or \(2, 3\)"),
-    "params NaN": (_with(params=lambda p: ppjax.BallParams(k_d=np.nan)), r"params\.k_d is not finite"),
-    "params inf": (_with(params=lambda p: ppjax.BallParams(g=np.inf)), r"params\.g is not finite"),
+    "params NaN": (_with(params=lambda p: ppjax.BallParams(k_d=np.nan)), r"params\.k_d must be finite"),
+    "params inf": (_with(params=lambda p: ppjax.BallParams(g=np.inf)), r"params\.g must be finite"),
     "params shape": (
         _with(params=lambda p: ppjax.BallParams(e_z=[0.9, 0.9])),
         r"params\.e_z must have shape",
@@ -347,7 +347,7 @@ def test_valid_edge_values_are_accepted_by_validation():
         (dict(plane=PLANE, dtype=np.int32), r"dtype must be float32 or float64"),
         (dict(plane=PLANE, dtype=np.float16), r"dtype must be float32 or float64"),
         (dict(plane=PLANE, config=ppjax.FilterConfig(gate=np.nan)), r"config\.gate"),
-        (dict(plane=PLANE, params=ppjax.BallParams(k_m=np.inf)), r"params\.k_m is not finite"),
+        (dict(plane=PLANE, params=ppjax.BallParams(k_m=np.inf)), r"params\.k_m must be finite"),
     ],
 )
 def test_tracker_rejects_malformed_settings(kwargs, message):
