@@ -174,14 +174,22 @@ def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
 
     # The steps before the bounce step end 1 ms before the first impact (`_cov_steps`), so they hold none: the
     # flight alone, whose Jacobian costs a quarter of the bounce-aware step's. The steps after it keep the
-    # bounce (a serve bounces twice before the plane).
+    # bounce (a serve bounces twice before the plane); they share one loop body, so that the bounce-aware
+    # Jacobian is in the program once (its size is what a new process pays to load the compiled Tracker).
     before = _steps_before_bounce(steps.shape[0] - 1)
-    xk, a_steps, bounced = x, [], []
-    for k in range(steps.shape[0]):
-        xk, b, a = transition_jacobian(params, xk, steps[k], n_free, branch=branch, impact=k >= before)
-        a_steps.append(a[:n_free])
-        bounced.append(b)
-    a_steps, bounced = jnp.stack(a_steps), jnp.stack(bounced)
+    xk, a_first, b_first = x, [], []
+    for k in range(before):
+        xk, b, a = transition_jacobian(params, xk, steps[k], n_free, branch=branch, impact=False)
+        a_first.append(a[:n_free])
+        b_first.append(b)
+
+    def forward(xk, h):
+        xk, b, a = transition_jacobian(params, xk, h, n_free, branch=branch)
+        return xk, (a[:n_free], b)
+
+    _, (a_rest, b_rest) = lax.scan(forward, xk, steps[before:])
+    a_steps = jnp.concatenate([jnp.stack(a_first), a_rest]) if before else a_rest
+    bounced = jnp.concatenate([jnp.stack(b_first), b_rest]) if before else b_rest
     rebound = rebound_noise(config, x.dtype)[:n_free, :n_free]
     density = noise_density(config, x.dtype)[:n_free]
 

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
+from ._branch import branch_if
 from ._config import FilterConfig
 from ._linalg import inv3_spd, matmul, symmetrize
 from ._params import BallParams
@@ -143,10 +144,16 @@ def predict(
         x, cov, b = covariance_step(config, params, x, cov, h, branch=branch)
         return (x, cov, bounced | b), None
 
-    lengths = step_lengths(dt, config.max_step, config.n_substeps)
-    # Unrolled: a few steps, and a loop's per-iteration overhead would dominate one trajectory's step.
-    (x, cov, bounced), _ = lax.scan(body, (x, cov, jnp.zeros((), bool)), lengths, unroll=True)
-    return x, cov, bounced
+    def propagate():
+        lengths = step_lengths(dt, config.max_step, config.n_substeps)
+        # Unrolled: a few steps, and a loop's per-iteration overhead would dominate one trajectory's step.
+        return lax.scan(body, (x, cov, jnp.zeros((), bool)), lengths, unroll=True)[0]
+
+    # Over no time (a capture that does not move the filter on) the state stays as it is, and where the step
+    # branches (one ball, or a block none of whose balls moves) the propagation is skipped.
+    moving = dt != 0
+    x2, cov2, bounced = branch_if(branch, moving, propagate, lambda: (x, cov, jnp.zeros((), bool)))
+    return jnp.where(moving, x2, x), jnp.where(moving, cov2, cov), bounced & moving
 
 
 def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, ""]):

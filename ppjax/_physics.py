@@ -218,10 +218,14 @@ def solve_event_time(event, flow, rate, tau0, dt, active, iters=0):
         # Guard the division: where the event is not active (or the rate vanishes) the result is unused.
         return s, s_dot, value, jnp.where(active & (jnp.abs(value_dot) > 0), value_dot, 1.0)
 
-    tau = lax.stop_gradient(tau0)
-    for _ in range(iters):
+    def stopped_newton(_, tau):
         _, _, value, value_dot = lax.stop_gradient(value_and_rate(tau))
-        tau = jnp.where(active, jnp.clip(tau - value / value_dot, 0.0, lax.stop_gradient(dt)), tau)
+        return jnp.where(active, jnp.clip(tau - value / value_dot, 0.0, lax.stop_gradient(dt)), tau)
+
+    tau = lax.stop_gradient(tau0)
+    # One loop body: the flow (a whole step, bounce included) is in the program once, not once per iteration.
+    if iters:
+        tau = lax.fori_loop(0, iters, stopped_newton, tau)
     s, s_dot, value, value_dot = value_and_rate(tau)
     new_tau = jnp.where(active, jnp.clip(tau - value / value_dot, 0.0, dt), tau)
     return new_tau, s + s_dot * (new_tau - tau)

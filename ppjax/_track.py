@@ -73,7 +73,7 @@ class Step(NamedTuple):
     accepted: Bool[Array, "..."]  # this capture updated the filter
     nis: Float[Array, "..."]  # innovation's squared Mahalanobis distance (0 where none)
     loglik: Float[Array, "..."]  # innovation log-likelihood (0 where not accepted)
-    hit_raw: Float[Array, "... 4"]  # H_k: x, y, z [m], t [s] predicted from this state
+    hit_raw: Float[Array, "... 4"]  # H_k: x, y, z [m], t [s] predicted from this state (0 where not valid)
     hit_raw_cov: Float[Array, "... 4 4"]  # c_h
     hit_raw_valid: Bool[Array, "..."]
     hit: Float[Array, "... 4"]  # fused prediction H_bar
@@ -95,31 +95,33 @@ class TrackResult(NamedTuple):
     n_restarts: Int[Array, " N"]
 
 
-def _spin_prior_cov(config: FilterConfig, dtype) -> Array:
+def _spin_prior_cov(config: FilterConfig, dtype, xp=jnp) -> Array | np.ndarray:
     """The spin's prior covariance; a fixed spin is taken as known."""
     std = 0.0 if config.spin_mode == "fixed" else config.spin_prior_std
-    return std**2 * jnp.eye(3, dtype=dtype)
+    return std**2 * xp.eye(3, dtype=dtype)
 
 
-def _init_mode_carry(config: FilterConfig, t0, w0, dtype) -> _Carry:
-    """One filter's carry before its first capture (a spin mixture holds one per mode)."""
-    zero_i = jnp.zeros((), jnp.int32)
-    false = jnp.zeros((), bool)
+def _init_mode_carry(config: FilterConfig, t0, w0, dtype, xp=jnp) -> _Carry:
+    """One filter's carry before its first capture (a spin mixture holds one per mode); `xp=np` builds it on
+    the host, from a concrete model (the Tracker's new track: no JAX computation)."""
+    zero_i = xp.zeros((), xp.int32)
+    false = xp.zeros((), bool)
+    off = xp.zeros((6, 3), dtype)
     return _Carry(
-        t=jnp.asarray(t0, dtype),
-        t_seen=jnp.asarray(t0, dtype),
-        z_seen=jnp.zeros(3, dtype),
-        x=jnp.zeros(9, dtype).at[6:].set(w0),
-        cov=jax.scipy.linalg.block_diag(jnp.eye(6, dtype=dtype), _spin_prior_cov(config, dtype)),
-        buf_t=jnp.zeros(config.n_init, dtype),
-        buf_p=jnp.zeros((config.n_init, 3), dtype),
+        t=xp.asarray(t0, dtype),
+        t_seen=xp.asarray(t0, dtype),
+        z_seen=xp.zeros(3, dtype),
+        x=xp.concatenate([xp.zeros(6, dtype), xp.asarray(w0, dtype)]),
+        cov=xp.block([[xp.eye(6, dtype=dtype), off], [off.T, _spin_prior_cov(config, dtype, xp)]]),
+        buf_t=xp.zeros(config.n_init, dtype),
+        buf_p=xp.zeros((config.n_init, 3), dtype),
         count=zero_i,
         rejects=zero_i,
-        h_bar=jnp.zeros(4, dtype),
-        c_bar=jnp.zeros((4, 4), dtype),
+        h_bar=xp.zeros(4, dtype),
+        c_bar=xp.zeros((4, 4), dtype),
         fused=false,
-        h_prev=jnp.zeros(4, dtype),
-        counts=jnp.zeros(5, jnp.int32),
+        h_prev=xp.zeros(4, dtype),
+        counts=xp.zeros(5, xp.int32),
         ever_valid=false,
         diverged=false,
         bounced=false,
@@ -145,19 +147,19 @@ def _spin_mixture(config: FilterConfig) -> bool:
     return jnp.ndim(config.spin_prior_mean) == 2 and config.spin_mode != "fixed"
 
 
-def _log_prior_weights(config: FilterConfig, dtype) -> Array:
-    w = jnp.asarray(config.spin_prior_weight, dtype)
-    return jnp.log(w) - jnp.log(jnp.sum(w))
+def _log_prior_weights(config: FilterConfig, dtype, xp=jnp) -> Array | np.ndarray:
+    w = xp.asarray(config.spin_prior_weight, dtype)
+    return xp.log(w) - xp.log(xp.sum(w))
 
 
-def _init_carry(config: FilterConfig, t0, w0, dtype) -> _Carry | _MixCarry:
-    """The carry before the first capture: one filter's, or a spin mixture's."""
-    base = _init_mode_carry(config, t0, w0, dtype)
+def _init_carry(config: FilterConfig, t0, w0, dtype, xp=jnp) -> _Carry | _MixCarry:
+    """The carry before the first capture: one filter's, or a spin mixture's (`xp`: see `_init_mode_carry`)."""
+    base = _init_mode_carry(config, t0, w0, dtype, xp)
     if not _spin_mixture(config):
         return base
     k = config.spin_prior_mean.shape[0]
-    modes = jax.tree.map(lambda a: jnp.broadcast_to(a, (k, *a.shape)), base)
-    return _MixCarry(modes, _log_prior_weights(config, dtype), base)
+    modes = jax.tree.map(lambda a: xp.broadcast_to(a, (k, *a.shape)), base)
+    return _MixCarry(modes, _log_prior_weights(config, dtype, xp), base)
 
 
 # Beyond these the state is no ball's (a runaway filter): |position| [m], |velocity| [m/s], |spin| [rad/s].
@@ -198,22 +200,30 @@ def _capture_step(config, params, plane, w0, with_hit, carry, capture, branch=Fa
 
 
 def _raw_hit(config, params, plane, w0, a: "_Filtered", s: "_Started", with_hit, branch):
-    """Part B from the state after this capture: `(H_k, c_h, valid)` (zeros, not valid, without the hit).
-    Until the track has crossed a bounce, from the state under the wider sidespin prior of
-    `FilterConfig.sidespin_prior_scale` (`widen_sidespin_prior`): after it, the filter has seen what the
-    sidespin did at the bounce."""
+    """Part B from the state after this capture: `(H_k, c_h, valid)` (zeros, not valid, without the hit and
+    where the capture gives no prediction). Until the track has crossed a bounce, from the state under the
+    wider sidespin prior of `FilterConfig.sidespin_prior_scale` (`widen_sidespin_prior`): after it, the filter
+    has seen what the sidespin did at the bounce."""
     dtype = s.x.dtype
+    none = (jnp.zeros(4, dtype), jnp.zeros((4, 4), dtype), jnp.zeros((), bool))
     if not with_hit:
-        return jnp.zeros(4, dtype), jnp.zeros((4, 4), dtype), jnp.zeros((), bool)
-    x, cov = s.x, s.cov
-    if config.spin_mode != "fixed":  # a fixed spin is known: no prior to widen
-        # The sidespin's prior mean in the world frame: the travel frame's sidespin axis is z (a given spin: its
-        # own, as `initial_state` takes it).
-        mean_z = jnp.where(jnp.all(w0 == 0), config.spin_prior_mean[1], w0[2]).astype(dtype)
-        wide_x, wide_cov = widen_sidespin_prior(config, x, cov, mean_z)
-        x, cov = jnp.where(s.bounced, x, wide_x), jnp.where(s.bounced, cov, wide_cov)
-    hit_raw, c_h, valid = predict_hit(config, params, plane, x, cov, s.t_new, branch=branch)
-    return hit_raw, c_h, valid & s.tracking & (a.accepted | s.start)
+        return none
+
+    def predict():
+        x, cov = s.x, s.cov
+        if config.spin_mode != "fixed":  # a fixed spin is known: no prior to widen
+            # The sidespin's prior mean in the world frame: the travel frame's sidespin axis is z (a given spin:
+            # its own, as `initial_state` takes it).
+            mean_z = jnp.where(jnp.all(w0 == 0), config.spin_prior_mean[1], w0[2]).astype(dtype)
+            wide_x, wide_cov = widen_sidespin_prior(config, x, cov, mean_z)
+            x, cov = jnp.where(s.bounced, x, wide_x), jnp.where(s.bounced, cov, wide_cov)
+        return predict_hit(config, params, plane, x, cov, s.t_new, branch=branch)
+
+    # Only a capture the filter used (or started from) gives a prediction; for any other, none (zeros), and
+    # Part B is skipped where the step branches (one ball, or a block of balls none of which needs it).
+    wanted = s.tracking & (a.accepted | s.start)
+    hit_raw, c_h, valid = branch_if(branch, wanted, predict, lambda: none)
+    return jnp.where(wanted, hit_raw, 0.0), jnp.where(wanted, c_h, 0.0), valid & wanted
 
 
 def _fuse_step(config, plane, carry: _Carry, fresh, raw):
@@ -778,7 +788,6 @@ class _Flat:
 
 class _TrackerStep(NamedTuple):
     step: Callable  # compiled (model, carry, capture) vectors -> (carry, Step) vectors
-    init: Callable  # compiled model vector -> the carry vector of a new track
     model: _Flat
     carry: _Flat
     out: _Flat
@@ -806,7 +815,7 @@ def _tracker_step(params, config, plane, spin, dtype) -> _TrackerStep:
                 # NamedTuple trees; the model's (modules) is rebuilt here
                 fns, (flat_carry, flat_out) = stored
                 flat_model = _Flat(model, dtype)
-                _TRACKER_STEPS[key] = _TrackerStep(fns["step"], fns["init"], flat_model, flat_carry, flat_out)
+                _TRACKER_STEPS[key] = _TrackerStep(fns["step"], flat_model, flat_carry, flat_out)
             else:
                 _TRACKER_STEPS[key] = _compile_tracker_step(model, key, dtype)
         return _TRACKER_STEPS[key]
@@ -817,12 +826,10 @@ def _compile_tracker_step(model, key, dtype) -> _TrackerStep:
     model_vec = jax.ShapeDtypeStruct((fns.model.size,), dtype)
     carry_vec = jax.ShapeDtypeStruct((fns.carry.size,), dtype)
     cap_vec = jax.ShapeDtypeStruct((5,), dtype)
-    lowered = {
-        "step": jax.jit(fns.step).lower(model_vec, carry_vec, cap_vec),
-        "init": jax.jit(fns.init).lower(model_vec),
-    }
+    # A new track's carry is built on the host (`Tracker.__init__`): the step is the one program to compile.
+    lowered = {"step": jax.jit(fns.step).lower(model_vec, carry_vec, cap_vec)}
     compiled = _aot.compile_and_save("tracker", key, lowered, (fns.carry, fns.out))
-    return _TrackerStep(compiled["step"], compiled["init"], fns.model, fns.carry, fns.out)
+    return _TrackerStep(compiled["step"], fns.model, fns.carry, fns.out)
 
 
 class _FlatTrackerFns(NamedTuple):
@@ -844,7 +851,10 @@ def _flat_tracker_fns(model, dtype) -> _FlatTrackerFns:
     carry = _init_carry(config, 0.0, spin, dtype)
     flat_carry = _Flat(carry, dtype)
     cap = (jnp.zeros((), dtype), jnp.zeros(3, dtype), jnp.ones((), bool))
-    out_shape = jax.eval_shape(lambda c: _capture_step(config, params, plane, spin, True, c, cap)[1], carry)
+    # The model an argument, not a constant: its leaves may be NumPy (a Tracker's, packed on the host).
+    out_shape = jax.eval_shape(
+        lambda m, c: _capture_step(m[1], m[0], m[2], m[3], True, c, cap)[1], model, carry
+    )
     flat_out = _Flat(out_shape, dtype)
 
     def step(model_vec, carry_vec, cap_vec):
@@ -870,6 +880,11 @@ def _shift_clock(c: _Carry | _MixCarry, shift) -> _Carry | _MixCarry:
     return c._replace(
         t=c.t - shift, t_seen=c.t_seen - shift, buf_t=c.buf_t - shift, h_bar=h_bar, h_prev=h_prev
     )
+
+
+def _on_host(module, dtype):
+    """`module` (a `BallParams` or `FilterConfig`) with every array leaf a NumPy array of `dtype`."""
+    return jax.tree.map(lambda a: np.asarray(a, dtype), module)
 
 
 class Tracker:
@@ -910,15 +925,18 @@ class Tracker:
         plane = validate_plane(plane)
         if plane.shape != (4,):
             raise ValueError(f"plane must have shape (4,) (nx, ny, nz, d) for one ball, got {plane.shape}")
-        self.params = params.astype(self.dtype)
-        self.config = config.astype(self.dtype)
-        self.plane = jnp.asarray(plane, self.dtype)
-        self.spin = jnp.asarray(_check_spin(np.zeros(3) if spin is None else spin, None), self.dtype)
+        # The model in the tracker's dtype, and a new track's carry, built and packed on the host (NumPy):
+        # building a Tracker runs no JAX computation (in a new process, each would first compile a program).
+        self.params, self.config = _on_host(params, self.dtype), _on_host(config, self.dtype)
+        self.plane = np.asarray(plane, self.dtype)
+        self.spin = np.asarray(_check_spin(np.zeros(3) if spin is None else spin, None), self.dtype)
         self._compiled = _tracker_step(self.params, self.config, self.plane, self.spin, self.dtype)
         self._step = self._compiled.step
         self._model = jax.device_put(
             self._compiled.model.pack_host((self.params, self.config, self.plane, self.spin))
         )
+        fresh = _init_carry(self.config, 0.0, self.spin, self.dtype, xp=np)
+        self._fresh = jax.device_put(self._compiled.carry.pack_host(fresh))
         self.reset()
 
     REANCHOR_S = 10.0  # [s] the relative clock's origin moves to a capture once it lies this far from it
@@ -939,7 +957,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget the current ball; the next capture starts a new track."""
         self._t0: float | None = None
-        self._carry_vec = self._compiled.init(self._model)
+        self._carry_vec = self._fresh
 
     def _reanchor(self, t: float) -> None:
         """Move the relative clock's origin to `t`: every time the carry holds moves back by as much."""
