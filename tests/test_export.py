@@ -133,7 +133,7 @@ def exports(tmp_path_factory):
     return _Exports(tmp_path_factory.mktemp("frozen"))
 
 
-TOL = {"float64": dict(rtol=1e-9, atol=1e-9), "float32": dict(rtol=2e-3, atol=2e-3)}
+TOL = {"float64": dict(rtol=1e-9, atol=1e-9), "float32": dict(rtol=1e-4, atol=1e-4)}
 
 
 def assert_agree(frozen: dict, name: str, ref: dict, dtype) -> None:
