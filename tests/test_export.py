@@ -8,6 +8,7 @@ portable file's own compile in the loader are slow.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 import subprocess
@@ -301,3 +302,21 @@ def test_command_writes_a_float32_export_of_a_model_file(tmp_path, capsys):
     assert manifest["dtype"] == "float32" and np.load(out / "state0.npy").dtype == np.float32
     assert manifest["model"] == model_to_dict(ppjax.load_model(ROOT / "data" / "params_spindoe.json"))
     assert {a["dtype"] for a in manifest["inputs"]} == {"float32"}
+
+
+def test_example_reads_a_csv_with_or_without_a_header_and_a_set_row(tmp_path):
+    spec = importlib.util.spec_from_file_location("frozen_predictor", EXAMPLE)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    (tmp_path / "a.csv").write_text("t,x,y,z\n0.0,1,2,3\n0.005,1.1,,3.1\n")
+    (tmp_path / "b.csv").write_text("0.0;1;2;3\n0.005;1.1;2.1;3.1\n")
+    t, pos = example.read_captures(tmp_path / "a.csv", 0)
+    np.testing.assert_array_equal(t, [0.0, 0.005])
+    np.testing.assert_array_equal(pos, [[1, 2, 3], [1.1, np.nan, 3.1]])
+    t, pos = example.read_captures(tmp_path / "b.csv", 0)
+    np.testing.assert_array_equal(pos[1], [1.1, 2.1, 3.1])
+    with np.load(ROOT / "data" / "synthetic_200hz.npz") as z:
+        t_set, pos_set, mask = z["t"][3], z["pos"][3], z["mask"][3]
+    t, pos = example.read_captures(ROOT / "data" / "synthetic_200hz.npz", 3)
+    np.testing.assert_array_equal(t, t_set[mask])
+    np.testing.assert_array_equal(pos, pos_set[mask])
