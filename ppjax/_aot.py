@@ -15,6 +15,7 @@ process and fails when run ("NOT_FOUND: Function compare_convert_fusion.18 not f
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import os
 import pickle
@@ -26,7 +27,7 @@ import jaxlib
 
 from ._atomic import atomic_path
 
-__all__ = ["cache_folder", "compile_and_save", "load", "save"]
+__all__ = ["cache_folder", "compile_and_save", "load", "release_free_heap", "save"]
 
 _FORMAT = 2  # bumped when the layout of a stored file changes
 _CACHE_HIT = "/jax/compilation_cache/cache_hits"  # the `jax.monitoring` event of a persistent-cache hit
@@ -117,6 +118,7 @@ def compile_and_save(name: str, key, lowered: dict, extra) -> dict:
         jax.monitoring.unregister_event_listener(listen)
     if not hits:
         save(name, key, compiled, extra)
+    release_free_heap()
     return compiled
 
 
@@ -129,6 +131,20 @@ def load(name: str, key):
         return None
     try:
         stored, extra = pickle.loads(path.read_bytes())
-        return {k: deserialize_and_load(*v) for k, v in stored.items()}, extra
+        loaded = {k: deserialize_and_load(*v) for k, v in stored.items()}
     except Exception:  # any damage or mismatch: compile afresh (and overwrite the file)
         return None
+    release_free_heap()
+    return loaded, extra
+
+
+def release_free_heap() -> None:
+    """Hand the heap that compiling or loading a program used and freed back to the system (`malloc_trim`).
+
+    XLA builds the whole program's analyses to compile or to load it, many times the size of what it keeps;
+    glibc keeps what they freed, so without this the process would stay about as large as at that peak for
+    the rest of its life. Best effort: nothing where the C library has no `malloc_trim`."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError, TypeError):
+        pass
