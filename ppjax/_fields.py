@@ -12,6 +12,7 @@ import dataclasses
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -57,8 +58,18 @@ NONPOSITIVE = Range(hi=0.0)
 
 
 def number_field(default, rng: Range = ANY):
-    """An array leaf of a model module: converted with `jnp.asarray`, its range declared (`Range`)."""
-    return eqx.field(converter=jnp.asarray, default=default, metadata={"range": rng})
+    """An array leaf of a model module: converted as `jnp.asarray` converts (`as_leaf`), its range declared
+    (`Range`)."""
+    return eqx.field(converter=as_leaf, default=default, metadata={"range": rng})
+
+
+def as_leaf(value):
+    """`jnp.asarray(value)`, the same dtype and weak type; a host value (a Python number or sequence, a NumPy
+    array) is put on the device with `jax.device_put`, where `jnp.asarray` would compile a small program for
+    each new shape: in a new process, building a model would cost several compiles."""
+    if isinstance(value, jax.Array):  # tracers too
+        return jnp.asarray(value)
+    return jax.device_put(np.asarray(value) if isinstance(value, (list, tuple)) else value)
 
 
 def field_range(cls, name: str) -> Range | None:
