@@ -11,7 +11,7 @@ scores the fold with
 - the `--main` model (default: `BallParams`' default rebound) also with other fusion settings (`--forget`,
   `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the spin prior, fusion memory and
   hitting-point covariance scale that `calibration fit` chooses on the fitting folds (its own
-  `calibration._validate._tune`: the spin modes where they predict better, then the fusion's memory and the
+  `calibration.tune`: the spin modes where they predict better, then the fusion's memory and the
   covariance scale: "fitted fusion", what a calibrated model file holds),
 
 each fitted column with the default `FilterConfig` but for the rebound's model errors the fit measured on the
@@ -45,7 +45,6 @@ jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is
 
 import ppjax  # noqa: E402
 from ppjax import calibration  # noqa: E402
-from ppjax.calibration._validate import _tune  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)  # bin centres [s], bins of `ppjax.LEAD_WIDTH`
 AXES = ("x", "y", "z", "t")
@@ -78,7 +77,7 @@ def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
 def _fit(traj, frame, free, args, say):
     """`calibration.fit` on the fitting folds: the fitted coefficients and the filter settings that come with
     them (the starting ones with the rebound's model error measured on the bounces, `coefficients_config`),
-    the spin modes it found (or None) and the sidespin kick's choice (`_kick.KickChoice`, or None)."""
+    the spin modes it found (or None) and the sidespin kick's choice (a `calibration.Choice`, or None)."""
     tic = time.perf_counter()
     res = calibration.fit(
         traj, init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0, bounces=args.bounces
@@ -89,10 +88,11 @@ def _fit(traj, frame, free, args, say):
         + f"; rebound_vel_std {float(res.coefficients_config.rebound_vel_std):.3g}"
         + f", rebound_normal_std {float(res.coefficients_config.rebound_normal_std):.3g}"
     )
-    if res.kick is not None:
-        say("    " + res.kick.lines()[0])
+    kick = res.choices.get("kick")
+    if kick is not None:
+        say("    " + kick.lines()[0])
     modes = None if res.spin_prior is None else res.spin_prior.modes
-    return res.params, res.coefficients_config, modes, res.kick
+    return res.params, res.coefficients_config, modes, kick
 
 
 def _score(test, params, plane, chunk, length, poly: bool, config=None):
@@ -231,19 +231,19 @@ def run_set(key: str, args, say) -> dict | None:
         tag = f"fitted {LABELS[args.main]}"
         # The spin prior (the spin modes where they predict better), the fusion memory, then the hitting
         # point's covariance scale, chosen on the fitting folds as `calibration fit` chooses them.
-        quiet = lambda line: None  # noqa: E731
-        fused_cfg, choice, scale, spin_choice, sidespin = _tune(fit, cfg, train, plane, quiet, "", modes)
+        fused_cfg, choices = calibration.tune(fit, cfg, train, plane, modes=modes)
         tuned = entry[args.main]
         if modes is not None:
-            tuned["spin_modes"] = dict(modes.to_json(), choice=spin_choice.to_json())
-            say("    " + modes.lines()[0] + ": " + ("used" if spin_choice.chosen else "not used"))
-        if sidespin is not None:
-            tuned["sidespin"] = sidespin.to_json()
-            say("    " + sidespin.lines()[0])
-        tuned["fusion"] = choice.to_json()
-        say(f"    fusion chosen on the fitting folds: forget {choice.forget:g}, lag {choice.lag:g}")
-        tuned["hit_cov_scale"] = scale.to_json()
-        say("    " + scale.lines()[0])
+            tuned["spin_modes"] = dict(modes.to_json(), choice=choices["spin_modes"].to_json())
+            say("    " + modes.lines()[0] + ": " + ("used" if choices["spin_modes"].chosen else "not used"))
+        for key, name in (
+            ("sidespin", "sidespin_prior_scale"),
+            ("fusion", "fusion"),
+            ("hit_cov_scale", "hit_cov"),
+        ):
+            if name in choices:
+                tuned[key] = choices[name].to_json()
+                say("    " + choices[name].lines()[0])
         out.update(
             _columns_of(
                 _score(test, fit, plane, chunk, length, False, fused_cfg), f"{tag}, fitted fusion", False

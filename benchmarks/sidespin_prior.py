@@ -48,7 +48,8 @@ def _fold_errors(test, entry, chunk, length):
     """Per variant, `(lead, error, valid)` of every capture of the held-out fold `test`."""
     model = ppjax.model_from_dict({**entry["params"], "filter": entry["filter"]})
     params, config = model.params, model.config
-    kick = entry["kick"]["candidates"][0] if "kick" in entry else float(params.a_side)
+    first = entry["kick"]["candidates"][0] if "kick" in entry else float(params.a_side)
+    kick = first["a_side"] if isinstance(first, dict) else first  # a `calibration.Choice`'s, or older JSON
     out = []
     for _, factor, scale in VARIANTS:
         p = dataclasses.replace(params, a_side=jnp.asarray(kick * factor))

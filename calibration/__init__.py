@@ -14,30 +14,22 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-_EXPORTS = {
-    "BALL_BOUNDS": "._coeffs",
-    "DEFAULT_FREE": "._coeffs",
-    "NOISE_BOUNDS": "._coeffs",
-    "HitErrors": "._evaluate",
-    "hit_errors": "._evaluate",
-    "reference_crossings": "._evaluate",
-    "CoefficientFit": "._fit",
-    "FitResult": "._fit",
-    "fit": "._fit",
-    "PRIORS": "._priors",
-    "Validation": "._validate",
-    "calibrate": "._validate",
+_MODULES = {
+    "._coeffs": ("BALL_BOUNDS", "DEFAULT_FREE", "NOISE_BOUNDS"),
+    "._evaluate": ("HitErrors", "hit_errors", "reference_crossings"),
+    "._fit": ("CoefficientFit", "FitResult", "fit"),
+    "._priors": ("PRIORS",),
+    "._tuner": ("Choice",),
+    "._validate": ("Validation", "calibrate", "tune"),
 }
-
+_EXPORTS = {name: module for module, names in _MODULES.items() for name in names}
 __all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'ppjax.calibration' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module, __name__), name)
-    globals()[name] = value
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
     return value
 
 
@@ -45,16 +37,10 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
 
 
-if TYPE_CHECKING:
-    from ._coeffs import BALL_BOUNDS as BALL_BOUNDS
-    from ._coeffs import DEFAULT_FREE as DEFAULT_FREE
-    from ._coeffs import NOISE_BOUNDS as NOISE_BOUNDS
-    from ._evaluate import HitErrors as HitErrors
-    from ._evaluate import hit_errors as hit_errors
-    from ._evaluate import reference_crossings as reference_crossings
-    from ._fit import CoefficientFit as CoefficientFit
-    from ._fit import FitResult as FitResult
-    from ._fit import fit as fit
-    from ._priors import PRIORS as PRIORS
-    from ._validate import Validation as Validation
-    from ._validate import calibrate as calibrate
+if TYPE_CHECKING:  # the names, for type checkers and editors
+    from ._coeffs import BALL_BOUNDS, DEFAULT_FREE, NOISE_BOUNDS  # noqa: F401
+    from ._evaluate import HitErrors, hit_errors, reference_crossings  # noqa: F401
+    from ._fit import CoefficientFit, FitResult, fit  # noqa: F401
+    from ._priors import PRIORS  # noqa: F401
+    from ._tuner import Choice  # noqa: F401
+    from ._validate import Validation, calibrate, tune  # noqa: F401

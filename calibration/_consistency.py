@@ -28,13 +28,14 @@ scale, growth and shape.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax.numpy as jnp
 import numpy as np
 
 import ppjax
+
+from ._tuner import Choice
 
 MIN_CAPTURES = 30
 CHI2_3_MEDIAN = 2.365973884375338  # the median of the chi-square distribution with 3 degrees of freedom
@@ -44,50 +45,8 @@ GROWTH = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0)  # [1/s], candidate `hit_cov_growth
 SHAPES = 10.0 ** np.arange(-0.6, 0.6 + 1e-9, 0.1)  # candidate factors of each spatial axis relative to time
 
 
-@dataclasses.dataclass(frozen=True)
-class ScaleChoice:
-    """The hitting point's covariance scale chosen on the fitting trajectories (see the module docstring)."""
-
-    start: float  # the starting file's `hit_cov_scale`
-    scale: float  # the chosen one
-    n_captures: int  # scored captures
-    inside_start: float  # fraction of fused-point NEES inside the band with the starting scale (NaN: none)
-    inside: float  # ... with the chosen one
-    growth_start: float = 0.0  # the starting file's `hit_cov_growth` [1/s]
-    growth: float = 0.0  # the chosen one
-    shape_start: tuple = (1.0, 1.0, 1.0)  # the starting file's `hit_cov_shape`
-    shape: tuple = (1.0, 1.0, 1.0)  # the chosen one
-
-    def lines(self) -> list[str]:
-        if self.n_captures < MIN_CAPTURES:
-            return [
-                f"hitting-point covariance scale: {self.n_captures} scored captures (needs {MIN_CAPTURES}): "
-                f"kept at {self.start:.4g}"
-            ]
-        return [
-            f"hitting-point covariance scale on {self.n_captures} captures: {self.start:.4g} -> {self.scale:.4g}, "
-            f"growth {self.growth_start:.3g} -> {self.growth:.3g} /s, shape (vertical, horizontal, time) "
-            f"{_triple(self.shape_start)} -> {_triple(self.shape)} (fused hit NEES inside its 95% band: "
-            f"{self.inside_start:.1%} -> {self.inside:.1%})"
-        ]
-
-    def to_json(self) -> dict:
-        clean = lambda x: x if math.isfinite(x) else None  # noqa: E731
-        return {
-            "start": self.start,
-            "hit_cov_scale": self.scale,
-            "n_captures": self.n_captures,
-            "inside_start": clean(self.inside_start),
-            "inside": clean(self.inside),
-            "growth_start": self.growth_start,
-            "hit_cov_growth": self.growth,
-            "shape_start": list(self.shape_start),
-            "hit_cov_shape": list(self.shape),
-        }
-
-
-def _triple(values) -> str:
-    return "(" + ", ".join(f"{v:.3g}" for v in values) + ")"
+def _label(scale, growth, shape) -> str:
+    return f"scale {scale:.4g}, growth {growth:.3g} /s, shape ({', '.join(f'{v:.3g}' for v in shape)})"
 
 
 def best_factor(nees: np.ndarray, band: tuple[float, float]) -> tuple[float, float, float]:
@@ -110,9 +69,9 @@ def best_factor(nees: np.ndarray, band: tuple[float, float]) -> tuple[float, flo
     return float(GRID[pick]), at_one, float(inside[pick])
 
 
-def choose_hit_scale(params, config, traj, plane=None) -> tuple[ppjax.FilterConfig, ScaleChoice]:
-    """`config` with `hit_cov_scale`, `hit_cov_growth` and `hit_cov_shape` chosen on the trajectories `traj`
-    (see the module docstring), and the choice."""
+def choose_hit_scale(params, config, traj, plane=None) -> Choice:
+    """`hit_cov_scale`, `hit_cov_growth` and `hit_cov_shape` chosen on the trajectories `traj` (see the module
+    docstring), scored by the fraction of the fused point's NEES outside the band."""
     arrays = ppjax.evaluate_set(traj, params, plane=plane, config=config, baselines=(), chunk=len(traj))[
         "arrays"
     ]
@@ -127,16 +86,24 @@ def choose_hit_scale(params, config, traj, plane=None) -> tuple[ppjax.FilterConf
     factor, growth, at_start, at_best = best_factor_and_growth(nees, tau, growth0, band)
     terms = terms * np.exp((growth0 - growth) * tau)[:, None, None]
     ratio, factor, at_best = best_shape(terms, band, (factor, at_best))
-    if nees.size < MIN_CAPTURES:
-        factor, growth, ratio, at_best = 1.0, growth0, np.ones(3), at_start
-    shape = shape0 * ratio
-    choice = ScaleChoice(
-        start, start * factor, int(nees.size), at_start, at_best, growth0, growth, tuple(shape0), tuple(shape)
+    tried = [(start, growth0, shape0), (start * factor, growth, shape0 * ratio)]
+    candidates = tuple(
+        {"hit_cov_scale": s, "hit_cov_growth": g, "hit_cov_shape": jnp.asarray(r)} for s, g, r in tried
     )
-    chosen = dataclasses.replace(
-        config, hit_cov_scale=choice.scale, hit_cov_growth=growth, hit_cov_shape=jnp.asarray(shape)
+    few = nees.size < MIN_CAPTURES
+    return Choice(
+        "hit_cov",
+        "hitting-point covariance",
+        candidates,
+        tuple(_label(*c) for c in tried),
+        (1 - at_start, 1 - at_best),
+        int(not few),
+        int(not few),
+        int(nees.size),
+        "fused hit NEES outside its 95% band",
+        unit="scored captures",
+        note=f"{MIN_CAPTURES} scored captures needed" if few else "",
     )
-    return chosen, choice
 
 
 def nees_terms(err: np.ndarray, cov: np.ndarray) -> np.ndarray:

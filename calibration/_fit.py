@@ -1,50 +1,26 @@
-"""`fit`: calibrate the ball model's coefficients on recorded (or synthetic) trajectories.
+"""`fit`: calibrate the ball model's coefficients on recorded (or synthetic) trajectories (the stages:
+docs/calibration.md, *How the fit works*).
 
-Pipeline of the trajectory-fit loss (`loss="fit"`):
+The trajectory fit (`loss="fit"`): the data prepared (`_data.prepare`: valid samples first, each trajectory on
+its own clock, gaps refined); the nuisances (initial states and spins) profiled at the initial coefficients,
+first on the flight before the bounce, so that "loss before" compares coefficients, not initial-state guesses;
+Adam (optax) on everything, with a warmup and a cosine decay (its per-coordinate normalisation moves unknowns
+of very different sizes at one learning rate, and it tolerates the kinks of the robust loss and of bounces at
+the table edge); the trajectories the model cannot follow (loss per residual over `trim` times the median)
+left out; a Levenberg-Marquardt polish, the nuisances eliminated by the Schur complement (near the optimum a
+smooth least squares, where Gauss-Newton converges in a few steps); the uncertainty from the curvature there:
+the Laplace `sigma_laplace` and the per-trajectory sandwich `sigma_robust` (which holds where residuals within
+a trajectory are correlated, as on real data), the larger one reported.
 
-1. Data: valid samples first, each trajectory on its own clock, gaps refined (`_data.prepare`); initial states
-   from a quadratic fit of the first samples, spins from the known (measured or synthetic-truth) spin, else 0.
-2. Nuisances profiled at the initial coefficients (Levenberg-Marquardt per trajectory, first on the flight
-   before the bounce alone so that the simulated ball meets the table where the captured one did): "loss
-   before" is the best the initial coefficients can do, so before/after compare coefficients, not initial-state
-   guesses.
-3. Adam (optax) on everything, coefficients and nuisances, `steps` steps with a warmup + cosine schedule. Why
-   Adam: its per-coordinate normalisation makes one learning rate fit unknowns of very different sizes
-   (positions in cm, spins in hundreds of rad/s, coefficients in unconstrained units), and it tolerates the
-   kinks of the robust loss and of bounces that appear or vanish at the table edge. The warmup keeps its
-   first, badly normalised steps small; the cosine decay lets it settle instead of jittering around the
-   optimum.
-4. Trajectories the model cannot fit at all (per-sample loss over `trim` times the median: a bounce at the
-   table edge that the simulation misses, a ball hitting the net or the edge) are left out, named in the
-   report.
-5. Polish by Levenberg-Marquardt (Gauss-Newton on the IRLS-weighted residuals, the nuisances eliminated by the
-   Schur complement): near the optimum the problem is a smooth least squares, where Gauss-Newton converges in
-   a few steps to a precision that first-order methods reach only after thousands.
-6. Uncertainty from the curvature at the optimum with the nuisances profiled out (the Schur complement of the
-   Gauss-Newton information): the Laplace value `sigma_laplace` (independent noise, scale estimated from the
-   residuals) and the per-trajectory sandwich `sigma_robust` (a linearised bootstrap over trajectories: it
-   holds when residuals within a trajectory are correlated, i.e. when the model is imperfect, as on real
-   data). The reported sigma is the larger one.
+`loss="hit"`: the tracker's fused hitting point at chosen leads before each reference crossing
+(`_losses.HitLoss`), Levenberg-Marquardt with a forward-mode Jacobian (reverse mode through the tracker is far
+slower to compile: benchmarks/results/hit_loss.md). `loss="nll"`: the EKF's innovation likelihood, Adam then
+damped Newton. All are MAP fits under the sourced priors (`_priors.PRIORS`).
 
-With `loss="hit"` the loss is the error of the tracker's fused hitting point at chosen leads before each
-trajectory's reference crossing (`_losses.HitLoss`: the set's truth, else the crossing interpolated from the
-captures), through `ppjax.track_prepared` with the model file's filter settings; Levenberg-Marquardt on the
-coefficients (and any free noise level) with the Jacobian by forward mode, one tangent per coefficient (reverse
-mode through the whole tracker is far slower to compile: benchmarks/results/hit_loss.md), the same two
-uncertainties.
-
-With `loss="nll"` the loss is the EKF's innovation negative log-likelihood (no nuisances; the filter's noise
-levels can be free too), Adam then damped Newton (Hessian by central differences of the gradient), the same two
-uncertainties.
-
-Both are MAP fits: every free coefficient's sourced prior (`_priors.PRIORS`) is part of the loss in Adam and in
-the polish, so a coefficient the data cannot see stays at its prior. With `bounces="auto"` the trajectory fit
-starts from the contact height measured where the flights before and after each bounce meet
-(`contact_offset`), and after it the rebound's velocity coefficients are refitted to the set's bounces, each
-measured on its own (`_bounces`); its model error along and normal to the table becomes the filter's
-`rebound_vel_std` and `rebound_normal_std`. Last, the filter's other noise levels of the model file
-(`filter_config`) are fitted under the tracker's own EKF likelihood (`_noise`). `_validate.calibrate` wraps
-`fit` with the held-out check of `calibration fit`.
+With `bounces="auto"` the contact height is measured first and the rebound refitted to the bounces after it
+(`_bounces`), its model error becoming the filter's rebound noise; the filter's other noise levels are then
+fitted (`_noise`) and the sidespin kick chosen by the hitting error (`_sidespin`). `_validate.calibrate` wraps
+`fit` with the held-out check and the settings chosen on the fitting trajectories.
 """
 
 from __future__ import annotations
@@ -54,6 +30,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
@@ -66,6 +43,8 @@ from . import _solve
 from ._bounces import (
     MIN_BOUNCES,
     VELOCITY_NAMES,
+    ContactFit,
+    ReboundFit,
     bounce_windows,
     collect_bounces,
     fit_rebound,
@@ -84,11 +63,14 @@ from ._coeffs import (
 )
 from ._data import before_first_low, initial_states, known_spin, prepare, split
 from ._evaluate import HitErrors, hit_errors, planes_for, reference_crossings
-from ._kick import KICK, choose_kick
-from ._losses import EKFLikelihood, HitLoss, TrajectoryFit
+from ._losses import ROBUST, EKFLikelihood, HitLoss, TrajectoryFit
 from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
-from ._spin_prior import measure_spin_prior, spin_prior_note
+from ._sidespin import KICK, choose_kick
+from ._spin_prior import SpinPrior, measure_spin_prior, spin_prior_note
+
+if TYPE_CHECKING:
+    from ._validate import Validation
 
 LOSSES = ("fit", "nll", "hit")
 BOUNCES = ("auto", "off")
@@ -140,34 +122,32 @@ class FitResult:
     elapsed_s: float
     states0: np.ndarray | None = None  # (N_train, 6) fitted initial states (fit loss)
     spins0: np.ndarray | None = None  # (N_train, 3) fitted initial spins
-    hit_before: HitErrors | None = None  # held-out hitting-point errors, initial coefficients
-    hit_after: HitErrors | None = None  # ... fitted coefficients
-    evaluations: dict = dataclasses.field(default_factory=dict)  # label -> (before, after), first = hit_*
+    evaluations: dict = dataclasses.field(default_factory=dict)  # label -> held-out (before, after) HitErrors
     notes: list = dataclasses.field(default_factory=list)
-    # The tracker's settings: the starting ones and those written with the fit (noise levels fitted).
+    # The tracker's settings: the starting ones and those written with the fit.
     filter_config0: ppjax.FilterConfig | None = None
     filter_config: ppjax.FilterConfig | None = None
-    noise: dict = dataclasses.field(default_factory=dict)  # level -> (start, fitted); see `_noise.fit_noise`
-    validation: object = None  # a `_validate.Validation` where the fit was checked on held-out trajectories
-    fusion: object = None  # a `_fusion.FusionChoice` where the fusion's memory was chosen on the fitting set
-    hit_scale: object = None  # a `_consistency.ScaleChoice`, chosen with the fusion
-    rebound_fit: object = None  # a `_bounces.ReboundFit` where the rebound was fitted to the set's bounces
-    contact_fit: object = None  # a `_bounces.ContactFit` where the contact height was measured on them
-    kick: object = None  # a `_kick.KickChoice` where the sidespin kick was chosen by the hitting error
-    spin_prior: object = None  # a `_spin_prior.SpinPrior` where the set's typical spin was measured
-    # The fusion memory and covariance scale chosen for the fitted coefficients with the starting filter
-    # settings (`FilterConfig` field -> value; see `coefficients_config`), and the choices themselves.
-    coefficients_tuning: dict = dataclasses.field(default_factory=dict)
-    coefficients_choices: tuple = ()  # (FusionChoice, ScaleChoice) where chosen
-    # Where the fitted spins form modes (`SpinPrior.modes`): the `_spin_prior.SpinPriorChoice` of the fitted
-    # file and of the fitted coefficients with the starting filter settings.
-    spin_choice: object = None
-    sidespin: object = None  # a `_sidespin.SidespinChoice`, where the sidespin prior's scale was chosen
-    coefficients_spin_choice: object = None
+    validation: Validation | None = None  # where the fit was checked on held-out trajectories
+    rebound_fit: ReboundFit | None = None  # where the rebound was fitted to the set's bounces
+    contact_fit: ContactFit | None = None  # where the contact height was measured on them
+    spin_prior: SpinPrior | None = None  # where the set's typical spin was measured
+    # The settings chosen on the fitting data (`_tuner.Choice`, by name) for the fitted file, and those chosen
+    # for the fitted coefficients with the starting filter settings (see `coefficients_config`).
+    choices: dict = dataclasses.field(default_factory=dict)
+    coefficients_choices: dict = dataclasses.field(default_factory=dict)
 
     @property
     def free(self) -> tuple[str, ...]:
         return tuple(self.coefficients)
+
+    @property
+    def hit_before(self) -> HitErrors | None:
+        """The first held-out evaluation's errors with the initial coefficients (`after`: the fitted ones)."""
+        return next(iter(self.evaluations.values()))[0] if self.evaluations else None
+
+    @property
+    def hit_after(self) -> HitErrors | None:
+        return next(iter(self.evaluations.values()))[1] if self.evaluations else None
 
     def measured_filter(self) -> dict:
         """The filter settings the coefficients' fit itself measured (`FilterConfig` field -> value): the
@@ -183,14 +163,12 @@ class FitResult:
     @property
     def coefficients_config(self) -> ppjax.FilterConfig | None:
         """The starting filter settings with what the coefficients' fit itself measured (`measured_filter`)
-        and, where chosen for them, their own spin prior, fusion memory and covariance scale
-        (`coefficients_tuning`). The file the held-out check calls "the fitted coefficients with the starting
-        filter settings" holds these."""
+        and the settings chosen for them (`coefficients_choices`). The file the held-out check calls "the
+        fitted coefficients with the starting filter settings" holds these."""
         if self.filter_config0 is None:
             return None
-        return dataclasses.replace(
-            self.filter_config0, **{**self.measured_filter(), **self.coefficients_tuning}
-        )
+        chosen = {k: v for c in self.coefficients_choices.values() for k, v in c.fields.items()}
+        return dataclasses.replace(self.filter_config0, **{**self.measured_filter(), **chosen})
 
     def save(self, path: str | os.PathLike, *, force: bool = False) -> str:
         """Write the model file: `BallParams` and the filter settings (`ppjax.load_params`, `ppjax.load_config`).
@@ -380,65 +358,39 @@ def _eval_configs(eval_spin, eval_config, known):
 
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
-    """The settings of a fit: `fit`'s keyword arguments, in one immutable object.
+    """The settings of a fit: `fit`'s keyword arguments, in one immutable object (the command line's options:
+    docs/calibration.md).
 
-    - `init`: the starting `BallParams` (or a JSON path); it also carries the frame: table height and extent.
-    - `free`: names to fit (tuple or "k_d,k_m,..."); default `k_d, k_m, a1, a2, b1, b2, e_z` (with
-      `init.rebound="friction"`: `k_d, k_m, e_z, mu`; `"speed"`: the same as eq. 5's, its `e_zv, a_angle,
-      a_side` refitted with the rest of the rebound to the measured bounces); where no spin is known and the
-      spins are fitted freely, the default leaves out the spin-only coefficients (`k_m, b1, b2`: they keep
-      the starting file's values, as the report's notes say). The noise levels `meas_std,
-      accel_std, rebound_vel_std, rebound_spin_std, spin_std` may be free with `loss="nll"` or `"hit"`.
-    - `loss`: `"fit"` (trajectory fit, robust), `"nll"` (EKF innovation likelihood) or `"hit"` (the error of
-      the fused hitting point at `leads` [s] before each reference crossing, through the tracker with the
-      model file's filter settings; Gauss-Newton only, `polish` iterations, `robust`/`delta` in units of 1
-      cm).
-    - `steps`, `lr`: Adam steps and peak learning rate (unconstrained units; 0.02 = about 2% per step).
-    - `polish`: Levenberg-Marquardt (fit) or Newton (nll) iterations after Adam; `profile`: nuisance-only
-      iterations before Adam (fit).
-    - `robust`, `delta`: `"huber"`, `"cauchy"` or `"l2"`, and the threshold in units of `meas_std` [m], the
-      camera noise the residuals are scaled by.
-    - `spin_mode`: `"prior"` (fit each spin, Gaussian prior of std `spin_std` [rad/s] at the known spin),
-      `"fixed"` (hold it at the known spin), `"free"` (fit it, no prior). Default: `"prior"` where a spin is
-      known, else `"free"`. `spin_source`: `"auto"` (the set's measured spin, else a synthetic set's truth),
-      `"measured"`, `"truth"`, `"none"`.
-    - `config`: the filter settings of `loss="nll"` (default `FilterConfig(gate=inf)`, spin `"fixed"` at the
-      known spin where there is one, else `"rls"`). The gate is off by default: gated captures make the
-      likelihood piecewise.
-    - `holdout`, `seed`: the fraction of trajectories held out (never fitted) and the seed of the split; the
-      held-out hitting-point error is scored with the initial and the fitted coefficients on `plane` (default
-      the set's own, else a plane per trajectory by the rule of `ppjax evaluate`). `eval_spin`: the tracker's
-      spin there: `"fixed"` at the known spin, `"default"` (`eval_config`, default `FilterConfig()`, spin
-      estimated), `"both"`, or `"auto"` (fixed where a spin is known, else default).
-    - `trim`: leave out trajectories whose loss per residual exceeds `trim` times the median (0: keep all).
-    - `rel_tol`: a coefficient with sigma / |value| above it is flagged as poorly determined.
-    - `max_interval`: longest integration step of the trajectory fit [s] (longer gaps are split).
-    - `prior_weight`: the weight of the coefficients' priors (`_priors.PRIORS`; the fit is MAP): a number (0:
-      no prior, maximum likelihood), or `"auto"`: for the trajectory fit, first (Adam) the residual variance
-      factor at the initial coefficients (at least 1), then (the polish) that factor at the fitted ones times
-      the median inflation of the per-trajectory sandwich variance over the Laplace one (see
-      `_effective_prior_weight`: the data term then counts at the information the data carry); 1 for the EKF
-      likelihood.
-    - `filter_config`: the tracker's settings the model file starts from (default: the `"filter"` object of
-      `init` where it is a path, else `FilterConfig()`); `noise`: its noise levels fitted to the fitted
-      trajectories after the coefficients (MAP under the EKF likelihood with the tracker's own settings, see
-      `_noise`); default `meas_std, accel_std, rebound_vel_std`; `None` or `()` fits none. Where the rebound
-      was fitted to the bounces (`bounces`), `rebound_vel_std` and `rebound_normal_std` are its measured
-      model errors instead. The result's `filter_config` is what `save` writes.
-    - `bounces`: `"auto"` (default): with the trajectory fit (`loss="fit"`; the EKF and hitting-point losses
-      already see the rebound through the tracker), the contact height is measured first
-      (`_bounces.measure_contact`: `contact_offset`, unless it is free), and after it the rebound model's
-      velocity coefficients (`_bounces.VELOCITY_NAMES`: eq. 5's a1-a4 and e_z, free or not) are refitted to
-      the fitted set's bounces, each measured on its own (the filter's impact velocity, spin and covariance
-      before it, a flight fit after it; MAP with the priors), where there are at least `_bounces.MIN_BOUNCES`
-      usable ones; `"off"`: the loss's fit alone. The spin at the impact is the filter's estimate, not a known spin: the coefficients
-      are the best prediction from what a tracker that estimates the spin knows. For a tracker that is given
-      the spin, `"off"` keeps the loss's (physical) fit.
-    - `kick`: `"auto"` (default): where the speed rebound's sidespin kick was fitted to the bounces, it is then
-      chosen by the hitting error of the fitting trajectories' predictions (`_kick`: the bounce fit's kick
-      times 1 to 4, kept unless another predicts better with bootstrap support); `"off"`: the bounce fit's.
-    - `min_width`: pad the fitted arrays to at least this many samples per trajectory, so that fits of
-      different subsets of one set (cross-validation folds) share one compilation.
+    - `init`: the starting `BallParams` (or a model file's path); it also carries the frame (the table).
+    - `free`: names to fit (tuple or "k_d,k_m,..."); default `_coeffs.DEFAULT_FREE` for `init`'s rebound model,
+      without the spin-only coefficients (`k_m, b1, b2`) where no spin is known and the spins are fitted
+      freely. The noise levels may be free with `loss="nll"` or `"hit"`.
+    - `loss`: `"fit"` (trajectory fit, robust), `"nll"` (EKF innovation likelihood) or `"hit"` (the fused
+      hitting point's error at `leads` [s] before each reference crossing, through the tracker with the model
+      file's filter settings; Gauss-Newton only, `robust`/`delta` in units of 1 cm).
+    - `steps`, `lr`: Adam steps and peak learning rate (unconstrained units; 0.02 = about 2% per step);
+      `polish`: Levenberg-Marquardt (fit, hit) or Newton (nll) iterations after it; `profile`: nuisance-only
+      iterations before it (fit).
+    - `robust`, `delta`: `"huber"`, `"cauchy"` or `"l2"`, and its threshold in units of `meas_std` [m].
+    - `spin_mode`: `"prior"` (each spin fitted under a Gaussian prior of std `spin_std` [rad/s] at the known
+      spin), `"fixed"` (held at it) or `"free"`; default `"prior"` where a spin is known, else `"free"`.
+      `spin_source`: `"auto"` (measured, else a synthetic set's truth), `"measured"`, `"truth"`, `"none"`.
+    - `config`: the EKF likelihood's filter settings (default `FilterConfig(gate=inf)`: gated captures make the
+      likelihood piecewise; spin `"fixed"` at the known spin, else `"rls"`).
+    - `holdout`, `seed`: the fraction of trajectories held out and the split's seed; their hitting-point error
+      is scored on `plane` (default the set's own, else the plane rule) with the tracker's spin `eval_spin`:
+      `"fixed"` at the known spin, `"default"` (estimated, `eval_config`), `"both"` or `"auto"`.
+    - `trim`: leave out trajectories with a loss per residual over `trim` times the median (0: keep all);
+      `rel_tol`: sigma / |value| above it flags a coefficient as poorly determined; `max_interval`: the
+      trajectory fit's longest integration step [s]; `min_width`: pad the arrays to at least this many
+      samples (folds of one set share one compilation).
+    - `prior_weight`: the weight of the priors (0: maximum likelihood), or `"auto"` (the residual variance
+      factor, times the per-trajectory sandwich's inflation at the polish: `_prior_weight_of`).
+    - `filter_config`: the tracker's starting settings (default the `"filter"` section of `init`'s file);
+      `noise`: its levels fitted after the coefficients (`_noise`; `None` or `()`: none).
+    - `bounces`: `"auto"`: with the trajectory fit, the contact height and the rebound measured on the bounces
+      (`_bounces`); `"off"`: the loss's fit alone. `kick`: `"auto"`: the speed rebound's sidespin kick chosen
+      by the hitting error (`_sidespin`); `"off"`: the bounce fit's.
     """
 
     init: ppjax.BallParams | str | os.PathLike | None = None
@@ -473,14 +425,9 @@ class FitOptions:
 
     def checked(self) -> FitOptions:
         """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""
-        if self.loss not in LOSSES:
-            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
-        if self.bounces not in BOUNCES:
-            raise ValueError(f"bounces must be one of {BOUNCES}, got {self.bounces!r}")
-        if self.kick not in KICK:
-            raise ValueError(f"kick must be one of {KICK}, got {self.kick!r}")
-        if self.robust not in ("huber", "cauchy", "l2"):
-            raise ValueError(f"robust must be 'huber', 'cauchy' or 'l2', got {self.robust!r}")
+        for name, allowed in (("loss", LOSSES), ("bounces", BOUNCES), ("kick", KICK), ("robust", ROBUST)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         w = self.prior_weight
         if not (w == "auto" or (isinstance(w, (int, float)) and w >= 0)):
             raise ValueError(f"prior_weight must be 'auto' or a number >= 0, got {w!r}")
@@ -554,6 +501,10 @@ class _Problem:
     def scales(self) -> jax.Array:
         return jnp.asarray([c.scale for c in self.coefs], jnp.float64)
 
+    def loss_args(self) -> dict:
+        """What every loss takes: the starting model, the free coefficients' transforms and their priors."""
+        return dict(base=self.base, scales=self.scales, specs=self.specs, **self.prior)
+
     def elapsed(self) -> float:
         return time.perf_counter() - self.t_start
 
@@ -599,13 +550,7 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
     if bounce_stages:
         _fit_rebound_to_bounces(result, p, o, opt.used, say)
     _fit_filter_noise(result, p, o, opt.used, say)
-    # Only the speed rebound has a kick (eq. 5's and the friction model's bounce fits have none to read).
-    if (
-        bounce_stages
-        and o.kick == "auto"
-        and result.rebound_fit is not None
-        and result.params.rebound == "speed"
-    ):
+    if bounce_stages and o.kick == "auto" and result.rebound_fit is not None:
         _choose_kick(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
     say(f"fit done in {result.elapsed_s:.1f} s")
@@ -760,17 +705,8 @@ def _trajectory_start(p: _Problem, o: FitOptions, progress) -> tuple[_Trajectory
     flight before the bounce, see `_data.before_first_low`); with `prior_weight="auto"` the prior's weight
     from the residuals there. **Returns:** the state and the per-trajectory loss there ("loss before")."""
     fd = p.fd
-    prob = TrajectoryFit(
-        base=p.base,
-        scales=p.scales,
-        specs=p.specs,
-        robust=o.robust,
-        delta=o.delta,
-        meas_std=o.meas_std,
-        spin_mode=p.spin_mode,
-        spin_std=o.spin_std,
-        **p.prior,
-    )
+    robust = {k: getattr(o, k) for k in ("robust", "delta", "meas_std", "spin_std")}
+    prob = TrajectoryFit(spin_mode=p.spin_mode, **robust, **p.loss_args())
     s0 = np.zeros((len(fd), 9))
     s0[:, :6] = initial_states(fd)
     s0[:, 6:] = fd.spin
@@ -845,7 +781,7 @@ def _trajectory_optimum(st: _TrajectoryState, p: _Problem, o: FitOptions, per_be
 
 def _fit_likelihood(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
     fd = p.fd
-    prob = EKFLikelihood(base=p.base, config=p.base_config, scales=p.scales, specs=p.specs, **p.prior)
+    prob = EKFLikelihood(config=p.base_config, **p.loss_args())
     spin = np.where(fd.spin_known[:, None], fd.spin, 0.0)
     batch = tuple(jnp.asarray(x) for x in (fd.t, fd.pos, fd.mask, spin))
     n_obs = fd.n_obs
@@ -915,15 +851,7 @@ def _fit_hits(p: _Problem, o: FitOptions, say, progress) -> _Optimum:
     if n_scored == 0:
         raise ValueError(f"loss='hit': no capture at the leads {o.leads} s before a crossing of the plane")
     say(f"hit loss: {n_scored} predictions at leads {', '.join(f'{x:g}' for x in o.leads)} s")
-    prob = HitLoss(
-        base=p.base,
-        config=config,
-        scales=p.scales,
-        specs=p.specs,
-        robust=o.robust,
-        delta=o.delta,
-        **p.prior,
-    )
+    prob = HitLoss(config=config, robust=o.robust, delta=o.delta, **p.loss_args())
     n_obs = 3 * n_scored
 
     def polish(prob, u):
@@ -1052,23 +980,10 @@ def _assemble(p: _Problem, o: FitOptions, opt: _Optimum, coefficients: dict, cor
 
 
 # The options the result's `settings` repeats (in this order, with the resolved free, spin_mode and weight).
-SETTINGS = (
-    "free",
-    "loss",
-    "steps",
-    "lr",
-    "polish",
-    "robust",
-    "delta",
-    "meas_std",
-    "spin_mode",
-    "spin_std",
-    "holdout",
-    "seed",
-    "trim",
-    "prior_weight",
-    "bounces",
+SETTINGS = tuple(
+    "free loss steps lr polish robust delta meas_std spin_mode spin_std holdout seed trim".split()
 )
+SETTINGS += ("prior_weight", "bounces")
 
 
 def _measure_contact(p: _Problem, say):
@@ -1157,24 +1072,24 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used:
 
 def _choose_kick(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
     """The speed rebound's sidespin kick chosen by the hitting error of the trajectories the fit used, tracked
-    with the fitted file's filter settings (`_kick`)."""
+    with the fitted file's filter settings (`_sidespin.choose_kick`)."""
     rows = np.flatnonzero(used)
     plane = None if o.plane is None else np.asarray(o.plane, np.float64)
     if plane is not None and plane.ndim == 2:
         plane = plane[p.train[rows]]
-    sigma = result.rebound_fit.sigma["a_side"]
-    result.params, result.kick = choose_kick(
-        result.params, result.filter_config, p.fit_set.select(rows), plane, sigma=sigma
-    )
-    if result.kick is None:
+    sigma = result.rebound_fit.sigma.get("a_side", 0.0)  # only the speed rebound has a kick
+    kick = choose_kick(result.params, result.filter_config, p.fit_set.select(rows), plane, sigma=sigma)
+    if kick is None:
         return
-    for line in result.kick.lines():
+    result.choices["kick"] = kick
+    result.params, _ = kick.apply(result.params, result.filter_config)
+    for line in kick.lines():
         say(line)
-    if result.kick.chosen:
+    if kick.chosen:
         bounce = result.coefficients["a_side"]
         note = f"chosen by the hitting error (bounces: {bounce.after:.3g})"
         result.coefficients["a_side"] = dataclasses.replace(
-            bounce, after=result.kick.value, flag="; ".join(x for x in (bounce.flag, note) if x)
+            bounce, after=float(kick.fields["a_side"]), flag="; ".join(x for x in (bounce.flag, note) if x)
         )
 
 
@@ -1192,7 +1107,10 @@ def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.nd
     if search:
         # The trajectories left out by `trim` are masked rather than dropped: one shape, one compile.
         fit_set_used = dataclasses.replace(p.fit_set, mask=p.fit_set.mask & used[:, None])
-        fitted_filter, result.noise = fit_noise(result.params, fitted_filter, fit_set_used, search, say=say)
+        noise = result.choices["noise"] = fit_noise(
+            result.params, fitted_filter, fit_set_used, search, say=say
+        )
+        _, fitted_filter = noise.apply(result.params, fitted_filter.astype(jnp.float64))
     result.filter_config0, result.filter_config = p.filter_config, fitted_filter
 
 
@@ -1206,7 +1124,7 @@ def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> 
         plane_arr = np.asarray(o.plane, np.float64)
         plane_held = plane_arr[held] if plane_arr.ndim == 2 else plane_arr
     spin_held, _ = known_spin(held_set, o.spin_source)
-    changed = set(result.noise) - {"nll_before", "nll_after"}
+    changed = set(result.choices["noise"].fields) if "noise" in result.choices else set()
     changed |= {n for n in p.free if n in NOISE_BOUNDS}
     changed |= set(result.measured_filter())
     for label, ec, spin_ec in _eval_configs(o.eval_spin, o.eval_config, spin_held):
@@ -1215,4 +1133,3 @@ def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> 
         before = hit_errors(p.params0, held_set, plane_held, config=ec, spin=spin_ec)
         after = hit_errors(result.params, held_set, plane_held, config=ec_fit, spin=spin_ec)
         result.evaluations[label] = (before, after)
-    result.hit_before, result.hit_after = next(iter(result.evaluations.values()))

@@ -175,9 +175,9 @@ class TrajectoryFit(_Prior):
         return jax.vmap(one)(nu, *batch)
 
 
-class EKFLikelihood(_Prior):
-    """The EKF negative log-likelihood loss: frozen coefficients and noise levels, free ones' scales, the
-    prior."""
+class _Tracked(_Prior):
+    """A loss through the filter: the frozen coefficients and filter settings, the free ones' scales, the
+    prior; `total_loss` the sum of `per_traj_loss` and the prior."""
 
     base: ppjax.BallParams = None
     config: ppjax.FilterConfig = None
@@ -185,17 +185,21 @@ class EKFLikelihood(_Prior):
     def apply(self, u):
         return apply_values(self.base, self.config, values_from_u(self.specs, self.scales, u))
 
+    def total_loss(self, u, batch):
+        return jnp.sum(self.per_traj_loss(u, batch)) + self.prior_loss(u)
+
+
+class EKFLikelihood(_Tracked):
+    """The EKF negative log-likelihood loss."""
+
     def per_traj_loss(self, u, batch):
         """`-loglik` per trajectory; `batch` = (t, pos, mask, spin)."""
         t, pos, mask, spin = batch
         params, config = self.apply(u)
         return -ppjax.ekf(params, t, pos, mask, config=config, spin=spin).loglik
 
-    def total_loss(self, u, batch):
-        return jnp.sum(self.per_traj_loss(u, batch)) + self.prior_loss(u)
 
-
-class HitLoss(_Prior):
+class HitLoss(_Tracked):
     """The hitting-point loss: the fused prediction `H_bar` of the tracker (`ppjax.track_prepared`, the
     model's coefficients and filter settings) at chosen leads before each trajectory's reference crossing,
     against that crossing:
@@ -208,14 +212,9 @@ class HitLoss(_Prior):
     crossing, (N, L) where a lead has a capture.
     """
 
-    base: ppjax.BallParams = None
-    config: ppjax.FilterConfig = None
     hit_std: float = eqx.field(static=True, default=0.01)  # [m]: the residuals' unit
     robust: str = eqx.field(static=True, default="huber")
     delta: float = eqx.field(static=True, default=3.0)
-
-    def apply(self, u):
-        return apply_values(self.base, self.config, values_from_u(self.specs, self.scales, u))
 
     def residuals(self, u, batch):
         """`(z (N, 3 L), valid (N, L))`: the error at each lead in units of `hit_std`, 0 where not scored."""
@@ -231,9 +230,6 @@ class HitLoss(_Prior):
     def per_traj_loss(self, u, batch):
         z, _ = self.residuals(u, batch)
         return jnp.sum(rho(z, self.robust, self.delta), axis=-1)
-
-    def total_loss(self, u, batch):
-        return jnp.sum(self.per_traj_loss(u, batch)) + self.prior_loss(u)
 
     def blocks(self, u, batch):
         """Per-trajectory Gauss-Newton blocks, the Jacobian by forward mode (one tangent per coefficient: far

@@ -21,6 +21,7 @@ import numpy as np
 import ppjax
 
 from ._priors import PRIORS
+from ._tuner import Choice
 
 # The levels `calibration fit` estimates by default (the others keep the starting file's values).
 NOISE_FITTED = ("meas_std", "accel_std", "rebound_vel_std")
@@ -42,12 +43,10 @@ def fit_noise(
     *,
     prior_weight: float = 1.0,
     say=None,
-) -> tuple[ppjax.FilterConfig, dict]:
-    """The noise levels `names` of `config` at the MAP of the EKF likelihood on `traj` (see the module).
-
-    **Returns:** `(config, info)`: the config with the fitted levels, and per level `(start, fitted)`, plus
-    `"nll_before"`, `"nll_after"` (the negative log-posterior per capture coordinate).
-    """
+) -> Choice:
+    """The noise levels `names` of `config` at the MAP of the EKF likelihood on `traj` (see the module): a
+    `Choice` of the starting and the fitted levels, scored by the negative log-posterior per capture
+    coordinate."""
     say = say or (lambda line: None)
     t = jnp.asarray(traj.t, jnp.float64)
     pos = jnp.asarray(traj.pos, jnp.float64)
@@ -64,6 +63,7 @@ def fit_noise(
             value += 0.5 * prior_weight * ((float(getattr(cfg, n)) - p.mean) / p.std) ** 2
         return value if math.isfinite(value) else math.inf
 
+    levels = lambda c: ", ".join(f"{n} {float(c[n]):.4g}" for n in names)  # noqa: E731
     start = {n: float(getattr(config, n)) for n in names}
     best = objective(config)
     before = best
@@ -76,11 +76,16 @@ def fit_noise(
                 value = objective(trial)
                 if value < best:
                     best, config = value, trial
-        say(
-            f"filter noise, round {r + 1}/{ROUNDS}: "
-            + ", ".join(f"{n} {float(getattr(config, n)):.4g}" for n in names)
-            + f"  -log posterior {best / n_obs:.6g}"
-        )
-    info = {n: (start[n], float(getattr(config, n))) for n in names}
-    info["nll_before"], info["nll_after"] = before / n_obs, best / n_obs
-    return config, info
+        fitted = {n: getattr(config, n) for n in names}
+        say(f"filter noise, round {r + 1}/{ROUNDS}: {levels(fitted)}  -log posterior {best / n_obs:.6g}")
+    return Choice(
+        "noise",
+        "filter noise levels (EKF likelihood, MAP)",
+        (start, fitted),
+        (levels(start), levels(fitted)),
+        (before / n_obs, best / n_obs),
+        1,
+        1,
+        len(traj),
+        "-log posterior per capture coordinate",
+    )

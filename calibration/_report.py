@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -90,36 +91,16 @@ def format_report(res) -> str:
         res.loss, "per capture coordinate (-loglik)"
     )
     lines.append(f"loss {unit}: before {res.loss_before:.6g} -> after {res.loss_after:.6g}")
-    if res.noise:
-        levels = ", ".join(
-            f"{n} {_num(a)} -> {_num(b)}"
-            for n, (a, b) in ((k, v) for k, v in res.noise.items() if isinstance(v, tuple))
-        )
-        lines.append(
-            f"filter noise levels (EKF likelihood, MAP): {levels}; -log posterior per coordinate "
-            f"{res.noise['nll_before']:.6g} -> {res.noise['nll_after']:.6g}"
-        )
-    if getattr(res, "contact_fit", None) is not None:
-        lines.extend(res.contact_fit.lines())
-    if getattr(res, "spin_prior", None) is not None:
-        lines.extend(res.spin_prior.lines())
-    if getattr(res, "rebound_fit", None) is not None:
-        lines.extend(res.rebound_fit.lines())
-    if getattr(res, "kick", None) is not None:
-        lines.extend(res.kick.lines())
+    for measured in (res.contact_fit, res.spin_prior, res.rebound_fit):
+        lines.extend(measured.lines() if measured is not None else [])
+    for choice in res.choices.values():
+        lines.extend(choice.lines())
+    if res.coefficients_choices:
+        lines.append("chosen for the fitted coefficients with the starting filter settings:")
+    for choice in res.coefficients_choices.values():
+        lines.extend("  " + line for line in choice.lines())
     for label, (before, after) in res.evaluations.items():
         lines.extend(_holdout_lines(label, before, after))
-    if getattr(res, "spin_choice", None) is not None:
-        lines.extend(res.spin_choice.lines())
-    if getattr(res, "sidespin", None) is not None:
-        lines.extend(res.sidespin.lines())
-    if getattr(res, "fusion", None) is not None:
-        lines.extend(res.fusion.lines())
-    if getattr(res, "hit_scale", None) is not None:
-        lines.extend(res.hit_scale.lines())
-    spin_c = getattr(res, "coefficients_spin_choice", None)
-    for choice in ((spin_c,) if spin_c is not None else ()) + tuple(getattr(res, "coefficients_choices", ())):
-        lines.extend(["the fitted coefficients with the starting filter settings:"] + choice.lines())
     if res.validation is not None:
         lines.extend(res.validation.lines())
     for note in res.notes:
@@ -128,62 +109,30 @@ def format_report(res) -> str:
 
 
 def to_json(res) -> dict:
-    """The report's numbers as a JSON-ready dict."""
-
-    def clean(x):
-        return x if math.isfinite(x) else None
-
-    out = {
-        "loss": res.loss,
-        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in res.settings.items()},
-        "coefficients": {
-            c.name: {
-                "before": c.before,
-                "after": c.after,
-                "sigma": clean(c.sigma),
-                "sigma_laplace": clean(c.sigma_laplace),
-                "sigma_robust": clean(c.sigma_robust),
-                "flag": c.flag,
-                "prior_mean": clean(c.prior_mean),
-                "prior_std": clean(c.prior_std),
-            }
-            for c in res.coefficients.values()
-        },
-        "loss_before": res.loss_before,
-        "loss_after": res.loss_after,
-        "n_bounced": res.n_bounced,
-        "excluded": [str(n) for n in res.excluded],
-        "spin_source": res.spin_source,
-        "elapsed_s": res.elapsed_s,
-        "notes": list(res.notes),
+    """The report's numbers as a JSON-ready dict (`ppjax.json_ready`: non-finite numbers as None)."""
+    scalars = (
+        "loss",
+        "settings",
+        "loss_before",
+        "loss_after",
+        "n_bounced",
+        "spin_source",
+        "elapsed_s",
+        "notes",
+    )
+    out = {k: getattr(res, k) for k in scalars}
+    out["coefficients"] = {
+        c.name: {k: v for k, v in dataclasses.asdict(c).items() if k != "name"}
+        for c in res.coefficients.values()
     }
+    out["excluded"] = [str(n) for n in res.excluded]
     if res.filter_config is not None:
         out["filter"] = ppjax.config_to_dict(res.filter_config)
-    if res.noise:
-        out["noise"] = {k: v for k, v in res.noise.items()}
-    if getattr(res, "contact_fit", None) is not None:
-        out["contact_fit"] = res.contact_fit.to_json()
-    if getattr(res, "spin_prior", None) is not None:
-        out["spin_prior"] = res.spin_prior.to_json()
-    if getattr(res, "rebound_fit", None) is not None:
-        out["rebound_fit"] = res.rebound_fit.to_json()
-    if getattr(res, "kick", None) is not None:
-        out["kick"] = res.kick.to_json()
-    if getattr(res, "spin_choice", None) is not None:
-        out["spin_modes_choice"] = res.spin_choice.to_json()
-    if getattr(res, "sidespin", None) is not None:
-        out["sidespin_prior_scale"] = res.sidespin.to_json()
-    if getattr(res, "fusion", None) is not None:
-        out["fusion"] = res.fusion.to_json()
-    if getattr(res, "hit_scale", None) is not None:
-        out["hit_cov_scale"] = res.hit_scale.to_json()
-    if getattr(res, "coefficients_choices", ()):
-        fusion, scale = res.coefficients_choices
-        out["coefficients_tuning"] = {"fusion": fusion.to_json(), "hit_cov_scale": scale.to_json()}
-        if getattr(res, "coefficients_spin_choice", None) is not None:
-            out["coefficients_tuning"]["spin_modes_choice"] = res.coefficients_spin_choice.to_json()
-    if res.validation is not None:
-        out["validation"] = res.validation.to_json()
+    for key in ("contact_fit", "spin_prior", "rebound_fit", "validation"):
+        if getattr(res, key) is not None:
+            out[key] = getattr(res, key).to_json()
+    out["choices"] = {name: c.to_json() for name, c in res.choices.items()}
+    out["coefficients_choices"] = {name: c.to_json() for name, c in res.coefficients_choices.items()}
     if res.evaluations:
         out["holdout"] = {}
         for label, (before, after) in res.evaluations.items():
@@ -193,4 +142,4 @@ def to_json(res) -> dict:
                 "initial": {"pre_bounce": before.summary(okp), "final": before.summary(ok)},
                 "fitted": {"pre_bounce": after.summary(okp), "final": after.summary(ok)},
             }
-    return out
+    return ppjax.json_ready(out)

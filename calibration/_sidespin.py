@@ -1,111 +1,59 @@
-"""The sidespin prior that Part B predicts under (`FilterConfig.sidespin_prior_scale`), chosen by the hitting
-error it gives.
+"""The sidespin's two settings chosen by the hitting error they give: the speed rebound's kick
+(`BallParams.a_side`) and the sidespin prior that Part B predicts under (`FilterConfig.sidespin_prior_scale`).
 
 Sidespin shows in a flight only through a small sideways curve, so before the bounce the filter's estimate of
-it stays near its prior mean; a player's sidespins spread far more widely than the prior that keeps the filter
-steady (`spin_prior_std`), and what the sidespin does at the bounce (the speed rebound's kick) and after it is
-then underestimated: on the recorded player shots predictions 0.3 s ahead land nearer with a wider prior
-(benchmarks/results/sidespin_prior.md). How much wider is a property of the data, so the
-calibration chooses it like the fusion memory (`_fusion`): each candidate scale of `SCALES` (the first, 1:
-the filter's own posterior) tracks the fitting trajectories once, and per lead bin (0.05 to 0.4 s) the median
-error of the per-capture prediction `H_k` (the fusion's memory is chosen after it) is divided by the first
-candidate's on the same captures; the score is `_fusion.fusion_score` of these ratios (a gain at one lead does
-not buy a loss at another). A candidate can win only where `CONFIDENCE` of the bootstrap draws of the fitting
-trajectories (`_fusion.RESAMPLES`, paired across the candidates) score it below the filter's own posterior; of those
-that do, the lowest score wins, and where none does the scale stays 1 (`_fusion.supported_choice`). A fixed
-spin (`spin_mode="fixed"`) has no prior to widen.
+it stays near its prior mean, and a prediction made a tenth of a second or more before the bounce rests on it.
+
+- The kick: the bounce fit (`_bounces`) measures it against the filter's sidespin at the last capture before
+  each bounce, but what moves a far prediction across the plane is the kick times an earlier estimate; on the
+  recorded player shots the bounce fit's kick is smaller than the one whose predictions made before the bounce
+  land nearest (benchmarks/results/real_data.md, *The sidespin kick varied by hand*). The candidates are the
+  bounce fit's kick times `FACTORS`, with its sign; a kick the bounces do not show (within `SIGNIFICANCE`
+  standard errors of 0) is not scaled up.
+- The prior's scale: a player's sidespins spread far more widely than the prior that keeps the filter steady
+  (`spin_prior_std`), and what the sidespin does at the bounce and after it is then underestimated; on the
+  recorded player shots predictions 0.3 s ahead land nearer with a wider prior
+  (benchmarks/results/sidespin_prior.md). The candidates are the starting scale times `SCALES` (the first, 1:
+  the filter's own posterior); a fixed spin (`spin_mode="fixed"`) has no prior to widen.
+
+Each is a `_tuner.Tuner` scored by the per-capture prediction `H_k` against the start's (the fusion's memory is
+chosen after them).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
-
 import jax.numpy as jnp
 
-from ._evaluate import capture_errors
-from ._fusion import CONFIDENCE, _centres, candidate_ratios, candidate_support, fusion_score, supported_choice
+from ._tuner import Choice, Tuner
 
-# The candidate widenings of the sidespin prior's variance (the first: none).
-SCALES = (1.0, 3.0, 10.0, 30.0)
+FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0)  # the candidate kicks, times the bounce fit's (the first: its own)
+SIGNIFICANCE = 2.0  # the bounce fit's kick over its standard error, below which it is not scaled
+KICK = ("auto", "off")  # `fit(kick=...)`: choose the kick by the hitting error, or keep the bounce fit's
+SCALES = (1.0, 3.0, 10.0, 30.0)  # the candidate widenings of the sidespin prior's variance (the first: none)
 SIDESPIN = ("auto", "off")  # `calibrate(sidespin=...)`: choose the scale by the hitting error, or keep it
 
 
-@dataclasses.dataclass(frozen=True)
-class SidespinChoice:
-    """The scales tried (`candidates`, 1 first), each one's per-lead ratios to the first's and score, the
-    lowest score's `best`, the index `chosen`, the number of fitting trajectories and each candidate's
-    bootstrap `supports` (NaN where not computed)."""
-
-    candidates: tuple
-    leads: tuple
-    ratios: tuple
-    scores: tuple
-    best: int
-    chosen: int
-    n_trajectories: int
-    supports: tuple
-
-    @property
-    def support(self) -> float:
-        """The fraction of bootstrap draws in which `best` beats the filter's own posterior (NaN where that
-        scores lowest)."""
-        return self.supports[self.best]
-
-    @property
-    def value(self) -> float:
-        return self.candidates[self.chosen]
-
-    def lines(self) -> list[str]:
-        tried = ", ".join(f"{c:g}: {s:+.3f}" for c, s in zip(self.candidates, self.scores))
-        if self.chosen:
-            verdict = f"chosen {self.value:g} (beats 1 in {self.supports[self.chosen]:.0%} of draws)"
-            if self.best != self.chosen:
-                verdict += (
-                    f"; {self.candidates[self.best]:g} scores lower but beats 1 in only {self.support:.0%} "
-                    f"(needs {CONFIDENCE:.0%})"
-                )
-        elif self.best:
-            verdict = (
-                f"1 kept: no scale beats it in {CONFIDENCE:.0%} of draws ({self.candidates[self.best]:g} scores "
-                f"lowest and beats it in {self.support:.0%})"
-            )
-        else:
-            verdict = "1 kept (it scores lowest)"
-        return [
-            f"sidespin prior scale by the hitting error on {self.n_trajectories} fitting trajectories (score, "
-            f"lower is better): {tried}; {verdict}"
-        ]
-
-    def to_json(self) -> dict:
-        clean = lambda x: x if math.isfinite(x) else None  # noqa: E731
-        return {
-            "candidates": list(self.candidates),
-            "leads": list(self.leads),
-            "ratios": [[clean(r) for r in row] for row in self.ratios],
-            "scores": [clean(s) for s in self.scores],
-            "best": self.best,
-            "support": clean(self.support),
-            "supports": [clean(x) for x in self.supports],
-            "sidespin_prior_scale": self.value,
-            "n_trajectories": self.n_trajectories,
-        }
+def choose_kick(params, config, traj, plane=None, sigma: float = 0.0, factors=FACTORS) -> Choice | None:
+    """The kick that predicts best on the fitting trajectories `traj` (see the module docstring), tracked with
+    `config`; None where the model has no kick (`rebound != "speed"`) or the bounce fit's, `params.a_side` with
+    its standard error `sigma` [m], is within `SIGNIFICANCE` sigma of 0 (or is 0)."""
+    start = float(params.a_side)
+    if params.rebound != "speed" or start == 0.0 or abs(start) < SIGNIFICANCE * sigma:
+        return None
+    kicks = [start * f for f in factors]
+    candidates = tuple({"a_side": jnp.asarray(c, jnp.float64)} for c in kicks)
+    labels = tuple(f"{1e3 * c:.3g} mm" for c in kicks)
+    return Tuner("kick", "sidespin kick a_side", candidates, labels).choose(params, config, traj, plane)
 
 
-def choose_sidespin_scale(params, config, traj, plane=None, scales=SCALES):
-    """`(config, SidespinChoice)`: `config` with the `sidespin_prior_scale` that predicts best on the fitting
-    trajectories `traj` (see the module docstring); `(config, None)` for a fixed spin. The candidates are
-    `config`'s own scale times `scales`."""
+def choose_sidespin_scale(params, config, traj, plane=None, scales=SCALES) -> Choice | None:
+    """The `sidespin_prior_scale` that predicts best on the fitting trajectories `traj` (see the module
+    docstring), of `config`'s own scale times `scales`; None for a fixed spin."""
     if config.spin_mode == "fixed":
-        return config, None
+        return None
     start = float(config.sidespin_prior_scale)
-    candidates = tuple(start * s for s in scales)
-    tried = [dataclasses.replace(config, sidespin_prior_scale=jnp.asarray(c)) for c in candidates]
-    runs = [capture_errors(params, c, traj, plane, methods=("unfiltered",)) for c in tried]
-    lead = runs[0][0]
-    errors = [e for _, e in runs]
-    ratios = tuple(candidate_ratios(lead, e, errors[0]) for e in errors)
-    scores = tuple(fusion_score(r) if i else 0.0 for i, r in enumerate(ratios))
-    best, chosen, supports = supported_choice(scores, lambda i: candidate_support(lead, errors, i))
-    choice = SidespinChoice(candidates, _centres(), ratios, scores, best, chosen, lead.shape[0], supports)
-    return tried[chosen], choice
+    values = [start * s for s in scales]
+    candidates = tuple({"sidespin_prior_scale": jnp.asarray(c)} for c in values)
+    labels = tuple(f"{c:g}" for c in values)
+    tuner = Tuner("sidespin_prior_scale", "sidespin prior scale", candidates, labels)
+    return tuner.choose(params, config, traj, plane)

@@ -452,27 +452,22 @@ def _nll_per_traj(prob, u, batch):
     return prob.per_traj_loss(u, batch)
 
 
-def _nll_hessian(prob, u, batch, h=FD_STEP):
-    k = u.shape[0]
+def _central_differences(f, u, h=FD_STEP):
+    """(..., k): the derivative of `f(u)` (an array) along each of the k coordinates of `u`."""
     cols = []
-    for j in range(k):
+    for j in range(u.shape[0]):
         e = jnp.zeros_like(u).at[j].set(h)
-        gp = np.asarray(_nll_value_and_grad(prob, u + e, batch)[1])
-        gm = np.asarray(_nll_value_and_grad(prob, u - e, batch)[1])
-        cols.append((gp - gm) / (2 * h))
-    hess = np.stack(cols, axis=1)
+        cols.append((np.asarray(f(u + e)) - np.asarray(f(u - e))) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def _nll_hessian(prob, u, batch):
+    hess = _central_differences(lambda v: _nll_value_and_grad(prob, v, batch)[1], u)
     return 0.5 * (hess + hess.T)
 
 
-def _nll_scores(prob, u, batch, h=FD_STEP):
-    k = u.shape[0]
-    cols = []
-    for j in range(k):
-        e = jnp.zeros_like(u).at[j].set(h)
-        lp = np.asarray(_nll_per_traj(prob, u + e, batch))
-        lm = np.asarray(_nll_per_traj(prob, u - e, batch))
-        cols.append((lp - lm) / (2 * h))
-    return np.stack(cols, axis=1)
+def _nll_scores(prob, u, batch):
+    return _central_differences(lambda v: _nll_per_traj(prob, v, batch), u)
 
 
 def newton(prob, u, batch, iters: int, *, progress=None, n_obs=1, tol=1e-10, label="newton"):

@@ -207,61 +207,13 @@ def spin_prior_note(n: int) -> str:
     )
 
 
-@dataclasses.dataclass(frozen=True)
-class SpinPriorChoice:
-    """The single spin prior mean against the spin modes on the fitting trajectories (`choose_spin_prior`)."""
+def choose_spin_prior(params, config, traj, plane=None, *, modes: SpinModes):
+    """The spin `modes` against `config`'s own (single) spin prior on the fitting trajectories `traj`: a
+    `_tuner.Tuner` scored by the unfiltered hitting point's error against the single prior's; the modes are
+    used where they score below it in at least `_tuner.CONFIDENCE` of bootstrap draws of the trajectories."""
+    from ._tuner import Tuner
 
-    lead_times: tuple  # bin centres [s]
-    ratios: tuple  # per bin: median unfiltered error with the modes / with the single mean (NaN: no capture)
-    score: float  # `_fusion.fusion_score` of the ratios: below 0, the modes predict better
-    support: float  # fraction of bootstrap draws of the trajectories in which the modes score below 0
-    chosen: bool  # the modes are used
-    n_trajectories: int
-
-    def lines(self) -> list[str]:
-        cells = "  ".join("  nan" if not math.isfinite(r) else f"{r:5.3f}" for r in self.ratios)
-        leads = "  ".join(f"{c:5.2f}" for c in self.lead_times)
-        verdict = "the spin modes are used" if self.chosen else "the single spin prior mean stays"
-        return [
-            f"spin modes against the single mean on the {self.n_trajectories} fitting trajectories: median "
-            "unfiltered hitting-point error, modes / single",
-            f"  lead [s] {leads}",
-            f"           {cells}   score {self.score:+.4f}, better in {self.support:.0%} of resamples: {verdict}",
-        ]
-
-    def to_json(self) -> dict:
-        clean = lambda x: x if math.isfinite(x) else None  # noqa: E731
-        return {
-            "lead_times": list(self.lead_times),
-            "ratios": [clean(r) for r in self.ratios],
-            "score": clean(self.score),
-            "support": clean(self.support),
-            "chosen": self.chosen,
-            "n_trajectories": self.n_trajectories,
-        }
-
-
-def choose_spin_prior(params, config, modes: SpinModes, traj, plane=None):
-    """`config` with the spin `modes` where they predict better on the fitting trajectories `traj` than
-    `config`'s own (single) spin prior, else `config`; and the `SpinPriorChoice`.
-
-    Each prior tracks `traj` once; per lead bin (0.05 to 0.4 s) the median error of the unfiltered hitting point
-    with the modes is divided by that with the single mean, on the captures both predict, and scored as the
-    fusion's candidates are (`_fusion.fusion_score`: a loss at one lead counts `LOSS_WEIGHT` times). The modes
-    are used where they score below 0 in at least `_fusion.CONFIDENCE` of bootstrap draws of the trajectories.
-    """
-    from ._evaluate import capture_errors
-    from ._fusion import CONFIDENCE, _centres, _ratios, _support, fusion_score
-
-    mixed = dataclasses.replace(config, **modes.filter_fields())
-    lead, single = capture_errors(params, config, traj, plane, methods=("unfiltered",))
-    _, multi = capture_errors(params, mixed, traj, plane, methods=("unfiltered",))
-    both = np.isfinite(single) & np.isfinite(multi)
-    lead = np.where(both, lead, np.nan)
-    pairs = [(lead, single, single), (lead, multi, single)]
-    ratios = _ratios(*pairs[1])
-    score = fusion_score(ratios)
-    support = _support(pairs, 1) if math.isfinite(score) else 0.0
-    chosen = bool(score < 0 and support >= CONFIDENCE)
-    choice = SpinPriorChoice(_centres(), ratios, score, support, chosen, len(traj))
-    return (mixed if chosen else config), choice
+    own = {k: getattr(config, k) for k in ("spin_prior_mean", "spin_prior_weight", "spin_prior_std")}
+    labels = ("one mean", f"{len(modes.means)} modes")
+    tuner = Tuner("spin_modes", "spin modes", (own, modes.filter_fields()), labels)
+    return tuner.choose(params, config, traj, plane)

@@ -23,8 +23,10 @@ rest, that fit is the file).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
+import equinox as eqx
 import numpy as np
 
 import ppjax
@@ -109,21 +111,7 @@ class Validation:
         ]
 
     def to_json(self) -> dict:
-        clean = lambda xs: [x if math.isfinite(x) else None for x in xs]  # noqa: E731
-        return {
-            "mode": self.mode,
-            "n_held": self.n_held,
-            "lead_times": list(self.lead_times),
-            "n_captures": list(self.n_captures),
-            "initial": clean(self.initial),
-            "fitted": clean(self.fitted),
-            "score_initial": clean([self.score_initial])[0],
-            "score_fitted": clean([self.score_fitted])[0],
-            "coefficients": clean(self.coefficients),
-            "score_coefficients": clean([self.score_coefficients])[0],
-            "worse": self.worse,
-            "choice": self.choice,
-        }
+        return ppjax.json_ready({**dataclasses.asdict(self), "worse": self.worse, "choice": self.choice})
 
 
 def summarise(mode, lead, err_initial, err_fitted, n_held, err_coefficients=None) -> Validation:
@@ -184,75 +172,49 @@ def _fit_width(traj, kw) -> int:
 
 SPIN_MIXTURE = ("auto", "off")  # `calibrate(spin_mixture=...)`: try the spin modes where found, or not
 
-# The fields the spin prior's choice, the sidespin prior scale's, the fusion's and the covariance scale's
-# (growth's, shape's) set.
-_TUNED = (
-    "spin_prior_mean",
-    "spin_prior_weight",
-    "spin_prior_std",
-    "sidespin_prior_scale",
-    "fusion_forget",
-    "fusion_lag",
-    "hit_cov_scale",
-    "hit_cov_growth",
-    "hit_cov_shape",
-)
 
-
-def _tune(params, config, traj, plane, say, what: str, modes=None, widen: bool = True):
+def tune(
+    params, config, traj, plane=None, *, modes=None, widen: bool = True, say=None, what: str = "the model"
+):
     """`config` with its spin prior (the spin `modes` where they predict better, `_spin_prior`), the sidespin
     prior's scale (`_sidespin`, where `widen`), its fusion memory (`_fusion`), then its hitting point's
-    covariance scale (`_consistency`), chosen on the fitting trajectories `traj`; and the four choices (the
-    spin prior's None without modes, the sidespin's None where not chosen)."""
+    covariance (`_consistency`), each chosen on the fitting trajectories `traj` (`plane` as for `ppjax
+    evaluate`) after the ones before it; and the choices (`Choice`) by name. `say` gets the report's lines."""
     from ._consistency import choose_hit_scale
     from ._fusion import choose_fusion
     from ._spin_prior import choose_spin_prior
 
+    steps = [functools.partial(choose_spin_prior, modes=modes)] if modes is not None else []
+    steps += [choose_sidespin_scale] if widen else []
+    say = say or (lambda line: None)
     say(f"spin prior, sidespin prior scale, fusion memory and covariance scale for {what}:")
-    spin = None
-    if modes is not None:
-        config, spin = choose_spin_prior(params, config, modes, traj, plane)
-        for line in spin.lines():
-            say(line)
-    sidespin = None
-    if widen:
-        config, sidespin = choose_sidespin_scale(params, config, traj, plane)
-        for line in sidespin.lines() if sidespin is not None else ():
-            say(line)
-    config, fusion = choose_fusion(params, config, traj, plane)
-    for line in fusion.lines():
-        say(line)
-    config, scale = choose_hit_scale(params, config, traj, plane)
-    for line in scale.lines():
-        say(line)
-    return config, fusion, scale, spin, sidespin
+    choices = {}
+    for step in steps + [choose_fusion, choose_hit_scale]:
+        choice = step(params, config, traj, plane)
+        if choice is not None:
+            choices[choice.name] = choice
+            params, config = choice.apply(params, config)
+            for line in choice.lines():
+                say(line)
+    return config, choices
 
 
-def _with_fusion(res, traj, plane, fusion: str, say, spin_mixture: str = "auto", sidespin: str = "auto"):
-    """`res` with the spin prior, the sidespin prior's scale, the fusion memory and the covariance scale chosen
-    on its fitting trajectories `traj` (`_tune`), unless `fusion` is `"keep"`: for the fitted file and, on
-    their own, for the fitted coefficients with the starting filter settings (`FitResult.coefficients_config`),
-    so the held-out check scores each as it would be written. `spin_mixture="off"`: the spin modes are not
-    tried (one mean); `sidespin="off"`: the sidespin prior's scale is kept."""
+def _tune_result(res, traj, plane, fusion: str, say, spin_mixture: str = "auto", sidespin: str = "auto"):
+    """`res` with the settings of `tune` chosen on its fitting trajectories `traj`, unless `fusion` is
+    `"keep"`: for the fitted file and, on their own, for the fitted coefficients with the starting filter
+    settings (`FitResult.coefficients_config`; where those are the fitted file's, its choices), so the
+    held-out check scores each as it would be written. `spin_mixture="off"`: the spin modes are not tried
+    (one mean); `sidespin="off"`: the sidespin prior's scale is kept."""
     if fusion == "keep" or res.filter_config is None:
         return res
     modes = None if res.spin_prior is None or spin_mixture == "off" else res.spin_prior.modes
-    widen = sidespin == "auto"
-    res.filter_config, res.fusion, res.hit_scale, res.spin_choice, res.sidespin = _tune(
-        res.params, res.filter_config, traj, plane, say, "the fitted file", modes, widen
-    )
-    config, fusion_c, scale_c, res.coefficients_spin_choice, _ = _tune(
-        res.params,
-        res.coefficients_config,
-        traj,
-        plane,
-        say,
-        "the fitted coefficients, starting filter",
-        modes,
-        widen,
-    )
-    res.coefficients_tuning = {n: getattr(config, n) for n in _TUNED}
-    res.coefficients_choices = (fusion_c, scale_c)
+    start = res.coefficients_config
+    same = eqx.tree_equal(start, res.filter_config) is True  # then the same choices: tuned once
+    kw = dict(modes=modes, widen=sidespin == "auto", say=say)
+    res.filter_config, fitted = tune(res.params, res.filter_config, traj, plane, what="the fitted file", **kw)
+    res.choices.update(fitted)
+    what = "the fitted coefficients, starting filter"
+    res.coefficients_choices = fitted if same else tune(res.params, start, traj, plane, what=what, **kw)[1]
     return res
 
 
@@ -301,26 +263,32 @@ def calibrate(
     plane = fit_kwargs.get("plane")
     if validate == "auto":
         validate = "kfold" if n < KFOLD_BELOW else "holdout"
+
+    def tuned(res, rows=None):  # chosen on the fitting trajectories `rows` (None: all)
+        fitting, fitting_plane = (
+            (traj, plane) if rows is None else (traj.select(rows), _held_plane(plane, rows))
+        )
+        return _tune_result(res, fitting, fitting_plane, fusion, say, spin_mixture, sidespin)
+
+    def scored(res, rows, width=0):  # the held-out errors of the starting, fitted and coefficients' files
+        held, p = traj.select(rows), _held_plane(plane, rows)
+        files = ((res.init_params, res.filter_config0), (res.params, res.filter_config))
+        files += ((res.params, res.coefficients_config),)
+        runs = [capture_errors(*f, held, p, min_length=width) for f in files]
+        return [_pad(a, width, np.nan) for a in (runs[0][0], *(e for _, e in runs))]
+
     if validate == "none":
         res = fit(traj, **fit_kwargs)
-        return _with_fusion(
-            res, traj.select(res.train), _held_plane(plane, res.train), fusion, say, spin_mixture, sidespin
-        )
+        return tuned(res, res.train)
     if validate == "holdout":
         kw = dict(fit_kwargs)
         kw.setdefault("holdout", 0.2)
         if kw["holdout"] <= 0:
             raise ValueError("validate='holdout' needs holdout > 0 (or validate='kfold' / 'none')")
         res = fit(traj, **kw)
-        res = _with_fusion(
-            res, traj.select(res.train), _held_plane(plane, res.train), fusion, say, spin_mixture, sidespin
-        )
-        held = traj.select(res.holdout)
-        say(f"held-out check on {len(held)} trajectories: the starting and the fitted model files")
-        lead, e0 = capture_errors(res.init_params, res.filter_config0, held, _held_plane(plane, res.holdout))
-        _, e1 = capture_errors(res.params, res.filter_config, held, _held_plane(plane, res.holdout))
-        _, e2 = capture_errors(res.params, res.coefficients_config, held, _held_plane(plane, res.holdout))
-        res.validation = summarise("holdout", lead, e0, e1, len(held), e2)
+        res = tuned(res, res.train)
+        say(f"held-out check on {res.holdout.size} trajectories: the starting and the fitted model files")
+        res.validation = summarise("holdout", *scored(res, res.holdout), res.holdout.size)
         return res
     folds = int(folds)
     if not 2 <= folds <= n:
@@ -329,40 +297,14 @@ def calibrate(
     kw.setdefault("min_width", _fit_width(traj, kw))
     quiet = {k: v for k, v in kw.items() if k != "progress"}
     perm = np.random.default_rng(fit_kwargs.get("seed", 0)).permutation(n)
-    groups = [np.sort(g) for g in np.array_split(perm, folds)]
-    width = traj.t.shape[1]
-    leads, errs0, errs1, errs2 = [], [], [], []
-    for k, held_rows in enumerate(groups):
+    pooled = []
+    for k, held_rows in enumerate(np.sort(g) for g in np.array_split(perm, folds)):
         train_rows = np.setdiff1d(np.arange(n), held_rows)
         say(f"fold {k + 1}/{folds}: fitting {train_rows.size} trajectories, scoring {held_rows.size}")
-        res_k = fit(traj.select(train_rows), holdout=0.0, **quiet)
-        res_k = _with_fusion(
-            res_k,
-            traj.select(train_rows),
-            _held_plane(plane, train_rows),
-            fusion,
-            say,
-            spin_mixture,
-            sidespin,
-        )
-        held = traj.select(held_rows)
-        p = _held_plane(plane, held_rows)
-        lead, e0 = capture_errors(res_k.init_params, res_k.filter_config0, held, p, min_length=width)
-        _, e1 = capture_errors(res_k.params, res_k.filter_config, held, p, min_length=width)
-        _, e2 = capture_errors(res_k.params, res_k.coefficients_config, held, p, min_length=width)
-        leads.append(_pad(lead, width, np.nan))
-        errs0.append(_pad(e0, width, np.nan))
-        errs1.append(_pad(e1, width, np.nan))
-        errs2.append(_pad(e2, width, np.nan))
+        res_k = tuned(fit(traj.select(train_rows), holdout=0.0, **quiet), train_rows)
+        pooled.append(scored(res_k, held_rows, traj.t.shape[1]))
     say(f"fitting all {n} trajectories")
-    res = fit(traj, holdout=0.0, **kw)
-    res = _with_fusion(res, traj, plane, fusion, say, spin_mixture, sidespin)
-    res.validation = summarise(
-        f"{folds}-fold",
-        np.concatenate(leads),
-        np.concatenate(errs0),
-        np.concatenate(errs1),
-        n,
-        np.concatenate(errs2),
-    )
+    res = tuned(fit(traj, holdout=0.0, **kw))
+    lead, e0, e1, e2 = (np.concatenate(a) for a in zip(*pooled))
+    res.validation = summarise(f"{folds}-fold", lead, e0, e1, n, e2)
     return res

@@ -235,7 +235,7 @@ def test_every_rebound_model_is_refitted_to_the_bounces(rebound, truth):
     data = simulate(40, params=ppjax.BallParams(rebound=rebound, **truth), seed=11, noise_m=0.002)
     start = ppjax.BallParams(rebound=rebound)
     res = calibration.fit(data, init=start, free="k_d", steps=15, polish=3, holdout=0.0, seed=0)
-    assert res.params.rebound == rebound and res.kick is None
+    assert res.params.rebound == rebound and "kick" not in res.choices
     assert res.rebound_fit is not None
     assert set(res.rebound_fit.values) == set(_bounces.VELOCITY_NAMES[rebound])
     # The contact height measured on the bounces: the simulation's rigid contact.

@@ -241,9 +241,10 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     # The sidespin kick: the simulation has none, the bounces show none (within 2 sigma of 0), so the hitting
     # error does not scale it up (no kick choice in the report).
     kick, kick_sigma = rep["rebound_fit"]["values"]["a_side"], rep["rebound_fit"]["sigma"]["a_side"]
-    assert abs(kick) < 2 * kick_sigma and "kick" not in rep, (kick, kick_sigma)
+    assert abs(kick) < 2 * kick_sigma and "kick" not in rep["choices"], (kick, kick_sigma)
     # The sidespin prior's scale, chosen by the hitting error on the fitting trajectories, is in the report.
-    assert rep["sidespin_prior_scale"]["candidates"][0] == 1.0, rep["sidespin_prior_scale"]
+    sidespin = rep["choices"]["sidespin_prior_scale"]
+    assert sidespin["candidates"][0]["sidespin_prior_scale"] == 1.0, sidespin
     # The contact height, measured on the bounces first: the simulation's rigid contact, to a millimetre.
     assert rep["contact_fit"]["n_bounces"] >= 30 and abs(rep["contact_fit"]["offset"]) < 1e-3
     assert float(fitted.contact_offset) == pytest.approx(rep["contact_fit"]["offset"])
@@ -337,15 +338,31 @@ def test_x64_is_restored_after_fit_api():
 
 
 def test_the_written_file_keeps_every_setting_the_tuning_chooses():
-    """The file written with the starting filter settings takes each tuned field (`_validate._TUNED`): every
-    array leaf of the spin prior (the sidespin's scale too), the fusion and the reported covariance, the ones
-    `_tune` may change."""
+    """The file written with the starting filter settings (`FitResult.coefficients_config`) takes every field
+    its choices set: each array leaf of the spin prior (the sidespin's scale too), the fusion and the reported
+    covariance, over what the fit measured (here the spin prior mean)."""
     from ppjax._config import CONFIG_NAMES, _is_leaf
-    from ppjax.calibration._validate import _TUNED
+    from ppjax.calibration._spin_prior import SpinPrior
+    from ppjax.calibration._tuner import Choice
 
     prefixes = ("spin_prior_", "sidespin_prior_", "fusion_", "hit_cov_")
-    tuned = {n for n in CONFIG_NAMES if _is_leaf(n) and n.startswith(prefixes)}
-    assert tuned == set(_TUNED)
+    tuned = [n for n in CONFIG_NAMES if _is_leaf(n) and n.startswith(prefixes)]
+    start = ppjax.FilterConfig()
+    values = {n: np.asarray(getattr(start, n)) * 0.5 + 1.0 for n in tuned}
+    choices = {
+        n: Choice(n, n, ({}, {n: jnp.asarray(v)}), ("start", "other"), (0.0, -1.0), 1, 1, 1, "")
+        for n, v in values.items()
+    }
+    empty = np.zeros(0)
+    res = calibration.FitResult(
+        ppjax.BallParams(), ppjax.BallParams(), None, "fit", {}, 0.0, 0.0, np.zeros((0, 0)), [], *[empty] * 4,
+        0, "none", {}, 0.0, filter_config0=start,
+    )  # fmt: skip
+    res.spin_prior = SpinPrior((9.0, 9.0, 0.0), (0.0, 0.0), (0.0, 0.0), 10)
+    res.coefficients_choices = choices
+    written = res.coefficients_config
+    for n, v in values.items():
+        np.testing.assert_array_equal(np.asarray(getattr(written, n)), v, err_msg=n)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -435,21 +452,23 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     assert not v.worse and v.choice in ("fitted", "coefficients")
     # The noise levels: the camera's and the flight's from the EKF likelihood, the rebound's from the bounces
     # where there are enough of them.
-    assert set(res.noise) >= {"meas_std", "accel_std"}
+    noise = res.choices["noise"].fields
+    assert set(noise) >= {"meas_std", "accel_std"}
     if res.rebound_fit is not None:
         assert float(res.filter_config.rebound_vel_std) == pytest.approx(res.rebound_fit.filter_std)
         assert float(res.filter_config.rebound_normal_std) == pytest.approx(res.rebound_fit.filter_normal_std)
     else:
-        assert "rebound_vel_std" in res.noise
+        assert "rebound_vel_std" in noise
     assert abs(float(res.filter_config.meas_std) - 0.002) < 0.0005  # the camera noise, from the likelihood
     # The fusion's memory was chosen on the fitting trajectories and is the one written.
-    assert res.fusion is not None and res.fusion.n_trajectories == 15
-    assert float(res.filter_config.fusion_lag) == res.fusion.lag
+    fusion = res.choices["fusion"]
+    assert fusion.n == 15 and float(res.filter_config.fusion_lag) == fusion.fields["fusion_lag"]
     # ... and, on their own, those of the fitted coefficients with the starting filter settings.
-    fusion_c, scale_c = res.coefficients_choices
+    fusion_c, scale_c = (res.coefficients_choices[k].fields for k in ("fusion", "hit_cov"))
     coeffs = res.coefficients_config
-    assert float(coeffs.fusion_lag) == fusion_c.lag and float(coeffs.fusion_forget) == fusion_c.forget
-    assert float(coeffs.hit_cov_scale) == pytest.approx(scale_c.scale)
+    assert float(coeffs.fusion_lag) == fusion_c["fusion_lag"]
+    assert float(coeffs.fusion_forget) == fusion_c["fusion_forget"]
+    assert float(coeffs.hit_cov_scale) == pytest.approx(scale_c["hit_cov_scale"])
     assert float(coeffs.meas_std) == float(res.filter_config0.meas_std)  # the starting noise levels
     path = tmp_path / "fitted.json"
     assert res.save(path, force=True) == "fitted"
@@ -695,17 +714,19 @@ def test_spin_modes_are_chosen_where_the_shots_have_two_settings():
     params, plane = ppjax.BallParams(), np.array([1.0, 0.0, 0.0, 0.2])
     modes = SpinModes(((350.0, 0.0, 0.0), (-350.0, 0.0, 0.0)), (0.5, 0.5), 50.0, ())
     two = _spin_setting_shots([350.0, -350.0] * 20, seed=0)
-    config, choice = choose_spin_prior(params, ppjax.FilterConfig(), modes, two, plane)
-    assert choice.chosen and choice.support >= 0.9 and choice.n_trajectories == 40
+    choice = choose_spin_prior(params, ppjax.FilterConfig(), two, plane, modes=modes)
+    _, config = choice.apply(params, ppjax.FilterConfig())
+    assert choice.chosen and choice.support >= 0.9 and choice.n == 40
     # 0.2-0.3 s ahead the single mean (no spin) errs by the settings' curvature; 0.4 s ahead is the shots'
     # first few captures, which do not tell the settings apart yet.
-    mid = [r for c, r in zip(choice.lead_times, choice.ratios) if 0.2 - 1e-9 <= c <= 0.3 + 1e-9]
+    mid = [r for c, r in zip(choice.lead_times, choice.ratios[1]) if 0.2 - 1e-9 <= c <= 0.3 + 1e-9]
     assert len(mid) == 3 and max(mid) < 0.7
     np.testing.assert_allclose(np.asarray(config.spin_prior_mean), np.array(modes.means))
     assert float(config.spin_prior_std) == 50.0
     one = _spin_setting_shots([350.0] * 40, seed=1)
     own = ppjax.FilterConfig(spin_prior_mean=(350.0, 0.0, 0.0), spin_prior_std=50.0)
-    config, choice = choose_spin_prior(params, own, modes, one, plane)
+    choice = choose_spin_prior(params, own, one, plane, modes=modes)
+    _, config = choice.apply(params, own)
     assert not choice.chosen and np.asarray(config.spin_prior_mean).shape == (3,)
 
 

@@ -222,7 +222,8 @@ def test_tracker_reanchoring_keeps_the_lagged_fusion():
 
 
 def test_fusion_score_counts_a_loss_more_than_a_gain():
-    from ppjax.calibration._fusion import LOSS_WEIGHT, fusion_score
+    from ppjax.calibration._tuner import LOSS_WEIGHT
+    from ppjax.calibration._tuner import score as fusion_score
 
     assert fusion_score([1.0, 1.0, float("nan")]) == 0.0
     assert fusion_score([0.8, 0.9]) == pytest.approx(np.mean(np.log([0.8, 0.9])))
@@ -243,10 +244,12 @@ def test_fusion_choice_on_a_synthetic_set():
     shots = shots.select(range(24))
     params = ppjax.load_params(Path(__file__).resolve().parents[1] / "data" / "params_synthetic_truth.json")
     start = ppjax.FilterConfig(fusion_forget=1.0)
-    config, choice = choose_fusion(params, start, shots, candidates=((0.9, 0.0), (0.9, 10.0)))
-    assert choice.candidates == ((1.0, 0.0), (0.9, 0.0), (0.9, 10.0))
+    choice = choose_fusion(params, start, shots, candidates=((0.9, 0.0), (0.9, 10.0)))
+    _, config = choice.apply(params, start)
+    tried = [(c["fusion_forget"], c["fusion_lag"]) for c in choice.candidates]
+    assert tried == [(1.0, 0.0), (0.9, 0.0), (0.9, 10.0)]
     assert choice.best == int(np.argmin(choice.scores))
-    assert (float(config.fusion_forget), float(config.fusion_lag)) == choice.candidates[choice.chosen]
+    assert (float(config.fusion_forget), float(config.fusion_lag)) == tried[choice.chosen]
     assert choice.scores[choice.best] < 0.0  # fused beats unfiltered on this set
     # The best replaces the starting memory only where resampling the trajectories supports it.
     assert choice.chosen == (choice.best if choice.support >= 0.9 else 0)
@@ -258,7 +261,8 @@ def test_fusion_choice_on_a_synthetic_set():
 
 def test_fusion_choice_needs_support_from_resampled_trajectories():
     """A memory that wins on every trajectory is supported; one that wins by noise is not."""
-    from ppjax.calibration._fusion import RESAMPLES, _support
+    from ppjax.calibration._tuner import RESAMPLES
+    from ppjax.calibration._tuner import support as _support
 
     rng = np.random.default_rng(0)
     n, t = 20, 40

@@ -30,7 +30,6 @@ CALIBRATION_STILL_PRIVATE = {
         "ppjax.calibration._validate._pad",
         "ppjax.calibration._validate.summarise",
     },
-    "benchmarks/real_data.py": {"ppjax.calibration._validate._tune"},
     "benchmarks/rebound_models.py": {
         "ppjax.calibration._bounces",
         "ppjax.calibration._evaluate.planes_for",

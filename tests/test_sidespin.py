@@ -16,7 +16,7 @@ import ppjax
 from ppjax import calibration, simulate
 from ppjax._config import config_from_dict
 from ppjax._kalman import widen_sidespin_prior
-from ppjax.calibration import _sidespin
+from ppjax.calibration import _sidespin, _tuner
 
 S = 50.0  # [rad/s] the prior std of the tests' filters
 
@@ -155,17 +155,18 @@ def _made_up_errors(monkeypatch, factor_of, n=60, seed=0):
         noise = np.exp(rng.normal(0.0, 0.01, lead.shape)) if scale != 1 else 1.0
         return lead, base * factor_of(scale, lead) * noise
 
-    monkeypatch.setattr(_sidespin, "capture_errors", fake)
+    monkeypatch.setattr(_tuner, "capture_errors", fake)
     return ppjax.BallParams()
 
 
 def test_choice_takes_a_clear_gain_at_the_far_leads(monkeypatch):
     # Ten times wider: 20% less error before the bounce (leads of 0.2 s and more), the same after it.
     params = _made_up_errors(monkeypatch, lambda c, lead: np.where((c == 10) & (lead > 0.17), 0.8, 1.0))
-    chosen, choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    _, chosen = choice.apply(params, ppjax.FilterConfig())
     assert choice.chosen == choice.best == _sidespin.SCALES.index(10.0)
-    assert choice.support >= _sidespin.CONFIDENCE
-    assert float(chosen.sidespin_prior_scale) == 10.0 and choice.value == 10.0
+    assert choice.support >= _tuner.CONFIDENCE
+    assert float(chosen.sidespin_prior_scale) == 10.0 and float(choice.fields["sidespin_prior_scale"]) == 10.0
     assert choice.scores[0] == 0 and choice.scores[choice.chosen] < 0
     assert "chosen 10" in choice.lines()[0] and choice.to_json()["sidespin_prior_scale"] == 10.0
 
@@ -173,7 +174,8 @@ def test_choice_takes_a_clear_gain_at_the_far_leads(monkeypatch):
 def test_choice_keeps_one_for_a_gain_within_the_noise(monkeypatch):
     # Thirty times wider: 0.3% less error, less than the paired draws' scatter.
     params = _made_up_errors(monkeypatch, lambda c, lead: np.where(c == 30, 0.997, 1.0))
-    kept, choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    _, kept = choice.apply(params, ppjax.FilterConfig())
     assert choice.chosen == 0 and float(kept.sidespin_prior_scale) == 1.0, choice
     assert "kept" in choice.lines()[0]
 
@@ -187,12 +189,12 @@ def test_choice_takes_a_steady_gain_where_a_larger_one_is_noisy(monkeypatch):
         gain = {30.0: np.where(half, 0.8, 1.1), 3.0: 0.97}.get(c, 1.0)
         return np.where(lead > 0.17, gain, 1.0)
 
-    chosen, choice = _sidespin.choose_sidespin_scale(
-        _made_up_errors(monkeypatch, factor_of), ppjax.FilterConfig(), None
-    )
+    params = _made_up_errors(monkeypatch, factor_of)
+    choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    _, chosen = choice.apply(params, ppjax.FilterConfig())
     thirty, three = _sidespin.SCALES.index(30.0), _sidespin.SCALES.index(3.0)
-    assert choice.best == thirty and choice.support < _sidespin.CONFIDENCE, choice
-    assert choice.chosen == three and choice.supports[three] >= _sidespin.CONFIDENCE, choice
+    assert choice.best == thirty and choice.support < _tuner.CONFIDENCE, choice
+    assert choice.chosen == three and choice.supports[three] >= _tuner.CONFIDENCE, choice
     assert float(chosen.sidespin_prior_scale) == 3.0
     assert "chosen 3" in choice.lines()[0] and "30 scores lower" in choice.lines()[0]
     assert choice.to_json()["supports"][thirty] == pytest.approx(choice.support)
@@ -203,14 +205,13 @@ def test_choice_does_not_buy_a_loss_at_one_lead_with_gains_at_others(monkeypatch
     params = _made_up_errors(
         monkeypatch, lambda c, lead: np.where(c == 3, np.where(lead > 0.22, 1.25, 0.85), 1.0)
     )
-    kept, choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
+    choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
     assert choice.chosen == 0 and choice.scores[_sidespin.SCALES.index(3.0)] > 0, choice
 
 
 def test_no_choice_for_a_fixed_spin():
     config = ppjax.FilterConfig(spin_mode="fixed")
-    same, choice = _sidespin.choose_sidespin_scale(ppjax.BallParams(), config, None)  # nothing is tracked
-    assert choice is None and same is config
+    assert _sidespin.choose_sidespin_scale(ppjax.BallParams(), config, None) is None  # nothing is tracked
 
 
 @pytest.mark.slow  # four tracks of the set
@@ -219,7 +220,8 @@ def test_tracker_keeps_the_prior_that_fits_the_sidespins(shots):
     # only adds noise, the tracker's own errors say so, and the filter's own posterior stays.
     truth, traj = shots
     config = ppjax.FilterConfig().astype(jnp.float64)
-    kept, choice = _sidespin.choose_sidespin_scale(truth, config, traj)
+    choice = _sidespin.choose_sidespin_scale(truth, config, traj)
+    _, kept = choice.apply(truth, config)
     assert choice.chosen == 0 and float(kept.sidespin_prior_scale) == 1.0, choice
     assert all(s > 0 for s in choice.scores[1:]), choice.scores
 
