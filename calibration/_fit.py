@@ -335,7 +335,7 @@ def _edge_note(c, value: float) -> str:
 EVAL_SPIN = ("auto", "fixed", "default", "both")
 
 
-def _eval_configs(eval_spin, eval_config, known):
+def _eval_configs(eval_spin, known):
     """The tracker settings the held-out error is scored with: `[(label, config, spin), ...]`.
 
     - "spin fixed at the known spin": `spin_mode="fixed"` at the spin the fit knew (measured or synthetic
@@ -346,7 +346,7 @@ def _eval_configs(eval_spin, eval_config, known):
     if eval_spin not in EVAL_SPIN:
         raise ValueError(f"eval_spin must be one of {EVAL_SPIN}, got {eval_spin!r}")
     fixed = ("tracker with the spin fixed at the known spin", ppjax.FilterConfig(spin_mode="fixed"), known)
-    default = ("default tracker (spin estimated)", eval_config or ppjax.FilterConfig(), None)
+    default = ("default tracker (spin estimated)", ppjax.FilterConfig(), None)
     if eval_spin == "fixed" and known is None:
         raise ValueError("eval_spin='fixed' needs a known spin")
     if eval_spin == "fixed" or (eval_spin == "auto" and known is not None):
@@ -379,7 +379,7 @@ class FitOptions:
       likelihood piecewise; spin `"fixed"` at the known spin, else `"rls"`).
     - `holdout`, `seed`: the fraction of trajectories held out and the split's seed; their hitting-point error
       is scored on `plane` (default the set's own, else the plane rule) with the tracker's spin `eval_spin`:
-      `"fixed"` at the known spin, `"default"` (estimated, `eval_config`), `"both"` or `"auto"`.
+      `"fixed"` at the known spin, `"default"` (`FilterConfig()`, estimated), `"both"` or `"auto"`.
     - `trim`: leave out trajectories with a loss per residual over `trim` times the median (0: keep all);
       `rel_tol`: sigma / |value| above it flags a coefficient as poorly determined; `max_interval`: the
       trajectory fit's longest integration step [s]; `min_width`: pad the arrays to at least this many
@@ -413,7 +413,6 @@ class FitOptions:
     trim: float = 10.0
     rel_tol: float = 0.1
     max_interval: float = 0.01
-    eval_config: ppjax.FilterConfig | None = None
     eval_spin: str = "auto"
     prior_weight: float | str = "auto"
     filter_config: ppjax.FilterConfig | None = None
@@ -1127,7 +1126,7 @@ def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> 
     changed = set(result.choices["noise"].fields) if "noise" in result.choices else set()
     changed |= {n for n in p.free if n in NOISE_BOUNDS}
     changed |= set(result.measured_filter())
-    for label, ec, spin_ec in _eval_configs(o.eval_spin, o.eval_config, spin_held):
+    for label, ec, spin_ec in _eval_configs(o.eval_spin, spin_held):
         ec_fit = dataclasses.replace(ec, **{n: getattr(result.filter_config, n) for n in changed})
         say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")
         before = hit_errors(p.params0, held_set, plane_held, config=ec, spin=spin_ec)
