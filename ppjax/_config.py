@@ -53,19 +53,17 @@ class FilterConfig(eqx.Module):
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion); so does a
       capture older than the last measured one by as much (a clock that jumped back).
     - `fusion_forget`: fading memory of the hitting-point fusion, in (0, 1]; 1 is eq. 15 as in the paper (see
-      `fuse`). Default 0.9: on the synthetic yardstick it makes the fused point more accurate than the
-      unfiltered one 0.1 and 0.2 s before the crossing (not at 0.3 s, before the bounce), where the paper's
-      1.0 makes it less accurate 0.2 and 0.3 s ahead (benchmarks/results/yardstick.md). On the recorded sets
-      it is the other way round: successive H_k there move like a random walk, so any memory lags behind them
-      (benchmarks/results/fusion_candidates.md).
+      `fuse`). Default 0.9, the paper's fading fusion (with `fusion_lag` 0): steadier, and on simulated shots
+      (noise around one value) more accurate than the unfiltered point near the plane, but on recorded sets,
+      where successive H_k drift like a random walk, any fixed memory lags behind them and loses to the
+      unfiltered point (benchmarks/results/default_fusion.md, fusion_candidates.md).
     - `fusion_lag`: fading memory from the fused point's lag behind the predictions (dimensionless, >= 0; 0
       turns it off): before each fusion the old covariance is also multiplied by `exp(min(lag b / a, 20))`, with
       `b` the squared distance of the new prediction H_k from the fused point and `a` that from the previous
       H_k, both in `c_h`'s metric (see `fuse`). Where the H_k scatter around one value it averages them, where
-      they drift it follows the newest. Default 0 (off). On the recorded sets 10 keeps the fused median error
-      at the unfiltered one at every lead from 0.05 to 0.4 s, and its Table I std too; on the synthetic set it
-      gives up most of `fusion_forget`'s gain near the plane (benchmarks/results/real_data.md,
-      fusion_candidates.md).
+      they drift it follows the newest. Default 0 (off). 10 keeps the fused point within 0.01% of the unfiltered
+      one on every set measured (synthetic and recorded, default and calibrated coefficients), at the cost of
+      the fading fusion's gain on simulated shots (benchmarks/results/default_fusion.md).
     - `hit_cov_scale`: multiplies Part B's covariance `c_h` (dimensionless, > 0), and so the fused `C_h`: the
       fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
       covariance the noise levels give); `calibration fit` sets it from the hit NEES on the fitting
