@@ -14,7 +14,8 @@ step and the step itself; beside it the process's CPU time per call (all threads
 shared machine the wall time includes waiting for a core, the CPU time is what the call itself costs). Rows:
 `update` with the garbage collector off (a collection inside a timed call would be Python's, not ppjax's) and
 on (as robot code runs it), and the compiled step alone with its inputs on the device (the carries recorded on
-the way). With `--baseline TREE` (a source tree holding ppjax/: a `git worktree` of the commit before a change)
+the way, replayed three times: every call, and each capture's best of the three, what the step costs whatever
+else the machine runs meanwhile). With `--baseline TREE` (a source tree holding ppjax/: a `git worktree` of the commit before a change)
 that tree's ppjax is imported beside this checkout's in the same process, and the two are timed in turns, shot
 by shot, on the same captures, so that a busy moment of the shared machine hits both alike; the new rows carry
 the ratios new / baseline of the median and p99. Each dtype runs twice, in its own process each: with JAX's CPU
@@ -48,6 +49,8 @@ from pathlib import Path
 import _common as C
 import numpy as np
 
+ROOT = C.HERE.parent
+sys.path.insert(0, str(ROOT))  # this checkout's ppjax, whatever is installed
 jax = C.setup_jax(x64=C.wants_x64(sys.argv))
 if "--inline-dispatch" in sys.argv:  # before the CPU client exists
     jax.config.update("jax_cpu_enable_async_dispatch", False)
@@ -55,11 +58,11 @@ import jax.numpy as jnp  # noqa: E402
 
 import ppjax  # noqa: E402
 
-ROOT = C.HERE.parent
 MPI_MODEL = ROOT / "data" / "params_mpi.json"
 MPI_PLANE = np.array([1.0, 0.0, 0.0, 2.0])
 MPI_SET = "mpi_ball_prediction"
 GOAL_P99_US, GOAL_START_S, GOAL_RSS_MIB = 300.0, 0.5, 400.0
+STEP_ROUNDS = 3  # replays of the recorded steps
 
 
 def stats(lat_s, cpu_s=None) -> dict:
@@ -153,7 +156,7 @@ def time_updates(trackers: dict, shots, captures: int, gc_off: bool) -> dict:
 
 def time_steps(trackers: dict, shots, dtype) -> dict:
     """Per tree, the compiled step alone on device inputs: the carries of five shots, recorded on the way
-    (every shot's clock from 0, as `update` keeps it), replayed in turns."""
+    (every shot's clock from 0, as `update` keeps it), replayed `STEP_ROUNDS` times, the trees in turns."""
     recorded = {}
     for name, tracker in trackers.items():
         rows = []
@@ -168,7 +171,7 @@ def time_steps(trackers: dict, shots, dtype) -> dict:
     lat = {name: ([], []) for name in trackers}
     gc.disable()
     try:
-        for r in range(3):
+        for r in range(STEP_ROUNDS):
             for name in list(trackers)[:: 1 if r % 2 == 0 else -1]:
                 tracker, (wall, cpu) = trackers[name], lat[name]
                 for carry, cap in recorded[name]:
@@ -192,10 +195,17 @@ def run_part(args) -> list[dict]:
     for model_name, (model_file, plane, shots) in workloads(args).items():
         built = {name: build(pp, model_file, plane, shots[0][0], dtype) for name, pp in pps.items()}
         trackers = {name: b[0] for name, b in built.items()}
+        steps = time_steps(trackers, shots, dtype)
+        # Each capture's best of the rounds: what the step costs on a machine whose other load comes and goes.
+        best = {
+            name: tuple(np.min(np.reshape(x, (STEP_ROUNDS, -1)), axis=0) for x in v)
+            for name, v in steps.items()
+        }
         runs = [
             ("Tracker.update, gc off", time_updates(trackers, shots, args.captures, True)),
             ("Tracker.update, gc on", time_updates(trackers, shots, args.captures, False)),
-            ("jitted step alone (device inputs)", time_steps(trackers, shots, dtype)),
+            ("jitted step alone (device inputs)", steps),
+            (f"jitted step alone, best of {STEP_ROUNDS} per capture", best),
         ]
         for what, lat in runs:
             for name in pps:
