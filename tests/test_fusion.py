@@ -352,3 +352,29 @@ def test_plane_axes_are_orthonormal_in_the_plane_with_the_vertical_up():
     np.testing.assert_allclose(axes[up, 0, :3], v / np.linalg.norm(v, axis=-1, keepdims=True), atol=1e-12)
     np.testing.assert_allclose(axes[0, :2, :3], [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]], atol=1e-12)
     np.testing.assert_allclose(np.asarray(ppjax.plane_axes(jnp.asarray(normals))), axes, atol=1e-6)
+
+
+def test_fusion_choice_against_made_up_errors(monkeypatch):
+    """The tuner with the fused point against each candidate's own `H_k` (`reference="unfiltered"`), on errors
+    made up per candidate: the start's fused error 10% above its `H_k` at every capture scores `3 log 1.1`
+    (a loss counts `1 + LOSS_WEIGHT` times), a memory whose fused point is its `H_k` scores 0 and beats the
+    start in every bootstrap draw, so it is chosen; the record says so and sets the two fields."""
+    from ppjax.calibration import _fusion, _tuner
+
+    rng = np.random.default_rng(0)
+    lead = np.tile(np.round(0.05 * np.arange(1, 9), 10), (30, 1))
+    raw = 0.02 * np.exp(rng.normal(0.0, 0.5, lead.shape))
+
+    def fake(params, config, traj, plane=None, methods=("fused",)):
+        assert methods == ("fused", "unfiltered")
+        return lead, raw * (1.1 if float(config.fusion_lag) == 0 else 1.0), raw
+
+    monkeypatch.setattr(_tuner, "capture_errors", fake)
+    start = ppjax.FilterConfig(fusion_forget=0.9, fusion_lag=0.0)
+    choice = _fusion.choose_fusion(ppjax.BallParams(), start, None, candidates=((0.9, 0.0), (0.9, 10.0)))
+    assert len(choice.candidates) == 2 and choice.scores[0] == pytest.approx(3 * np.log(1.1))
+    assert choice.scores[1] == 0.0 and choice.chosen == choice.best == 1 and choice.support == 1.0
+    assert choice.fields == {"fusion_forget": 0.9, "fusion_lag": 10.0}
+    _, config = choice.apply(ppjax.BallParams(), start)
+    assert float(config.fusion_lag) == 10.0 and "chosen forget 0.9, lag 10" in choice.lines()[0]
+    assert choice.to_json()["fusion_lag"] == 10.0 and len(choice.to_json()["ratios"]) == 2
