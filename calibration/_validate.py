@@ -288,7 +288,8 @@ def calibrate(
         res = fit(traj, **kw)
         res = tuned(res, res.train)
         say(f"held-out check on {res.holdout.size} trajectories: the starting and the fitted model files")
-        res.validation = summarise("holdout", *scored(res, res.holdout), res.holdout.size)
+        lead, e0, e1, e2 = scored(res, res.holdout)
+        res.validation = summarise("holdout", lead, e0, e1, res.holdout.size, e2)
         return res
     folds = int(folds)
     if not 2 <= folds <= n:
