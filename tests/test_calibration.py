@@ -478,6 +478,25 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     assert "held-out check (5-fold, 15 trajectories)" in text and "not worse" in text
 
 
+@pytest.mark.slow  # a fit and four sets of tracks
+def test_holdout_check_scores_the_three_files_on_the_held_out_trajectories(synthetic):
+    """`validate="holdout"`: the check is the rule's summary of the starting, the fitted and the fitted
+    coefficients' files, each tracked on the held-out trajectories the fit left out (recomputed here)."""
+    from ppjax.calibration._evaluate import capture_errors
+    from ppjax.calibration._validate import summarise
+
+    data = synthetic.select(np.arange(12))
+    kw = dict(steps=10, polish=2, noise=(), bounces="off", fusion="keep")
+    res = calibration.calibrate(data, validate="holdout", holdout=0.25, **kw)
+    held = data.select(res.holdout)
+    files = [(res.init_params, res.filter_config0), (res.params, res.filter_config)]
+    runs = [capture_errors(*f, held) for f in files + [(res.params, res.coefficients_config)]]
+    want = summarise("holdout", runs[0][0], runs[0][1], runs[1][1], len(held), runs[2][1])
+    assert res.validation.mode == "holdout" and res.validation.n_held == 3 == res.holdout.size
+    assert res.validation.to_json() == want.to_json()
+    assert np.isfinite(res.validation.score_coefficients)
+
+
 def _scored(**errors):
     """A held-out check from per-capture errors at five leads (the 0.45 s bin is outside the rule)."""
     from ppjax.calibration._validate import summarise
