@@ -3,9 +3,11 @@
 The re-prior itself (`widen_sidespin_prior`) against the exact Gaussian posterior under the wider prior
 (NumPy, float64 and float32), its identities, its gradient against finite differences, and where the tracker
 applies it (before the track has crossed a bounce, not after); then its choice by the hitting error
-(`calibration._sidespin`) against errors made up for each candidate (a clear gain is taken, a gain within the
-noise is not, a steady gain is taken where a larger one is noisy, a loss at one lead is not bought by a gain
-at another) and against the tracker's own errors on a simulated set whose spins its prior fits (kept)."""
+(`calibration._sidespin`), and the speed rebound's sidespin kick's, chosen alike, against errors made up for
+each candidate (a clear gain is taken, a gain within the noise is not, a steady gain is taken where a larger one
+is noisy, a loss at one lead is not bought by a gain at another) and against the tracker's own errors on a
+simulated set whose spins its prior fits and whose kick is the start (both kept); models without a kick are
+left alone."""
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +21,7 @@ from ppjax._kalman import widen_sidespin_prior
 from ppjax.calibration import _sidespin, _tuner
 
 S = 50.0  # [rad/s] the prior std of the tests' filters
+KICK = 0.004  # [m], the simulation's sidespin kick
 
 
 def _posterior(prior_mean, prior_var, h, r, y):
@@ -100,7 +103,7 @@ def test_widening_gradient_matches_finite_differences(linear_case):
 @pytest.fixture(scope="module")
 def shots():
     """Player-like shots: sidespins up to 400 rad/s against a filter prior of `S`."""
-    truth = ppjax.BallParams(rebound="speed", a_side=0.004).astype(jnp.float64)
+    truth = ppjax.BallParams(rebound="speed", a_side=KICK).astype(jnp.float64)
     return truth, simulate(48, params=truth, seed=7, noise_m=0.002, spin_max=400.0)
 
 
@@ -142,71 +145,112 @@ def test_tracker_streams_the_widened_predictions_as_track(shots):
             np.testing.assert_allclose(np.asarray(pred.hit), np.asarray(res.hit[i, j]), rtol=1e-9, atol=1e-9)
 
 
-def _made_up_errors(monkeypatch, factor_of, n=60, seed=0):
+# The two settings chosen alike (`_sidespin`): (choose, candidate factors on the start, the field, the factors
+# the tests below favour: a clear gain, one within the noise, a noisy and a steady gain; the label's unit).
+STEPS = {
+    "kick": (_sidespin.choose_kick, _sidespin.FACTORS, "a_side", (2.0, 4.0, 4.0, 1.5), " mm"),
+    "scale": (
+        _sidespin.choose_sidespin_scale,
+        _sidespin.SCALES,
+        "sidespin_prior_scale",
+        (10.0, 30.0, 30.0, 3.0),
+        "",
+    ),
+}
+
+
+def _start(step):
+    """The model each step starts from: a kick of 1 mm (speed rebound), a sidespin prior scale of 1."""
+    return ppjax.BallParams(rebound="speed", a_side=0.001 if step == "kick" else 0.0), ppjax.FilterConfig()
+
+
+def _factor(step, params, config) -> float:
+    """A candidate's factor on the start."""
+    return round(float(params.a_side) / 0.001 if step == "kick" else float(config.sidespin_prior_scale), 6)
+
+
+def _made_up_errors(monkeypatch, step, factor_of, n=60, seed=0):
     """`capture_errors` replaced: 60 trajectories with one capture per lead bin (0.05 to 0.4 s), lognormal
-    errors for the filter's own posterior, and each candidate's errors those times `factor_of(candidate
-    scale, lead)` (the same draws: paired, as the tracker's are)."""
+    errors for the start, and each candidate's errors those times `factor_of(its factor on the start, lead)`
+    (the same draws: paired, as the tracker's are). **Returns:** the choice."""
     rng = np.random.default_rng(seed)
     lead = np.tile(np.round(0.05 * np.arange(1, 9), 10), (n, 1))
     base = 0.02 * np.exp(rng.normal(0.0, 0.5, lead.shape))
 
     def fake(params, config, traj, plane=None, methods=("unfiltered",)):
-        scale = float(config.sidespin_prior_scale)
-        noise = np.exp(rng.normal(0.0, 0.01, lead.shape)) if scale != 1 else 1.0
-        return lead, base * factor_of(scale, lead) * noise
+        factor = _factor(step, params, config)
+        noise = np.exp(rng.normal(0.0, 0.01, lead.shape)) if factor != 1 else 1.0
+        return lead, base * factor_of(factor, lead) * noise
 
     monkeypatch.setattr(_tuner, "capture_errors", fake)
-    return ppjax.BallParams()
+    return STEPS[step][0](*_start(step), None)
 
 
-def test_choice_takes_a_clear_gain_at_the_far_leads(monkeypatch):
-    # Ten times wider: 20% less error before the bounce (leads of 0.2 s and more), the same after it.
-    params = _made_up_errors(monkeypatch, lambda c, lead: np.where((c == 10) & (lead > 0.17), 0.8, 1.0))
-    choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
-    _, chosen = choice.apply(params, ppjax.FilterConfig())
-    assert choice.chosen == choice.best == _sidespin.SCALES.index(10.0)
-    assert choice.support >= _tuner.CONFIDENCE
-    assert float(chosen.sidespin_prior_scale) == 10.0 and float(choice.fields["sidespin_prior_scale"]) == 10.0
+def _chosen_factor(step, choice) -> float:
+    return _factor(step, *choice.apply(*_start(step)))
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_choice_takes_a_clear_gain_at_the_far_leads(monkeypatch, step):
+    # 20% less error before the bounce (leads of 0.2 s and more), the same after it.
+    _, factors, field, (clear, *_), unit = STEPS[step]
+    choice = _made_up_errors(
+        monkeypatch, step, lambda f, lead: np.where((f == clear) & (lead > 0.17), 0.8, 1.0)
+    )
+    assert choice.chosen == choice.best == factors.index(clear) and choice.support >= _tuner.CONFIDENCE
+    assert _chosen_factor(step, choice) == clear and choice.fields == choice.candidates[choice.chosen]
     assert choice.scores[0] == 0 and choice.scores[choice.chosen] < 0
-    assert "chosen 10" in choice.lines()[0] and choice.to_json()["sidespin_prior_scale"] == 10.0
+    assert f"chosen {clear:g}{unit}" in choice.lines()[0]
+    assert choice.to_json()[field] == pytest.approx(float(choice.fields[field]))
 
 
-def test_choice_keeps_one_for_a_gain_within_the_noise(monkeypatch):
-    # Thirty times wider: 0.3% less error, less than the paired draws' scatter.
-    params = _made_up_errors(monkeypatch, lambda c, lead: np.where(c == 30, 0.997, 1.0))
-    choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
-    _, kept = choice.apply(params, ppjax.FilterConfig())
-    assert choice.chosen == 0 and float(kept.sidespin_prior_scale) == 1.0, choice
+@pytest.mark.parametrize("step", STEPS)
+def test_choice_keeps_the_start_for_a_gain_within_the_noise(monkeypatch, step):
+    # 0.3% less error, less than the paired draws' scatter.
+    noisy = STEPS[step][3][1]
+    choice = _made_up_errors(monkeypatch, step, lambda f, lead: np.where(f == noisy, 0.997, 1.0))
+    assert choice.chosen == 0 and _chosen_factor(step, choice) == 1.0, choice
     assert "kept" in choice.lines()[0]
 
 
-def test_choice_takes_a_steady_gain_where_a_larger_one_is_noisy(monkeypatch):
-    # Thirty times wider: 20% less error before the bounce on half the trajectories, 10% more on the other
-    # half (the lowest score, but not in 90% of the draws); three times: 3% less on every one.
+@pytest.mark.parametrize("step", STEPS)
+def test_choice_takes_a_steady_gain_where_a_larger_one_is_noisy(monkeypatch, step):
+    # The larger step: 20% less error before the bounce on half the trajectories, 10% more on the other half
+    # (the lowest score, but not in 90% of the draws); the smaller one: 3% less on every one.
+    _, factors, _, (_, _, noisy, steady), unit = STEPS[step]
     half = (np.arange(60) < 30)[:, None]
 
-    def factor_of(c, lead):
-        gain = {30.0: np.where(half, 0.8, 1.1), 3.0: 0.97}.get(c, 1.0)
+    def factor_of(f, lead):
+        gain = {noisy: np.where(half, 0.8, 1.1), steady: 0.97}.get(f, 1.0)
         return np.where(lead > 0.17, gain, 1.0)
 
-    params = _made_up_errors(monkeypatch, factor_of)
-    choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
-    _, chosen = choice.apply(params, ppjax.FilterConfig())
-    thirty, three = _sidespin.SCALES.index(30.0), _sidespin.SCALES.index(3.0)
-    assert choice.best == thirty and choice.support < _tuner.CONFIDENCE, choice
-    assert choice.chosen == three and choice.supports[three] >= _tuner.CONFIDENCE, choice
-    assert float(chosen.sidespin_prior_scale) == 3.0
-    assert "chosen 3" in choice.lines()[0] and "30 scores lower" in choice.lines()[0]
-    assert choice.to_json()["supports"][thirty] == pytest.approx(choice.support)
-
-
-def test_choice_does_not_buy_a_loss_at_one_lead_with_gains_at_others(monkeypatch):
-    # Three times wider: 10% better at four leads, 25% worse at the other four (a mean log ratio < 0).
-    params = _made_up_errors(
-        monkeypatch, lambda c, lead: np.where(c == 3, np.where(lead > 0.22, 1.25, 0.85), 1.0)
+    choice = _made_up_errors(monkeypatch, step, factor_of)
+    large, small = factors.index(noisy), factors.index(steady)
+    assert choice.best == large and choice.support < _tuner.CONFIDENCE, choice
+    assert choice.chosen == small and choice.supports[small] >= _tuner.CONFIDENCE, choice
+    assert _chosen_factor(step, choice) == steady
+    assert (
+        f"chosen {steady:g}{unit}" in choice.lines()[0]
+        and f"{noisy:g}{unit} scores lower" in choice.lines()[0]
     )
-    choice = _sidespin.choose_sidespin_scale(params, ppjax.FilterConfig(), None)
-    assert choice.chosen == 0 and choice.scores[_sidespin.SCALES.index(3.0)] > 0, choice
+    assert choice.to_json()["supports"][large] == pytest.approx(choice.support)
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_choice_does_not_buy_a_loss_at_one_lead_with_gains_at_others(monkeypatch, step):
+    # Three times the start: 10% better at four leads, 25% worse at the other four (a mean log ratio < 0).
+    factor_of = lambda f, lead: np.where(f == 3, np.where(lead > 0.22, 1.25, 0.85), 1.0)  # noqa: E731
+    choice = _made_up_errors(monkeypatch, step, factor_of)
+    assert choice.chosen == 0 and choice.scores[STEPS[step][1].index(3.0)] > 0, choice
+
+
+def test_kick_left_alone_without_one_to_choose():
+    speed = ppjax.BallParams(rebound="speed")
+    for params in (speed, ppjax.BallParams(rebound="linear", a_side=KICK)):
+        assert _sidespin.choose_kick(params, ppjax.FilterConfig(), None) is None  # nothing is tracked
+    # A kick within twice its standard error of 0: the bounces do not show it.
+    kick = ppjax.BallParams(rebound="speed", a_side=KICK)
+    assert _sidespin.choose_kick(kick, ppjax.FilterConfig(), None, sigma=KICK / 1.9) is None
 
 
 def test_no_choice_for_a_fixed_spin():
@@ -226,9 +270,22 @@ def test_tracker_keeps_the_prior_that_fits_the_sidespins(shots):
     assert all(s > 0 for s in choice.scores[1:]), choice.scores
 
 
-def test_option_checked():
+@pytest.mark.slow  # five tracks of the set
+def test_kick_at_the_truth_kept_by_the_tracker(shots):
+    # The tracker's errors: started at the simulation's kick, the larger ones predict worse.
+    truth, traj = shots
+    config = ppjax.FilterConfig().astype(jnp.float64)
+    choice = _sidespin.choose_kick(truth, config, traj)
+    kept, _ = choice.apply(truth, config)
+    assert choice.chosen == 0 and float(kept.a_side) == pytest.approx(KICK), choice
+    assert all(s > 0 for s in choice.scores[1:]), choice.scores
+
+
+def test_options_checked():
     with pytest.raises(ValueError, match="sidespin must be one of"):
         calibration.calibrate(None, sidespin="sometimes")  # checked before the data is looked at
+    with pytest.raises(ValueError, match="kick must be one of"):
+        calibration.fit(None, kick="sometimes")
 
 
 def test_scale_checked_at_the_boundary_and_kept_by_the_model_file(tmp_path):
