@@ -58,6 +58,17 @@ def predict_hit(
     zeroed) when the ball does not reach the plane within the horizon, hits the net, or drops below the table
     surface on the way.
     """
+    # A ball already past the plane has nothing ahead; where the step branches, nothing is computed for it.
+    ahead = jnp.vdot(x[:3], plane[:3]) - plane[3] < 0
+    none = (jnp.zeros(4, x.dtype), jnp.zeros((4, 4), x.dtype), jnp.zeros((), bool))
+    hit, c_h, ok = branch_if(
+        branch, ahead, lambda: _hit_ahead(config, params, plane, x, cov, t, branch), lambda: none
+    )
+    return jnp.where(ahead, hit, 0.0), jnp.where(ahead, c_h, 0.0), ok & ahead
+
+
+def _hit_ahead(config, params, plane, x, cov, t, branch):
+    """`predict_hit` for a ball that has not passed the plane yet."""
     n, d = plane[:3], plane[3]
     h = jnp.asarray(config.hit_step, x.dtype)
 
