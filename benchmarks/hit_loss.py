@@ -10,7 +10,7 @@ tracker at the frame file's settings: the error of the fused hitting point at ev
 crossing, pooled over the folds, median per lead bin, and the score of `calibration fit`'s held-out rule (mean
 of the medians over 0.05-0.4 s).
 
-    python benchmarks/hit_loss.py --data ../shared/data --folds 2 --max 88
+    python benchmarks/hit_loss.py --data DIR --folds 2 --max 88
 """
 
 from __future__ import annotations

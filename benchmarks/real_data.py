@@ -21,7 +21,7 @@ same captures. Every capture of every fold is pooled: per lead bin the median po
 where every column has a valid prediction, Table I (the per-trajectory std of the error, mean over the
 held-out trajectories), and the fraction of captures whose hit NEES lies in its 95% chi-square band (3 dof). The numbers go to stdout and to `--out` (JSON).
 
-    python benchmarks/real_data.py --data ../shared/data
+    python benchmarks/real_data.py --data DIR
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -293,8 +294,12 @@ def format_set(res: dict) -> str:
 def data_parser(doc: str) -> argparse.ArgumentParser:
     """The command line of a script on the recorded sets: its docstring as the description, and `--data`."""
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    default = os.environ.get("PPJAX_DATA")  # no default outside the repository: a clone has no recordings
     parser.add_argument(
-        "--data", default=str(ROOT.parent / "shared" / "data"), help="folder of the recorded sets"
+        "--data",
+        default=default,
+        required=default is None,
+        help="folder of the recorded sets: spindoe/ and mpi_ball_prediction/ (default: $PPJAX_DATA)",
     )
     return parser
 

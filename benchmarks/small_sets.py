@@ -15,7 +15,7 @@ error of the hitting point [cm] against lead for the frame file (fused, unfilter
 polynomial baseline on the captures where both predict; per draw, which file was written and the written
 file's fused median over the frame file's at each lead.
 
-    python benchmarks/small_sets.py --data ../shared/data
+    python benchmarks/small_sets.py --data DIR
 """
 
 from __future__ import annotations
