@@ -209,7 +209,7 @@ def _tune_result(res, traj, plane, fusion: str, say, spin_mixture: str = "auto",
         return res
     modes = None if res.spin_prior is None or spin_mixture == "off" else res.spin_prior.modes
     start = res.coefficients_config
-    same = eqx.tree_equal(start, res.filter_config) is True  # then the same choices: tuned once
+    same = bool(eqx.tree_equal(start, res.filter_config))  # then the same choices: tuned once
     kw = dict(modes=modes, widen=sidespin == "auto", say=say)
     res.filter_config, fitted = tune(res.params, res.filter_config, traj, plane, what="the fitted file", **kw)
     res.choices.update(fitted)
