@@ -76,6 +76,16 @@ TABLES = {
             ("peak_rss_vs_baseline", "peak RSS new/base", ".2f"),
         ],
     ),
+    "bench_tracker:frozen": (
+        "frozen",
+        [
+            ("case", "case", ""),
+            ("first_s", "first prediction s", ".2f"),
+            ("first_cpu_s", "CPU s", ".2f"),
+            ("rss_first_mb", "peak RSS MB", ".0f"),
+            ("rss_trimmed_mb", "RSS trimmed MB", ".0f"),
+        ],
+    ),
     "bench_compile_memory": (
         "compile",
         [
@@ -123,6 +133,7 @@ TITLES = {
     "bench_track": "2. The whole algorithm: captures per second",
     "bench_tracker": "3. Streaming: `Tracker.update` latency per capture",
     "bench_tracker:startup": "3. Streaming: a new process's first prediction (after `import jax`) and memory",
+    "bench_tracker:frozen": "3. Streaming: the frozen predictor's first prediction and memory (bench_frozen.py)",
     "bench_compile_memory": "4. Compile time (first call, fresh process)",
     "bench_compile_memory:memory": "4. Peak memory",
     "bench_accuracy": "5. The cost of accuracy (errors 0.2 s before the crossing)",
