@@ -494,6 +494,31 @@ def test_tracker_streams_the_same_numbers_as_track(shots, results):
     assert isinstance(tracker._step, jax.stages.Compiled)  # compiled ahead of time: it cannot retrace
 
 
+def test_no_prediction_is_all_zeros(results):
+    """Where a capture gives no prediction (the filter not started, a ball past the plane), H_k and its covariance
+    are zero, whichever part of Part B the step skipped for it."""
+    steps = results[("state", "float64")].steps
+    none = ~np.asarray(steps.hit_raw_valid)
+    assert none.any() and (~none).any()
+    assert not np.asarray(steps.hit_raw)[none].any() and not np.asarray(steps.hit_raw_cov)[none].any()
+
+
+@pytest.mark.parametrize("modes", [False, True], ids=["one prior", "spin modes"])
+def test_new_track_built_on_the_host_is_the_traced_one(modes):
+    """The Tracker builds a new track's carry with NumPy: the same tree, dtypes and values as the step's own."""
+    from ppjax._track import _init_carry
+
+    config = ppjax.FilterConfig(spin_prior_mean=MODES, spin_prior_weight=MODE_WEIGHTS) if modes else None
+    config = (config or ppjax.FilterConfig()).astype(jnp.float64)
+    spin = np.array([1.0, -2.0, 3.0])
+    host = _init_carry(config, 0.0, spin, np.float64, xp=np)
+    traced = jax.jit(lambda c, w: _init_carry(c, 0.0, w, jnp.float64))(config, jnp.asarray(spin))
+    assert jax.tree.structure(host) == jax.tree.structure(traced)
+    for h, t in zip(jax.tree.leaves(host), jax.tree.leaves(traced)):
+        assert isinstance(h, np.ndarray) and h.dtype == t.dtype and h.shape == t.shape
+        np.testing.assert_allclose(h, np.asarray(t), rtol=1e-15, atol=0)
+
+
 def test_plane_validation_names_the_problem():
     with pytest.raises(ValueError, match="zero normal"):
         validate_plane([0.0, 0.0, 0.0, 1.0])
