@@ -6,7 +6,7 @@ Two models, each fed what it was made for:
   (`reset()` between shots), `--captures` in all;
 - `mpi`: the calibrated launcher model `data/params_mpi.json` (a Gaussian sum over four spin modes, a (4, 3)
   `spin_prior_mean`), plane x = 2.0 m (benchmarks/real_data.py's), fed the recorded MPI trajectories under
-  `--data` (mpi_ball_prediction) one after another, repeated up to `--captures`; skipped where the set is absent.
+  `--data DIR` (mpi_ball_prediction) one after another, repeated up to `--captures`; skipped without the set.
 
 **Latency.** Each latency is the wall time from the call to the moment the fused prediction is on the host
 (`update(...)`, whose result is NumPy, then `block_until_ready`): argument conversion, dispatch of the compiled
@@ -15,11 +15,11 @@ shared machine the wall time includes waiting for a core, the CPU time is what t
 `update` with the garbage collector off (a collection inside a timed call would be Python's, not ppjax's) and
 on (as robot code runs it), and the compiled step alone with its inputs on the device (the carries recorded on
 the way, replayed three times: every call, and each capture's best of the three, what the step costs whatever
-else the machine runs meanwhile). With `--baseline TREE` (a source tree holding ppjax/: a `git worktree` of the commit before a change)
-that tree's ppjax is imported beside this checkout's in the same process, and the two are timed in turns, shot
-by shot, on the same captures, so that a busy moment of the shared machine hits both alike; the new rows carry
-the ratios new / baseline of the median and p99. Each dtype runs twice, in its own process each: with JAX's CPU
-defaults, and with `jax.config.update("jax_cpu_enable_async_dispatch", False)` before the first computation
+else the machine runs meanwhile). With `--baseline TREE` (a source tree holding ppjax/: a `git worktree` of the
+commit before a change) that tree's ppjax is imported beside this checkout's in the same process, and the two
+are timed in turns, shot by shot, on the same captures, so that a busy moment of the shared machine hits both
+alike; the new rows carry the ratios new / baseline of the median and p99. Each dtype runs twice, in its own
+process each: with JAX's CPU defaults, and with `jax.config.update("jax_cpu_enable_async_dispatch", False)` before the first computation
 (inline dispatch: the step runs on the calling thread; the setting the README recommends for robot code).
 
 **Start-up.** Fresh processes (float64, inline dispatch), each: `import jax`, then `import ppjax`,
@@ -31,7 +31,7 @@ it), the median of `--repeats` processes. The baseline tree runs the same, from 
 (`PYTHONPATH`). Beside them, `import jax` alone (the floor), and where benchmarks/bench_frozen.py exists, the
 frozen predictor's cases from it (`--frozen`).
 
-    python benchmarks/bench_tracker.py --captures 5000 --baseline /tmp/baseline --data ../shared/data
+    python benchmarks/bench_tracker.py --captures 5000 --baseline /tmp/baseline --data DIR
 """
 
 from __future__ import annotations
@@ -92,8 +92,8 @@ def workloads(args) -> dict:
     d = C.captures(n_shots, length, dtype=np.float64)
     default = [[(float(d["t"][i, k]), d["pos"][i, k]) for k in range(length)] for i in range(n_shots)]
     out = {"default": (None, d["plane"], default)}
-    folder = Path(args.data) / MPI_SET
-    if folder.exists():
+    folder = Path(args.data or "") / MPI_SET
+    if args.data and folder.exists():
         traj = ppjax.load_trajectories(folder)
         recorded = [
             [(float(traj.t[i, k]), traj.pos[i, k]) for k in np.flatnonzero(traj.mask[i])]
@@ -363,7 +363,9 @@ def main():
     ap.add_argument("--dtypes", default="float64,float32")
     ap.add_argument("--baseline", help="a source tree holding ppjax/ to time beside this checkout")
     ap.add_argument(
-        "--data", default=str(ROOT.parent / "shared" / "data"), help="folder of the recorded sets"
+        "--data",
+        default=os.environ.get("PPJAX_DATA"),
+        help="folder of the recorded sets (default: $PPJAX_DATA); without it, no rows for the MPI model",
     )
     ap.add_argument("--repeats", type=int, default=3, help="fresh processes per warm start-up case")
     ap.add_argument("--no-startup", dest="startup", action="store_false", help="latency only")

@@ -16,7 +16,7 @@ under `--data` (plane x = 2.0 m), float64, inline dispatch:
   frames, a function counting every instruction below it), the serialized size, and the time and memory to
   load it (`deserialize_and_load`, what a new process does with a warm cache), each in a fresh process.
 
-    python tools/tracker_profile.py --data ../shared/data
+    python tools/tracker_profile.py --data DIR
 """
 
 from __future__ import annotations
@@ -255,7 +255,10 @@ def program(args) -> list[dict]:
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
-        "--data", default=str(ROOT.parent / "shared" / "data"), help="folder of the recorded sets"
+        "--data",
+        default=os.environ.get("PPJAX_DATA"),
+        required="PPJAX_DATA" not in os.environ,
+        help="folder of the recorded sets (default: $PPJAX_DATA)",
     )
     ap.add_argument("--shots", type=int, default=16, help="recorded shots replayed by the variants")
     ap.add_argument("--rounds", type=int, default=5, help="timings per capture (variants), loads (program)")
