@@ -19,8 +19,9 @@ else the machine runs meanwhile). With `--baseline TREE` (a source tree holding 
 commit before a change) that tree's ppjax is imported beside this checkout's in the same process, and the two
 are timed in turns, shot by shot, on the same captures, so that a busy moment of the shared machine hits both
 alike; the new rows carry the ratios new / baseline of the median and p99. Each dtype runs twice, in its own
-process each: with JAX's CPU defaults, and with `jax.config.update("jax_cpu_enable_async_dispatch", False)` before the first computation
-(inline dispatch: the step runs on the calling thread; the setting the README recommends for robot code).
+process each: with JAX's CPU defaults, and with `jax.config.update("jax_cpu_enable_async_dispatch", False)`
+before the first computation (inline dispatch: the step runs on the calling thread; the setting the README
+recommends for robot code).
 
 **Start-up.** Fresh processes (float64, inline dispatch), each: `import jax`, then `import ppjax`,
 `enable_compilation_cache(folder)`, the model, `Tracker(model, plane)` and its first `update`; timed from after
