@@ -30,7 +30,7 @@ recommends for robot code).
 traced and compiled, then stored); warm: a later process on that folder (the compiled step is loaded from
 it), the median of `--repeats` processes. The baseline tree runs the same, from its own folder
 (`PYTHONPATH`). Beside them, `import jax` alone (the floor), and where benchmarks/bench_frozen.py exists, the
-frozen predictor's cases from it (`--frozen`).
+frozen predictor's cases from it (unless `--no-frozen`).
 
     python benchmarks/bench_tracker.py --captures 5000 --baseline /tmp/baseline --data DIR
 """
