@@ -8,8 +8,8 @@ it stays near its prior mean, and a prediction made a tenth of a second or more 
   each bounce, but what moves a far prediction across the plane is the kick times an earlier estimate; on the
   recorded player shots the bounce fit's kick is smaller than the one whose predictions made before the bounce
   land nearest (benchmarks/results/real_data.md, *The sidespin kick varied by hand*). The candidates are the
-  bounce fit's kick times `FACTORS`, with its sign; a kick the bounces do not show (within `SIGNIFICANCE`
-  standard errors of 0) is not scaled up.
+  bounce fit's kick times `FACTORS`, with its sign, those within the kick's range (`_coeffs.BALL_BOUNDS`); a
+  kick the bounces do not show (within `SIGNIFICANCE` standard errors of 0) is not scaled up.
 - The prior's scale: a player's sidespins spread far more widely than the prior that keeps the filter steady
   (`spin_prior_std`), and what the sidespin does at the bounce and after it is then underestimated; on the
   recorded player shots predictions 0.3 s ahead land nearer with a wider prior
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ._coeffs import BALL_BOUNDS
 from ._tuner import Choice, Tuner
 
 FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0)  # the candidate kicks, times the bounce fit's (the first: its own)
@@ -40,7 +41,8 @@ def choose_kick(params, config, traj, plane=None, sigma: float = 0.0, factors=FA
     start = float(params.a_side)
     if params.rebound != "speed" or start == 0.0 or abs(start) < SIGNIFICANCE * sigma:
         return None
-    kicks = [start * f for f in factors]
+    _, lo, hi = BALL_BOUNDS["a_side"]
+    kicks = [start * f for f in factors if lo <= start * f <= hi]  # a kick out of its range is no model
     candidates = tuple({"a_side": jnp.asarray(c, jnp.float64)} for c in kicks)
     labels = tuple(f"{1e3 * c:.3g} mm" for c in kicks)
     return Tuner("kick", "sidespin kick a_side", candidates, labels).choose(params, config, traj, plane)

@@ -244,6 +244,16 @@ def test_choice_does_not_buy_a_loss_at_one_lead_with_gains_at_others(monkeypatch
     assert choice.chosen == 0 and choice.scores[STEPS[step][1].index(3.0)] > 0, choice
 
 
+def test_kick_candidates_stay_in_the_kicks_range(monkeypatch):
+    # A bounce fit's kick of 3 mm: four times it (12 mm) is outside `a_side`'s range and is not tried.
+    _made_up_errors(monkeypatch, "kick", lambda f, lead: np.ones_like(lead))
+    choice = _sidespin.choose_kick(
+        ppjax.BallParams(rebound="speed", a_side=0.003), ppjax.FilterConfig(), None
+    )
+    assert [round(float(c["a_side"]), 9) for c in choice.candidates] == [0.003, 0.0045, 0.006, 0.009]
+    assert calibration.BALL_BOUNDS["a_side"][2] == 0.01
+
+
 def test_kick_left_alone_without_one_to_choose():
     speed = ppjax.BallParams(rebound="speed")
     for params in (speed, ppjax.BallParams(rebound="linear", a_side=KICK)):
@@ -258,26 +268,18 @@ def test_no_choice_for_a_fixed_spin():
     assert _sidespin.choose_sidespin_scale(ppjax.BallParams(), config, None) is None  # nothing is tracked
 
 
-@pytest.mark.slow  # four tracks of the set
-def test_tracker_keeps_the_prior_that_fits_the_sidespins(shots):
-    # The simulation's spins are within the default prior's spread (300 rad/s per component): a wider prior
-    # only adds noise, the tracker's own errors say so, and the filter's own posterior stays.
+@pytest.mark.slow  # four or five tracks of the set
+@pytest.mark.parametrize("step", STEPS)
+def test_tracker_keeps_the_start_that_fits_the_shots(shots, step):
+    # The simulation's spins are within the default prior's spread (300 rad/s per component), and its kick is
+    # the start: a wider prior only adds noise, a larger kick predicts worse; the tracker's own errors say so.
     truth, traj = shots
     config = ppjax.FilterConfig().astype(jnp.float64)
-    choice = _sidespin.choose_sidespin_scale(truth, config, traj)
-    _, kept = choice.apply(truth, config)
-    assert choice.chosen == 0 and float(kept.sidespin_prior_scale) == 1.0, choice
-    assert all(s > 0 for s in choice.scores[1:]), choice.scores
-
-
-@pytest.mark.slow  # five tracks of the set
-def test_kick_at_the_truth_kept_by_the_tracker(shots):
-    # The tracker's errors: started at the simulation's kick, the larger ones predict worse.
-    truth, traj = shots
-    config = ppjax.FilterConfig().astype(jnp.float64)
-    choice = _sidespin.choose_kick(truth, config, traj)
-    kept, _ = choice.apply(truth, config)
-    assert choice.chosen == 0 and float(kept.a_side) == pytest.approx(KICK), choice
+    choice = STEPS[step][0](truth, config, traj)
+    kept = choice.apply(truth, config)[step != "kick"]
+    assert choice.chosen == 0 and float(getattr(kept, STEPS[step][2])) == pytest.approx(
+        KICK if step == "kick" else 1.0
+    ), choice
     assert all(s > 0 for s in choice.scores[1:]), choice.scores
 
 
