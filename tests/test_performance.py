@@ -146,7 +146,7 @@ def test_cli_track_chunked_keeps_its_keys_and_shapes(shots, reference, set_path,
         "status_code": (N,),
         "status_names": (4,),
         "plane": (N, 4),
-        "params": (),
+        "model": (),
     }
     with np.load(out, allow_pickle=False) as got:
         assert {k: got[k].shape for k in got.files} == shapes
