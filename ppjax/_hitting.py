@@ -131,7 +131,7 @@ def _hit_ahead(config, params, plane, x, cov, t, branch):
     jac = jac.at[:3, :3].set(jnp.eye(3, dtype=x.dtype) + v[:, None] * dt_dp[None, :]).at[3, :3].set(dt_dp)
     steps = _cov_steps(config.hit_cov_steps, t_cross, t_impact)
     # Only for a ball that reaches the plane; as a branch (`branch_if`), also so that the sweep is computed once:
-    # inlined, XLA's CPU backend recomputed it inside each of its three consumers (track +16-21%).
+    # inlined, XLA's CPU backend recomputed it inside each of its three consumers (design_choices.md).
     c_h = config.hit_cov_scale * branch_if(
         branch,
         ok,
@@ -157,8 +157,8 @@ def _cov_steps(n_steps: int, t_cross: Array, t_impact: Array) -> Array:
 
     The rebound's noise enters at the end of the step that holds the impact, and the noise of a step is
     integrated as if the step's Jacobian held throughout it: a long step across the impact gets both wrong, a
-    short one neither (benchmarks/bench_accuracy.py: the predicted stds 9.5% off a fine integration at the 90th
-    percentile with 4 equal steps, 0.8% with 2 steps and this one).
+    short one neither (the predicted stds against a fine integration: docs/performance.md, section 5, from
+    benchmarks/bench_accuracy.py).
     """
     before = _steps_before_bounce(n_steps)
     after = n_steps - before

@@ -30,10 +30,10 @@ def safe_norm(v: Float[Array, "3"]) -> Float[Array, ""]:
     """|v|, with a finite derivative (zero) at v = 0.
 
     Its derivative is written out (`v . dv / |v|`) rather than traced through the square root: under `jacfwd` of a
-    step that is the cheapest form XLA's CPU backend gets (measured: a step's Jacobian 2.7 -> 1.5 us per trajectory,
-    the primal step unchanged), and it keeps the `where` guard out of the tangents. The tangent's dot product is
+    step that is the cheapest form XLA's CPU backend gets (its timing: benchmarks/results/design_choices.md; the
+    primal step unchanged), and it keeps the `where` guard out of the tangents. The tangent's dot product is
     unrolled: under `jacfwd` a `vdot` with batched tangents is a batched matrix-vector product, which XLA's CPU
-    backend runs as a library call of its own per RK4 stage instead of fusing it (`ppjax.ekf` +10-15%).
+    backend runs as a library call of its own per RK4 stage instead of fusing it (design_choices.md).
     """
     sq = jnp.vdot(v, v)
     positive = sq > 0
@@ -293,7 +293,7 @@ def step_with_bounce(
 
     `branch` chooses how the step skips the bounce's arithmetic where no impact is possible, always with the same
     result: `False` computes it and selects; `True` runs only the path the step needs (`lax.cond`: the flight
-    alone when the ball cannot reach the table within `dt`), for one trajectory (`Tracker.update` 15-20% faster,
+    alone when the ball cannot reach the table within `dt`), for one trajectory (a faster `Tracker.update`:
     docs/performance.md); under `vmap` a cond on a batched predicate would run both paths and select, which costs more
     than the bounce path alone. So a batch names its vmapped axis instead (`branch="rows"` under
     `jax.vmap(..., axis_name="rows")`): the step then runs the flight alone for the whole batch when no ball of
@@ -313,7 +313,7 @@ def joint_step(
     branch: bool | str | tuple[str, ...] = False,
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """`step_with_bounce` on the joint vector `[state, spin]`. Its branch takes and returns that one buffer, so no kernels of
-    their own cut it into state and spin before the branch and join them after (`ekf` float64 +9-10%)."""
+    their own cut it into state and spin before the branch and join them after (design_choices.md)."""
     crossing, tau0 = impact_guess(params, x[:6], x[6:], dt)
 
     def needed():
@@ -382,7 +382,7 @@ def propagate(
 
     **Returns:** state and spin after `dt`, and whether the ball bounced on the way.
     """
-    if n_steps == 1:  # one step: no inner scan (a nested scan makes `integrate`'s reverse mode ~40% dearer)
+    if n_steps == 1:  # one step: no inner scan (a nested scan makes `integrate`'s reverse mode dearer: design_choices.md)
         return step_with_bounce(params, state, spin, step_lengths(dt, max_step, 1)[0])
 
     def body(carry, h):

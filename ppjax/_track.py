@@ -753,7 +753,7 @@ class _Flat:
     """A pytree of arrays as one vector of `dtype` and back (shapes and dtypes from an example or `eval_shape`).
 
     The Tracker's jitted step takes and returns a few such vectors instead of ~80 arrays: JAX's dispatch costs
-    1-3 us per argument and result, which for the whole tree would cost as much as the step itself.
+    something per argument and result, which for the whole tree would cost as much as the step itself.
     """
 
     def __init__(self, example, dtype):
