@@ -382,7 +382,7 @@ def propagate(
 
     **Returns:** state and spin after `dt`, and whether the ball bounced on the way.
     """
-    if n_steps == 1:  # one step: no inner scan (a nested scan makes `integrate`'s reverse mode dearer: design_choices.md)
+    if n_steps == 1:  # one step, no inner scan: a nested one makes `integrate`'s reverse mode dearer
         return step_with_bounce(params, state, spin, step_lengths(dt, max_step, 1)[0])
 
     def body(carry, h):
