@@ -32,9 +32,15 @@ jax.config.update("jax_enable_x64", True)  # the CLI's precision; this script is
 
 import ppjax  # noqa: E402
 from ppjax import calibration  # noqa: E402
-from ppjax.calibration._data import prepare  # noqa: E402
-from ppjax.calibration._evaluate import capture_errors  # noqa: E402
-from ppjax.calibration._validate import _pad, summarise  # noqa: E402
+from ppjax.calibration import capture_errors, prepare_fit_data, summarise  # noqa: E402
+
+
+def _pad_nan(a, width):
+    """`a` (N, T, ...) padded with NaN to `width` captures."""
+    return np.pad(
+        a, [(0, 0), (0, max(width - a.shape[1], 0))] + [(0, 0)] * (a.ndim - 2), constant_values=np.nan
+    )
+
 
 SETS = {  # folder, frame file, plane (None: the rule of `ppjax evaluate`), free coefficients (as real_data.py)
     "spindoe": ("spindoe", "data/frame_spindoe.json", None, "k_d,k_m,e_z,a2,a4"),
@@ -56,7 +62,7 @@ def run_set(key: str, args, say) -> dict | None:
     config0 = ppjax.load_config(frame)
     params0 = ppjax.load_params(frame)
     width = traj.t.shape[1]
-    fit_width = prepare(traj, "auto", max_interval=0.01).t.shape[1]
+    fit_width = prepare_fit_data(traj, "auto", max_interval=0.01).t.shape[1]
     perm = np.random.default_rng(args.seed).permutation(n)
     folds = [np.sort(perm[i :: args.folds]) for i in range(args.folds)]
     say(f"{key}: {n} trajectories, {args.folds} folds, free {free}")
@@ -83,8 +89,8 @@ def run_set(key: str, args, say) -> dict | None:
             say(f"  fold {k + 1}: {loss} in {times[loss][-1]:.0f} s: {values}")
         for label, params in models.items():
             lead, e = capture_errors(params, config0, test, plane, min_length=width)
-            errs[label].append(_pad(e, width, np.nan))
-        leads.append(_pad(lead, width, np.nan))
+            errs[label].append(_pad_nan(e, width))
+        leads.append(_pad_nan(lead, width))
     lead = np.concatenate(leads)
     e0, e1, e2 = (np.concatenate(errs[c]) for c in ("initial", "fit", "hit"))
     v = summarise(f"{args.folds}-fold", lead, e0, e1, n, e2)  # its "coefficients" column: the hit loss

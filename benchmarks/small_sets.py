@@ -39,7 +39,7 @@ jax.config.update("jax_enable_x64", True)  # the command line's precision; this 
 
 import ppjax  # noqa: E402
 from benchmarks.real_data import LEADS, SETS, _columns_of, _pool, _score, data_parser  # noqa: E402
-from ppjax.calibration.__main__ import build_parser, run_fit  # noqa: E402
+from ppjax.calibration import build_parser, run_fit  # noqa: E402
 
 FILES = ["frame file fused", "frame file unfiltered", "written file fused", "written file unfiltered"]
 

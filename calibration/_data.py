@@ -167,3 +167,7 @@ def split(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     if n - n_out < 1:
         raise ValueError(f"holdout {fraction} leaves no trajectory to fit")
     return np.sort(perm[n_out:]), np.sort(perm[:n_out])
+
+
+# The public name of `prepare` (`ppjax.calibration.prepare_fit_data`): `ppjax.prepare` is the tracker's.
+prepare_fit_data = prepare

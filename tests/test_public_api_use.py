@@ -20,28 +20,6 @@ from conftest import types_unchecked
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("benchmarks", "notebooks", "examples")
 
-# The private names of `ppjax.calibration` still used, per file, while that package's public API is settled. The
-# list may only shrink: an entry that is no longer used fails the test, so it is taken out when its user moves
-# to a public name. No other private use is allowed.
-CALIBRATION_STILL_PRIVATE = {
-    "benchmarks/hit_loss.py": {
-        "ppjax.calibration._data.prepare",
-        "ppjax.calibration._evaluate.capture_errors",
-        "ppjax.calibration._validate._pad",
-        "ppjax.calibration._validate.summarise",
-    },
-    "benchmarks/rebound_models.py": {
-        "ppjax.calibration._bounces",
-        "ppjax.calibration._evaluate.planes_for",
-        "ppjax.calibration._evaluate.pre_bounce_index",
-        "ppjax.calibration._evaluate.reference_crossings",
-    },
-    "benchmarks/small_sets.py": {
-        "ppjax.calibration.__main__.build_parser",
-        "ppjax.calibration.__main__.run_fit",
-    },
-}
-
 _MODULE_NAME = re.compile(r"ppjax(\.[A-Za-z_]\w*)+")
 
 
@@ -145,15 +123,14 @@ def test_the_checker_finds_each_kind_of_private_use():
 
 def test_the_folders_hold_files_to_check():
     assert {"notebooks/01_synthetic.ipynb", "benchmarks/bench_track.py"} <= set(FILES)
-    assert set(CALIBRATION_STILL_PRIVATE) <= set(FILES)
 
 
 @pytest.mark.parametrize("name", FILES)
 def test_no_private_module_is_imported(name):
     used = private_uses(_code_of(ROOT / name))
-    allowed = CALIBRATION_STILL_PRIVATE.get(name, set())
-    assert used - allowed == set(), f"{name} uses private ppjax names; use the public API (ppjax.__all__)"
-    assert allowed - used == set(), f"{name} no longer uses these: take them out of CALIBRATION_STILL_PRIVATE"
+    assert used == set(), (
+        f"{name} uses private ppjax names; use the public API (ppjax.__all__, calibration's)"
+    )
 
 
 # ------------------------------------------------------------------------------------------------------------

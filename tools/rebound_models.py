@@ -30,7 +30,7 @@ For each real set (SpinDOE, MPI; `../shared/data` or `$PPJAX_DATA`) and each reb
 Flight coefficients (k_d, k_m) are the shipped fitted files' (`data/params_*.json`), the same for every model;
 the spin-coupling terms b1-b4 and e_w stay at their defaults (the velocity residual does not see them).
 
-    python benchmarks/rebound_models.py [--folds 2] [--sets spindoe,mpi] [--calibrate] [--json PATH]
+    python tools/rebound_models.py [--folds 2] [--sets spindoe,mpi] [--calibrate] [--json PATH]
 
 Writes `benchmarks/results/rebound_models.json` and prints the tables.
 """
