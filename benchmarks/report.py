@@ -1,17 +1,21 @@
-"""The Markdown tables of benchmarks/results/*.json, for benchmarks/README.md.
+"""The Markdown tables of benchmarks/results/*.json, for benchmarks/README.md, README.md and docs/*.md.
 
-    python benchmarks/report.py              # print every table
+    python benchmarks/report.py              # print every table of benchmarks/README.md
     python benchmarks/report.py bench_ekf    # one benchmark's tables
-    python benchmarks/report.py --write      # rewrite the tables section of benchmarks/README.md
+    python benchmarks/report.py --block lead # one generated block of the documents
+    python benchmarks/report.py --write      # rewrite every generated part of the documents
 
 `--write` replaces what lies between the `<!-- tables:start -->` and `<!-- tables:end -->` markers of
-benchmarks/README.md, so that a rerun of a benchmark followed by `--write` keeps the README's numbers those of
-the latest run.
+benchmarks/README.md, and every block `<!-- results:NAME -->` ... `<!-- /results -->` of README.md, docs/*.md
+and benchmarks/README.md by what `BLOCKS[NAME]` renders from the JSON, so that a rerun of a benchmark followed
+by `--write` keeps the documents' numbers those of the latest run. tests/test_documented_numbers.py fails on a
+block that differs from its rendering, and on a number in the prose that no results JSON holds.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -19,6 +23,9 @@ import _common as C
 
 README = C.HERE / "README.md"
 START, END = "<!-- tables:start -->", "<!-- tables:end -->"
+ROOT = C.HERE.parent
+# A generated block: its opening marker names the renderer; the text up to the closing marker is its output.
+BLOCK = re.compile(r"<!-- results:([\w.-]+) -->\n(.*?)<!-- /results -->", re.S)
 
 TABLES = {
     "bench_ekf": (
@@ -233,6 +240,236 @@ def sections(wanted=()) -> list[str]:
     return out
 
 
+# ------------------------------------------------------------------------------------------------------------
+# Generated blocks of README.md and docs/*.md: `<!-- results:NAME -->` ... `<!-- /results -->`
+
+
+def documents() -> list[Path]:
+    """The documents whose generated blocks `--write` rewrites and the test checks."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), README]
+
+
+def _load(stem: str) -> dict:
+    return json.loads((C.RESULTS / f"{stem}.json").read_text())
+
+
+def _row(rows: list[dict], **where) -> dict:
+    """The one row of `rows` with these values; an error naming them where there is none or several."""
+    found = [r for r in rows if all(r.get(k) == v for k, v in where.items())]
+    if len(found) != 1:
+        raise KeyError(f"{len(found)} rows with {where}")
+    return found[0]
+
+
+def _set(stem: str, name: str) -> dict:
+    return next(s for s in _load(stem)["sets"] if s["name"] == name)
+
+
+def _lead(lead: float) -> str:
+    return f"{lead:g} s"
+
+
+def _cm(x: float) -> str:
+    return f"{100 * x:.2f}"
+
+
+def _md(header: list[str], rows: list[list[str]]) -> str:
+    lines = [("| " + " | ".join(header) + " |").replace("|  |", "| |"), "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+CALIBRATED = "fitted speed, fitted fusion fused"  # what `calibration fit` writes: real_data.py's main column
+
+
+def lead_summary() -> str:
+    """README: held-out median error [cm] per lead, defaults fused / unfiltered, calibrated, the polynomial."""
+    sets = [_set("real_data", "spindoe"), _set("real_data", "mpi")]
+    header = ["lead"]
+    for label, _ in zip(("SpinDOE", "MPI"), sets):
+        header += [f"{label}: defaults fused / unfiltered", "calibrated", "polynomial"]
+    rows = []
+    for i, lead in enumerate(sets[0]["lead_times"]):
+        row = [_lead(lead)]
+        for s in sets:
+            c = s["columns"]
+            med = {k: c[k]["pos_median"][i] for k in ("defaults fused", "defaults unfiltered", CALIBRATED)}
+            row += [
+                f"{_cm(med['defaults fused'])} / {_cm(med['defaults unfiltered'])}",
+                _cm(med[CALIBRATED]),
+                _cm(c["polynomial"]["pos_median"][i]),
+            ]
+        rows.append(row)
+    return _md(header, rows)
+
+
+HELD_OUT_COLUMNS = (
+    ("polynomial", "polynomial"),
+    ("fitted eq. 5 unfiltered", "eq. 5"),
+    ("fitted speed unfiltered", "speed"),
+    ("fitted friction unfiltered", "friction"),
+    (CALIBRATED, "calibrated"),
+)
+
+
+def held_out(name: str) -> str:
+    """docs/evaluation.md: one recorded set's held-out median error [cm], every column of real_data.py."""
+    s = _set("real_data", name)
+    c = s["columns"]
+    header = ["lead", "n", "defaults fused / unfiltered"] + [label for _, label in HELD_OUT_COLUMNS]
+    rows = []
+    for i, lead in enumerate(s["lead_times"]):
+        row = [_lead(lead), str(c["defaults fused"]["n"][i])]
+        row.append(
+            f"{_cm(c['defaults fused']['pos_median'][i])} / {_cm(c['defaults unfiltered']['pos_median'][i])}"
+        )
+        row += [_cm(c[key]["pos_median"][i]) for key, _ in HELD_OUT_COLUMNS]
+        rows.append(row)
+    return _md(header, rows)
+
+
+def held_out_table1() -> str:
+    """docs/evaluation.md: Table I over the held-out trajectories and the hit NEES inside its 95% band."""
+    sets = {"spindoe": ("x", "z"), "mpi": ("y", "z")}
+    rows = []
+    for key, label in (
+        ("defaults fused", "defaults fused"),
+        ("defaults unfiltered", "defaults unfiltered"),
+        (CALIBRATED, "calibrated"),
+    ):
+        row = [label]
+        for name, axes in sets.items():
+            col = _set("real_data", name)["columns"][key]
+            std = col["table1_mean_std"]
+            row += [
+                " / ".join(_cm(std[a]) for a in axes) + f" / {1e3 * std['t']:.1f}",
+                f"{col['hit_nees_inside']:.3f}",
+            ]
+        rows.append(row)
+    return _md(["", "SpinDOE", "NEES", "MPI", "NEES"], rows)
+
+
+def _sig3(x: float) -> str:
+    """Three significant figures, as the yardstick's tables print millimetres."""
+    return f"{x:.3g}" if abs(x) >= 100 else f"{x:.{max(0, 2 - int(f'{abs(x):e}'.split('e')[1]))}f}"
+
+
+def yardstick_summary() -> str:
+    """docs/evaluation.md: the batch fit against the tracker, matched noise levels, median error [mm]."""
+    data = _load("yardstick_matched_noise_forget09")
+    keys = ("batch_fit", "state_fused", "state_unfiltered", "rls_fused", "rls_unfiltered")
+    header = ["lead", "batch fit", "fused", "unfiltered", "RLS spin, fused", "RLS spin, unfiltered"]
+    rows = [
+        [_lead(float(lead))] + [f"{_sig3(1e3 * data[lead][k][0])} mm" for k in keys]
+        for lead in (str(x) for x in data["leads_s"])
+    ]
+    return _md(header, rows)
+
+
+def _tracker(rows, dtype, model, tree="new", what="Tracker.update, gc off", dispatch="inline"):
+    return _row(rows, dtype=dtype, model=model, tree=tree, what=what, dispatch=dispatch)
+
+
+def _us(r: dict) -> str:
+    return f"{r['median_us']:.0f} / {r['p99_us']:.0f}"
+
+
+def speed_summary() -> str:
+    """README: the throughput and latency table and a new process's start-up, from the bench_* JSON."""
+    ekf, track, tracker = _load("bench_ekf"), _load("bench_track"), _load("bench_tracker")
+    col = {}
+    for dtype in ("float64", "float32"):
+        er = ekf["results"]
+        own = _row(er, dtype=dtype, filter="ppjax.ekf")
+        tr = track["results"]
+        lat = tracker["results"]
+        col[dtype] = [
+            f"{own['updates_per_s']:,.0f} updates/s",
+            f"{_row(tr, dtype=dtype, entry='ppjax.track')['captures_per_s']:,.0f} captures/s",
+            f"{_row(tr, dtype=dtype, entry='sharded_track (2 devices)')['captures_per_s']:,.0f} captures/s",
+            f"{_us(_tracker(lat, dtype, 'default'))} µs; MPI{' model' * (dtype == 'float64')} "
+            f"{_us(_tracker(lat, dtype, 'mpi'))}",
+        ]
+    dyn = _row(ekf["results"], dtype="float64", filter="dynamax EKF (vmap)")["ppjax_speedup"]
+    fpy = next(r for r in ekf["results"] if r["dtype"].startswith("float64") and "filterpy" in r["filter"])
+    col["float64"][0] += f" ({dyn:.2f}× dynamax, {fpy['ppjax_speedup']:.0f}× filterpy)"
+    own = _row(ekf["results"], dtype="float64", filter="ppjax.ekf")
+    track_n = _row(track["results"], dtype="float64", entry="ppjax.track")
+    cpu = tracker["machine"]["cpu"]
+    where = "" if cpu == ekf["machine"]["cpu"] else f" ({cpu} run)"
+    labels = [
+        f"`ppjax.ekf` (Part A, {own['n']:,} × {own['length']} captures)",
+        f"`ppjax.track` (everything, {track_n['n']:,} × {track_n['length']})",
+        "`ppjax.sharded_track`, 2 CPU devices",
+        f"`Tracker.update`, inline dispatch, median / p99{where}",
+    ]
+    table = _md(
+        ["", "float64", "float32"], [[a, b, c] for a, b, c in zip(labels, col["float64"], col["float32"])]
+    )
+    warm = [_row(tracker["startup"], tree="new", model=m, cache="warm") for m in ("default", "mpi")]
+    frozen = _row(tracker["frozen"], case="compiled", dtype="float64")
+    first = _span([r["first_prediction_s"] for r in warm], ".2f")
+    peak = _span([r["peak_rss_mib"] for r in warm], ".0f")
+    return (
+        f"{table}\n\nA new process's first prediction, cache warm, {first} s after `import jax`, {peak} MiB at the "
+        f"peak (frozen:\n{frozen['first_s']:.2f} s, {frozen['rss_first_mb']:.0f} MB)."
+    )
+
+
+def _span(values: list[float], fmt: str) -> str:
+    lo, hi = (format(v, fmt) for v in (min(values), max(values)))
+    return lo if lo == hi else f"{lo}-{hi}"
+
+
+def tracker_latency() -> str:
+    """docs/performance.md: float64, inline dispatch, median / p99 [µs], the baseline and the current code."""
+    rows = _load("bench_tracker")["results"]
+    whats = (
+        "Tracker.update, gc off",
+        "jitted step alone (device inputs)",
+        "jitted step alone, best of 3 per capture",
+    )
+    out = []
+    for model, label in (("default", "default"), ("mpi", "MPI, four modes")):
+        for tree, code in (("baseline", "baseline"), ("new", "current")):
+            out.append([label, code] + [_us(_tracker(rows, "float64", model, tree, w)) for w in whats])
+    header = ["model", "code", "`update`", "step alone", "step alone, each capture's best of 3"]
+    return _md(header, out)
+
+
+BLOCKS = {
+    "lead": lead_summary,
+    "speed": speed_summary,
+    "held_out_spindoe": lambda: held_out("spindoe"),
+    "held_out_mpi": lambda: held_out("mpi"),
+    "held_out_table1": held_out_table1,
+    "yardstick": yardstick_summary,
+    "tracker_latency": tracker_latency,
+}
+
+
+def render(name: str) -> str:
+    if name not in BLOCKS:
+        raise KeyError(f"no renderer for block {name!r} (benchmarks/report.py BLOCKS: {', '.join(BLOCKS)})")
+    return BLOCKS[name]().rstrip("\n") + "\n"
+
+
+def rewrite_blocks(text: str) -> str:
+    """`text` with every generated block rendered again from the JSON."""
+    return BLOCK.sub(lambda m: f"<!-- results:{m.group(1)} -->\n{render(m.group(1))}<!-- /results -->", text)
+
+
+def write_blocks() -> list[Path]:
+    changed = []
+    for path in documents():
+        text = path.read_text(encoding="utf-8")
+        new = rewrite_blocks(text)
+        if new != text:
+            path.write_text(new, encoding="utf-8")
+            changed.append(path)
+    return changed
+
+
 def write_readme(blocks: list[str], readme: Path = README) -> None:
     text = readme.read_text(encoding="utf-8")
     if START not in text or END not in text:
@@ -248,6 +485,10 @@ def write_readme(blocks: list[str], readme: Path = README) -> None:
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--block"]:
+        for name in argv[1:] or BLOCKS:
+            print(f"<!-- results:{name} -->\n{render(name)}<!-- /results -->")
+        return
     write = "--write" in argv
     wanted = [a for a in argv if a != "--write"]
     blocks = sections(wanted)
@@ -256,6 +497,8 @@ def main(argv=None):
             raise SystemExit("--write rewrites every table: give no benchmark names with it")
         write_readme(blocks)
         print(f"wrote {len(blocks)} tables into {README}")
+        for path in write_blocks():
+            print(f"rewrote the generated blocks of {path.relative_to(ROOT)}")
     else:
         print("\n\n".join(blocks))
 
