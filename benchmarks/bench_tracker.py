@@ -32,6 +32,7 @@ it), the median of `--repeats` processes. The baseline tree runs the same, from 
 (`PYTHONPATH`). Beside them, `import jax` alone (the floor), and where benchmarks/bench_frozen.py exists, the
 frozen predictor's cases from it (unless `--no-frozen`).
 
+    python benchmarks/get_data.py --out DIR     # the recorded sets into DIR, once (docs/data.md)
     python benchmarks/bench_tracker.py --captures 5000 --baseline /tmp/baseline --data DIR
 """
 
@@ -366,7 +367,8 @@ def main():
     ap.add_argument(
         "--data",
         default=os.environ.get("PPJAX_DATA"),
-        help="folder of the recorded sets (default: $PPJAX_DATA); without it, no rows for the MPI model",
+        help="folder of the recorded sets, as benchmarks/get_data.py writes it (default: $PPJAX_DATA); "
+        "without it, no rows for the MPI model",
     )
     ap.add_argument("--repeats", type=int, default=3, help="fresh processes per warm start-up case")
     ap.add_argument("--no-startup", dest="startup", action="store_false", help="latency only")

@@ -7,7 +7,8 @@ fused point's median position error per lead (`ppjax.LEAD_TIMES`, 0.05-0.5 s) is
 point's, on the same captures (`ppjax evaluate`'s lead-time table). Below 1 the fusion helps; above, it loses to its own input.
 Beside it, Table I's std of the fused point over the unfiltered one's (steadiness, below 1: steadier).
 
-    python benchmarks/default_fusion.py --data DIR     # DIR: spindoe/ and mpi_ball_prediction/ (see README)
+    python benchmarks/get_data.py --out DIR     # the recorded sets into DIR, once (docs/data.md)
+    python benchmarks/default_fusion.py --data DIR
 
 Results: `benchmarks/results/default_fusion.json`.
 """

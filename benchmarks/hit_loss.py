@@ -10,6 +10,7 @@ tracker at the frame file's settings: the error of the fused hitting point at ev
 crossing, pooled over the folds, median per lead bin, and the score of `calibration fit`'s held-out rule (mean
 of the medians over 0.05-0.4 s).
 
+    python benchmarks/get_data.py --out DIR     # the recorded sets into DIR, once (docs/data.md)
     python benchmarks/hit_loss.py --data DIR --folds 2 --max 88
 """
 
@@ -124,7 +125,9 @@ def format_set(r: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", required=True, help="folder of the recorded sets")
+    ap.add_argument(
+        "--data", required=True, help="folder of the recorded sets (benchmarks/get_data.py writes it)"
+    )
     ap.add_argument("--sets", default="mpi,spindoe")
     ap.add_argument("--folds", type=int, default=2)
     ap.add_argument("--max", type=int, default=0, help="at most this many trajectories per set (0: all)")

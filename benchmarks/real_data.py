@@ -21,6 +21,7 @@ same captures. Every capture of every fold is pooled: per lead bin the median po
 where every column has a valid prediction, Table I (the per-trajectory std of the error, mean over the
 held-out trajectories), and the fraction of captures whose hit NEES lies in its 95% chi-square band (3 dof). The numbers go to stdout and to `--out` (JSON).
 
+    python benchmarks/get_data.py --out DIR     # the recorded sets into DIR, once (docs/data.md)
     python benchmarks/real_data.py --data DIR
 """
 
@@ -299,7 +300,8 @@ def data_parser(doc: str) -> argparse.ArgumentParser:
         "--data",
         default=default,
         required=default is None,
-        help="folder of the recorded sets: spindoe/ and mpi_ball_prediction/ (default: $PPJAX_DATA)",
+        help="folder of the recorded sets, spindoe/ and mpi_ball_prediction/, as benchmarks/get_data.py writes it "
+        "(default: $PPJAX_DATA)",
     )
     return parser
 

@@ -8,6 +8,7 @@ fold) with the bounce fit's kick (`kick.candidates[0]`) predicts the held-out fo
 median error of the per-capture prediction `H_k`, pooled over every fold on the captures where every variant
 and the polynomial baseline predict (as `real_data.py` pools them). The numbers go to stdout and to `--out` (JSON).
 
+    python benchmarks/get_data.py --out DIR     # the recorded sets into DIR, once (docs/data.md)
     python benchmarks/sidespin_prior.py --data DIR
 """
 

@@ -15,6 +15,7 @@ error of the hitting point [cm] against lead for the frame file (fused, unfilter
 polynomial baseline on the captures where both predict; per draw, which file was written and the written
 file's fused median over the frame file's at each lead.
 
+    python benchmarks/get_data.py --out DIR     # the recorded sets into DIR, once (docs/data.md)
     python benchmarks/small_sets.py --data DIR
 """
 

@@ -25,8 +25,8 @@ interpolated between the two captures around it, `ppjax.crossing_from_captures`)
 
     python examples/robot_loop.py                                   # data/synthetic_200hz.npz, defaults
     python examples/robot_loop.py --streams 2 --drop-prob 0.1 --realtime --balls 10
-    python examples/robot_loop.py --data ../shared/data/mpi_ball_prediction --model data/params_mpi.json \\
-        --plane 1 0 0 2.0
+    python examples/robot_loop.py --data DIR/mpi_ball_prediction --model data/params_mpi.json \\
+        --plane 1 0 0 2.0                                           # DIR: benchmarks/get_data.py --out DIR
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ error, mean over the trajectories) against `H_k`'s. A diagnostic beside them: ho
 capture (the median size of a 1-capture and of a 5-capture change; a random walk gives a ratio of sqrt(5), noise
 around a fixed value 1), which says whether any averaging of successive `H_k` can help.
 
+    python benchmarks/get_data.py --out DIR     # the recorded sets into DIR, once (docs/data.md)
     python tools/fusion_candidates.py --data DIR
 
 Candidates (`H_bar`, `C_bar` the fused point and covariance; each fuses by `K = C' (C' + c_h)^-1` with the

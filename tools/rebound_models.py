@@ -1,6 +1,7 @@
 """Rebound models compared on real bounces: residuals from what the filter knows, and held-out hitting error.
 
-For each real set (SpinDOE, MPI; `../shared/data` or `$PPJAX_DATA`) and each rebound model of
+For each real set (SpinDOE, MPI: under `$PPJAX_DATA`, the folder `benchmarks/get_data.py --out DIR` writes,
+else `../shared/data` beside the checkout) and each rebound model of
 `BallParams.rebound` ("linear" = eq. 5-6, "friction", "speed"):
 
 1. **The bounces**, measured as `calibration fit` measures them (`calibration._bounces`), for every trajectory

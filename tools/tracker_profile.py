@@ -16,6 +16,7 @@ under `--data` (plane x = 2.0 m), float64, inline dispatch:
   frames, a function counting every instruction below it), the serialized size, and the time and memory to
   load it (`deserialize_and_load`, what a new process does with a warm cache), each in a fresh process.
 
+    python benchmarks/get_data.py --out DIR     # the recorded sets into DIR, once (docs/data.md)
     python tools/tracker_profile.py --data DIR
 """
 
@@ -258,7 +259,7 @@ def main():
         "--data",
         default=os.environ.get("PPJAX_DATA"),
         required="PPJAX_DATA" not in os.environ,
-        help="folder of the recorded sets (default: $PPJAX_DATA)",
+        help="folder of the recorded sets, as benchmarks/get_data.py writes it (default: $PPJAX_DATA)",
     )
     ap.add_argument("--shots", type=int, default=16, help="recorded shots replayed by the variants")
     ap.add_argument("--rounds", type=int, default=5, help="timings per capture (variants), loads (program)")
