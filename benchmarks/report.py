@@ -437,6 +437,55 @@ def tracker_latency() -> str:
     return _md(header, out)
 
 
+EVALUATE_AXES = {"synthetic": ("y", "z"), "spindoe": ("x", "z"), "mpi": ("y", "z")}
+EVALUATE_LEADS = {
+    "synthetic": (0.05, 0.1, 0.2, 0.3, 0.5),
+    "spindoe": (0.05, 0.1, 0.2, 0.3),
+    "mpi": (0.05, 0.1, 0.2, 0.3, 0.5),
+}
+EVALUATE_METHODS = (
+    ("fused", "ppjax fused"),
+    ("unfiltered", "ppjax unfiltered"),
+    ("polynomial", "polynomial"),
+    ("ekf_no_spin", "EKF without spin"),
+    ("oracle", "oracle"),
+)
+
+
+def evaluate_table1(name: str) -> str:
+    """docs/evaluation.md: Table I of one `ppjax evaluate` run, the two axes across the plane and the time."""
+    t1 = _load(f"evaluate_{name}")["sets"][0]["table1"]
+    header = ["std of the prediction"]
+    for a in (*EVALUATE_AXES[name], "t"):
+        header += [f"{a} unfiltered", f"{a} fused"]
+    rows = []
+    labels = [("mean over the trajectories", t1["mean"]), ("median", t1["median"])]
+    if t1["after_bounce"]["n_captures"] and name != "mpi":
+        labels.append(("mean, captures after the bounce only", t1["after_bounce"]["mean"]))
+    for label, stats in labels:
+        row = [label]
+        for a in (*EVALUATE_AXES[name], "t"):
+            unit = "ms" if a == "t" else "mm"
+            row += [f"{1e3 * stats[k][a]:.1f} {unit}" for k in ("unfiltered", "fused")]
+        rows.append(row)
+    return _md(header, rows)
+
+
+def evaluate_leads(name: str) -> str:
+    """docs/evaluation.md: median / p90 position error [mm] per lead of one `ppjax evaluate` run."""
+    lt = _load(f"evaluate_{name}")["sets"][0]["lead_time"]
+    methods = [(k, label) for k, label in EVALUATE_METHODS if k in lt["methods"]]
+    rows = []
+    for lead in EVALUATE_LEADS[name]:
+        i = next(j for j, x in enumerate(lt["lead_times"]) if abs(x - lead) < 1e-9)
+        row = [f"{lead:.2f} s", str(lt["n_common"][i])]
+        for k, _ in methods:
+            m = lt["methods"][k]
+            row.append(f"{1e3 * m['pos_median'][i]:.1f} / {1e3 * m['pos_p90'][i]:.1f}")
+        rows.append(row)
+    return _md(["lead", "n"] + [label for _, label in methods], rows)
+
+
 BLOCKS = {
     "lead": lead_summary,
     "speed": speed_summary,
@@ -445,6 +494,8 @@ BLOCKS = {
     "held_out_table1": held_out_table1,
     "yardstick": yardstick_summary,
     "tracker_latency": tracker_latency,
+    **{f"evaluate_{n}_table1": (lambda n=n: evaluate_table1(n)) for n in EVALUATE_AXES},
+    **{f"evaluate_{n}_leads": (lambda n=n: evaluate_leads(n)) for n in EVALUATE_AXES},
 }
 
 
@@ -470,17 +521,22 @@ def write_blocks() -> list[Path]:
     return changed
 
 
-def write_readme(blocks: list[str], readme: Path = README) -> None:
-    text = readme.read_text(encoding="utf-8")
+def with_tables(text: str, blocks: list[str], name: str = "benchmarks/README.md") -> str:
+    """`text` with its tables section (between START and END) replaced by `blocks`."""
     if START not in text or END not in text:
-        raise SystemExit(f"{readme}: no {START} ... {END} markers to write between")
+        raise SystemExit(f"{name}: no {START} ... {END} markers to write between")
     before, rest = text.split(START, 1)
     _, after = rest.split(END, 1)
     note = (
         "<!-- written by `python benchmarks/report.py --write` from results/*.json: do not edit by hand -->"
     )
     body = "\n\n".join([note, *blocks])
-    readme.write_text(f"{before}{START}\n{body}\n{END}{after}", encoding="utf-8")
+    return f"{before}{START}\n{body}\n{END}{after}"
+
+
+def write_readme(blocks: list[str], readme: Path = README) -> None:
+    text = readme.read_text(encoding="utf-8")
+    readme.write_text(with_tables(text, blocks, str(readme)), encoding="utf-8")
 
 
 def main(argv=None):
