@@ -89,15 +89,22 @@ def mpi_hdf5(dest: Path, unit: str) -> None:
 
 @pytest.fixture(scope="module")
 def converted(tmp_path_factory):
-    """Both sets converted from rebuilt upstream files (time stamps in seconds): the output folder."""
+    """The sets converted from rebuilt upstream files (MPI time stamps in seconds; SpinDOE alone without h5py):
+    the output folder."""
     if not (SPINDOE.is_dir() and MPI.is_dir()):
         pytest.skip(f"the shared recordings are not at {SHARED}")
-    _h5py()
     downloads, out = tmp_path_factory.mktemp("downloads"), tmp_path_factory.mktemp("out") / "data"
     spindoe_zip(downloads)
-    mpi_hdf5(downloads, "s")
-    (downloads / "LICENSE").write_bytes((MPI / "LICENSE").read_bytes())
-    assert get_data.main(["--out", str(out), "--from", str(downloads)]) == 0
+    sets = "spindoe"
+    try:
+        import h5py  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        mpi_hdf5(downloads, "s")
+        (downloads / "LICENSE").write_bytes((MPI / "LICENSE").read_bytes())
+        sets = "spindoe,mpi"
+    assert get_data.main(["--out", str(out), "--from", str(downloads), "--sets", sets]) == 0
     return out
 
 
@@ -112,6 +119,7 @@ def test_spindoe_round_trip(converted):
 
 @need_shared
 def test_mpi_round_trip(converted):
+    _h5py()
     got, want = _files(converted / "mpi_ball_prediction"), _files(MPI)
     assert got.keys() == want.keys() and len(got) == 88 + 4
     assert [k for k in got if got[k] != want[k]] == []
@@ -136,6 +144,8 @@ def test_mpi_integer_time_stamps(tmp_path, capsys, unit):
 def test_loaders_read_the_same_sets(converted):
     """What the benchmarks read (`ppjax.load_trajectories` on each set's folder) is the same from both copies."""
     for folder in ("spindoe", "mpi_ball_prediction"):
+        if not (converted / folder).exists():
+            continue  # no h5py: test_mpi_round_trip says so
         a, b = ppjax.load_trajectories(converted / folder), ppjax.load_trajectories(SHARED / folder)
         assert (
             list(a.names) == list(b.names) and len(a) == {"spindoe": 232, "mpi_ball_prediction": 88}[folder]
@@ -162,7 +172,9 @@ def test_urls_are_the_shared_snapshots():
 # --------------------------------------------------------------------------------------------------------------
 
 
-def small_zip(path: Path, index: str, files: dict[str, str], folder: str = "trajectories/") -> Path:
+def small_zip(path, index: str, files: dict[str, str], folder: str = "trajectories/"):
+    if isinstance(path, Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
     with zipfile.ZipFile(path, "w") as zf:
         zf.writestr(f"{folder}index.csv", index)
         for name, text in files.items():
@@ -362,3 +374,13 @@ def test_time_unit():
         get_data.time_scale([np.arange(5) * 0.5], "f")
     with pytest.raises(get_data.DataError, match="no two time stamps differ"):
         get_data.time_scale([np.zeros(4), np.zeros(1)], "f")
+
+
+def test_inputs_below_the_folder(tmp_path, capsys):
+    """`--from` finds an input anywhere below the folder, and refuses two of the same name."""
+    small_zip(tmp_path / "dl" / "spindoe" / "trajectories.zip", SMALL_INDEX, SMALL_FILES, folder="")
+    rc, text = _run(capsys, "--out", tmp_path / "out", "--from", tmp_path / "dl", "--sets", "spindoe")
+    assert rc == 0, text
+    small_zip(tmp_path / "dl" / "again" / "trajectories.zip", SMALL_INDEX, SMALL_FILES)
+    rc, text = _run(capsys, "--out", tmp_path / "out2", "--from", tmp_path / "dl", "--sets", "spindoe")
+    assert rc == 2 and "2 files named trajectories.zip below" in text and "keep one" in text
