@@ -2,7 +2,7 @@
 
     python benchmarks/get_data.py --out DIR                  # download the pinned snapshots, convert into DIR
     python benchmarks/get_data.py --urls                     # what to download by hand, without network access
-    python benchmarks/get_data.py --out DIR --from DOWNLOADS # convert files downloaded by hand into DOWNLOADS
+    python benchmarks/get_data.py --out DIR --from DOWNLOADS # the files --urls lists, downloaded into DOWNLOADS
 
 Then `python benchmarks/real_data.py --data DIR` (or `export PPJAX_DATA=DIR`). DIR receives
 
@@ -13,8 +13,9 @@ Then `python benchmarks/real_data.py --data DIR` (or `export PPJAX_DATA=DIR`). D
   github.com/intelligent-soft-robots/ball_prediction (`mn5008_backspin`, `mn5008_no_spin`, `mn5008_topspin`,
   `no_spin_robot_simple`): each trajectory `originals/<i>` as `NNN.csv` (header `t,x,y,z`: its `time_stamps`
   in seconds and its `positions` [m], values unchanged, six decimals; the stamps count from the recording's
-  start, so where it dropped the first frames a trajectory starts a frame or two after 0) and `index.csv` (`traj_file` and the
-  launcher settings `launch_phi,launch_theta,motor_top_left,motor_top_right,motor_bottom` of `launch_param`);
+  start, so where it dropped the first frames a trajectory starts a frame or two after 0) and `index.csv`
+  (`traj_file` and the launcher settings `launch_phi,launch_theta,motor_top_left,motor_top_right,motor_bottom`
+  of `launch_param`);
 - a `SOURCE.txt` in each set's folder (where it came from, its licence; cite both: CITATION.cff), and the MPI
   repository's `LICENSE` where it was downloaded or found in `--from`.
 
