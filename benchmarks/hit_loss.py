@@ -95,6 +95,8 @@ def run_set(key: str, args, say) -> dict | None:
     lead = np.concatenate(leads)
     e0, e1, e2 = (np.concatenate(errs[c]) for c in ("initial", "fit", "hit"))
     v = summarise(f"{args.folds}-fold", lead, e0, e1, n, e2)  # its "coefficients" column: the hit loss
+    every = np.isfinite(lead) & np.isfinite(e0) & np.isfinite(e1) & np.isfinite(e2)
+    counts = ppjax.lead_bins(np.where(every, lead, -1.0), v.lead_times)[every].sum(axis=0)
     return {
         "set": key,
         "n": n,
@@ -103,9 +105,9 @@ def run_set(key: str, args, say) -> dict | None:
         "leads_fitted": list(args.leads),
         "prior_weight": args.prior_weight,
         "lead_times": list(v.lead_times),
-        "n_captures": list(v.n_captures),
-        "median_error_m": {"initial": list(v.initial), "fit": list(v.fitted), "hit": list(v.coefficients)},
-        "score_m": {"initial": v.score_initial, "fit": v.score_fitted, "hit": v.score_coefficients},
+        "n_captures": counts.tolist(),
+        "median_error_m": dict(zip(("initial", "fit", "hit"), map(list, v.ratios))),
+        "score_m": dict(zip(("initial", "fit", "hit"), v.scores)),
         "fit_s": {k: float(np.mean(t)) for k, t in times.items()},
         "fitted": fitted,
     }

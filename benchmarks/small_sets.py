@@ -72,8 +72,8 @@ def _calibrate(fit_set, frame_file: str, plane, folder: Path, say):
         res, written = run_fit(build_parser().parse_args(argv), log.append, progress=False)
     v = res.validation
     say(
-        f"    wrote the {written} file; held-out scores: starting {100 * v.score_initial:.2f}, fitted "
-        f"{100 * v.score_fitted:.2f}, coefficients {100 * v.score_coefficients:.2f} cm"
+        f"    wrote the {written} file; held-out scores: starting {100 * v.scores[0]:.2f}, fitted "
+        f"{100 * v.scores[1]:.2f}, coefficients {100 * v.scores[2]:.2f} cm"
     )
     check = v.to_json()
     return out, {"written": written, "check": check, "log": log}

@@ -18,17 +18,14 @@ _MODULES = {
     "._coeffs": ("BALL_BOUNDS", "DEFAULT_FREE", "NOISE_BOUNDS"),
     "._data": ("prepare_fit_data",),
     "._evaluate": (
-        "HitErrors",
         "capture_errors",
-        "hit_errors",
         "planes_for",
-        "pre_bounce_index",
         "reference_crossings",
     ),
     "._fit": ("CoefficientFit", "FitResult", "fit"),
     "._priors": ("PRIORS",),
     "._tuner": ("Choice",),
-    "._validate": ("Validation", "calibrate", "summarise", "tune"),
+    "._validate": ("calibrate", "summarise", "tune"),
     ".__main__": ("build_parser", "run_fit"),
 }
 _EXPORTS = {name: module for module, names in _MODULES.items() for name in names}
@@ -51,14 +48,11 @@ if TYPE_CHECKING:  # the names, for type checkers and editors
     from ._coeffs import BALL_BOUNDS, DEFAULT_FREE, NOISE_BOUNDS  # noqa: F401
     from ._data import prepare_fit_data  # noqa: F401
     from ._evaluate import (  # noqa: F401
-        HitErrors,
         capture_errors,
-        hit_errors,
         planes_for,
-        pre_bounce_index,
         reference_crossings,
     )
     from ._fit import CoefficientFit, FitResult, fit  # noqa: F401
     from ._priors import PRIORS  # noqa: F401
     from ._tuner import Choice  # noqa: F401
-    from ._validate import Validation, calibrate, summarise, tune  # noqa: F401
+    from ._validate import calibrate, summarise, tune  # noqa: F401

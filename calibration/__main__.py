@@ -66,7 +66,6 @@ _PASSED = dict(
     spin_mode="known_spin_use",
     spin_std="known_spin_std",
     trim="trim",
-    eval_spin="eval_spin",
     noise="noise",
     bounces="bounces",
     kick="kick",
@@ -119,14 +118,6 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
         type=_plane,
         help="hitting plane nx,ny,nz,d (default: the set's own, else one per trajectory by the rule of "
         "ppjax evaluate: 0.15 s after the first bounce)",
-    )
-    _choice(
-        f,
-        "--eval-spin",
-        ("auto", "fixed", "default", "both"),
-        "auto",
-        "tracker spin for the held-out error: fixed at the known spin, the default tracker "
-        "(spin estimated), both, or auto (fixed where a spin is known)",
     )
     f.add_argument(
         "--robust",
@@ -272,10 +263,13 @@ def _cmd_fit(args) -> int:
         "coefficients": "the fitted coefficients with the starting filter settings",
         "initial": "the starting model",
     }[written]
+    from ._validate import worse
+
+    bad = res.validation is not None and worse(res.validation.scores)
     if res.validation is not None and written != "fitted":
-        verdict = "predicts worse held-out" if res.validation.worse else "is not the best held-out"
+        verdict = "predicts worse held-out" if bad else "is not the best held-out"
         print(f"\nthe fitted model {verdict}: wrote {what} to {args.out} (--write fitted: the fitted one)")
-    elif res.validation is not None and res.validation.worse:
+    elif bad:
         print(f"\nthe fitted model predicts worse held-out; --write fitted: wrote it to {args.out} anyway")
     else:
         print(f"\nwrote {what} to {args.out}")

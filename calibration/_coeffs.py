@@ -95,10 +95,6 @@ class Coefficient:
     hi: float
     scale: float = 1.0
 
-    @property
-    def is_noise(self) -> bool:
-        return self.name in NOISE_BOUNDS
-
     def to_u(self, value: float) -> float:
         """The unconstrained variable of a value (which must lie strictly inside the range)."""
         value = float(value)

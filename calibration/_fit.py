@@ -61,8 +61,8 @@ from ._coeffs import (
     u_from_values,
     values_from_u,
 )
-from ._data import before_first_low, initial_states, known_spin, prepare, split
-from ._evaluate import HitErrors, hit_errors, planes_for, reference_crossings
+from ._data import before_first_low, initial_states, prepare, split
+from ._evaluate import planes_for, reference_crossings
 from ._losses import ROBUST, EKFLikelihood, HitLoss, TrajectoryFit
 from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
@@ -70,7 +70,7 @@ from ._sidespin import KICK, choose_kick
 from ._spin_prior import SpinPrior, measure_spin_prior, spin_prior_note
 
 if TYPE_CHECKING:
-    from ._validate import Validation
+    from ._tuner import Choice
 
 LOSSES = ("fit", "nll", "hit")
 BOUNCES = ("auto", "off")
@@ -122,12 +122,11 @@ class FitResult:
     elapsed_s: float
     states0: np.ndarray | None = None  # (N_train, 6) fitted initial states (fit loss)
     spins0: np.ndarray | None = None  # (N_train, 3) fitted initial spins
-    evaluations: dict = dataclasses.field(default_factory=dict)  # label -> held-out (before, after) HitErrors
     notes: list = dataclasses.field(default_factory=list)
     # The tracker's settings: the starting ones and those written with the fit.
     filter_config0: ppjax.FilterConfig | None = None
     filter_config: ppjax.FilterConfig | None = None
-    validation: Validation | None = None  # where the fit was checked on held-out trajectories
+    validation: Choice | None = None  # the held-out check's choice of the file, where the fit was checked
     rebound_fit: ReboundFit | None = None  # where the rebound was fitted to the set's bounces
     contact_fit: ContactFit | None = None  # where the contact height was measured on them
     spin_prior: SpinPrior | None = None  # where the set's typical spin was measured
@@ -139,15 +138,6 @@ class FitResult:
     @property
     def free(self) -> tuple[str, ...]:
         return tuple(self.coefficients)
-
-    @property
-    def hit_before(self) -> HitErrors | None:
-        """The first held-out evaluation's errors with the initial coefficients (`after`: the fitted ones)."""
-        return next(iter(self.evaluations.values()))[0] if self.evaluations else None
-
-    @property
-    def hit_after(self) -> HitErrors | None:
-        return next(iter(self.evaluations.values()))[1] if self.evaluations else None
 
     def measured_filter(self) -> dict:
         """The filter settings the coefficients' fit itself measured (`FilterConfig` field -> value): the
@@ -174,12 +164,12 @@ class FitResult:
         """Write the model file: `BallParams` and the filter settings (`ppjax.load_params`, `ppjax.load_config`).
 
         Where the fit was checked on held-out trajectories (`validation`), the file that predicted best there
-        (`Validation.choice`): the fitted one, the fitted coefficients with the starting filter settings, or
+        (`_validate.summarise`): the fitted one, the fitted coefficients with the starting filter settings, or
         the starting one (`coefficients_config`: with the rebound error measured on the bounces); with
         `force` (or unchecked) the fitted one. **Returns:** which was written,
         `"fitted"`, `"coefficients"` or `"initial"`.
         """
-        choice = "fitted" if self.validation is None or force else self.validation.choice
+        choice = "fitted" if self.validation is None or force else self.validation.fields["file"]
         params = self.init_params if choice == "initial" else self.params
         config = {"fitted": self.filter_config, "coefficients": self.coefficients_config}.get(
             choice, self.filter_config0
@@ -332,30 +322,6 @@ def _edge_note(c, value: float) -> str:
     return f"at the edge of its range (driven to 0 from {c.scale:g})" if abs(value) < 1e-3 * c.scale else ""
 
 
-EVAL_SPIN = ("auto", "fixed", "default", "both")
-
-
-def _eval_configs(eval_spin, known):
-    """The tracker settings the held-out error is scored with: `[(label, config, spin), ...]`.
-
-    - "spin fixed at the known spin": `spin_mode="fixed"` at the spin the fit knew (measured or synthetic
-      truth), so that the coefficients, not the spin estimate, decide the prediction;
-    - "default tracker": `FilterConfig()` (spin estimated in the EKF state) from the model's spin prior, as
-      `ppjax track` runs it (a measured spin reaches the tracker only where asked for: `--spin measured`).
-    """
-    if eval_spin not in EVAL_SPIN:
-        raise ValueError(f"eval_spin must be one of {EVAL_SPIN}, got {eval_spin!r}")
-    fixed = ("tracker with the spin fixed at the known spin", ppjax.FilterConfig(spin_mode="fixed"), known)
-    default = ("default tracker (spin estimated)", ppjax.FilterConfig(), None)
-    if eval_spin == "fixed" and known is None:
-        raise ValueError("eval_spin='fixed' needs a known spin")
-    if eval_spin == "fixed" or (eval_spin == "auto" and known is not None):
-        return [fixed]
-    if eval_spin == "both" and known is not None:
-        return [fixed, default]
-    return [default]
-
-
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
     """The settings of a fit: `fit`'s keyword arguments, in one immutable object (the command line's options:
@@ -377,9 +343,9 @@ class FitOptions:
       `spin_source`: `"auto"` (measured, else a synthetic set's truth), `"measured"`, `"truth"`, `"none"`.
     - `config`: the EKF likelihood's filter settings (default `FilterConfig(gate=inf)`: gated captures make the
       likelihood piecewise; spin `"fixed"` at the known spin, else `"rls"`).
-    - `holdout`, `seed`: the fraction of trajectories held out and the split's seed; their hitting-point error
-      is scored on `plane` (default the set's own, else the plane rule) with the tracker's spin `eval_spin`:
-      `"fixed"` at the known spin, `"default"` (`FilterConfig()`, estimated), `"both"` or `"auto"`.
+    - `holdout`, `seed`: the fraction of trajectories held out of the fit and the split's seed (the held-out
+      check, `_validate.calibrate`, scores them); `plane`: the hitting plane of the stages scored by the
+      hitting error (default the set's own, else the plane rule).
     - `trim`: leave out trajectories with a loss per residual over `trim` times the median (0: keep all);
       `rel_tol`: sigma / |value| above it flags a coefficient as poorly determined; `max_interval`: the
       trajectory fit's longest integration step [s]; `min_width`: pad the arrays to at least this many
@@ -413,7 +379,6 @@ class FitOptions:
     trim: float = 10.0
     rel_tol: float = 0.1
     max_interval: float = 0.01
-    eval_spin: str = "auto"
     prior_weight: float | str = "auto"
     filter_config: ppjax.FilterConfig | None = None
     noise: Sequence[str] | str | None = NOISE_FITTED
@@ -553,8 +518,6 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
         _choose_kick(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
     say(f"fit done in {result.elapsed_s:.1f} s")
-    if p.held.size:
-        _score_holdout(result, traj, p, o, say)
     return result
 
 
@@ -1111,24 +1074,3 @@ def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.nd
         )
         _, fitted_filter = noise.apply(result.params, fitted_filter.astype(jnp.float64))
     result.filter_config0, result.filter_config = p.filter_config, fitted_filter
-
-
-def _score_holdout(result: FitResult, traj, p: _Problem, o: FitOptions, say) -> None:
-    """The hitting-point error on the held-out trajectories, initial and fitted model, per tracker
-    setting."""
-    held = p.held
-    held_set = traj.select(held)
-    plane_held = None
-    if o.plane is not None:
-        plane_arr = np.asarray(o.plane, np.float64)
-        plane_held = plane_arr[held] if plane_arr.ndim == 2 else plane_arr
-    spin_held, _ = known_spin(held_set, o.spin_source)
-    changed = set(result.choices["noise"].fields) if "noise" in result.choices else set()
-    changed |= {n for n in p.free if n in NOISE_BOUNDS}
-    changed |= set(result.measured_filter())
-    for label, ec, spin_ec in _eval_configs(o.eval_spin, spin_held):
-        ec_fit = dataclasses.replace(ec, **{n: getattr(result.filter_config, n) for n in changed})
-        say(f"scoring the hitting point on {held.size} held-out trajectories ({label})")
-        before = hit_errors(p.params0, held_set, plane_held, config=ec, spin=spin_ec)
-        after = hit_errors(result.params, held_set, plane_held, config=ec_fit, spin=spin_ec)
-        result.evaluations[label] = (before, after)

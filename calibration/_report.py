@@ -5,8 +5,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numpy as np
-
 import ppjax
 
 
@@ -14,35 +12,6 @@ def _num(x: float) -> str:
     if not math.isfinite(x):
         return "inf" if x > 0 else ("nan" if x != x else "-inf")
     return f"{x:.5g}"
-
-
-def _holdout_lines(label, before, after) -> list[str]:
-    ok = np.isfinite(before.pos_final) & np.isfinite(after.pos_final)
-    okp = np.isfinite(before.pos_pre) & np.isfinite(after.pos_pre)
-    b, a = before.summary(ok), after.summary(ok)
-    bp, ap = before.summary(okp), after.summary(okp)
-    cm = lambda d, k, q: f"{1e2 * d[k][q]:.2f}"  # noqa: E731  (positions in cm, as ppjax evaluate prints)
-    ms = lambda d, k: f"{1e3 * d[k]['median']:.2f}"  # noqa: E731
-    lines = [
-        f"held-out hitting-point error, {label} (fused prediction; median [90th pct]), initial -> fitted:"
-    ]
-    lines.append(
-        f"  at the last capture before the bounce ({int(okp.sum())} trajectories): position "
-        f"{cm(bp, 'pos_pre', 'median')} [{cm(bp, 'pos_pre', 'p90')}] -> {cm(ap, 'pos_pre', 'median')} "
-        f"[{cm(ap, 'pos_pre', 'p90')}] cm, time {ms(bp, 't_pre')} -> {ms(ap, 't_pre')} ms"
-    )
-    lines.append(
-        f"  at the last capture before the plane ({int(ok.sum())}): position {cm(b, 'pos_final', 'median')} "
-        f"[{cm(b, 'pos_final', 'p90')}] -> {cm(a, 'pos_final', 'median')} [{cm(a, 'pos_final', 'p90')}] cm, "
-        f"time {ms(b, 't_final')} -> {ms(a, 't_final')} ms"
-    )
-    reasons = [r for r in before.reason if r and "final error only" not in r]
-    if reasons:
-        from collections import Counter
-
-        counts = ", ".join(f"{n} {r}" for r, n in Counter(reasons).most_common())
-        lines.append(f"  not scored: {counts}")
-    return lines
 
 
 def format_report(res) -> str:
@@ -99,8 +68,6 @@ def format_report(res) -> str:
         lines.append("chosen for the fitted coefficients with the starting filter settings:")
     for choice in res.coefficients_choices.values():
         lines.extend("  " + line for line in choice.lines())
-    for label, (before, after) in res.evaluations.items():
-        lines.extend(_holdout_lines(label, before, after))
     if res.validation is not None:
         lines.extend(res.validation.lines())
     for note in res.notes:
@@ -133,13 +100,4 @@ def to_json(res) -> dict:
             out[key] = getattr(res, key).to_json()
     out["choices"] = {name: c.to_json() for name, c in res.choices.items()}
     out["coefficients_choices"] = {name: c.to_json() for name, c in res.coefficients_choices.items()}
-    if res.evaluations:
-        out["holdout"] = {}
-        for label, (before, after) in res.evaluations.items():
-            ok = np.isfinite(before.pos_final) & np.isfinite(after.pos_final)
-            okp = np.isfinite(before.pos_pre) & np.isfinite(after.pos_pre)
-            out["holdout"][label] = {
-                "initial": {"pre_bounce": before.summary(okp), "final": before.summary(ok)},
-                "fitted": {"pre_bounce": after.summary(okp), "final": after.summary(ok)},
-            }
     return ppjax.json_ready(out)

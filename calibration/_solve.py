@@ -3,8 +3,8 @@ optimum.
 
 The jitted pieces take the loss object (an `eqx.Module`: arrays traced, settings static) as an argument, so
 one compilation serves every fit with the same shapes and settings. Adam runs as `lax.fori_loop` (in chunks, so
-that the progress shows between them) and Levenberg-Marquardt as one `lax.while_loop`, its damping retries
-inside: no host round trip per step.
+that the progress shows between them) and Levenberg-Marquardt (and the likelihood's damped Newton) as one
+`lax.while_loop`, its damping retries inside: no host round trip per step.
 """
 
 from __future__ import annotations
@@ -45,11 +45,6 @@ def nll_total(u, args):
     """The EKF likelihood's loss of `u`, `args = (prob, batch)`."""
     prob, batch = args
     return prob.total_loss(u, batch)
-
-
-@eqx.filter_jit
-def _fit_loss(prob, u, nu, batch):
-    return prob.total_loss(u, nu, batch)
 
 
 @eqx.filter_jit
@@ -158,11 +153,6 @@ def _damped(c, lam):
     return c.at[..., on_diag, on_diag].add(lam * diag + floor)
 
 
-@eqx.filter_jit
-def _prior_blocks(prob, u):
-    return prob.prior_blocks(u)
-
-
 def _damped_solve(s, r, diag_a, lam):
     """The damped Gauss-Newton step `-(s + diag(lam diag_a + floor))^-1 r` of the coefficients.
 
@@ -190,43 +180,6 @@ def _lm_direction(blocks, lam, prior_a, prior_g):
     du = _damped_solve(s, r, jnp.diagonal(jnp.sum(a, axis=0) + prior_a), lam)
     dnu = -(cinv_g + jnp.einsum("ndk,k->nd", cinv_bt, du))
     return du, dnu
-
-
-def _damped_descent(x, loss_of, linearise, iters: int, *, progress, n_obs, tol: float, label: str):
-    """The damping loop of the Newton polish (host-side: its Hessian comes from differences of the jitted
-    gradient, see `FD_STEP`): `linearise(x)` gives `propose(lam)`, the trial point for damping
-    `lam` (None where its system is singular); `lam` grows 10x until a trial does not raise the loss (12 tries)
-    and shrinks 10x after each accepted step; stops on a relative decrease below `tol`.
-
-    **Returns:** `(x, loss, history)`.
-    """
-    lam = 1e-3
-    loss = float(loss_of(x))
-    history = []
-    start = time.perf_counter()
-    for i in range(iters):
-        propose = linearise(x)
-        accepted = False
-        for _ in range(12):
-            trial = propose(lam)
-            if trial is not None:
-                new = float(loss_of(trial))
-                if np.isfinite(new) and new <= loss:
-                    accepted = True
-                    break
-            lam *= 10.0
-        if not accepted:
-            break
-        decrease = (loss - new) / max(abs(loss), 1e-300)
-        x, loss = trial, new
-        lam = max(lam / 10.0, 1e-9)
-        elapsed = time.perf_counter() - start
-        history.append((i + 1, loss / n_obs, elapsed))
-        if progress:
-            progress(f"{label} {i + 1:3d}/{iters}  loss {loss / n_obs:.6g}  {elapsed:7.1f} s")
-        if decrease < tol:
-            break
-    return x, loss, history
 
 
 # The damping of Levenberg-Marquardt: it starts at LAM0, grows 10x after a rejected trial (MAX_TRIES per
@@ -470,33 +423,34 @@ def _nll_scores(prob, u, batch):
     return _central_differences(lambda v: _nll_per_traj(prob, v, batch), u)
 
 
-def newton(prob, u, batch, iters: int, *, progress=None, n_obs=1, tol=1e-10, label="newton"):
-    """Damped Newton steps on the EKF likelihood (Hessian by differences of the gradient); **returns** `(u, loss,
-    hist)`."""
+@eqx.filter_jit
+def _newton_loop(prob, u, batch, iters: int, tol):
+    """Damped Newton on the EKF likelihood, compiled (`_damped_loop`), the Hessian by central differences of
+    the gradient (`FD_STEP`: the gradients at `u` and at its 2k displaced points, one vmapped program);
+    **returns** `(u, loss, losses)`."""
+    grad = jax.vmap(jax.grad(prob.total_loss), in_axes=(0, None))
 
     def linearise(u):
-        grad = np.asarray(_nll_value_and_grad(prob, u, batch)[1])
-        h = np.asarray(_nll_hessian(prob, u, batch))
+        k = u.shape[0]
+        step = FD_STEP * jnp.eye(k, dtype=u.dtype)
+        g = grad(jnp.concatenate([u[None] + step, u[None] - step, u[None]]), batch)
+        h = (g[:k] - g[k : 2 * k]).T / (2 * FD_STEP)
+        return 0.5 * (h + h.T), g[-1]
 
-        def propose(lam):
-            hd = h + lam * np.diag(np.abs(np.diag(h))) + 1e-12 * np.eye(len(u))
-            try:
-                return u - np.linalg.solve(hd, grad)
-            except np.linalg.LinAlgError:
-                return None
+    def propose(u, lin, lam):
+        h, g = lin
+        damped = h + lam * jnp.diag(jnp.abs(jnp.diagonal(h))) + 1e-12 * jnp.eye(u.shape[0], dtype=u.dtype)
+        return u - jnp.linalg.solve(damped, g)
 
-        return propose
+    return _damped_loop(lambda u: prob.total_loss(u, batch), linearise, propose, u, iters, tol)
 
-    return _damped_descent(
-        u,
-        lambda u: _loss_u(prob, u, batch),
-        linearise,
-        iters,
-        progress=progress,
-        n_obs=n_obs,
-        tol=tol,
-        label=label,
-    )
+
+def newton(prob, u, batch, iters: int, *, progress=None, n_obs=1, tol=1e-10, label="newton"):
+    """Up to `iters` damped Newton steps on the EKF likelihood (`_newton_loop`); **returns** `(u, loss,
+    history)`."""
+    start = time.perf_counter()
+    u, loss, losses = _newton_loop(prob, u, batch, int(iters), jnp.asarray(tol, u.dtype))
+    return u, float(loss), _history(losses, iters, start, n_obs, progress, label)
 
 
 def nll_curvature(prob, u, batch):

@@ -178,7 +178,7 @@ class Choice:
     def verdict(self) -> str:
         start, best, label = self.labels[0], self.labels[self.best], self.labels[self.chosen]
         if not any(math.isfinite(s) for s in self.scores):
-            return f"nothing could be scored (no capture before a crossing of the plane): {start} kept"
+            return f"nothing could be scored (no capture before a crossing of the plane): {label} kept"
         if self.chosen:
             text = f"chosen {label}"
             if self.supports:

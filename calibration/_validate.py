@@ -9,7 +9,7 @@ levels), and the fitted coefficients with the starting filter settings (the like
 be the best for prediction; where the rebound was fitted to the bounces, its measured model error comes with the
 coefficients as `rebound_vel_std`: `FitResult.coefficients_config`).
 
-**The rule.** The score of a model file is the mean, over the lead bins from `LEAD_MIN` to `LEAD_MAX` (0.05 to
+**The rule.** The score of a model file is the mean, over the lead bins of `_tuner.lead_centres` (0.05 to
 0.4 s), of the median error in the bin over the held-out captures where all the files give a prediction. The
 fitted file is *worse* when its score is above the starting file's. `calibration fit` writes the file with the
 lowest score (ties: the fitted one first, then the fitted coefficients alone), or the fitted one when forced.
@@ -22,7 +22,6 @@ rest, that fit is the file).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 
@@ -34,117 +33,51 @@ import ppjax
 from ._coeffs import parse_free
 from ._evaluate import capture_errors
 from ._sidespin import SIDESPIN, choose_sidespin_scale
+from ._tuner import Choice, lead_centres
 
-LEAD_MIN, LEAD_MAX = 0.05, 0.4  # [s]: the bins the rule averages
 KFOLD_BELOW = 60  # trajectories: fewer -> k-fold cross-validation
 FOLDS = 5
 VALIDATE = ("auto", "kfold", "holdout", "none")
 
 
-@dataclasses.dataclass(frozen=True)
-class Validation:
-    """Held-out hitting-point error of the starting and the fitted model files (see the module docstring)."""
-
-    mode: str  # "5-fold" or "holdout"
-    n_held: int  # held-out trajectories scored (pooled over folds)
-    lead_times: tuple  # bin centres [s]
-    n_captures: tuple  # per bin, captures where both files predict
-    initial: tuple  # per bin, median error of the starting file [m] (NaN: no capture)
-    fitted: tuple
-    score_initial: float  # mean of the per-bin medians over the rule's bins [m]
-    score_fitted: float
-    coefficients: tuple = ()  # per bin, the fitted coefficients with the starting filter settings
-    score_coefficients: float = math.nan
-
-    @property
-    def worse(self) -> bool:
-        """The rule: the fitted file is worse where its score is above the starting file's."""
-        return math.isfinite(self.score_initial) and self.score_fitted > self.score_initial
-
-    @property
-    def choice(self) -> str:
-        """The file with the lowest score: `"fitted"`, `"coefficients"` (fitted coefficients, starting filter
-        settings) or `"initial"`; ties in that order; `"fitted"` where nothing could be scored."""
-        scores = {
-            "fitted": self.score_fitted,
-            "coefficients": self.score_coefficients,
-            "initial": self.score_initial,
-        }
-        finite = {k: v for k, v in scores.items() if math.isfinite(v)}
-        if "initial" not in finite:
-            return "fitted"
-        return min(finite, key=lambda k: (finite[k], list(scores).index(k)))
-
-    def lines(self) -> list[str]:
-        leads = "  ".join(f"{c:6.2f}" for c in self.lead_times)
-        cm = lambda xs: "  ".join("   nan" if not math.isfinite(x) else f"{100 * x:6.2f}" for x in xs)  # noqa: E731
-        verdict = (
-            "the fitted file is WORSE held-out than the starting one"
-            if self.worse
-            else "the fitted file is not worse held-out than the starting one"
-        )
-        if not math.isfinite(self.score_initial):
-            verdict = (
-                "NOTHING COULD BE SCORED (no held-out trajectory's captures reach past the plane, so there is no "
-                "crossing to compare with: check --plane); the fitted file is written unchecked"
-            )
-        names = {
-            "fitted": "fitted",
-            "coefficients": "fitted coefficients, starting filter",
-            "initial": "starting",
-        }
-        extra = []
-        if self.coefficients:
-            extra = [
-                f"  coeffs    {cm(self.coefficients)}   score {100 * self.score_coefficients:.2f}"
-                "  (fitted coefficients, starting filter settings)"
-            ]
-        return [
-            f"held-out check ({self.mode}, {self.n_held} trajectories): median fused hitting-point error [cm]",
-            f"  lead [s]  {leads}",
-            f"  captures  {'  '.join(f'{n:6d}' for n in self.n_captures)}",
-            f"  initial   {cm(self.initial)}   score {100 * self.score_initial:.2f}",
-            f"  fitted    {cm(self.fitted)}   score {100 * self.score_fitted:.2f}",
-            *extra,
-            f"  score: mean of the medians over leads {LEAD_MIN:g}-{LEAD_MAX:g} s; {verdict}; "
-            f"best: {names[self.choice]}",
-        ]
-
-    def to_json(self) -> dict:
-        return ppjax.json_ready({**dataclasses.asdict(self), "worse": self.worse, "choice": self.choice})
+FILES = ("initial", "fitted", "coefficients")  # the files the check scores, in this order (the start first)
+LABELS = ("starting", "fitted", "fitted coefficients, starting filter")
+TIES = (1, 2, 0)  # equal scores: the fitted file, then the fitted coefficients alone, then the starting one
 
 
-def summarise(mode, lead, err_initial, err_fitted, n_held, err_coefficients=None) -> Validation:
-    """The per-bin medians and the rule's scores from pooled per-capture errors (NaN: not counted)."""
-    centres = ppjax.LEAD_TIMES
-    both = np.isfinite(err_initial) & np.isfinite(err_fitted) & np.isfinite(lead)
-    if err_coefficients is not None:
-        both &= np.isfinite(err_coefficients)
-    bins = ppjax.lead_bins(np.where(both, lead, -1.0)) & both[..., None]
+def summarise(mode, lead, err_initial, err_fitted, n_held, err_coefficients=None) -> Choice:
+    """The held-out check as a `Choice` of the files (`FILES`; the rule of the module docstring) from pooled
+    per-capture errors (NaN: not counted): per lead bin of the rule the median error [m] of each file on the
+    captures where all predict (`ratios`), their mean (`scores`); the lowest is `chosen` (ties: `TIES`), the
+    fitted file where nothing could be scored."""
+    errs = [e for e in (err_initial, err_fitted, err_coefficients) if e is not None]
+    ok = np.isfinite(lead) & np.logical_and.reduce([np.isfinite(e) for e in errs])
+    bins = ppjax.lead_bins(np.where(ok, lead, -1.0), lead_centres()) & ok[..., None]
     med = lambda e, b: float(np.median(e[b])) if b.any() else math.nan  # noqa: E731
-    ini = tuple(med(err_initial, bins[..., b]) for b in range(len(centres)))
-    fit = tuple(med(err_fitted, bins[..., b]) for b in range(len(centres)))
-    rule = [
-        b
-        for b, c in enumerate(centres)
-        if LEAD_MIN - 1e-9 <= c <= LEAD_MAX + 1e-9 and math.isfinite(ini[b]) and math.isfinite(fit[b])
-    ]
-    score = lambda xs: float(np.mean([xs[b] for b in rule])) if rule else math.nan  # noqa: E731
-    coef = ()
-    if err_coefficients is not None:
-        coef = tuple(med(err_coefficients, bins[..., b]) for b in range(len(centres)))
-    return Validation(
-        mode=mode,
-        n_held=int(n_held),
-        lead_times=tuple(float(c) for c in centres),
-        n_captures=tuple(int(bins[..., b].sum()) for b in range(len(centres))),
-        initial=ini,
-        fitted=fit,
-        score_initial=score(ini),
-        score_fitted=score(fit),
-        coefficients=coef,
-        score_coefficients=score(coef) if coef else math.nan,
+    table = tuple(tuple(med(e, bins[..., b]) for b in range(bins.shape[-1])) for e in errs)
+    scores = tuple(float(np.nanmean(row)) if np.isfinite(row).any() else math.nan for row in table)
+    scored = [i for i in TIES if i < len(errs) and math.isfinite(scores[i])]
+    chosen = min(scored, key=lambda i: scores[i]) if 0 in scored else 1
+    return Choice(
+        "held-out",
+        f"held-out check ({mode})",
+        tuple({"file": f} for f in FILES[: len(errs)]),
+        LABELS[: len(errs)],
+        scores,
+        chosen,
+        chosen,
+        int(n_held),
+        "mean over the leads of the median fused hitting-point error [m]",
+        unit="held-out trajectories",
+        lead_times=lead_centres(),
+        ratios=table,
+        note="the fitted file predicts worse" if worse(scores) else "",
     )
+
+
+def worse(scores) -> bool:
+    """The rule: the fitted file is worse where its score (`scores[1]`) is above the starting file's."""
+    return math.isfinite(scores[0]) and scores[1] > scores[0]
 
 
 def _pad(a, width, fill):

@@ -144,16 +144,18 @@ def test_recovers_the_coefficients_from_20_percent_off(recovery):
 
 
 @pytest.mark.slow  # a full fit, end to end
-def test_holdout_error_improves_and_report_is_complete(recovery, tmp_path):
-    before, after = recovery.hit_before, recovery.hit_after
-    ok = np.isfinite(before.pos_pre) & np.isfinite(after.pos_pre)
-    assert ok.sum() >= 8
-    assert np.median(after.pos_pre[ok]) < np.median(before.pos_pre[ok])
-    assert np.median(after.pos_pre[ok]) < 0.01  # with the true spin held fixed, ~2 mm
+def test_holdout_error_improves_and_report_is_complete(recovery, synthetic, tmp_path):
+    held = synthetic.select(recovery.holdout)
+    config = ppjax.FilterConfig()
+    lead, before = calibration.capture_errors(recovery.init_params, config, held)
+    _, after = calibration.capture_errors(recovery.params, config, held)
+    ok = np.isfinite(before) & np.isfinite(after) & (lead > 0.025) & (lead < 0.425)  # the check's leads
+    assert ok.sum() >= 100
+    assert np.median(after[ok]) < np.median(before[ok])
     text = recovery.report()
     for name in TRUTH:
         assert name in text
-    assert "held-out hitting-point error" in text and "->" in text
+    assert "->" in text
     path = tmp_path / "fitted.json"
     recovery.save(path)
     loaded = ppjax.load_params(path)
@@ -444,12 +446,14 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     # the defaults it started from, and the better one is written.
     truth = params_from_dict(dict(k_d=0.14, e_z=0.94, a1=0.68, a2=0.66, b1=0.45, b2=0.35, k_m=1.1e-3))
     data = simulate(15, params=truth, seed=5, noise_m=0.002)
+    from ppjax.calibration._validate import worse
+
     res = calibration.calibrate(data, steps=30, polish=6)
     v = res.validation
-    assert v.mode == "5-fold" and v.n_held == 15
-    assert sum(v.n_captures[:8]) > 100
-    assert v.score_fitted <= v.score_initial, v.lines()
-    assert not v.worse and v.choice in ("fitted", "coefficients")
+    assert v.title == "held-out check (5-fold)" and v.n == 15 and v.unit == "held-out trajectories"
+    assert np.isfinite(v.ratios).all() and v.lead_times == (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
+    assert v.scores[1] <= v.scores[0], v.lines()
+    assert not worse(v.scores) and v.fields["file"] in ("fitted", "coefficients")
     # The noise levels: the camera's and the flight's from the EKF likelihood, the rebound's from the bounces
     # where there are enough of them.
     noise = res.choices["noise"].fields
@@ -475,7 +479,7 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     assert float(ppjax.load_params(path).e_z) == pytest.approx(res.coefficients["e_z"].after)
     assert float(ppjax.load_config(path).meas_std) == pytest.approx(float(res.filter_config.meas_std))
     text = res.report()
-    assert "held-out check (5-fold, 15 trajectories)" in text and "not worse" in text
+    assert "held-out check (5-fold) on 15 held-out trajectories" in text and "<- chosen" in text
 
 
 @pytest.mark.slow  # a fit and four sets of tracks
@@ -492,9 +496,9 @@ def test_holdout_check_scores_the_three_files_on_the_held_out_trajectories(synth
     files = [(res.init_params, res.filter_config0), (res.params, res.filter_config)]
     runs = [capture_errors(*f, held) for f in files + [(res.params, res.coefficients_config)]]
     want = summarise("holdout", runs[0][0], runs[0][1], runs[1][1], len(held), runs[2][1])
-    assert res.validation.mode == "holdout" and res.validation.n_held == 3 == res.holdout.size
+    assert res.validation.title == "held-out check (holdout)" and res.validation.n == 3 == res.holdout.size
     assert res.validation.to_json() == want.to_json()
-    assert np.isfinite(res.validation.score_coefficients)
+    assert np.isfinite(res.validation.scores[2])
 
 
 def _scored(**errors):
@@ -512,12 +516,19 @@ BEST = [0.01, 0.02, 0.02, 0.03, 0.5]
 
 def test_held_out_rule_finds_the_worse_file_and_the_best():
     # The rule: a fitted score above the starting one is worse, whatever the bins outside 0.05-0.4 s say.
+    from ppjax.calibration._validate import worse
+
     v = _scored(initial=GOOD, fitted=BAD)
-    assert v.worse and v.score_fitted > v.score_initial and v.choice == "initial"
-    assert not _scored(initial=BAD, fitted=GOOD).worse
+    assert worse(v.scores) and v.scores[1] > v.scores[0] and v.fields["file"] == "initial"
+    assert v.scores[0] == pytest.approx(np.mean(GOOD[:4]))  # the mean of the medians over 0.05-0.4 s
+    assert "the fitted file predicts worse" in v.lines()[0]
+    assert not worse(_scored(initial=BAD, fitted=GOOD).scores)
     # The fitted coefficients with the starting filter settings predict best: that file is the choice.
     v3 = _scored(initial=GOOD, fitted=BAD, coefficients=BEST)
-    assert v3.choice == "coefficients" and v3.score_coefficients < v3.score_initial
+    assert v3.fields["file"] == "coefficients" and v3.scores[2] < v3.scores[0]
+    # Ties go to the fitted file; where nothing is scored, the fitted file is written unchecked.
+    assert _scored(initial=GOOD, fitted=GOOD, coefficients=GOOD).fields["file"] == "fitted"
+    assert _scored(initial=[np.nan] * 5, fitted=GOOD).fields["file"] == "fitted"
 
 
 @pytest.mark.slow  # a full fit (the `recovery` fixture)
@@ -628,9 +639,10 @@ def test_hit_loss_recovers_drag_and_restitution(hit_set):
         assert abs(c.after - truth) < abs(c.before - truth), (name, c.before, c.after)
         assert abs(c.after - truth) < 3 * c.sigma, (name, c.after, c.sigma)
     assert res.loss_after < res.loss_before
-    before = calibration.hit_errors(init, hit_set)
-    after = calibration.hit_errors(res.params, hit_set)
-    assert np.nanmedian(after.pos_pre) < np.nanmedian(before.pos_pre)
+    config = ppjax.FilterConfig()
+    _, before = calibration.capture_errors(init, config, hit_set)
+    _, after = calibration.capture_errors(res.params, config, hit_set)
+    assert np.nanmedian(after) < np.nanmedian(before)
 
 
 def test_cli_options_are_the_fit_options():

@@ -23,7 +23,7 @@ else `../shared/data` beside the checkout) and each rebound model of
    coefficients' unconstrained variables), and the held-out bounces are scored: rms residual per axis and mean NLL per bounce.
 3. **Held-out hitting error.** The fold's fitted model runs `ppjax.track` on the held-out trajectories
    (default `FilterConfig`, plane per trajectory by the rule of `ppjax evaluate`: 0.15 s after the first
-   bounce), scored as `calibration.hit_errors` does: the fused prediction's 3-D error at the last capture
+   bounce), scored by the fused prediction's 3-D error at the last capture
    before the bounce, and by lead (median over the captures in 0.05 s bins before the crossing).
    With `--calibrate`, each model is also calibrated with `calibration.fit` (trajectory fit, `--free` the
    model's default) on the training folds, and scored the same way.
@@ -60,7 +60,7 @@ sys.path.insert(0, str(ROOT))
 import ppjax  # noqa: E402
 from ppjax import calibration  # noqa: E402
 from ppjax.calibration import _bounces  # noqa: E402
-from ppjax.calibration._evaluate import planes_for, pre_bounce_index, reference_crossings  # noqa: E402
+from ppjax.calibration._evaluate import planes_for, reference_crossings  # noqa: E402
 
 DATA = Path(os.environ.get("PPJAX_DATA", ROOT.parent / "shared" / "data"))
 SETS = {
@@ -144,6 +144,20 @@ def residual_scores(base, model, values, log_q, vw, p_cov, v2, c_post, axes):
 
 # ---------------------------------------------------------------------------------------------------------------
 # Held-out hitting error
+
+
+def pre_bounce_index(traj: ppjax.Trajectories, params: ppjax.BallParams, last: np.ndarray) -> np.ndarray:
+    """(N,) index of the last capture before the first bounce that comes before `last` (-1: none): the bounce
+    of `ppjax.find_bounce`, on the true positions where the set has them, with at least 2 captures before it.
+    """
+    pos = traj.pos if traj.true_state is None else traj.true_state[..., :3]
+    bounce = ppjax.find_bounce(params, traj.t, pos, traj.mask)
+    out = np.full(len(traj), -1)
+    for i in np.flatnonzero((last >= 0) & (bounce >= 0) & (bounce <= last)):
+        before = np.flatnonzero(traj.mask[i, : bounce[i]])
+        if before.size >= 2:
+            out[i] = before[-1]
+    return out
 
 
 def hit_errors_matrix(params, traj, plane, ref, last):
