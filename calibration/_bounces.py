@@ -38,6 +38,7 @@ import numpy as np
 
 import ppjax
 from ppjax import _physics as ph
+from ppjax._compat import enable_x64
 from ppjax._truth import find_bounce, find_bounce_all
 
 from ._coeffs import jacobian_diag, make_coefficients, u_from_values, values_from_u
@@ -315,7 +316,7 @@ def measure_contact(params: ppjax.BallParams, traj: ppjax.Trajectories, windows)
     error from the spread). None where no bounce gives two flights that meet."""
     from ._priors import PRIORS
 
-    with jax.enable_x64(True):
+    with enable_x64(True):
         flight = flight_only(params.astype(jnp.float64))
         pre = [(i, b, b[traj.t[i, b] >= traj.t[i, b[-1]] - PRE_SPAN]) for i, b, _ in windows]
         x_pre, t_pre, _, var_pre = _flight_fits(flight, traj, pre, 12)
@@ -355,7 +356,7 @@ def collect_bounces(
             empty.reshape(0, 3, 3),
             len(windows),
         )
-    with jax.enable_x64(True):
+    with enable_x64(True):
         params, config = params.astype(jnp.float64), config.astype(jnp.float64)
         *before, filtered = filter_before(params, config, traj, windows)
         impact, impact_cov = impact_from(params, *before)
@@ -481,7 +482,7 @@ def fit_rebound(
 ) -> tuple[ppjax.BallParams, ReboundFit]:
     """`params` with the rebound coefficients `names` fitted to `bounces` by MAP (see the module docstring),
     from their values in `params`, and the fit's summary (sigma from the posterior's curvature)."""
-    with jax.enable_x64(True):
+    with enable_x64(True):
         params = params.astype(jnp.float64)
         start = {n: float(getattr(params, n)) for n in names}
         coefs = make_coefficients(names, start)

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ppjax
+from ppjax._compat import enable_x64
 
 from . import _solve
 from ._bounces import (
@@ -427,7 +428,7 @@ def fit(
     if progress is True:
         progress = lambda line: print(line, flush=True)  # noqa: E731
     say = progress or (lambda line: None)
-    with jax.enable_x64(True):
+    with enable_x64(True):
         return _fit(_as_trajectories(data), opts, say, progress)
 
 

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.export  # JAX before 0.8.0 does not import it with `import jax`
 import jaxlib
 import numpy as np
 

@@ -20,6 +20,7 @@ import hashlib
 import os
 import pickle
 import platform
+import threading
 from pathlib import Path
 
 import jax
@@ -101,21 +102,41 @@ def save(name: str, key, compiled: dict, extra) -> None:
         pass
 
 
+# The cache-hit counts of the `compile_and_save` calls in progress. One listener, registered once and never
+# removed, feeds them all: JAX before 0.8.1 has no public way to unregister a `jax.monitoring` listener.
+_LISTENING: dict[int, list[str]] = {}  # id -> hits: two empty lists are equal, not the same
+_LISTENING_LOCK = threading.Lock()
+_LISTENER_REGISTERED = False
+
+
+def _on_event(event: str, **kwargs) -> None:
+    if event == _CACHE_HIT:
+        with _LISTENING_LOCK:
+            for hits in _LISTENING.values():
+                hits.append(event)
+
+
+def _listen_for_cache_hits() -> None:
+    global _LISTENER_REGISTERED
+    with _LISTENING_LOCK:
+        if not _LISTENER_REGISTERED:
+            jax.monitoring.register_event_listener(_on_event)
+            _LISTENER_REGISTERED = True
+
+
 def compile_and_save(name: str, key, lowered: dict, extra) -> dict:
     """`{name: lowered.compile()}` for the `jax.stages.Lowered` programs in `lowered`, stored under `key` with
     `extra` (`save`) where XLA compiled every one of them here, not where JAX's persistent cache supplied
     one (see the module docstring)."""
     hits = []
-
-    def listen(event: str, **kwargs) -> None:
-        if event == _CACHE_HIT:
-            hits.append(event)
-
-    jax.monitoring.register_event_listener(listen)
+    _listen_for_cache_hits()
+    with _LISTENING_LOCK:
+        _LISTENING[id(hits)] = hits
     try:
         compiled = {k: v.compile() for k, v in lowered.items()}
     finally:
-        jax.monitoring.unregister_event_listener(listen)
+        with _LISTENING_LOCK:
+            del _LISTENING[id(hits)]
     if not hits:
         save(name, key, compiled, extra)
     release_free_heap()

@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import jax
+import jax.export  # JAX before 0.8.0 does not import it with `import jax`
 import jax.numpy as jnp
 import jaxlib
 import numpy as np
@@ -125,7 +126,7 @@ def _without_debug_info(exported: jax.export.Exported) -> tuple[jax.export.Expor
 # examples/frozen_predictor.py computes the same).
 _COMPILE = r"""
 import hashlib, json, pickle, platform, sys
-import jax, jaxlib, numpy as np
+import jax, jax.export, jaxlib, numpy as np
 from jax.experimental.serialize_executable import deserialize_and_load, serialize
 export_file, out_file, dtype = sys.argv[1:4]
 jax.config.update("jax_enable_x64", dtype == "float64")

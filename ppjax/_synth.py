@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compat import enable_x64
 from ._data import Trajectories
 from ._params import BallParams
 from ._physics import _derivative, flight_step, integrate, solve_event_time
@@ -281,7 +282,7 @@ def simulate(
     every = max(1, math.ceil(1 / (rate_hz * SCREEN_SPACING) - 1e-9))
     spacing = 1 / (rate_hz * every)
     n_steps = max(1, math.ceil(spacing / TRUTH_STEP - 1e-9))
-    with jax.enable_x64(True):
+    with enable_x64(True):
         params = BallParams() if params is None else params.astype(jnp.float64)
         plane = default_plane(params) if plane is None else _check_plane(plane)
         shot_rng, capture_rng = np.random.default_rng(seed).spawn(2)

@@ -21,6 +21,7 @@ import pytest
 
 import ppjax
 from ppjax import calibration, simulate
+from ppjax._compat import enable_x64
 from ppjax._params import params_from_dict
 from ppjax.calibration import _coeffs, _data, _sim
 
@@ -611,7 +612,7 @@ def _hit_problem(hit_set, free=("k_d", "e_z")):
 def test_hit_loss_gradient_matches_central_differences(hit_set):
     from ppjax.calibration import _solve
 
-    with jax.enable_x64(True):
+    with enable_x64(True):
         prob, u, batch = _hit_problem(hit_set)
         # J^T psi(z): the data term's gradient, forward mode (no prior in this problem)
         _, g, _, _ = eqx.filter_jit(lambda p, u, b: p.blocks(u, b))(prob, u, batch)
@@ -676,7 +677,7 @@ def test_spin_prior_is_the_median_spin_in_the_travel_frame():
     comps = np.stack(
         [rng.normal(150.0, 80.0, n), rng.normal(-40.0, 30.0, n), rng.normal(0.0, 200.0, n)], axis=1
     )
-    with jax.enable_x64(True):
+    with enable_x64(True):
         spins = np.stack(
             [np.asarray(spin_in_travel_frame(jnp.asarray(a), jnp.asarray(c))) for a, c in zip(v, comps)]
         )
@@ -720,7 +721,7 @@ def _spin_setting_shots(topspins, seed):
     rng = np.random.default_rng(seed)
     times = np.arange(0.0, 0.6, 0.005)
     t, pos, mask = [], [], []
-    with jax.enable_x64(True):
+    with enable_x64(True):
         for top in topspins:
             state0 = [-1.6, rng.uniform(-0.3, 0.3), 0.3, rng.uniform(4.5, 5.5), rng.uniform(-0.3, 0.3), 2.0]
             spin0 = [rng.normal(0.0, 15.0), top + rng.normal(0.0, 15.0), rng.normal(0.0, 15.0)]

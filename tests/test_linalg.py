@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ppjax._compat import enable_x64
 from ppjax._linalg import inv3_spd, matmul, spd_solve, symmetrize
 
 DTYPES = [np.float64, np.float32]
@@ -13,7 +14,7 @@ TOL = {np.float64: 1e-12, np.float32: 2e-5}
 
 @pytest.fixture(autouse=True)
 def _x64():
-    with jax.enable_x64(True):
+    with enable_x64(True):
         yield
 
 

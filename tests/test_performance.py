@@ -24,20 +24,29 @@ FIELDS = ("state", "spin", "hit_raw", "hit", "hit_cov", "hit_valid")
 EKF_CONFIG = ppjax.FilterConfig(spin_mode="fixed", n_substeps=1)
 
 
+# The name lists of the `compiles` blocks open now. One listener, registered once, fills them: JAX before 0.8.1
+# has no public way to unregister a `jax.monitoring` listener.
+_COLLECTING: dict[int, list[str]] = {}
+
+
+def _on_duration(event, duration, **kwargs):
+    if event == BACKEND_COMPILE:
+        for names in _COLLECTING.values():
+            names.append(kwargs.get("fun_name", "?"))
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+
 @contextlib.contextmanager
 def compiles():
     """Collect the names of the functions XLA compiles inside the block."""
     names = []
-
-    def listener(event, duration, **kwargs):
-        if event == BACKEND_COMPILE:
-            names.append(kwargs.get("fun_name", "?"))
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
+    _COLLECTING[id(names)] = names
     try:
         yield names
     finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
+        del _COLLECTING[id(names)]
 
 
 def assert_close(a, b):

@@ -12,6 +12,7 @@ from conftest import DTYPE_F32_SLOW, DTYPE_IDS, tree_allclose
 from jax.flatten_util import ravel_pytree
 
 from ppjax import _physics as ph
+from ppjax._compat import enable_x64
 from ppjax._params import BallParams, params_to_dict
 
 # One jitted integrate, shared by the tests: calls with the same shapes, dtypes and step options reuse one
@@ -548,7 +549,7 @@ def test_safe_norm_derivatives():
     """The hand-written derivative of |v|: v/|v| and (I - u u^T)/|v| (forward and reverse), zero at v = 0."""
     from ppjax._physics import safe_norm
 
-    with jax.enable_x64(True):
+    with enable_x64(True):
         v = jnp.array([3.0, -4.0, 12.0])
         n = 13.0
         u = np.asarray(v) / n

@@ -14,6 +14,7 @@ import pytest
 import ppjax
 from ppjax import _physics as ph
 from ppjax import calibration
+from ppjax._compat import enable_x64
 from ppjax._params import BallParams, params_from_dict, params_to_dict
 from ppjax.calibration import _coeffs
 
@@ -64,7 +65,7 @@ ROLLING = ([1.0, 0.4, -5.0], [-10.0, 30.0, -60.0])
 def test_pure_sliding_is_the_friction_impulse_along_minus_the_slip():
     v, w = (np.array(x) for x in SLIDING)
     p = _friction()
-    with jax.enable_x64(True):
+    with enable_x64(True):
         v2, w2 = (np.asarray(x) for x in ph.rebound(p.astype(jnp.float64), jnp.asarray(v), jnp.asarray(w)))
     slip = (v + np.cross(w, CONTACT))[:2]
     j_expected = -0.25 * (1 + 0.9) * MASS * abs(v[2]) * slip / np.linalg.norm(slip)
@@ -82,7 +83,7 @@ def test_pure_sliding_is_the_friction_impulse_along_minus_the_slip():
 def test_pure_rolling_stops_the_contact_point_and_keeps_its_angular_momentum():
     v, w = (np.array(x) for x in ROLLING)
     p = _friction()
-    with jax.enable_x64(True):
+    with enable_x64(True):
         v2, w2 = (np.asarray(x) for x in ph.rebound(p.astype(jnp.float64), jnp.asarray(v), jnp.asarray(w)))
     np.testing.assert_allclose((v2 + np.cross(w2, CONTACT))[:2], 0.0, atol=1e-12)
     np.testing.assert_allclose(_contact_momentum(v2, w2), _contact_momentum(v, w), rtol=1e-12)
@@ -117,7 +118,7 @@ def _flat_rebound(x):
 
 @pytest.mark.parametrize("ratio", [0.9, 1.1, 1e6], ids=["sliding", "rolling", "rolling-zero-slip"])
 def test_friction_gradients_match_finite_differences_on_both_sides_of_the_switch(ratio):
-    with jax.enable_x64(True):
+    with enable_x64(True):
         mu, v, w = _switch_point(ratio)
         if ratio > 1e3:  # no slip at all: the sliding branch's division is guarded, gradients stay finite
             w = np.array([v[1] / -R, v[0] / R, 10.0])
@@ -143,7 +144,7 @@ def test_friction_gradients_match_finite_differences_on_both_sides_of_the_switch
 
 
 def test_friction_is_continuous_across_the_switch():
-    with jax.enable_x64(True):
+    with enable_x64(True):
         out = {}
         for ratio in (1 - 1e-9, 1 + 1e-9):
             mu, v, w = _switch_point(ratio)
@@ -157,7 +158,7 @@ def test_friction_is_continuous_across_the_switch():
 def test_rebound_models_float32_match_float64(case, model):
     p = BallParams(rebound=model, e_zv=-0.02, a_angle=0.1, a_side=0.001)
     v, w = case
-    with jax.enable_x64(True):
+    with enable_x64(True):
         ref = ph.rebound(p.astype(jnp.float64), jnp.asarray(v, jnp.float64), jnp.asarray(w, jnp.float64))
     got = ph.rebound(p.astype(jnp.float32), jnp.asarray(v, jnp.float32), jnp.asarray(w, jnp.float32))
     for g, r in zip(got, ref):
@@ -169,7 +170,7 @@ def test_friction_under_jit_and_vmap_matches_the_reference():
     rng = np.random.default_rng(1)
     v = np.stack([rng.uniform(-6, 6, 64), rng.uniform(-3, 3, 64), rng.uniform(-8, -0.5, 64)], axis=1)
     w = rng.normal(scale=200.0, size=(64, 3))
-    with jax.enable_x64(True):
+    with enable_x64(True):
         p = _friction(mu=0.3, e=0.88, e_w=0.9).astype(jnp.float64)
         v2, w2 = jax.jit(jax.vmap(ph.rebound, in_axes=(None, 0, 0)))(p, jnp.asarray(v), jnp.asarray(w))
     refs = [np_friction(0.3, 0.88, 0.9, v[i], w[i]) for i in range(64)]
@@ -209,7 +210,7 @@ def test_sidespin_kick_is_across_the_travel_whatever_its_heading(theta):
     iso.update(e_zv=-0.02, a_angle=0.2)
     turn = _turn(theta)
     v, w = turn @ np.array([5.0, 0.0, -3.0]), turn @ np.array([40.0, -120.0, 150.0])
-    with jax.enable_x64(True):
+    with enable_x64(True):
         out = {}
         for side in (0.0, 0.0015):
             p = BallParams(a_side=side, **iso).astype(jnp.float64)
@@ -237,7 +238,7 @@ def _flat_speed(x):
 
 
 def test_speed_model_gradients_match_finite_differences():
-    with jax.enable_x64(True):
+    with enable_x64(True):
         x = jnp.asarray([3.0, -1.2, -4.0, 60.0, -150.0, 120.0, -0.03, 0.25, 0.0012])
         fwd, rev = np.asarray(jax.jacfwd(_flat_speed)(x)), np.asarray(jax.jacrev(_flat_speed)(x))
         np.testing.assert_allclose(fwd, rev, rtol=1e-12, atol=1e-12)
@@ -258,7 +259,7 @@ def test_speed_model_gradients_match_finite_differences():
 def test_sidespin_kick_stays_finite_for_a_ball_falling_straight_down(dtype):
     """No velocity along the table, no direction of travel: the kick fades out (value and derivatives finite)
     instead of dividing by zero, in float32 as in float64."""
-    with jax.enable_x64(dtype == jnp.float64):
+    with enable_x64(dtype == jnp.float64):
         x = jnp.asarray([0.0, 0.0, -4.0, 50.0, -80.0, 900.0, -0.03, 0.25, 0.01], dtype)
         out, jac = _flat_speed(x), jax.jacfwd(_flat_speed)(x)
         assert (
@@ -283,7 +284,7 @@ def test_step_applies_each_model_at_the_located_impact(model):
     tau = (s0[5] + math.sqrt(s0[5] ** 2 + 2 * g * (s0[2] - contact))) / g
     v_hit = s0[3:] - [0, 0, g * tau]
     p_hit = s0[:3] + tau * s0[3:] - [0, 0, g * tau**2 / 2]
-    with jax.enable_x64(True):
+    with enable_x64(True):
         v2, w2 = (
             np.asarray(x) for x in ph.rebound(params.astype(jnp.float64), jnp.asarray(v_hit), jnp.asarray(w0))
         )
