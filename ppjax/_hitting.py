@@ -12,7 +12,10 @@ from ._config import FilterConfig
 from ._kalman import noise_density, rebound_noise, transition, transition_jacobian
 from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
-from ._physics import _derivative, impact_guess, solve_event_time
+from ._physics import _derivative, impact_guess
+
+# Newton iterations on stopped values before the last one, which locates Part B's crossing inside its step.
+_NEWTON_ITERS = 2
 
 
 def _net_blocks(params: BallParams, s0: Array, s1: Array) -> Bool[Array, ""]:
@@ -75,11 +78,28 @@ def _hit_ahead(config, params, plane, x, cov, t, branch):
     def gap(s):
         return jnp.vdot(s[:3], n) - d
 
-    # The carry: steps taken, the previous state, the state, its gap, crossed, blocked, and the state and time at
-    # the start of the step with the first bounce.
-    def body(carry):
-        i, _, xc, g, _, _, first_bounce = carry
-        x2, bounced = transition(params, xc, h, branch=branch)
+    def rate(s):
+        return jnp.concatenate([_derivative(params, s[:6], s[6:]), jnp.zeros(3, s.dtype)])
+
+    # One loop holds the search for the crossing step and then the Newton iterations that locate the crossing
+    # inside it: both are steps of the flight map (bounces included), so its arithmetic is in the program once,
+    # not once for the search and twice more for Newton (the compiled step's size is what a new process pays to
+    # load it). The search's carry: steps taken, the previous state, the state, its gap, crossed, blocked, and
+    # the state and time at the start of the step with the first bounce; Newton's: its iterations done, the
+    # time inside the crossing step, and the located time and state (after the last iteration).
+    def searching(search):
+        i, _, _, g, crossed, blocked, _ = search
+        return (i < config.hit_steps) & ~crossed & ~blocked & (g < 0)
+
+    def crossing_step(search):
+        """The crossing step's start (the initial state where none) and the secant guess inside it."""
+        _, x_prev, _, g_last, crossed, _, _ = search
+        xs = jnp.where(crossed, x_prev, x)
+        g0, g_end = gap(xs), jnp.where(crossed, g_last, 0.0)
+        return xs, jnp.where(crossed, h * g0 / jnp.where(crossed, g0 - g_end, 1.0), 0.0)
+
+    def search_step(search, x2, bounced):
+        i, _, xc, g, _, _, first_bounce = search
         g2 = gap(x2)
         crossing = (g < 0) & (g2 >= 0)
         blocked = (x2[2] < params.table_height) | _net_blocks(params, xc, x2)
@@ -87,40 +107,54 @@ def _hit_ahead(config, params, plane, x, cov, t, branch):
         first_bounce = jax.tree.map(lambda a, b: jnp.where(first, a, b), (xc, i * h), first_bounce)
         return i + 1, xc, x2, g2, crossing, ~crossing & blocked, first_bounce
 
-    # Step until the crossing, or until the ball is blocked (the result is then invalid), or the horizon; a ball
-    # already past the plane has nothing ahead. A scan of `hit_steps` steps, so that reverse mode runs through
-    # it, each step a branch (`branch_if`) that is skipped once the ball has stopped (one ball: the Tracker), or
-    # once every ball of the block has (a batch): the work of a while loop. A stopped ball's carry stays as it
-    # is, so the crossing step is the last one taken and starts from the carried previous state.
-    def search(carry, _):
-        going = (carry[0] < config.hit_steps) & ~carry[4] & ~carry[5] & (carry[3] < 0)
+    def newton_step(search, newton, tau, x2):
+        """`solve_event_time`'s iterations on the crossing step's flight map (`x2` the state at `tau`): the
+        first `_NEWTON_ITERS` on stopped values, the last with gradients (the implicit-function derivative)."""
+        k, _, tau_out, x_out = newton
+        crossed = search[4]
+        last = k == _NEWTON_ITERS
+        s_dot = rate(x2)
+        value, value_dot = jax.jvp(gap, (x2,), (s_dot,))
+        value_dot = jnp.where(crossed & (jnp.abs(value_dot) > 0), value_dot, 1.0)
+        keep = lambda a: jnp.where(last, a, lax.stop_gradient(a))
+        new_tau = jnp.where(crossed, jnp.clip(tau - keep(value) / keep(value_dot), 0.0, h), tau)
+        tau_out = jnp.where(last, new_tau, tau_out)
+        x_out = jnp.where(last, x2 + s_dot * (new_tau - tau), x_out)
+        return k + 1, new_tau, tau_out, x_out
+
+    def body(carry):
+        search, newton = carry
+        go_on = searching(search)
+        xs, tau0 = crossing_step(search)
+        tau = lax.stop_gradient(jnp.where(newton[0] == 0, tau0, newton[1]))
+        start, length = jnp.where(go_on, search[2], xs), jnp.where(go_on, h, tau)
+        x2, bounced = transition(params, start, length, branch=branch)
+        stepped = search_step(search, x2, bounced)
+        search = jax.tree.map(lambda a, b: jnp.where(go_on, a, b), stepped, search)
+        newton = jax.tree.map(
+            lambda a, b: jnp.where(go_on, b, a), newton_step(search, newton, tau, x2), newton
+        )
+        return search, newton
+
+    # Step until the crossing, or until the ball is blocked (the result is then invalid), or the horizon, then
+    # locate the crossing. A scan, so that reverse mode runs through it, each step a branch (`branch_if`) that is
+    # skipped once the ball is located (one ball: the Tracker), or once every ball of the block is (a batch):
+    # the work of a while loop. A stopped ball's carry stays as it is, so the crossing step is the last one
+    # taken and starts from the carried previous state.
+    def loop(carry, _):
+        going = searching(carry[0]) | (carry[1][0] <= _NEWTON_ITERS)
         stepped = branch_if(branch, going, lambda: body(carry), lambda: carry)
         return jax.tree.map(lambda a, b: jnp.where(going, a, b), stepped, carry), None
 
     false = jnp.zeros((), bool)
     zero = jnp.zeros((), x.dtype)
-    start = (zero, x, x, gap(x), false, false, (x, jnp.asarray(jnp.inf, x.dtype)))
-    (n_taken, x_last, _, g_last, crossed, bad, (xb, tb)), _ = lax.scan(
-        search, start, None, length=config.hit_steps
+    search0 = (zero, x, x, gap(x), false, false, (x, jnp.asarray(jnp.inf, x.dtype)))
+    newton0 = (jnp.zeros((), jnp.int32), zero, zero, x)
+    ((n_taken, _, _, _, crossed, bad, (xb, tb)), (_, _, tau, xc)), _ = lax.scan(
+        loop, (search0, newton0), None, length=config.hit_steps + _NEWTON_ITERS + 1
     )
-    # The crossing step: its start, the gap at its end, its start time (the initial state where none).
-    xs = jnp.where(crossed, x_last, x)
-    g_end = jnp.where(crossed, g_last, 0.0)
     t_start = jnp.where(crossed, (n_taken - 1) * h, 0.0)
     t_impact = tb + impact_guess(params, xb[:6], xb[6:], h)[1]  # the first bounce: its step's start + inside
-
-    # Locate the crossing inside its step: secant guess, then Newton on the step map (a bounce may lie inside).
-    g0 = gap(xs)
-    tau0 = jnp.where(crossed, h * g0 / jnp.where(crossed, g0 - g_end, 1.0), 0.0)
-    tau, xc = solve_event_time(
-        gap,
-        lambda tau: transition(params, xs, tau, branch=branch)[0],
-        lambda s: jnp.concatenate([_derivative(params, s[:6], s[6:]), jnp.zeros(3, s.dtype)]),
-        tau0,
-        h,
-        crossed,
-        iters=2,
-    )
     t_cross = t_start + tau
 
     p, v = xc[:3], xc[3:6]
@@ -218,7 +252,7 @@ def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
         noise = noise + jnp.where(b, 1.0, 0.0) * matmul(matmul(rows, rebound), rows.T)
         return rows_start, noise
 
-    rows0, noises = lax.scan(backward, jac[:, :n_free], (a_steps, bounced, steps), reverse=True, unroll=True)
+    rows0, noises = lax.scan(backward, jac[:, :n_free], (a_steps, bounced, steps), reverse=True)
     return symmetrize(matmul(matmul(rows0, cov[:n_free, :n_free]), rows0.T) + noises.sum(axis=0))
 
 

@@ -313,14 +313,20 @@ def joint_step(
     branch: bool | str | tuple[str, ...] = False,
 ) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
     """`step_with_bounce` on the joint vector `[state, spin]`. Its branch takes and returns that one buffer, so no kernels of
-    their own cut it into state and spin before the branch and join them after (design_choices.md)."""
+    their own cut it into state and spin before the branch and join them after (design_choices.md).
+
+    The branch holds the impact alone (`_impact`: located, and the rebound): it hands the flight that ends the
+    step its start, spin and length, which without an impact are the step's own, so that flight is one RK4 step
+    in the program, taken after the branch, not one inside each of its two sides (the compiled step's size is
+    what a new process pays to load it)."""
     crossing, tau0 = impact_guess(params, x[:6], x[6:], dt)
-
-    def needed():
-        state, spin, bounced = _step_with_impact(params, x[:6], x[6:], dt, crossing, tau0, branch)
-        return jnp.concatenate([state, spin]), bounced
-
-    return branch_if(branch, crossing, needed, lambda: (joint_flight(params, x, dt), jnp.zeros((), bool)))
+    start, length, bounced = branch_if(
+        branch,
+        crossing,
+        lambda: _impact(params, x, dt, crossing, tau0, branch),
+        lambda: (x, dt, jnp.zeros((), bool)),
+    )
+    return joint_flight(params, start, length), bounced
 
 
 def joint_flight(params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""]) -> Float[Array, "9"]:
@@ -328,12 +334,15 @@ def joint_flight(params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""])
     return jnp.concatenate([flight_step(params, x[:6], x[6:], dt), x[6:]])
 
 
-def _step_with_impact(params, state, spin, dt, crossing, tau0, branch=False):
-    """`step_with_bounce` from `impact_guess`'s `(crossing, tau0)`; with no bounce, exactly one `flight_step` over `dt`.
+def _impact(params, x, dt, crossing, tau0, branch=False):
+    """The flight that ends a step of `joint_step` from `impact_guess`'s `(crossing, tau0)`: `(start, length,
+    bounced)`, with `start` the joint state just after the impact and `length` the rest of the step where the
+    ball bounces, else the step's start and `dt`.
 
     The rebound is a branch of its own (`branch_if`): beyond skipping it where no ball bounced, its result is
     then a buffer, where XLA's CPU backend otherwise recomputes the rebound (and the event's derivative) inside
     the last RK4 stage for every element it touches."""
+    state, spin = x[:6], x[6:]
     contact = contact_height(params)
     tau, impact = solve_event_time(
         lambda s: s[2] - contact,
@@ -354,8 +363,8 @@ def _step_with_impact(params, state, spin, dt, crossing, tau0, branch=False):
     # An impact guessed over the table's margin but located beside it is none: the step is then the flight over
     # `dt` from its start, as `joint_flight` computes it, so that neither its value nor its derivatives depend on
     # the located time (split at it, a long step's RK4 error would, and Part B's covariance steps are long).
-    start = jnp.where(bounced, mid, state)
-    return flight_step(params, start, spin, jnp.where(bounced, dt - tau, dt)), spin, bounced
+    start = jnp.where(bounced, jnp.concatenate([mid, spin]), x)
+    return start, jnp.where(bounced, dt - tau, dt), bounced
 
 
 def step_lengths(dt: Float[Array, ""], max_step: float, n_steps: int) -> Float[Array, " n_steps"]:
