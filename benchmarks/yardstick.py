@@ -83,6 +83,12 @@ def main(argv=None):
         help="FilterConfig.rebound_vel_std (along and normal to the table alike) and rebound_spin_std",
     )
     ap.add_argument("--forget", type=float, default=None, help="FilterConfig.fusion_forget")
+    ap.add_argument(
+        "--lag",
+        type=float,
+        default=0.0,
+        help="FilterConfig.fusion_lag (0: the fading fusion that --forget sets, as in the recorded results)",
+    )
     args = ap.parse_args(argv)
 
     traj = ppjax.simulate(args.n, seed=args.seed, rate_hz=200.0, noise_m=0.002)
@@ -98,6 +104,7 @@ def main(argv=None):
         noise["rebound_normal_std"] = noise["rebound_vel_std"]
     if args.forget is not None:
         noise["fusion_forget"] = args.forget
+    noise["fusion_lag"] = args.lag
     out["noise"] = noise
     for mode in ("rls", "state"):
         cfg = ppjax.FilterConfig(spin_mode=mode, **noise)

@@ -53,17 +53,20 @@ class FilterConfig(eqx.Module):
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion); so does a
       capture older than the last measured one by as much (a clock that jumped back).
     - `fusion_forget`: fading memory of the hitting-point fusion, in (0, 1]; 1 is eq. 15 as in the paper (see
-      `fuse`). Default 0.9, the paper's fading fusion (with `fusion_lag` 0): steadier, and on simulated shots
-      (noise around one value) more accurate than the unfiltered point near the plane, but on recorded sets,
-      where successive H_k drift like a random walk, any fixed memory lags behind them and loses to the
-      unfiltered point (benchmarks/results/default_fusion.md, fusion_candidates.md).
+      `fuse`). Default 0.9. With `fusion_lag` 0 it is the paper's fading fusion: steadier, and on simulated
+      shots (noise around one value) more accurate than the unfiltered point near the plane, but on recorded
+      sets, where successive H_k drift like a random walk, any fixed memory lags behind them and loses to the
+      unfiltered point, and its covariance, which counts successive H_k as independent, is over-confident
+      (benchmarks/results/default_fusion.md, fusion_candidates.md).
     - `fusion_lag`: fading memory from the fused point's lag behind the predictions (dimensionless, >= 0; 0
       turns it off): before each fusion the old covariance is also multiplied by `exp(min(lag b / a, 20))`, with
       `b` the squared distance of the new prediction H_k from the fused point and `a` that from the previous
       H_k, both in `c_h`'s metric (see `fuse`). Where the H_k scatter around one value it averages them, where
-      they drift it follows the newest. Default 0 (off). 10 keeps the fused point within 0.01% of the unfiltered
-      one on every set measured (synthetic and recorded, default and calibrated coefficients), at the cost of
-      the fading fusion's gain on simulated shots (benchmarks/results/default_fusion.md).
+      they drift it follows the newest. Default 10: the fused point follows the newest H_k and its covariance
+      is `c_h`'s, so the fusion never loses to its input (on every set measured: synthetic and recorded,
+      default and calibrated coefficients) at the cost of the fading fusion's gain on simulated shots
+      (benchmarks/results/default_fusion.md). 0 is the paper's fading fusion; `calibration fit` chooses the
+      memory per set.
     - `hit_cov_scale`: multiplies Part B's covariance `c_h` (dimensionless, > 0), and so the fused `C_h`: the
       fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
       covariance the noise levels give); `calibration fit` sets it from the hit NEES on the fitting
@@ -121,7 +124,7 @@ class FilterConfig(eqx.Module):
     gate: Float[Array, ""] = number_field(16.27, _OR_INF)
     reset_gap: Float[Array, ""] = number_field(0.25, _OR_INF)
     fusion_forget: Float[Array, ""] = number_field(0.9, Range(0.0, 1.0, lo_open=True))
-    fusion_lag: Float[Array, ""] = number_field(0.0, NONNEGATIVE)
+    fusion_lag: Float[Array, ""] = number_field(10.0, NONNEGATIVE)
     hit_cov_scale: Float[Array, ""] = number_field(1.0, POSITIVE)
     hit_cov_growth: Float[Array, ""] = number_field(0.0, ANY)
     hit_cov_shape: Float[Array, "3"] = number_field((1.0, 1.0, 1.0), POSITIVE)

@@ -46,8 +46,9 @@ def results(shots):
 
 @pytest.fixture(scope="module")
 def paper_fusion(shots):
-    """The same runs with the paper's fusion (eq. 15 without fading memory): a traced leaf, so no recompile."""
-    return _Runs(lambda case: _run(shots, case[0], np.dtype(case[1]), fusion_forget=1.0))
+    """The same runs with the paper's fusion (eq. 15 without fading or lag memory): traced leaves, so no
+    recompile."""
+    return _Runs(lambda case: _run(shots, case[0], np.dtype(case[1]), fusion_forget=1.0, fusion_lag=0.0))
 
 
 # The RLS spin mode is another compile of the whole filter: its cases run in the slow set.

@@ -243,7 +243,7 @@ def test_fusion_choice_on_a_synthetic_set():
     shots = ppjax.load_trajectories(Path(__file__).resolve().parents[1] / "data" / "synthetic_200hz.npz")
     shots = shots.select(range(24))
     params = ppjax.load_params(Path(__file__).resolve().parents[1] / "data" / "params_synthetic_truth.json")
-    start = ppjax.FilterConfig(fusion_forget=1.0)
+    start = ppjax.FilterConfig(fusion_forget=1.0, fusion_lag=0.0)
     choice = choose_fusion(params, start, shots, candidates=((0.9, 0.0), (0.9, 10.0)))
     _, config = choice.apply(params, start)
     tried = [(c["fusion_forget"], c["fusion_lag"]) for c in choice.candidates]
