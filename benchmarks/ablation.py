@@ -7,10 +7,7 @@ calibrate` runs before its held-out check) and scored on itself with `ppjax.eval
 
 - `full`: every step (`fit`, then `tune` with the spin modes where found and the sidespin prior's scale);
 - `bounces off` (`--bounces off`): the trajectory fit alone, no contact height, no rebound fit to the
-  bounces, hence no kick;
-- `kick off` (`--kick off`): `a_side` back at the bounce fit's (the start of the kick's `Choice`);
-- `noise off` (`--noise none`): the fitted coefficients with the starting filter settings and what the fit
-  measured (`FitResult.coefficients_config`); the kick stays the one chosen under the fitted noise levels;
+  bounces;
 - `sidespin off` (`--sidespin off`), `spin mixture off` (`--spin-mixture off`): `tune` without that step;
 - `fusion off` (`--fusion off` but for the spin modes and the sidespin scale, which `tune` chooses first): the
   full file with the fusion memory and the hit covariance back at the starting file's (the starts of their
@@ -24,9 +21,10 @@ point: only the NEES shows it). Per step, its gain at each lead (`1 - full / off
 step pays where it improves some lead by at least 3% on a set and on no set costs more at one lead than it
 gains at its best. Each variant's wall time (its fit and its `tune`) and the trajectory count are recorded;
 `--cli-n N` also times `ppjax calibrate` with its defaults (held-out check included) on N SpinDOE
-trajectories.
+trajectories (`--timing-only`: that alone, written into the `--out` JSON of an earlier run).
 
     python benchmarks/ablation.py --data DIR
+    python benchmarks/ablation.py --data DIR --timing-only
 """
 
 from __future__ import annotations
@@ -51,14 +49,13 @@ jax.config.update("jax_enable_x64", True)  # the command line's precision; this 
 import json  # noqa: E402
 
 import ppjax  # noqa: E402
+from benchmarks import _common  # noqa: E402
 from benchmarks.real_data import LEADS, SETS, _columns_of, _folds, _pool, _score, data_parser  # noqa: E402
 from ppjax import calibration  # noqa: E402
 
 VARIANTS = (
     "full",
     "bounces off",
-    "kick off",
-    "noise off",
     "sidespin off",
     "spin mixture off",
     "fusion off",
@@ -91,7 +88,6 @@ def fold_variants(train, frame, free, plane, args, say) -> tuple[dict, dict]:
     say(f"    fits: bounces auto {t_a:.0f} s, bounces off {t_b:.0f} s")
     modes_a = None if fa.spin_prior is None else fa.spin_prior.modes
     modes_b = None if fb.spin_prior is None else fb.spin_prior.modes
-    kick = fa.choices.get("kick")
     models, info = {}, {}
 
     def add(name, params, config, seconds, choices=None):
@@ -100,17 +96,9 @@ def fold_variants(train, frame, free, plane, args, say) -> tuple[dict, dict]:
         say(f"    {name}: {seconds:.0f} s; {info[name]['choices']}")
 
     cfg, full_choices, t = _tune(fa.params, fa.filter_config, train, plane, modes_a)
-    add("full", fa.params, cfg, t_a + t, {**({"kick": kick} if kick else {}), **full_choices})
+    add("full", fa.params, cfg, t_a + t, full_choices)
     cfg, ch, t = _tune(fb.params, fb.filter_config, train, plane, modes_b)
     add("bounces off", fb.params, cfg, t_b + t, ch)
-    if kick is not None and kick.chosen:
-        no_kick = dataclasses.replace(fa.params, **kick.candidates[0])
-        cfg, ch, t = _tune(no_kick, fa.filter_config, train, plane, modes_a)
-        add("kick off", no_kick, cfg, t_a + t, ch)
-    else:  # the bounce fit's kick is the one written: the same file
-        add("kick off", *models["full"], info["full"]["seconds"], full_choices)
-    cfg, ch, t = _tune(fa.params, fa.coefficients_config, train, plane, modes_a)
-    add("noise off", fa.params, cfg, t_a + t, ch)
     cfg, ch, t = _tune(fa.params, fa.filter_config, train, plane, modes_a, widen=False)
     add("sidespin off", fa.params, cfg, t_a + t, ch)
     if modes_a is not None:
@@ -212,7 +200,7 @@ def time_cli(args, say) -> dict | None:
         with contextlib.redirect_stderr(io.StringIO()):
             (res, written), seconds = _timed(calibration.run_fit, parsed, lambda line: None, progress=False)
     say(f"ppjax calibrate on {len(sub)} SpinDOE trajectories (defaults): {seconds:.0f} s, wrote {written}")
-    return {"n": len(sub), "seconds": seconds, "written": written, "argv": argv[2:]}
+    return {"n": len(sub), "seconds": seconds, "written": written, "machine": _common.machine()}
 
 
 def format_set(res: dict) -> str:
@@ -247,13 +235,19 @@ def main(argv=None) -> int:
         default=100,
         help="time `ppjax calibrate` on this many SpinDOE trajectories (0: no)",
     )
+    parser.add_argument("--timing-only", action="store_true", help="only time `ppjax calibrate` (--cli-n)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "ablation.json"))
     args = parser.parse_args(argv)
+    say = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    if args.timing_only:
+        out = json.loads(Path(args.out).read_text())
+        out["calibrate_timing"] = dict(time_cli(args, say), command=" ".join(sys.argv))
+        Path(args.out).write_text(json.dumps(ppjax.json_ready(out), indent=1) + "\n")
+        return 0
     keys = [s for s in args.sets.split(",") if s]
     for key in keys:
         if key not in SETS:
             parser.error(f"unknown set {key!r}; known: {', '.join(SETS)}")
-    say = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     ppjax.enable_compilation_cache()
     tic = time.perf_counter()
     results = []
@@ -270,6 +264,7 @@ def main(argv=None) -> int:
         say(f"{v}: {'pays' if r['pays'] else 'does not pay'} {r}")
     cli = time_cli(args, say)
     meta = {"command": " ".join(sys.argv), "elapsed_s": time.perf_counter() - tic, "leads": list(LEADS)}
+    meta["machine"] = _common.machine()
     out = {"meta": meta, "sets": results, "rule": rule, "calibrate_timing": cli}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(ppjax.json_ready(out), indent=1) + "\n")

@@ -78,8 +78,8 @@ def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
 
 def _fit(traj, frame, free, args, say):
     """`calibration.fit` on the fitting folds: the fitted coefficients and the filter settings that come with
-    them (the starting ones with the rebound's model error measured on the bounces, `coefficients_config`),
-    the spin modes it found (or None) and the sidespin kick's choice (a `calibration.Choice`, or None)."""
+    them (the starting ones with the rebound's model error measured on the bounces, `coefficients_config`)
+    and the spin modes it found (or None)."""
     tic = time.perf_counter()
     res = calibration.fit(
         traj, init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0, bounces=args.bounces
@@ -90,11 +90,8 @@ def _fit(traj, frame, free, args, say):
         + f"; rebound_vel_std {float(res.coefficients_config.rebound_vel_std):.3g}"
         + f", rebound_normal_std {float(res.coefficients_config.rebound_normal_std):.3g}"
     )
-    kick = res.choices.get("kick")
-    if kick is not None:
-        say("    " + kick.lines()[0])
     modes = None if res.spin_prior is None else res.spin_prior.modes
-    return res.params, res.coefficients_config, modes, kick
+    return res.params, res.coefficients_config, modes
 
 
 def _score(test, params, plane, chunk, length, poly: bool, config=None):
@@ -218,15 +215,13 @@ def run_set(key: str, args, say) -> dict | None:
         fits = {}
         # Each rebound model fitted alike, scored with the filter settings its fit measured.
         for model in args.rebounds:
-            fit, cfg, modes, kick = _fit(
+            fit, cfg, modes = _fit(
                 train, dataclasses.replace(frame, rebound=model), free_of[model], args, say
             )
             fits[model] = (fit, cfg, modes)
             ball = ppjax.model_to_dict(ppjax.Model(fit, cfg))  # the model file's object: ball, "filter"
             filter_settings = ball.pop("filter")
             entry[model] = {"params": ball, "filter": filter_settings}
-            if kick is not None:
-                entry[model]["kick"] = kick.to_json()
             arrays = _score(test, fit, plane, chunk, length, False, cfg)
             out.update(_columns_of(arrays, f"fitted {LABELS[model]}", False))
         fit, cfg, modes = fits[args.main]

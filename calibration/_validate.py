@@ -4,10 +4,11 @@ starting one on trajectories it was not fitted to?
 The error is the one `ppjax evaluate` reports: at each capture before the crossing, the distance between the
 fused hitting point and the crossing (the truth of a synthetic set, else interpolated from the captures at the
 plane), in lead-time bins (`ppjax.LEAD_TIMES`, 0.05 s wide). Each file runs the tracker with its own
-filter settings. Three files are scored: the starting one, the fitted one (coefficients and filter noise
-levels), and the fitted coefficients with the starting filter settings (the likelihood's noise levels need not
-be the best for prediction; where the rebound was fitted to the bounces, its measured model error comes with the
-coefficients as `rebound_vel_std`: `FitResult.coefficients_config`).
+filter settings. Three files are scored: the starting one, the fitted one (coefficients, and the noise levels
+where the likelihood or hit loss fitted them), and the fitted coefficients with the starting filter settings
+(the likelihood's noise levels need not be the best for prediction; where the rebound was fitted to the
+bounces, its measured model error comes with the coefficients as `rebound_vel_std`:
+`FitResult.coefficients_config`). With the trajectory fit the last two are one file, tuned once.
 
 **The rule.** The score of a model file is the mean, over the lead bins of `_tuner.lead_centres` (0.05 to
 0.4 s), of the median error in the bin over the held-out captures where all the files give a prediction. The

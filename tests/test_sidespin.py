@@ -3,11 +3,9 @@
 The re-prior itself (`widen_sidespin_prior`) against the exact Gaussian posterior under the wider prior
 (NumPy, float64 and float32), its identities, its gradient against finite differences, and where the tracker
 applies it (before the track has crossed a bounce, not after); then its choice by the hitting error
-(`calibration._sidespin`), and the speed rebound's sidespin kick's, chosen alike, against errors made up for
-each candidate (a clear gain is taken, a gain within the noise is not, a steady gain is taken where a larger one
-is noisy, a loss at one lead is not bought by a gain at another) and against the tracker's own errors on a
-simulated set whose spins its prior fits and whose kick is the start (both kept); models without a kick are
-left alone."""
+(`calibration._sidespin`) against errors made up for each candidate (a clear gain is taken, a gain within the
+noise is not, a steady gain is taken where a larger one is noisy, a loss at one lead is not bought by a gain at
+another) and against the tracker's own errors on a simulated set whose spins its prior fits (the start kept)."""
 
 import jax
 import jax.numpy as jnp
@@ -145,10 +143,9 @@ def test_tracker_streams_the_widened_predictions_as_track(shots):
             np.testing.assert_allclose(np.asarray(pred.hit), np.asarray(res.hit[i, j]), rtol=1e-9, atol=1e-9)
 
 
-# The two settings chosen alike (`_sidespin`): (choose, candidate factors on the start, the field, the factors
-# the tests below favour: a clear gain, one within the noise, a noisy and a steady gain; the label's unit).
+# The setting chosen (`_sidespin`): (choose, candidate factors on the start, the field, the factors the tests
+# below favour: a clear gain, one within the noise, a noisy and a steady gain; the label's unit).
 STEPS = {
-    "kick": (_sidespin.choose_kick, _sidespin.FACTORS, "a_side", (2.0, 4.0, 4.0, 1.5), " mm"),
     "scale": (
         _sidespin.choose_sidespin_scale,
         _sidespin.SCALES,
@@ -160,13 +157,13 @@ STEPS = {
 
 
 def _start(step):
-    """The model each step starts from: a kick of 1 mm (speed rebound), a sidespin prior scale of 1."""
-    return ppjax.BallParams(rebound="speed", a_side=0.001 if step == "kick" else 0.0), ppjax.FilterConfig()
+    """The model each step starts from: a sidespin prior scale of 1."""
+    return ppjax.BallParams(rebound="speed"), ppjax.FilterConfig()
 
 
 def _factor(step, params, config) -> float:
     """A candidate's factor on the start."""
-    return round(float(params.a_side) / 0.001 if step == "kick" else float(config.sidespin_prior_scale), 6)
+    return round(float(config.sidespin_prior_scale), 6)
 
 
 def _made_up_errors(monkeypatch, step, factor_of, n=60, seed=0):
@@ -244,25 +241,6 @@ def test_choice_does_not_buy_a_loss_at_one_lead_with_gains_at_others(monkeypatch
     assert choice.chosen == 0 and choice.scores[STEPS[step][1].index(3.0)] > 0, choice
 
 
-def test_kick_candidates_stay_in_the_kicks_range(monkeypatch):
-    # A bounce fit's kick of 3 mm: four times it (12 mm) is outside `a_side`'s range and is not tried.
-    _made_up_errors(monkeypatch, "kick", lambda f, lead: np.ones_like(lead))
-    choice = _sidespin.choose_kick(
-        ppjax.BallParams(rebound="speed", a_side=0.003), ppjax.FilterConfig(), None
-    )
-    assert [round(float(c["a_side"]), 9) for c in choice.candidates] == [0.003, 0.0045, 0.006, 0.009]
-    assert calibration.BALL_BOUNDS["a_side"][2] == 0.01
-
-
-def test_kick_left_alone_without_one_to_choose():
-    speed = ppjax.BallParams(rebound="speed")
-    for params in (speed, ppjax.BallParams(rebound="linear", a_side=KICK)):
-        assert _sidespin.choose_kick(params, ppjax.FilterConfig(), None) is None  # nothing is tracked
-    # A kick within twice its standard error of 0: the bounces do not show it.
-    kick = ppjax.BallParams(rebound="speed", a_side=KICK)
-    assert _sidespin.choose_kick(kick, ppjax.FilterConfig(), None, sigma=KICK / 1.9) is None
-
-
 def test_no_choice_for_a_fixed_spin():
     config = ppjax.FilterConfig(spin_mode="fixed")
     assert _sidespin.choose_sidespin_scale(ppjax.BallParams(), config, None) is None  # nothing is tracked
@@ -271,23 +249,19 @@ def test_no_choice_for_a_fixed_spin():
 @pytest.mark.slow  # four or five tracks of the set
 @pytest.mark.parametrize("step", STEPS)
 def test_tracker_keeps_the_start_that_fits_the_shots(shots, step):
-    # The simulation's spins are within the default prior's spread (300 rad/s per component), and its kick is
-    # the start: a wider prior only adds noise, a larger kick predicts worse; the tracker's own errors say so.
+    # The simulation's spins are within the default prior's spread (300 rad/s per component): a wider prior only
+    # adds noise; the tracker's own errors say so.
     truth, traj = shots
     config = ppjax.FilterConfig().astype(jnp.float64)
     choice = STEPS[step][0](truth, config, traj)
-    kept = choice.apply(truth, config)[step != "kick"]
-    assert choice.chosen == 0 and float(getattr(kept, STEPS[step][2])) == pytest.approx(
-        KICK if step == "kick" else 1.0
-    ), choice
+    kept = choice.apply(truth, config)[1]
+    assert choice.chosen == 0 and float(getattr(kept, STEPS[step][2])) == pytest.approx(1.0), choice
     assert all(s > 0 for s in choice.scores[1:]), choice.scores
 
 
 def test_options_checked():
     with pytest.raises(ValueError, match="sidespin must be one of"):
         calibration.calibrate(None, sidespin="sometimes")  # checked before the data is looked at
-    with pytest.raises(ValueError, match="kick must be one of"):
-        calibration.fit(None, kick="sometimes")
 
 
 def test_scale_checked_at_the_boundary_and_kept_by_the_model_file(tmp_path):
