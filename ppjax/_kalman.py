@@ -156,47 +156,67 @@ def predict(
     return jnp.where(moving, x2, x), jnp.where(moving, cov2, cov), bounced & moving
 
 
-def update(config: FilterConfig, x, cov, z: Float[Array, "3"], use: Bool[Array, ""]):
+def update(
+    config: FilterConfig,
+    x,
+    cov,
+    z: Float[Array, "3"],
+    use: Bool[Array, ""],
+    *,
+    branch: bool | str | tuple[str, ...] = False,
+):
     """Measurement update with a position capture `z`, gated by chi-square; Joseph form.
 
     **Returns:** `(x, cov, accepted, nis, loglik, dv_cov, evidence)`: `nis` is the innovation's squared
     Mahalanobis distance, `loglik` the Gaussian log-likelihood of the innovation (0 where not accepted), `dv_cov`
     the covariance of the velocity correction `K_v S K_v^T` (the noise of a filtered velocity change, for the
     RLS), `evidence` the log-likelihood with `nis` capped at the gate, for every used capture (0 where not
-    used): what a gated capture says against the filter, for the weights of a spin mixture.
+    used): what a gated capture says against the filter, for the weights of a spin mixture. `branch` (see
+    `step_with_bounce`) skips the arithmetic where no capture is used; its result is then a buffer, which XLA's
+    CPU backend would otherwise recompute inside each of its many consumers (the compiled step's size is what a
+    new process pays to load it).
     """
     # Outside `"state"` mode the spin is not the Kalman update's to change: the position-spin cross-covariance
     # is cleared, and the update works on the 6 x 6 position-velocity block alone (the spin's block is kept).
     n = 9 if config.spin_mode == "state" else 6
     if n < 9:
         cov = cov.at[:6, 6:].set(0.0).at[6:, :6].set(0.0)
-    r = config.meas_std**2 * jnp.eye(3, dtype=x.dtype)
-    # Masked or non-finite captures never enter the arithmetic (the double-where rule).
-    z = jnp.where(use, z, x[:3])
-    nu = z - x[:3]
-    s = symmetrize(cov[:3, :3] + r)
-    s_inv, det = inv3_spd(s)
-    nis = matmul(matmul(nu, s_inv), nu)
-    accepted = use & (nis <= config.gate)
-    p = cov[:n, :n]
-    k = matmul(p[:, :3], s_inv)
-    x_new = x.at[:n].add(matmul(k, nu))
-    # Joseph form (I - K H) P (I - K H)^T + K R K^T, with H = [I 0] picking the position: the products by
-    # (I - K H) are rank-3 corrections, a third of the dense arithmetic.
-    m = p - matmul(k, p[:3, :])
-    cov_new = cov.at[:n, :n].set(symmetrize(m - matmul(m[:, :3], k.T) + config.meas_std**2 * matmul(k, k.T)))
-    log_norm = jnp.log(jnp.where(det > 0, det, 1.0)) + 3 * jnp.log(2 * jnp.pi)
-    loglik = -0.5 * (nis + log_norm)
-    evidence = -0.5 * (jnp.minimum(nis, config.gate) + log_norm)
-    return (
-        jnp.where(accepted, x_new, x),
-        jnp.where(accepted, cov_new, cov),
-        accepted,
-        nis,
-        jnp.where(accepted, loglik, 0.0),
-        matmul(matmul(k[3:6], s), k[3:6].T),
-        jnp.where(use, evidence, 0.0),
-    )
+
+    def updated():
+        r = config.meas_std**2 * jnp.eye(3, dtype=x.dtype)
+        # Masked or non-finite captures never enter the arithmetic (the double-where rule).
+        nu = jnp.where(use, z, x[:3]) - x[:3]
+        s = symmetrize(cov[:3, :3] + r)
+        s_inv, det = inv3_spd(s)
+        nis = matmul(matmul(nu, s_inv), nu)
+        accepted = use & (nis <= config.gate)
+        p = cov[:n, :n]
+        k = matmul(p[:, :3], s_inv)
+        x_new = x.at[:n].add(matmul(k, nu))
+        # Joseph form (I - K H) P (I - K H)^T + K R K^T, with H = [I 0] picking the position: the products by
+        # (I - K H) are rank-3 corrections, a third of the dense arithmetic.
+        m = p - matmul(k, p[:3, :])
+        cov_new = cov.at[:n, :n].set(
+            symmetrize(m - matmul(m[:, :3], k.T) + config.meas_std**2 * matmul(k, k.T))
+        )
+        log_norm = jnp.log(jnp.where(det > 0, det, 1.0)) + 3 * jnp.log(2 * jnp.pi)
+        loglik = -0.5 * (nis + log_norm)
+        evidence = -0.5 * (jnp.minimum(nis, config.gate) + log_norm)
+        return (
+            jnp.where(accepted, x_new, x),
+            jnp.where(accepted, cov_new, cov),
+            accepted,
+            nis,
+            jnp.where(accepted, loglik, 0.0),
+            matmul(matmul(k[3:6], s), k[3:6].T),
+            jnp.where(use, evidence, 0.0),
+        )
+
+    def skipped():  # what `updated` gives where `use` is False (its `dv_cov` is only read with a used capture)
+        zero = jnp.zeros((), x.dtype)
+        return x, cov, jnp.zeros((), bool), zero, zero, jnp.zeros((3, 3), x.dtype), zero
+
+    return branch_if(branch, use, updated, skipped)
 
 
 # [m/s]: below this horizontal speed the travel's direction fades out of `spin_in_travel_frame` smoothly.

@@ -388,7 +388,7 @@ def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filt
     dt_go = jnp.where(advance, dt, 0.0)
     x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go, branch=branch)
     use = advance & measured
-    x, cov, accepted, nis, loglik, dv_cov, evidence = update(config, x, cov, z, use)
+    x, cov, accepted, nis, loglik, dv_cov, evidence = update(config, x, cov, z, use, branch=branch)
     # Spin by RLS on the filtered velocities; across a bounce the prediction has already mapped the spin and its
     # covariance through the rebound (eq. 6), and the regression skips that interval.
     if config.spin_mode == "rls":

@@ -26,7 +26,7 @@ import ppjax  # noqa: E402
 import ppjax._track as T  # noqa: E402
 
 
-def _no_update(config, x, cov, z, use):
+def _no_update(config, x, cov, z, use, branch=False):
     zero = jnp.zeros((), x.dtype)
     return x, cov, use, zero, zero, jnp.zeros((3, 3), x.dtype), zero
 
