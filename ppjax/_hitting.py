@@ -9,10 +9,10 @@ from jaxtyping import Array, Bool, Float
 
 from ._branch import branch_if
 from ._config import FilterConfig
-from ._kalman import noise_density, rebound_noise, transition, transition_jacobian
+from ._kalman import noise_density, rebound_noise, transition_jacobian
 from ._linalg import matmul, spd_solve, symmetrize
 from ._params import BallParams
-from ._physics import _derivative, impact_guess
+from ._physics import _derivative, joint_step
 
 # Newton iterations on stopped values before the last one, which locates Part B's crossing inside its step.
 _NEWTON_ITERS = 2
@@ -85,7 +85,7 @@ def _hit_ahead(config, params, plane, x, cov, t, branch):
     # inside it: both are steps of the flight map (bounces included), so its arithmetic is in the program once,
     # not once for the search and twice more for Newton (the compiled step's size is what a new process pays to
     # load it). The search's carry: steps taken, the previous state, the state, its gap, crossed, blocked, and
-    # the state and time at the start of the step with the first bounce; Newton's: its iterations done, the
+    # the time of the first bounce (the start of its step plus the impact's guessed time in it); Newton's: its iterations done, the
     # time inside the crossing step, and the located time and state (after the last iteration).
     def searching(search):
         i, _, _, g, crossed, blocked, _ = search
@@ -98,14 +98,13 @@ def _hit_ahead(config, params, plane, x, cov, t, branch):
         g0, g_end = gap(xs), jnp.where(crossed, g_last, 0.0)
         return xs, jnp.where(crossed, h * g0 / jnp.where(crossed, g0 - g_end, 1.0), 0.0)
 
-    def search_step(search, x2, bounced):
-        i, _, xc, g, _, _, first_bounce = search
+    def search_step(search, x2, bounced, tau_impact):
+        i, _, xc, g, _, _, t_impact = search
         g2 = gap(x2)
         crossing = (g < 0) & (g2 >= 0)
         blocked = (x2[2] < params.table_height) | _net_blocks(params, xc, x2)
-        first = bounced & jnp.isinf(first_bounce[1])
-        first_bounce = jax.tree.map(lambda a, b: jnp.where(first, a, b), (xc, i * h), first_bounce)
-        return i + 1, xc, x2, g2, crossing, ~crossing & blocked, first_bounce
+        t_impact = jnp.where(bounced & jnp.isinf(t_impact), i * h + tau_impact, t_impact)
+        return i + 1, xc, x2, g2, crossing, ~crossing & blocked, t_impact
 
     def newton_step(search, newton, tau, x2):
         """`solve_event_time`'s iterations on the crossing step's flight map (`x2` the state at `tau`): the
@@ -128,8 +127,8 @@ def _hit_ahead(config, params, plane, x, cov, t, branch):
         xs, tau0 = crossing_step(search)
         tau = lax.stop_gradient(jnp.where(newton[0] == 0, tau0, newton[1]))
         start, length = jnp.where(go_on, search[2], xs), jnp.where(go_on, h, tau)
-        x2, bounced = transition(params, start, length, branch=branch)
-        stepped = search_step(search, x2, bounced)
+        x2, bounced, tau_impact = joint_step(params, start, length, branch=branch, guess=True)
+        stepped = search_step(search, x2, bounced, tau_impact)
         search = jax.tree.map(lambda a, b: jnp.where(go_on, a, b), stepped, search)
         newton = jax.tree.map(
             lambda a, b: jnp.where(go_on, b, a), newton_step(search, newton, tau, x2), newton
@@ -148,13 +147,12 @@ def _hit_ahead(config, params, plane, x, cov, t, branch):
 
     false = jnp.zeros((), bool)
     zero = jnp.zeros((), x.dtype)
-    search0 = (zero, x, x, gap(x), false, false, (x, jnp.asarray(jnp.inf, x.dtype)))
+    search0 = (zero, x, x, gap(x), false, false, jnp.asarray(jnp.inf, x.dtype))
     newton0 = (jnp.zeros((), jnp.int32), zero, zero, x)
-    ((n_taken, _, _, _, crossed, bad, (xb, tb)), (_, _, tau, xc)), _ = lax.scan(
+    ((n_taken, _, _, _, crossed, bad, t_impact), (_, _, tau, xc)), _ = lax.scan(
         loop, (search0, newton0), None, length=config.hit_steps + _NEWTON_ITERS + 1
     )
     t_start = jnp.where(crossed, (n_taken - 1) * h, 0.0)
-    t_impact = tb + impact_guess(params, xb[:6], xb[6:], h)[1]  # the first bounce: its step's start + inside
     t_cross = t_start + tau
 
     p, v = xc[:3], xc[3:6]

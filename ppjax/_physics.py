@@ -311,14 +311,16 @@ def joint_step(
     dt: Float[Array, ""],
     *,
     branch: bool | str | tuple[str, ...] = False,
-) -> tuple[Float[Array, "9"], Bool[Array, ""]]:
+    guess: bool = False,
+) -> tuple[Float[Array, "9"], Bool[Array, ""]] | tuple[Float[Array, "9"], Bool[Array, ""], Float[Array, ""]]:
     """`step_with_bounce` on the joint vector `[state, spin]`. Its branch takes and returns that one buffer, so no kernels of
     their own cut it into state and spin before the branch and join them after (design_choices.md).
 
     The branch holds the impact alone (`_impact`: located, and the rebound): it hands the flight that ends the
     step its start, spin and length, which without an impact are the step's own, so that flight is one RK4 step
     in the program, taken after the branch, not one inside each of its two sides (the compiled step's size is
-    what a new process pays to load it)."""
+    what a new process pays to load it). `guess=True` also returns `impact_guess`'s time of the impact (`dt`
+    where there is none), which Part B's search keeps for its first bounce rather than guessing it again."""
     crossing, tau0 = impact_guess(params, x[:6], x[6:], dt)
     start, length, bounced = branch_if(
         branch,
@@ -326,7 +328,8 @@ def joint_step(
         lambda: _impact(params, x, dt, crossing, tau0, branch),
         lambda: (x, dt, jnp.zeros((), bool)),
     )
-    return joint_flight(params, start, length), bounced
+    x2 = joint_flight(params, start, length)
+    return (x2, bounced, tau0) if guess else (x2, bounced)
 
 
 def joint_flight(params: BallParams, x: Float[Array, "9"], dt: Float[Array, ""]) -> Float[Array, "9"]:
