@@ -40,6 +40,8 @@ from benchmarks.real_data import data_parser  # noqa: E402
 
 CANDIDATES = {  # name: the fusion fields of FilterConfig
     "forget 0.9": {"fusion_forget": 0.9, "fusion_lag": 0.0},  # the paper's fading fusion
+    "forget 0.9, lag 1": {"fusion_forget": 0.9, "fusion_lag": 1.0},  # gentler lags: some averaging kept
+    "forget 0.9, lag 3": {"fusion_forget": 0.9, "fusion_lag": 3.0},
     "forget 0.9, lag 10": {"fusion_forget": 0.9, "fusion_lag": 10.0},  # the default
     "forget 1 (eq. 15), lag 10": {"fusion_forget": 1.0, "fusion_lag": 10.0},
 }
