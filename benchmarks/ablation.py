@@ -8,6 +8,8 @@ calibrate` runs before its held-out check) and scored on itself with `ppjax.eval
 - `full`: every step (`fit`, then `tune` with the spin modes where found and the sidespin prior's scale);
 - `bounces off` (`--bounces off`): the trajectory fit alone, no contact height, no rebound fit to the
   bounces;
+- `noise off` (`--noise none`): the fitted coefficients with the starting filter settings and what the fit
+  measured (`FitResult.coefficients_config`);
 - `sidespin off` (`--sidespin off`), `spin mixture off` (`--spin-mixture off`): `tune` without that step;
 - `fusion off` (`--fusion off` but for the spin modes and the sidespin scale, which `tune` chooses first): the
   full file with the fusion memory and the hit covariance back at the starting file's (the starts of their
@@ -56,6 +58,7 @@ from ppjax import calibration  # noqa: E402
 VARIANTS = (
     "full",
     "bounces off",
+    "noise off",
     "sidespin off",
     "spin mixture off",
     "fusion off",
@@ -99,6 +102,8 @@ def fold_variants(train, frame, free, plane, args, say) -> tuple[dict, dict]:
     add("full", fa.params, cfg, t_a + t, full_choices)
     cfg, ch, t = _tune(fb.params, fb.filter_config, train, plane, modes_b)
     add("bounces off", fb.params, cfg, t_b + t, ch)
+    cfg, ch, t = _tune(fa.params, fa.coefficients_config, train, plane, modes_a)
+    add("noise off", fa.params, cfg, t_a + t, ch)
     cfg, ch, t = _tune(fa.params, fa.filter_config, train, plane, modes_a, widen=False)
     add("sidespin off", fa.params, cfg, t_a + t, ch)
     if modes_a is not None:

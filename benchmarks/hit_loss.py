@@ -4,7 +4,7 @@ the hitting-point loss (`loss="hit"`), each fitted on the same folds, scored on 
 For each recorded set under `--data` (absent: skipped), the trajectories (the first `--max` of a seeded
 permutation, a multiple of `--folds` so that every fold's fit has one shape: one compilation) are split into
 folds. Per fold both losses fit the set's free coefficients (those of `real_data.py`) from its frame file,
-the filter noise levels left at the frame file's, the rebound not refitted to the bounces
+the filter noise levels left at the frame file's (`noise=None`), the rebound not refitted to the bounces
 (`bounces="off"`: the losses alone), and the held-out fold is scored with the
 tracker at the frame file's settings: the error of the fused hitting point at every capture before the
 crossing, pooled over the folds, median per lead bin, and the score of `calibration fit`'s held-out rule (mean
@@ -72,7 +72,9 @@ def run_set(key: str, args, say) -> dict | None:
     for k, test_idx in enumerate(folds):
         train, test = traj.select(np.setdiff1d(np.arange(n), test_idx)), traj.select(test_idx)
         # The losses alone: without the rebound's refit to the bounces, which would follow either one.
-        common = dict(init=frame, free=free, holdout=0.0, plane=plane, polish=args.polish, bounces="off")
+        common = dict(
+            init=frame, free=free, noise=None, holdout=0.0, plane=plane, polish=args.polish, bounces="off"
+        )
         common["prior_weight"] = (
             args.prior_weight if args.prior_weight == "auto" else float(args.prior_weight)
         )

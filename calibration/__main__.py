@@ -66,6 +66,7 @@ _PASSED = dict(
     spin_mode="known_spin_use",
     spin_std="known_spin_std",
     trim="trim",
+    noise="noise",
     bounces="bounces",
 )
 
@@ -144,7 +145,7 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def _add_check_arguments(f: argparse.ArgumentParser) -> None:
-    """The held-out check, the settings chosen on the fitting trajectories, the priors and the report."""
+    """The held-out check, the priors, the filter's noise levels and the report."""
     _choice(
         f,
         "--validate",
@@ -204,6 +205,12 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         default="auto",
         help="weight of the coefficients' priors (0: none, maximum likelihood; auto: the residual variance "
         "factor)",
+    )
+    f.add_argument(
+        "--noise",
+        default="meas_std,accel_std,rebound_vel_std",
+        help="filter noise levels fitted for the model file's filter section (EKF likelihood; 'none': keep "
+        "the starting file's)",
     )
     f.add_argument("--report", "--json", dest="json", metavar="JSON", help="also write the whole report here")
 

@@ -18,7 +18,8 @@ slower to compile: benchmarks/results/hit_loss.md). `loss="nll"`: the EKF's inno
 damped Newton. All are MAP fits under the sourced priors (`_priors.PRIORS`).
 
 With `bounces="auto"` the contact height is measured first and the rebound refitted to the bounces after it
-(`_bounces`), its model error becoming the filter's rebound noise. `_validate.calibrate` wraps
+(`_bounces`), its model error becoming the filter's rebound noise; the filter's other noise levels are then
+fitted (`_noise`). `_validate.calibrate` wraps
 `fit` with the held-out check and the settings chosen on the fitting trajectories.
 """
 
@@ -64,6 +65,7 @@ from ._coeffs import (
 from ._data import before_first_low, initial_states, prepare, split
 from ._evaluate import planes_for, reference_crossings
 from ._losses import ROBUST, EKFLikelihood, HitLoss, TrajectoryFit
+from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
 from ._spin_prior import SpinPrior, measure_spin_prior, spin_prior_note
 
@@ -211,6 +213,18 @@ def _as_trajectories(data) -> ppjax.Trajectories:
     )
 
 
+def parse_noise(noise) -> tuple[str, ...]:
+    """The noise levels to fit (a tuple, a comma-separated string, "none" or None: none)."""
+    if noise is None or (isinstance(noise, str) and noise.strip().lower() in ("", "none")):
+        return ()
+    if isinstance(noise, str):
+        noise = [n.strip() for n in noise.split(",") if n.strip()]
+    unknown = [n for n in noise if n not in NOISE_BOUNDS]
+    if unknown:
+        raise ValueError(f"cannot fit the noise level(s) {unknown}: known {list(NOISE_BOUNDS)}")
+    return tuple(noise)
+
+
 def parse_leads(leads) -> tuple[float, ...]:
     """The leads of the hit loss [s] (a sequence or a comma-separated string), each > 0."""
     if isinstance(leads, str):
@@ -338,7 +352,8 @@ class FitOptions:
       samples (folds of one set share one compilation).
     - `prior_weight`: the weight of the priors (0: maximum likelihood), or `"auto"` (the residual variance
       factor, times the per-trajectory sandwich's inflation at the polish: `_prior_weight_of`).
-    - `filter_config`: the tracker's starting settings (default the `"filter"` section of `init`'s file).
+    - `filter_config`: the tracker's starting settings (default the `"filter"` section of `init`'s file);
+      `noise`: its levels fitted after the coefficients (`_noise`; `None` or `()`: none).
     - `bounces`: `"auto"`: with the trajectory fit, the contact height and the rebound measured on the bounces
       (`_bounces`); `"off"`: the loss's fit alone.
     """
@@ -365,6 +380,7 @@ class FitOptions:
     max_interval: float = 0.01
     prior_weight: float | str = "auto"
     filter_config: ppjax.FilterConfig | None = None
+    noise: Sequence[str] | str | None = NOISE_FITTED
     min_width: int = 0
     leads: Sequence[float] | str = (0.1, 0.2, 0.3)
     bounces: str = "auto"
@@ -383,6 +399,7 @@ class FitOptions:
             self,
             # the default `free` depends on init's rebound model: parsed (names checked) here, defaulted later
             free=None if self.free is None else parse_free(self.free),
+            noise=parse_noise(self.noise),
             leads=parse_leads(self.leads),
             **{k: int(getattr(self, k)) for k in ints},
             **{k: float(getattr(self, k)) for k in floats},
@@ -494,7 +511,7 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
         _measure_spin_prior(result, p, opt.used, say)
     if bounce_stages:
         _fit_rebound_to_bounces(result, p, o, opt.used, say)
-    _filter_settings(result, p)
+    _fit_filter_noise(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
     say(f"fit done in {result.elapsed_s:.1f} s")
     return result
@@ -1011,12 +1028,22 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used:
         )
 
 
-def _filter_settings(result: FitResult, p: _Problem) -> None:
-    """The tracker's settings written with the fit: the starting ones with what the fit measured
-    (`FitResult.measured_filter`: the spin prior mean, the rebound's model error from the bounce fit) and the
-    noise levels the EKF-likelihood or hit loss fitted (free coefficients)."""
-    fitted_filter = dataclasses.replace(p.filter_config, **result.measured_filter())
+def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
+    """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, what the fit measured
+    (`FitResult.measured_filter`: the spin prior mean, the rebound's model error from the bounce fit), then the
+    other levels (`_noise.fit_noise` on the trajectories the fit used)."""
+    measured = result.measured_filter()
+    fitted_filter = dataclasses.replace(p.filter_config, **measured)
     if result.config is not None:
         fitted = {n: getattr(result.config, n) for n in p.free if n in NOISE_BOUNDS}
         fitted_filter = dataclasses.replace(fitted_filter, **fitted)
+    search = tuple(n for n in o.noise if not (o.loss != "fit" and n in p.free))
+    search = tuple(n for n in search if n not in measured)
+    if search:
+        # The trajectories left out by `trim` are masked rather than dropped: one shape, one compile.
+        fit_set_used = dataclasses.replace(p.fit_set, mask=p.fit_set.mask & used[:, None])
+        noise = result.choices["noise"] = fit_noise(
+            result.params, fitted_filter, fit_set_used, search, say=say
+        )
+        _, fitted_filter = noise.apply(result.params, fitted_filter.astype(jnp.float64))
     result.filter_config0, result.filter_config = p.filter_config, fitted_filter

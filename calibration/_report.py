@@ -77,16 +77,7 @@ def format_report(res) -> str:
 
 def to_json(res) -> dict:
     """The report's numbers as a JSON-ready dict (`ppjax.json_ready`: non-finite numbers as None)."""
-    scalars = (
-        "loss",
-        "settings",
-        "loss_before",
-        "loss_after",
-        "n_bounced",
-        "spin_source",
-        "elapsed_s",
-        "notes",
-    )
+    scalars = "loss settings loss_before loss_after n_bounced spin_source elapsed_s notes".split()
     out = {k: getattr(res, k) for k in scalars}
     out["coefficients"] = {
         c.name: {k: v for k, v in dataclasses.asdict(c).items() if k != "name"}

@@ -1,7 +1,8 @@
 """One way to choose a setting of the model file on the fitting trajectories, and one record of the choice.
 
 Several settings are properties of a setup's data rather than of physics: the sidespin prior's scale,
-whether the spin modes are used, the fusion's memory (`_sidespin`, `_spin_prior`, `_fusion`). Each is chosen by a `Tuner`: its candidates (the fields each sets, the start first) track the
+whether the spin modes are used, the fusion's memory (`_sidespin`, `_spin_prior`, `_fusion`). Each is chosen
+by a `Tuner`: its candidates (the fields each sets, the start first) track the
 fitting trajectories once, and per lead bin (0.05 to 0.4 s, `ppjax evaluate`'s bins) the median error of a
 prediction is divided by a reference's on the same captures: the start's per-capture prediction `H_k`
 (`reference="start"`), or, for a setting that moves only the fused point, the candidate's own `H_k`
@@ -16,7 +17,8 @@ does, the start stays (`guarded_choice`). On a dozen trajectories the per-lead m
 from one draw to the next, and a choice made on that noise would make held-out prediction worse.
 
 Every step of the calibration that chooses a setting, guarded or not (the hit covariance by its NEES,
-`_consistency`; the file written by the held-out check, `_validate`), reports it as one `Choice`.
+`_consistency`; the noise levels by the likelihood, `_noise`; the file written by the held-out check,
+`_validate`), reports it as one `Choice`.
 """
 
 from __future__ import annotations

@@ -4,11 +4,10 @@ starting one on trajectories it was not fitted to?
 The error is the one `ppjax evaluate` reports: at each capture before the crossing, the distance between the
 fused hitting point and the crossing (the truth of a synthetic set, else interpolated from the captures at the
 plane), in lead-time bins (`ppjax.LEAD_TIMES`, 0.05 s wide). Each file runs the tracker with its own
-filter settings. Three files are scored: the starting one, the fitted one (coefficients, and the noise levels
-where the likelihood or hit loss fitted them), and the fitted coefficients with the starting filter settings
-(the likelihood's noise levels need not be the best for prediction; where the rebound was fitted to the
-bounces, its measured model error comes with the coefficients as `rebound_vel_std`:
-`FitResult.coefficients_config`). With the trajectory fit the last two are one file, tuned once.
+filter settings. Three files are scored: the starting one, the fitted one (coefficients and filter noise
+levels), and the fitted coefficients with the starting filter settings (the likelihood's noise levels need not
+be the best for prediction; where the rebound was fitted to the bounces, its measured model error comes with the
+coefficients as `rebound_vel_std`: `FitResult.coefficients_config`).
 
 **The rule.** The score of a model file is the mean, over the lead bins of `_tuner.lead_centres` (0.05 to
 0.4 s), of the median error in the bin over the held-out captures where all the files give a prediction. The
@@ -81,19 +80,8 @@ def worse(scores) -> bool:
     return math.isfinite(scores[0]) and scores[1] > scores[0]
 
 
-def _pad(a, width, fill):
-    extra = width - a.shape[1]
-    if extra <= 0:
-        return a
-    pad = np.full((a.shape[0], extra) + a.shape[2:], fill, a.dtype)
-    return np.concatenate([a, pad], axis=1)
-
-
 def _held_plane(plane, rows):
-    if plane is None:
-        return None
-    arr = np.asarray(plane, np.float64)
-    return arr[rows] if arr.ndim == 2 else arr
+    return plane if plane is None or np.ndim(plane) < 2 else np.asarray(plane, np.float64)[rows]
 
 
 def _fit_width(traj, kw) -> int:
@@ -209,7 +197,8 @@ def calibrate(
         files = ((res.init_params, res.filter_config0), (res.params, res.filter_config))
         files += ((res.params, res.coefficients_config),)
         runs = [capture_errors(*f, held, p, min_length=width) for f in files]
-        return [_pad(a, width, np.nan) for a in (runs[0][0], *(e for _, e in runs))]
+        pad = ((0, 0), (0, max(0, width - runs[0][0].shape[1])))
+        return [np.pad(a, pad, constant_values=np.nan) for a in (runs[0][0], *(e for _, e in runs))]
 
     if validate == "none":
         res = fit(traj, **fit_kwargs)

@@ -183,6 +183,7 @@ def test_flags_rebound_terms_without_bounces_and_spin_terms_without_spin(synthet
         profile=3,
         spin_source="none",
         spin_mode="fixed",
+        noise=(),
     )
     assert res.n_bounced == 0
     # No bounce to measure either: the rebound is the trajectory fit's, and the report says why.
@@ -280,6 +281,7 @@ def test_nll_loss_fits_drag_and_camera_noise():
         steps=8,
         lr=0.05,
         polish=3,
+        noise=(),
     )
     assert res.loss_after < res.loss_before
     k_d, meas = res.coefficients["k_d"], res.coefficients["meas_std"]
@@ -420,6 +422,7 @@ def test_prior_holds_an_unidentifiable_coefficient(no_spin):
         polish=5,
         spin_source="none",
         spin_mode="fixed",
+        noise=(),
         bounces="off",  # the trajectory fit's own prior (the bounce fit's: test_bounces)
     )
     res = calibration.fit(no_spin, **kw)
@@ -439,7 +442,7 @@ def test_prior_holds_an_unidentifiable_coefficient(no_spin):
 @pytest.mark.slow
 def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     # 15 shots from coefficients off the defaults, 5-fold cross-validation as `calibration fit` runs it on a
-    # small set: the fitted file (coefficients and filter settings) predicts held-out hitting points no worse than
+    # small set: the fitted file (coefficients and filter noise) predicts held-out hitting points no worse than
     # the defaults it started from, and the better one is written.
     truth = params_from_dict(dict(k_d=0.14, e_z=0.94, a1=0.68, a2=0.66, b1=0.45, b2=0.35, k_m=1.1e-3))
     data = simulate(15, params=truth, seed=5, noise_m=0.002)
@@ -451,12 +454,16 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     assert np.isfinite(v.ratios).all() and v.lead_times == (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
     assert v.scores[1] <= v.scores[0], v.lines()
     assert not worse(v.scores) and v.fields["file"] in ("fitted", "coefficients")
-    # The noise levels: the starting file's, but the rebound's, measured on the bounces where there are enough.
-    assert "noise" not in res.choices
-    assert float(res.filter_config.meas_std) == float(res.filter_config0.meas_std)
+    # The noise levels: the camera's and the flight's from the EKF likelihood, the rebound's from the bounces
+    # where there are enough of them.
+    noise = res.choices["noise"].fields
+    assert set(noise) >= {"meas_std", "accel_std"}
     if res.rebound_fit is not None:
         assert float(res.filter_config.rebound_vel_std) == pytest.approx(res.rebound_fit.filter_std)
         assert float(res.filter_config.rebound_normal_std) == pytest.approx(res.rebound_fit.filter_normal_std)
+    else:
+        assert "rebound_vel_std" in noise
+    assert abs(float(res.filter_config.meas_std) - 0.002) < 0.0005  # the camera noise, from the likelihood
     # The fusion's memory was chosen on the fitting trajectories and is the one written.
     fusion = res.choices["fusion"]
     assert fusion.n == 15 and float(res.filter_config.fusion_lag) == fusion.fields["fusion_lag"]
@@ -483,7 +490,7 @@ def test_holdout_check_scores_the_three_files_on_the_held_out_trajectories(synth
     from ppjax.calibration._validate import summarise
 
     data = synthetic.select(np.arange(12))
-    kw = dict(steps=10, polish=2, bounces="off", fusion="keep")
+    kw = dict(steps=10, polish=2, noise=(), bounces="off", fusion="keep")
     res = calibration.calibrate(data, validate="holdout", holdout=0.25, **kw)
     held = data.select(res.holdout)
     files = [(res.init_params, res.filter_config0), (res.params, res.filter_config)]
@@ -624,7 +631,7 @@ def test_hit_loss_gradient_matches_central_differences(hit_set):
 @pytest.mark.slow  # a full fit through the tracker
 def test_hit_loss_recovers_drag_and_restitution(hit_set):
     init = dataclasses.replace(HIT_TRUTH, k_d=HIT_TRUTH.k_d * 1.2, e_z=HIT_TRUTH.e_z * 0.95)
-    res = calibration.fit(hit_set, init=init, loss="hit", free="k_d,e_z", polish=8)
+    res = calibration.fit(hit_set, init=init, loss="hit", free="k_d,e_z", noise=None, polish=8)
     for name in ("k_d", "e_z"):
         c = res.coefficients[name]
         truth = float(getattr(HIT_TRUTH, name))
@@ -647,7 +654,9 @@ def test_cli_options_are_the_fit_options():
     )
     opts = FitOptions(**{kw: getattr(args, dest) for kw, dest in _PASSED.items()}).checked()
     assert opts.loss == "hit" and opts.leads == (0.1, 0.25)
-    assert opts.steps == 300 and opts.polish == 20 and opts.bounces == "auto"
+    assert (
+        opts.steps == 300 and opts.polish == 20 and opts.noise == ("meas_std", "accel_std", "rebound_vel_std")
+    )
     with pytest.raises(ValueError, match="loss must be one of"):
         FitOptions(loss="hitting").checked()
 

@@ -1,0 +1,91 @@
+"""The filter's noise levels for the model file's "filter" section: MAP under the EKF likelihood.
+
+After the coefficients are fitted, the tracker's own filter (`ppjax.ekf` with the settings it will run with,
+gate included) is run over the fitted trajectories, and its innovation log-likelihood plus the noise levels'
+priors (`_priors.PRIORS`) is maximised by a coordinate search on a logarithmic grid: a few rounds, each level
+in turn over factors of `GRID_SPAN` around its current value, the span shrinking each round. Forward runs
+only (one compile; the levels are array leaves): no reverse mode through the filter, which is slow to compile
+(benchmarks/results/hit_loss.md), and a search is indifferent to the likelihood's kinks where the gate admits
+or rejects a capture.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+import ppjax
+
+from ._priors import PRIORS
+from ._tuner import Choice
+
+# The levels `calibration fit` estimates by default (the others keep the starting file's values).
+NOISE_FITTED = ("meas_std", "accel_std", "rebound_vel_std")
+GRID_SPAN = 4.0  # first round: factors 1/4 .. 4 around the start
+GRID_POINTS = 9
+ROUNDS = 3
+
+
+@eqx.filter_jit
+def _neg_loglik(params, config, t, pos, mask):
+    return -jnp.sum(ppjax.ekf(params, t, pos, mask, config=config).loglik)
+
+
+def fit_noise(
+    params: ppjax.BallParams,
+    config: ppjax.FilterConfig,
+    traj: ppjax.Trajectories,
+    names=NOISE_FITTED,
+    *,
+    prior_weight: float = 1.0,
+    say=None,
+) -> Choice:
+    """The noise levels `names` of `config` at the MAP of the EKF likelihood on `traj` (see the module): a
+    `Choice` of the starting and the fitted levels, scored by the negative log-posterior per capture
+    coordinate."""
+    say = say or (lambda line: None)
+    t = jnp.asarray(traj.t, jnp.float64)
+    pos = jnp.asarray(traj.pos, jnp.float64)
+    mask = jnp.asarray(traj.mask)
+    n_obs = max(3 * int(np.asarray(traj.mask).sum()), 1)
+    params = params.astype(jnp.float64)
+    config = config.astype(jnp.float64)
+    ppjax.ekf(params, traj.t[:1], traj.pos[:1], traj.mask[:1], config=config)  # validates, concretely
+
+    def objective(cfg) -> float:
+        value = float(_neg_loglik(params, cfg, t, pos, mask))
+        for n in names:
+            p = PRIORS[n]
+            value += 0.5 * prior_weight * ((float(getattr(cfg, n)) - p.mean) / p.std) ** 2
+        return value if math.isfinite(value) else math.inf
+
+    levels = lambda c: ", ".join(f"{n} {float(c[n]):.4g}" for n in names)  # noqa: E731
+    start = {n: float(getattr(config, n)) for n in names}
+    best = objective(config)
+    before = best
+    for r in range(ROUNDS):
+        span = GRID_SPAN ** (1.0 / 2**r)
+        for n in names:
+            current = float(getattr(config, n))
+            for f in np.exp(np.linspace(-math.log(span), math.log(span), GRID_POINTS)):
+                trial = dataclasses.replace(config, **{n: jnp.asarray(current * f, jnp.float64)})
+                value = objective(trial)
+                if value < best:
+                    best, config = value, trial
+        fitted = {n: getattr(config, n) for n in names}
+        say(f"filter noise, round {r + 1}/{ROUNDS}: {levels(fitted)}  -log posterior {best / n_obs:.6g}")
+    return Choice(
+        "noise",
+        "filter noise levels (EKF likelihood, MAP)",
+        (start, fitted),
+        (levels(start), levels(fitted)),
+        (before / n_obs, best / n_obs),
+        1,
+        1,
+        len(traj),
+        "-log posterior per capture coordinate",
+    )
