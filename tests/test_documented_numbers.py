@@ -104,6 +104,8 @@ DECLARED = {
     ("docs/reliability.md", "320"): "the property tests' trajectories, 40 batches of 8",
     ("docs/reliability.md", "500"): "the float32 soak's capture rate (tests/test_reliability.py)",
     ("docs/reliability.md", "1.69"): "the time of a regression row the random search found (FOUND_ROWS)",
+    ("docs/reliability.md", "72"): "the fault table's shot length L (tests/test_reliability.py)",
+    ("docs/performance.md", "24"): "the recording machine's memory (24 GiB) and Part B's 24 search steps",
 }
 # Measured figures that no stored results JSON holds (their runs wrote none): listed so that they stay visible,
 # to be replaced by a generated block once their script writes a results JSON.
@@ -112,8 +114,11 @@ NO_JSON = {
     for n in ("1.300", "1.125", "0.958", "1.079", "0.349")
 } | {
     ("docs/reliability.md", n): "measured in tests/test_reliability.py, which asserts the bounds beside them"
-    for n in ("1740", "0.23", "0.04", "4.3")
+    for n in ("1740", "960", "0.23", "0.09", "0.04", "4.3")
 }
+NO_JSON[("docs/performance.md", "73")] = (
+    "a per-kernel XLA trace's share of the steps (section 1): no results JSON"
+)
 # Computed, not measured: chi-square band edges and medians (3 and 6 dof), sqrt(5) (a random walk's 5-step
 # change over its 1-step change).
 COMPUTED = [0.2158, 9.348, 2.366, 1.237, 14.45, 5**0.5]
