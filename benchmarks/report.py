@@ -486,7 +486,77 @@ def evaluate_leads(name: str) -> str:
     return _md(["lead", "n"] + [label for _, label in methods], rows)
 
 
+SET_LABELS = {"spindoe": "SpinDOE", "mpi": "MPI"}
+
+
+def ablation(stem: str) -> str:
+    """docs/calibration.md: per recorded set, the held-out median fused error [cm] per lead of the full
+    calibration, each step off and all off (benchmarks/ablation.py), the fused hit NEES inside its 95% band and
+    the seconds per fold's calibration."""
+    data = _load(stem)
+    out = []
+    for s in data["sets"]:
+        cols = s["columns"]
+        rows = [
+            [_lead(lead), str(cols["full"]["n"][i])] + [_cm(cols[c]["pos_median"][i]) for c in cols]
+            for i, lead in enumerate(s["lead_times"])
+        ]
+        rows.append(["NEES in band", ""] + [f"{cols[c]['hit_nees_inside']:.0%}" for c in cols])
+        seconds = [sum(f[c]["seconds"] for f in s["per_fold"]) / len(s["per_fold"]) for c in cols]
+        rows.append(["s per fold", ""] + [f"{x:.0f}" for x in seconds])
+        fitted = "/".join(str(f["n_train"]) for f in s["per_fold"])
+        out.append(
+            f"{SET_LABELS[s['name']]}, {s['n_trajectories']} trajectories, {s['folds']} folds (each calibrated "
+            f"on {fitted}):\n\n" + _md(["lead", "n", *cols], rows)
+        )
+    timing = data.get("calibrate_timing")
+    if timing:
+        out.append(
+            f"`ppjax calibrate` with its defaults on {timing['n']} SpinDOE trajectories: {timing['seconds']:.0f} s "
+            f"({timing['machine']['cores']} cores, load {timing['machine']['load_average'][0]:.1f})."
+        )
+    return "\n\n".join(out)
+
+
+def _ablation_rows(stem: str, names: dict) -> list[list[str]]:
+    """`ablation_summary`'s rows of one run: per variant (`names`: column -> label), per set the medians per
+    lead joined by "/", the NEES inside its band and the mean seconds of a fold's calibration."""
+    sets = _load(stem)["sets"]
+    rows = []
+    for col, label in names.items():
+        row = [label]
+        for s in sets:
+            c = s["columns"][col]
+            seconds = sum(f[col]["seconds"] for f in s["per_fold"]) / len(s["per_fold"])
+            row += [
+                "/".join(_cm(x) for x in c["pos_median"]),
+                f"{c['hit_nees_inside']:.0%}",
+                f"{seconds:.0f}",
+            ]
+        rows.append(row)
+    return rows
+
+
+def ablation_summary() -> str:
+    """docs/calibration.md: the calibration's steps held out on both recorded sets (benchmarks/ablation.py):
+    this code's steps each off in turn (ablation.json), and the step that went, against the full calibration
+    that still had it (ablation_removed.json)."""
+    now = {c: c for c in _load("ablation")["sets"][0]["columns"]}
+    removed = {"full": "full, with the kick", "kick off": "kick off"}
+    header = ["variant"]
+    for s in _load("ablation")["sets"]:
+        header += [f"{SET_LABELS[s['name']]} [cm]", "NEES", "s"]
+    table = _md(header, _ablation_rows("ablation", now) + _ablation_rows("ablation_removed", removed))
+    timing = _load("ablation")["calibrate_timing"]
+    return (
+        f"{table}\n\n`ppjax calibrate` with its defaults on {timing['n']} SpinDOE trajectories (held-out check "
+        f"included): {timing['seconds']:.0f} s ({timing['machine']['cores']} cores, load "
+        f"{timing['machine']['load_average'][0]:.1f})."
+    )
+
+
 BLOCKS = {
+    "ablation": ablation_summary,
     "lead": lead_summary,
     "speed": speed_summary,
     "held_out_spindoe": lambda: held_out("spindoe"),
