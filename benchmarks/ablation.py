@@ -11,9 +11,10 @@ calibrate` runs before its held-out check) and scored on itself with `ppjax.eval
 - `noise off` (`--noise none`): the fitted coefficients with the starting filter settings and what the fit
   measured (`FitResult.coefficients_config`);
 - `sidespin off` (`--sidespin off`), `spin mixture off` (`--spin-mixture off`): `tune` without that step;
-- `fusion off` (`--fusion off` but for the spin modes and the sidespin scale, which `tune` chooses first): the
-  full file with the fusion memory and the hit covariance back at the starting file's (the starts of their
-  `Choice`s; both are chosen last, so this is the file `tune` gives without them);
+- `hit cov off` (`--hit-cov off`): the full file with the hit covariance back at the starting file's (the
+  start of its `Choice`; it is chosen last, so this is the file `tune` gives without it). The recorded run's
+  `fusion off` also took back the fusion's memory, which `tune` then chose too (it chose the starting file's
+  on every fold);
 - `all off`: the trajectory fit alone with the starting filter settings and the measured spin prior mean.
 
 So two fits per fold (bounces on and off): the others switch off steps that come after the coefficients. Per
@@ -61,11 +62,11 @@ VARIANTS = (
     "noise off",
     "sidespin off",
     "spin mixture off",
-    "fusion off",
+    "hit cov off",
     "all off",
 )
 GAIN = 0.03  # the rule: a step must improve some lead by this fraction
-FUSION_FIELDS = ("fusion", "hit_cov")  # the choices `fusion off` takes back
+HIT_COV_FIELDS = ("hit_cov",)  # the choices `hit cov off` takes back
 
 
 def _timed(f, *args, **kwargs):
@@ -113,13 +114,13 @@ def fold_variants(train, frame, free, plane, args, say) -> tuple[dict, dict]:
         add("spin mixture off", *models["full"], info["full"]["seconds"], full_choices)
     start = {
         k: v
-        for name in FUSION_FIELDS
+        for name in HIT_COV_FIELDS
         if name in full_choices
         for k, v in full_choices[name].candidates[0].items()
     }
-    no_fusion = dataclasses.replace(models["full"][1], **start)
-    rest = {k: v for k, v in full_choices.items() if k not in FUSION_FIELDS}
-    add("fusion off", fa.params, no_fusion, info["full"]["seconds"], rest)
+    no_hit_cov = dataclasses.replace(models["full"][1], **start)
+    rest = {k: v for k, v in full_choices.items() if k not in HIT_COV_FIELDS}
+    add("hit cov off", fa.params, no_hit_cov, info["full"]["seconds"], rest)
     add("all off", fb.params, fb.coefficients_config, t_b)
     info["n_train"] = len(train)
     return models, info

@@ -9,10 +9,11 @@ scores the fold with
 - the coefficients fitted with each rebound model of `--rebounds` (`BallParams.rebound`: eq. 5 `"linear"`,
   `"speed"`, `"friction"`), each from the same frame, its own rebound coefficients refitted to the bounces,
 - the `--main` model (default: `BallParams`' default rebound) also with other fusion settings (`--forget`,
-  `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the spin prior, fusion memory and
+  `--lag`: `FilterConfig.fusion_forget`, `fusion_lag`) and with the spin prior, sidespin prior scale and
   hitting-point covariance scale that `calibration fit` chooses on the fitting folds (its own
-  `calibration.tune`: the spin modes where they predict better, then the fusion's memory and the
-  covariance scale: "fitted fusion", what a calibrated model file holds),
+  `calibration.tune`: the spin modes where they predict better, the sidespin scale, then the covariance
+  scale: "fitted fusion", what a calibrated model file holds; the recorded runs' `tune` also chose the
+  fusion's memory),
 
 each fitted column with the default `FilterConfig` but for the rebound's model errors the fit measured on the
 bounces (`FitResult.coefficients_config`; the frame file's column: the default `FilterConfig`), fused and
@@ -226,7 +227,7 @@ def run_set(key: str, args, say) -> dict | None:
             out.update(_columns_of(arrays, f"fitted {LABELS[model]}", False))
         fit, cfg, modes = fits[args.main]
         tag = f"fitted {LABELS[args.main]}"
-        # The spin prior (the spin modes where they predict better), the fusion memory, then the hitting
+        # The spin prior (the spin modes where they predict better), the sidespin scale, then the hitting
         # point's covariance scale, chosen on the fitting folds as `calibration fit` chooses them.
         fused_cfg, choices = calibration.tune(fit, cfg, train, plane, modes=modes)
         tuned = entry[args.main]
@@ -235,7 +236,6 @@ def run_set(key: str, args, say) -> dict | None:
             say("    " + modes.lines()[0] + ": " + ("used" if choices["spin_modes"].chosen else "not used"))
         for key, name in (
             ("sidespin", "sidespin_prior_scale"),
-            ("fusion", "fusion"),
             ("hit_cov_scale", "hit_cov"),
         ):
             if name in choices:

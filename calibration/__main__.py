@@ -156,12 +156,11 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     )
     _choice(
         f,
-        "--fusion",
+        "--hit-cov",
         ("auto", "off"),
         "auto",
-        "the fusion's memory (fusion_forget, fusion_lag) and the hitting point's covariance scale "
-        "(hit_cov_scale, its growth and shape): chosen on the fitting trajectories, by the fused against the "
-        "unfiltered hitting-point error and by the hit NEES (auto), or the starting file's (off)",
+        "the hitting point's covariance (hit_cov_scale, its growth and shape): fitted to the hit NEES of the "
+        "fitting trajectories, moving no predicted point (auto), or the starting file's (off)",
     )
     _choice(
         f,
@@ -233,7 +232,7 @@ def run_fit(args, say, progress: bool = True):
         args.inputs,
         validate="none" if args.validate == "off" else args.validate,
         folds=args.folds,
-        fusion={"auto": "fit", "off": "keep"}[args.fusion],
+        hit_cov=args.hit_cov,
         spin_mixture=args.spin_mixture,
         sidespin=args.sidespin,
         say=say,

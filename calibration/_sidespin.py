@@ -8,7 +8,7 @@ what the sidespin does at the bounce and after it is then underestimated; on the
 predictions 0.3 s ahead land nearer with a wider prior (benchmarks/results/sidespin_prior.md). The candidates
 are the starting scale times `SCALES` (the first, 1: the filter's own posterior); a fixed spin
 (`spin_mode="fixed"`) has no prior to widen. A `_tuner.Tuner` scored by the per-capture prediction `H_k`
-against the start's (the fusion's memory is chosen after it).
+against the start's.
 """
 
 from __future__ import annotations

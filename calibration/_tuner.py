@@ -1,12 +1,10 @@
 """One way to choose a setting of the model file on the fitting trajectories, and one record of the choice.
 
-Several settings are properties of a setup's data rather than of physics: the sidespin prior's scale,
-whether the spin modes are used, the fusion's memory (`_sidespin`, `_spin_prior`, `_fusion`). Each is chosen
-by a `Tuner`: its candidates (the fields each sets, the start first) track the
-fitting trajectories once, and per lead bin (0.05 to 0.4 s, `ppjax evaluate`'s bins) the median error of a
-prediction is divided by a reference's on the same captures: the start's per-capture prediction `H_k`
-(`reference="start"`), or, for a setting that moves only the fused point, the candidate's own `H_k`
-(`reference="unfiltered"`). A candidate's score of these ratios `r_b` is
+Some settings are properties of a setup's data rather than of physics: the sidespin prior's scale and
+whether the spin modes are used (`_sidespin`, `_spin_prior`). Each is chosen by a `Tuner`: its candidates
+(the fields each sets, the start first) track the fitting trajectories once, and per lead bin (0.05 to 0.4 s,
+`ppjax evaluate`'s bins) the median error of a candidate's per-capture prediction `H_k` is divided by the
+start's on the same captures. A candidate's score of these ratios `r_b` is
 
     mean_b log r_b + LOSS_WEIGHT * mean_b max(log r_b, 0)
 
@@ -102,41 +100,33 @@ def with_fields(params, config, fields: dict):
     )
 
 
-MEASURES = {
-    "start": "per lead, median H_k error over the start's",
-    "unfiltered": "per lead, median fused error over the unfiltered one's",
-}
+MEASURE = "per lead, median H_k error over the start's"
 
 
 @dataclasses.dataclass(frozen=True)
 class Tuner:
     """A setting to choose by the hitting error of the fitting trajectories, guarded (the module docstring):
     what the report calls it, the `candidates` (per candidate the fields it sets, `BallParams` or
-    `FilterConfig` field -> value; the start first), their `labels` and the `reference` of the ratios."""
+    `FilterConfig` field -> value; the start first) and their `labels`."""
 
     name: str
     title: str
     candidates: tuple
     labels: tuple
-    reference: str = "start"  # or "unfiltered"
 
     def choose(self, params, config, traj, plane=None) -> Choice:
         """Track `traj` with each candidate (`plane` as for `ppjax evaluate`) and choose (the module
         docstring)."""
-        methods = ("unfiltered",) if self.reference == "start" else ("fused", "unfiltered")
         runs = [
-            capture_errors(*with_fields(params, config, c), traj, plane, methods=methods)
+            capture_errors(*with_fields(params, config, c), traj, plane, methods=("unfiltered",))
             for c in self.candidates
         ]
-        if self.reference == "start":
-            runs = [(runs[0][0], run[1], runs[0][1]) for run in runs]
+        runs = [(runs[0][0], run[1], runs[0][1]) for run in runs]  # (lead, H_k error, the start's)
         table = tuple(ratios(*run) for run in runs)
         scores = tuple(score(r) for r in table)
         best, chosen, supports = guarded_choice(scores, lambda i: support(runs, i))
         head = (self.name, self.title, self.candidates, self.labels, scores, best, chosen, len(runs[0][0]))
-        return Choice(
-            *head, MEASURES[self.reference], lead_times=lead_centres(), ratios=table, supports=supports
-        )
+        return Choice(*head, MEASURE, lead_times=lead_centres(), ratios=table, supports=supports)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -93,25 +93,36 @@ def _fit_width(traj, kw) -> int:
 
 
 SPIN_MIXTURE = ("auto", "off")  # `calibrate(spin_mixture=...)`: try the spin modes where found, or not
+HIT_COV = ("auto", "off")  # `calibrate(hit_cov=...)`: fit the hitting point's covariance to its NEES, or not
 
 
 def tune(
-    params, config, traj, plane=None, *, modes=None, widen: bool = True, say=None, what: str = "the model"
+    params,
+    config,
+    traj,
+    plane=None,
+    *,
+    modes=None,
+    widen: bool = True,
+    hit_cov: bool = True,
+    say=None,
+    what: str = "the model",
 ):
     """`config` with its spin prior (the spin `modes` where they predict better, `_spin_prior`), the sidespin
-    prior's scale (`_sidespin`, where `widen`), its fusion memory (`_fusion`), then its hitting point's
-    covariance (`_consistency`), each chosen on the fitting trajectories `traj` (`plane` as for `ppjax
-    evaluate`) after the ones before it; and the choices (`Choice`) by name. `say` gets the report's lines."""
+    prior's scale (`_sidespin`, where `widen`), then its hitting point's covariance (`_consistency`, where
+    `hit_cov`), each chosen on the fitting trajectories `traj` (`plane` as for `ppjax evaluate`) after the ones
+    before it; and the choices (`Choice`) by name. `say` gets the report's lines. The fusion's memory is the
+    starting file's (the default follows the newest prediction: `FilterConfig.fusion_lag`)."""
     from ._consistency import choose_hit_scale
-    from ._fusion import choose_fusion
     from ._spin_prior import choose_spin_prior
 
     steps = [functools.partial(choose_spin_prior, modes=modes)] if modes is not None else []
     steps += [choose_sidespin_scale] if widen else []
+    steps += [choose_hit_scale] if hit_cov else []
     say = say or (lambda line: None)
-    say(f"spin prior, sidespin prior scale, fusion memory and covariance scale for {what}:")
+    say(f"spin prior, sidespin prior scale and covariance scale for {what}:")
     choices = {}
-    for step in steps + [choose_fusion, choose_hit_scale]:
+    for step in steps:
         choice = step(params, config, traj, plane)
         if choice is not None:
             choices[choice.name] = choice
@@ -121,18 +132,20 @@ def tune(
     return config, choices
 
 
-def _tune_result(res, traj, plane, fusion: str, say, spin_mixture: str = "auto", sidespin: str = "auto"):
-    """`res` with the settings of `tune` chosen on its fitting trajectories `traj`, unless `fusion` is
-    `"keep"`: for the fitted file and, on their own, for the fitted coefficients with the starting filter
-    settings (`FitResult.coefficients_config`; where those are the fitted file's, its choices), so the
-    held-out check scores each as it would be written. `spin_mixture="off"`: the spin modes are not tried
-    (one mean); `sidespin="off"`: the sidespin prior's scale is kept."""
-    if fusion == "keep" or res.filter_config is None:
+def _tune_result(
+    res, traj, plane, say, spin_mixture: str = "auto", sidespin: str = "auto", hit_cov: str = "auto"
+):
+    """`res` with the settings of `tune` chosen on its fitting trajectories `traj`: for the fitted file and, on
+    their own, for the fitted coefficients with the starting filter settings (`FitResult.coefficients_config`;
+    where those are the fitted file's, its choices), so the held-out check scores each as it would be written.
+    `spin_mixture="off"`: the spin modes are not tried (one mean); `sidespin="off"`: the sidespin prior's scale
+    is kept; `hit_cov="off"`: the hitting point's covariance is kept."""
+    if res.filter_config is None:
         return res
     modes = None if res.spin_prior is None or spin_mixture == "off" else res.spin_prior.modes
     start = res.coefficients_config
     same = bool(eqx.tree_equal(start, res.filter_config))  # then the same choices: tuned once
-    kw = dict(modes=modes, widen=sidespin == "auto", say=say)
+    kw = dict(modes=modes, widen=sidespin == "auto", hit_cov=hit_cov == "auto", say=say)
     res.filter_config, fitted = tune(res.params, res.filter_config, traj, plane, what="the fitted file", **kw)
     res.choices.update(fitted)
     what = "the fitted coefficients, starting filter"
@@ -145,20 +158,21 @@ def calibrate(
     *,
     validate: str = "auto",
     folds: int = FOLDS,
-    fusion: str = "fit",
     spin_mixture: str = "auto",
     sidespin: str = "auto",
+    hit_cov: str = "auto",
     say=None,
     **fit_kwargs,
 ):
     """`fit`, checked on held-out trajectories (see the module docstring); the result's `validation` holds the
     check, and `FitResult.save` then writes the better of the starting and the fitted files.
 
-    After each fit the fusion's memory is chosen on the fitting trajectories (`fusion="fit"`, see `_fusion`;
-    `"keep"`: the starting file's), so the held-out check scores the fitted file as it will be used. With it,
-    where the fitted spins form modes, the spin mixture is tried (`spin_mixture="auto"`, see `_spin_prior`;
-    `"off"`: the one spin mean, one filter per track), and the sidespin prior's scale is chosen by the hitting
-    error (`sidespin="auto"`, see `_sidespin`; `"off"`: the starting file's).
+    After each fit, on the fitting trajectories (so that the held-out check scores the fitted file as it will
+    be used): where the fitted spins form modes, the spin mixture is tried (`spin_mixture="auto"`, see
+    `_spin_prior`; `"off"`: the one spin mean, one filter per track), the sidespin prior's scale is chosen by
+    the hitting error (`sidespin="auto"`, see `_sidespin`; `"off"`: the starting file's), and the hitting
+    point's covariance is fitted to its NEES (`hit_cov="auto"`, see `_consistency`; `"off"`: the starting
+    file's).
 
     **Arguments:** `data` and `fit_kwargs` as for `fit` (`holdout` is the fraction held out in `"holdout"`
     mode, default 0.2); `validate`: `"auto"` (k-fold below `KFOLD_BELOW` trajectories, else holdout),
@@ -167,12 +181,11 @@ def calibrate(
     **Returns:** a `FitResult`.
     """
     from ._fit import _as_trajectories, fit
-    from ._fusion import FUSION
 
     if validate not in VALIDATE:
         raise ValueError(f"validate must be one of {VALIDATE}, got {validate!r}")
-    if fusion not in FUSION:
-        raise ValueError(f"fusion must be one of {FUSION}, got {fusion!r}")
+    if hit_cov not in HIT_COV:
+        raise ValueError(f"hit_cov must be one of {HIT_COV}, got {hit_cov!r}")
     if spin_mixture not in SPIN_MIXTURE:
         raise ValueError(f"spin_mixture must be one of {SPIN_MIXTURE}, got {spin_mixture!r}")
     if sidespin not in SIDESPIN:
@@ -190,7 +203,7 @@ def calibrate(
         fitting, fitting_plane = (
             (traj, plane) if rows is None else (traj.select(rows), _held_plane(plane, rows))
         )
-        return _tune_result(res, fitting, fitting_plane, fusion, say, spin_mixture, sidespin)
+        return _tune_result(res, fitting, fitting_plane, say, spin_mixture, sidespin, hit_cov)
 
     def scored(res, rows, width=0):  # the held-out errors of the starting, fitted and coefficients' files
         held, p = traj.select(rows), _held_plane(plane, rows)

@@ -65,8 +65,7 @@ class FilterConfig(eqx.Module):
       they drift it follows the newest. Default 10: the fused point follows the newest H_k and its covariance
       is `c_h`'s, so the fusion never loses to its input (on every set measured: synthetic and recorded,
       default and calibrated coefficients) at the cost of the fading fusion's gain on simulated shots
-      (benchmarks/results/default_fusion.md). 0 is the paper's fading fusion; `calibration fit` chooses the
-      memory per set.
+      (benchmarks/results/default_fusion.md). 0 is the paper's fading fusion.
     - `hit_cov_scale`: multiplies Part B's covariance `c_h` (dimensionless, > 0), and so the fused `C_h`: the
       fusion is unchanged by a common scale of its covariances, so no predicted point moves. Default 1 (the
       covariance the noise levels give); `calibration fit` sets it from the hit NEES on the fitting

@@ -232,7 +232,7 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     assert "adam" in text and "loss" in text and " s" in text  # progress with the elapsed time
-    assert "held-out hitting-point error" in text
+    assert "held-out check (holdout)" in text and "<- chosen" in text
     fitted = ppjax.load_params(out)
     assert abs(float(fitted.k_d) / TRUTH["k_d"] - 1) < TOL["k_d"]
     rep = json.loads((tmp_path / "rep.json").read_text())
@@ -464,14 +464,16 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     else:
         assert "rebound_vel_std" in noise
     assert abs(float(res.filter_config.meas_std) - 0.002) < 0.0005  # the camera noise, from the likelihood
-    # The fusion's memory was chosen on the fitting trajectories and is the one written.
-    fusion = res.choices["fusion"]
-    assert fusion.n == 15 and float(res.filter_config.fusion_lag) == fusion.fields["fusion_lag"]
+    # The hit covariance was fitted on the fitting trajectories and is the one written; the fusion's memory is
+    # the starting file's.
+    scale = res.choices["hit_cov"]
+    assert scale.unit == "scored captures" and scale.n > 0
+    assert float(res.filter_config.hit_cov_scale) == pytest.approx(scale.fields["hit_cov_scale"])
+    assert "fusion" not in res.choices
+    assert float(res.filter_config.fusion_lag) == float(res.filter_config0.fusion_lag)
     # ... and, on their own, those of the fitted coefficients with the starting filter settings.
-    fusion_c, scale_c = (res.coefficients_choices[k].fields for k in ("fusion", "hit_cov"))
+    scale_c = res.coefficients_choices["hit_cov"].fields
     coeffs = res.coefficients_config
-    assert float(coeffs.fusion_lag) == fusion_c["fusion_lag"]
-    assert float(coeffs.fusion_forget) == fusion_c["fusion_forget"]
     assert float(coeffs.hit_cov_scale) == pytest.approx(scale_c["hit_cov_scale"])
     assert float(coeffs.meas_std) == float(res.filter_config0.meas_std)  # the starting noise levels
     path = tmp_path / "fitted.json"
@@ -490,7 +492,7 @@ def test_holdout_check_scores_the_three_files_on_the_held_out_trajectories(synth
     from ppjax.calibration._validate import summarise
 
     data = synthetic.select(np.arange(12))
-    kw = dict(steps=10, polish=2, noise=(), bounces="off", fusion="keep")
+    kw = dict(steps=10, polish=2, noise=(), bounces="off", spin_mixture="off", sidespin="off", hit_cov="off")
     res = calibration.calibrate(data, validate="holdout", holdout=0.25, **kw)
     held = data.select(res.holdout)
     files = [(res.init_params, res.filter_config0), (res.params, res.filter_config)]

@@ -234,31 +234,6 @@ def test_fusion_score_counts_a_loss_more_than_a_gain():
     assert fusion_score([float("nan")]) == float("inf")
 
 
-@pytest.mark.slow
-def test_fusion_choice_on_a_synthetic_set():
-    """On simulated shots the per-capture predictions scatter around the crossing, so averaging them helps: the
-    chosen memory beats the unfiltered prediction; the lag-driven memory follows the predictions (ratio 1)."""
-    from ppjax.calibration._fusion import choose_fusion
-
-    shots = ppjax.load_trajectories(Path(__file__).resolve().parents[1] / "data" / "synthetic_200hz.npz")
-    shots = shots.select(range(24))
-    params = ppjax.load_params(Path(__file__).resolve().parents[1] / "data" / "params_synthetic_truth.json")
-    start = ppjax.FilterConfig(fusion_forget=1.0, fusion_lag=0.0)
-    choice = choose_fusion(params, start, shots, candidates=((0.9, 0.0), (0.9, 10.0)))
-    _, config = choice.apply(params, start)
-    tried = [(c["fusion_forget"], c["fusion_lag"]) for c in choice.candidates]
-    assert tried == [(1.0, 0.0), (0.9, 0.0), (0.9, 10.0)]
-    assert choice.best == int(np.argmin(choice.scores))
-    assert (float(config.fusion_forget), float(config.fusion_lag)) == tried[choice.chosen]
-    assert choice.scores[choice.best] < 0.0  # fused beats unfiltered on this set
-    # The best replaces the starting memory only where resampling the trajectories supports it.
-    assert choice.chosen == (choice.best if choice.support >= 0.9 else 0)
-    following = np.array(choice.ratios[2])
-    np.testing.assert_allclose(following[np.isfinite(following)], 1.0, atol=0.02)
-    assert len(choice.lines()) == 2 + len(choice.candidates)
-    assert choice.to_json()["fusion_lag"] == float(config.fusion_lag)
-
-
 def test_fusion_choice_needs_support_from_resampled_trajectories():
     """A memory that wins on every trajectory is supported; one that wins by noise is not."""
     from ppjax.calibration._tuner import RESAMPLES
@@ -354,27 +329,28 @@ def test_plane_axes_are_orthonormal_in_the_plane_with_the_vertical_up():
     np.testing.assert_allclose(np.asarray(ppjax.plane_axes(jnp.asarray(normals))), axes, atol=1e-6)
 
 
-def test_fusion_choice_against_made_up_errors(monkeypatch):
-    """The tuner with the fused point against each candidate's own `H_k` (`reference="unfiltered"`), on errors
-    made up per candidate: the start's fused error 10% above its `H_k` at every capture scores `3 log 1.1`
-    (a loss counts `1 + LOSS_WEIGHT` times), a memory whose fused point is its `H_k` scores 0 and beats the
-    start in every bootstrap draw, so it is chosen; the record says so and sets the two fields."""
-    from ppjax.calibration import _fusion, _tuner
+def test_tuner_choice_against_made_up_errors(monkeypatch):
+    """The tuner on per-capture errors made up per candidate: the start's `H_k` error 10% above the other
+    candidate's at every capture gives that candidate `-log 1.1` (a gain; the start scores 0), and it beats the
+    start in every bootstrap draw, so it is chosen; the record says so and sets its field."""
+    from ppjax.calibration import _tuner
 
     rng = np.random.default_rng(0)
     lead = np.tile(np.round(0.05 * np.arange(1, 9), 10), (30, 1))
     raw = 0.02 * np.exp(rng.normal(0.0, 0.5, lead.shape))
 
     def fake(params, config, traj, plane=None, methods=("fused",)):
-        assert methods == ("fused", "unfiltered")
-        return lead, raw * (1.1 if float(config.fusion_lag) == 0 else 1.0), raw
+        assert methods == ("unfiltered",)
+        return lead, raw * (1.1 if float(config.sidespin_prior_scale) == 1 else 1.0)
 
     monkeypatch.setattr(_tuner, "capture_errors", fake)
-    start = ppjax.FilterConfig(fusion_forget=0.9, fusion_lag=0.0)
-    choice = _fusion.choose_fusion(ppjax.BallParams(), start, None, candidates=((0.9, 0.0), (0.9, 10.0)))
-    assert len(choice.candidates) == 2 and choice.scores[0] == pytest.approx(3 * np.log(1.1))
-    assert choice.scores[1] == 0.0 and choice.chosen == choice.best == 1 and choice.support == 1.0
-    assert choice.fields == {"fusion_forget": 0.9, "fusion_lag": 10.0}
-    _, config = choice.apply(ppjax.BallParams(), start)
-    assert float(config.fusion_lag) == 10.0 and "chosen forget 0.9, lag 10" in choice.lines()[0]
-    assert choice.to_json()["fusion_lag"] == 10.0 and len(choice.to_json()["ratios"]) == 2
+    fields = ({"sidespin_prior_scale": 1.0}, {"sidespin_prior_scale": 3.0})
+    tuner = _tuner.Tuner("sidespin_prior_scale", "sidespin prior scale", fields, ("1", "3"))
+    choice = tuner.choose(ppjax.BallParams(), ppjax.FilterConfig(), None)
+    assert len(choice.candidates) == 2 and choice.scores[0] == 0.0
+    assert choice.scores[1] == pytest.approx(-np.log(1.1))
+    assert choice.chosen == choice.best == 1 and choice.support == 1.0
+    assert choice.fields == {"sidespin_prior_scale": 3.0}
+    _, config = choice.apply(ppjax.BallParams(), ppjax.FilterConfig())
+    assert float(config.sidespin_prior_scale) == 3.0 and "chosen 3" in choice.lines()[0]
+    assert choice.to_json()["sidespin_prior_scale"] == 3.0 and len(choice.to_json()["ratios"]) == 2
