@@ -174,12 +174,13 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     _choice(
         f,
         "--bounces",
-        ("auto", "off"),
+        ("auto", "joint", "off"),
         "auto",
         "measure the set's bounces with the trajectory fit, where there are at least 10: the contact height "
         "where the flights before and after them meet (contact_offset), then the rebound's velocity "
         "coefficients and model error, each bounce on its own (the filter before it, a flight fit after it) "
-        "(auto), or off",
+        "(auto); joint: the velocity coefficients the trajectory fit fitted kept (the physical values), the "
+        "rest and the model error measured; or off",
     )
     _choice(
         f,

@@ -434,7 +434,7 @@ def _objective(x, specs, scales, params, arrays, means, stds, prior_weight):
     """The negative log-posterior: the bounces' NLL at the coefficients `x[:-2]` (unconstrained) and the model
     error `exp(x[-2:])` (along, normal), plus the coefficients' priors."""
     values = values_from_u(specs, scales, x[:-2])
-    c = jnp.stack([values[s[0]] for s in specs])
+    c = jnp.stack([values[s[0]] for s in specs]) if specs else jnp.zeros(0, x.dtype)
     nll, _ = residual_nll(dataclasses.replace(params, **values), x[-2:], arrays)
     return jnp.sum(nll) + 0.5 * prior_weight * jnp.sum(((c - means) / stds) ** 2)
 
@@ -481,7 +481,7 @@ def fit_rebound(
     params: ppjax.BallParams, bounces: Bounces, names, *, prior_weight: float = 1.0, iters: int = 40
 ) -> tuple[ppjax.BallParams, ReboundFit]:
     """`params` with the rebound coefficients `names` fitted to `bounces` by MAP (see the module docstring),
-    from their values in `params`, and the fit's summary (sigma from the posterior's curvature)."""
+    from their values in `params` (none: the model error alone), and the summary (sigma from the curvature)."""
     with enable_x64(True):
         params = params.astype(jnp.float64)
         start = {n: float(getattr(params, n)) for n in names}

@@ -72,9 +72,9 @@ REBOUND_USES = {
 SPIN_NAMES = ("k_m", "a3", "a4", "b1", "b2", "e_w", "a_side")
 DEFAULT_FREE = ("k_d", "k_m", "a1", "a2", "b1", "b2", "e_z")
 # The trajectory fit's default: the speed model's impact terms come from the bounces (`_bounces`), which see
-# them directly; where there are too few, they stay at 0 (eq. 5).
+# them directly; where there are too few, they stay at 0 (eq. 5). Eq. 5's a3, a4 too (`--bounces joint` keeps them).
 DEFAULT_FREE_BY_REBOUND = {
-    "linear": DEFAULT_FREE,
+    "linear": DEFAULT_FREE + ("a3", "a4"),
     "friction": ("k_d", "k_m", "e_z", "mu"),
     "speed": DEFAULT_FREE,
 }

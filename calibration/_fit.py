@@ -73,7 +73,7 @@ if TYPE_CHECKING:
     from ._tuner import Choice
 
 LOSSES = ("fit", "nll", "hit")
-BOUNCES = ("auto", "off")
+BOUNCES = ("auto", "joint", "off")
 # Adam's learning rate of the nuisances relative to the coefficients' (see `_solve.adam`).
 NUISANCE_LR = 0.1
 
@@ -355,7 +355,7 @@ class FitOptions:
     - `filter_config`: the tracker's starting settings (default the `"filter"` section of `init`'s file);
       `noise`: its levels fitted after the coefficients (`_noise`; `None` or `()`: none).
     - `bounces`: `"auto"`: with the trajectory fit, the contact height and the rebound measured on the bounces
-      (`_bounces`); `"off"`: the loss's fit alone.
+      (`_bounces`); `"joint"`: the coefficients the loss fitted kept, only the rest measured; `"off"`: none.
     """
 
     init: ppjax.BallParams | str | os.PathLike | None = None
@@ -498,7 +498,7 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
         f"fitting {len(p.fd)} trajectories ({p.fd.n_obs // 3} captures), free: {', '.join(p.free)}; loss "
         f"{o.loss}, spin {o.spin_source if p.fd.spin_source == 'none' else p.fd.spin_source} ({p.spin_mode})"
     )
-    bounce_stages = o.bounces == "auto" and o.loss == "fit"
+    bounce_stages = o.bounces != "off" and o.loss == "fit"
     contact = _measure_contact(p, say) if bounce_stages and "contact_offset" not in p.free else None
     optimise = {"fit": _fit_trajectories, "nll": _fit_likelihood, "hit": _fit_hits}[o.loss]
     opt = optimise(p, o, say, progress)
@@ -510,7 +510,7 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
     if o.loss == "fit" and p.spin_mode != "fixed":  # each trajectory's spin was fitted
         _measure_spin_prior(result, p, opt.used, say)
     if bounce_stages:
-        _fit_rebound_to_bounces(result, p, o, opt.used, say)
+        _fit_rebound_to_bounces(result, p, o, opt, say)
     _fit_filter_noise(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
     say(f"fit done in {result.elapsed_s:.1f} s")
@@ -987,11 +987,11 @@ def _measure_spin_prior(result: FitResult, p: _Problem, used: np.ndarray, say) -
         say(line)
 
 
-def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
-    """The rebound's velocity coefficients refitted to the bounces of the trajectories the fit used
-    (`_bounces`), with the fitted flight and the model file's starting filter settings (with the spin prior
-    the fit measured)."""
-    used_set = p.fit_set.select(np.flatnonzero(used))
+def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, opt: _Optimum, say) -> None:
+    """The rebound's model error and velocity coefficients fitted to the bounces of the trajectories the fit
+    used (`_bounces`: what the tracker's state before a bounce predicts, so a3, a4 near 0), but with
+    `bounces="joint"` those the trajectory fit fitted (the physical values: it sees the flight's spin)."""
+    used_set = p.fit_set.select(np.flatnonzero(opt.used))
     config = dataclasses.replace(p.filter_config, **result.measured_filter())
     bounces = collect_bounces(result.params, config, used_set, min_bounces=MIN_BOUNCES)
     if len(bounces) < MIN_BOUNCES:
@@ -1004,6 +1004,8 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, used:
         say(note)
         return
     names = VELOCITY_NAMES[result.params.rebound]
+    if o.bounces == "joint" and opt.n_bounced > 0:
+        names = tuple(n for n in names if n not in p.free)
     weight = 0.0 if o.prior_weight == 0 else 1.0  # a proper likelihood: the priors count once
     # From the starting file's rebound (a well-posed problem of its own), with the fitted flight.
     start = dataclasses.replace(result.params, **{n: getattr(p.params0, n) for n in names})

@@ -766,3 +766,20 @@ def test_spin_modes_are_chosen_where_the_shots_have_two_settings():
 def test_spin_mixture_option_is_checked_before_any_work():
     with pytest.raises(ValueError, match="spin_mixture must be one of"):
         calibration.calibrate(np.zeros((2, 3, 4)), spin_mixture="maybe")
+
+
+@pytest.mark.slow  # 160 trajectories through the trajectory fit and the bounce stages
+def test_joint_bounces_recover_eq5_with_the_bounce_stages():
+    # Eq. 5 truth with measured spin, the default options but `bounces="joint"`: the contact height and the
+    # model error measured on the bounces, the flight and the rebound's velocity coefficients from the
+    # trajectory fit, which sees each bounce with the fitted spin. (The default refits them to the bounces,
+    # reading the filter's spin before each: what predicts better held out on the recorded sets.)
+    truth = dict(k_d=0.14, k_m=1.1e-3, e_z=0.92, a1=0.65, a2=0.55, a3=0.0095, a4=-0.007)
+    data = simulate(200, params=ppjax.BallParams(rebound="linear", **truth), seed=21, noise_m=0.001)
+    res = calibration.fit(data, init=ppjax.BallParams(rebound="linear"), holdout=0.2, seed=0, bounces="joint")
+    assert res.rebound_fit is not None and res.contact_fit is not None  # the bounce stages ran
+    assert not set(res.rebound_fit.values) & set(truth)  # only the model error measured there
+    assert res.rebound_fit.q < 0.05
+    for name, value in truth.items():
+        fitted = float(getattr(res.params, name))
+        assert fitted == pytest.approx(value, rel=0.03), (name, fitted, value)
