@@ -663,7 +663,9 @@ def test_spin_mixture_is_the_weighted_sum_of_its_modes(shots, mixture_runs):
     hit, hit_cov, valid = moments("hit_raw", "hit_raw_cov", "hit_raw_valid")
     planes = np.broadcast_to(np.asarray(shots.plane), (N, 4))
     for r, row in enumerate(clean[:3]):
-        want_h, want_c = _fuse_numpy(0.9, planes[row], hit[r], hit_cov[r], valid[r], lag=0.0)
+        default = ppjax.FilterConfig()
+        forget, lag = float(default.fusion_forget), float(default.fusion_lag)
+        want_h, want_c = _fuse_numpy(forget, planes[row], hit[r], hit_cov[r], valid[r], lag=lag)
         fused = np.asarray(steps.hit_valid[row])
         np.testing.assert_allclose(np.asarray(steps.hit[row])[fused], want_h[fused], atol=1e-7)
         np.testing.assert_allclose(

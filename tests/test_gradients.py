@@ -167,7 +167,12 @@ def test_grad_of_fused_hit_matches_finite_differences(problem):
 @pytest.mark.slow  # another program of the whole filter: one filter per spin mode
 def test_grad_through_the_spin_mixture_matches_finite_differences(problem):
     """A two-mode spin prior: the gradients in each mode's mean, the prior weights and std, a noise level, a
-    coefficient and the captures, through the mixture's weights (the innovations' likelihoods) and moments."""
+    coefficient and the captures, through the mixture's weights (the innovations' likelihoods) and moments.
+
+    With the paper's fusion (`fusion_lag` 0): the lag's `exp(lag b / a)` divides by the squared step between
+    successive predictions, which magnifies the one part of the derivative that is exact only at convergence
+    (the impact time's implicit derivative after a finite number of Newton steps) past this test's tolerance;
+    the lag's own gradient is checked on one filter in `test_grad_of_fused_hit_matches_finite_differences`."""
     value, grad, params, config, pos = problem
     modes = np.array([[-250.0, 30.0, 10.0], [200.0, -20.0, 0.0]])
     weights = np.array([0.4, 0.6])
@@ -177,6 +182,7 @@ def test_grad_through_the_spin_mixture_matches_finite_differences(problem):
             "spin_prior_mean": jnp.asarray(modes),
             "spin_prior_weight": jnp.asarray(weights),
             "spin_prior_std": jnp.asarray(120.0),
+            "fusion_lag": jnp.asarray(0.0),
         },
     )
     g_params, g_at, g_pos = grad(params, at, pos)
