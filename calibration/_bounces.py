@@ -37,9 +37,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import ppjax
-from ppjax import _physics as ph
 from ppjax._compat import enable_x64
-from ppjax._truth import find_bounce, find_bounce_all
+from ppjax._data.truth import find_bounce, find_bounce_all
+from ppjax._model import physics as ph
 
 from ._coeffs import jacobian_diag, make_coefficients, u_from_values, values_from_u
 from ._priors import prior_arrays

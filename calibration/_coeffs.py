@@ -1,6 +1,6 @@
 """Which coefficients can be fitted, the range each must stay in, and the map to unconstrained variables.
 
-The ranges are not stated here: each is the one declared with its field in ppjax (`ppjax._fields.Range`),
+The ranges are not stated here: each is the one declared with its field in ppjax (`ppjax._model.fields.Range`),
 which validation and the model file read too.
 
 Every free coefficient `c` is optimised as an unconstrained number `u`:
@@ -32,11 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import ppjax
-from ppjax._fields import field_range
+from ppjax._model.fields import field_range
 
 
 def _bounds(cls, name: str) -> tuple[str, float, float]:
-    """A fitted coefficient's kind and bounds, from the range declared with its field (`ppjax._fields`): a
+    """A fitted coefficient's kind and bounds, from the range declared with its field (`ppjax._model.fields`): a
     half-line from 0 is "positive" or "negative" (a softplus of a relative step), a finite interval is one
     (a sigmoid); the fit stays strictly inside."""
     rng = field_range(cls, name)

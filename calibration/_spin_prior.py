@@ -100,7 +100,7 @@ class SpinPrior:
 
 def travel_components(velocity: np.ndarray, spin: np.ndarray) -> np.ndarray:
     """(N, 3) topspin, sidespin and spin about the travel [rad/s] of world-frame spins (N, 3) of balls moving
-    with `velocity` (N, 3): the inverse of `ppjax._kalman.spin_in_travel_frame` (horizontal travel)."""
+    with `velocity` (N, 3): the inverse of `ppjax._model.kalman.spin_in_travel_frame` (horizontal travel)."""
     h = velocity[:, :2] / np.maximum(np.linalg.norm(velocity[:, :2], axis=1, keepdims=True), 1e-9)
     top = -spin[:, 0] * h[:, 1] + spin[:, 1] * h[:, 0]
     axial = spin[:, 0] * h[:, 0] + spin[:, 1] * h[:, 1]

@@ -68,14 +68,14 @@ def _plane(text: str) -> list[float]:
 
 def _model(path):
     """The whole model of the file `--params` (ball and filter; defaults for what it does not hold)."""
-    from ._model import Model, load_model
+    from ._model.model import Model, load_model
 
     return Model() if path is None else load_model(path)
 
 
 def _cmd_simulate(args) -> int:
-    from ._data import save_trajectories
-    from ._synth import simulate
+    from ._data.sets import save_trajectories
+    from ._data.synth import simulate
 
     traj = simulate(
         args.n,
@@ -97,8 +97,8 @@ def _cmd_simulate(args) -> int:
 
 def _load_set(path, plane):
     """A trajectory set and the plane to use: `--plane` if given, else the set's own."""
-    from ._data import load_trajectories
-    from ._track import validate_plane
+    from ._data.sets import load_trajectories
+    from ._run.boundary import validate_plane
 
     traj = load_trajectories(path)
     if plane is None:
@@ -111,9 +111,9 @@ def _load_set(path, plane):
 def _cmd_track(args) -> int:
     """Track every trajectory of the set, `--chunk` at a time (one compile), streaming the results to the NPZ.
 
-    Memory stays bounded by the chunk, not the set: see `ppjax._chunks` for the bound.
+    Memory stays bounded by the chunk, not the set: see `ppjax._data.chunks` for the bound.
     """
-    from ._chunks import open_rows, track_to_npz
+    from ._data.chunks import open_rows, track_to_npz
 
     model = _model(args.params)
     with open_rows(args.input) as rows:
@@ -149,9 +149,9 @@ def _cmd_evaluate(args) -> int:
     import json
 
     from ._atomic import write_text_atomic
-    from ._data import load_trajectories
-    from ._evaluate import evaluate_set
-    from ._report import format_report
+    from ._data.sets import load_trajectories
+    from ._eval.evaluate import evaluate_set
+    from ._eval.report import format_report
 
     model = _model(args.params)
     baselines = _baselines(args.baselines)
@@ -173,7 +173,7 @@ def _cmd_evaluate(args) -> int:
         print(format_report(res["summary"], rows=args.rows))
         print()
         if args.plots:
-            from ._plots import save_figures
+            from ._eval.plots import save_figures
 
             for f in save_figures(res, args.plots, prefix=name):
                 print(f"wrote {f}")
@@ -198,7 +198,7 @@ def _add_spin_argument(parser) -> None:
 
 def _cmd_export(args) -> int:
     """The frozen predictor: the Tracker's step with the model inside, for a program with JAX alone."""
-    from ._export import export_predictor
+    from ._run.export import export_predictor
 
     folder = export_predictor(_model(args.input), args.plane, args.out_dir, dtype=args.dtype)
     files = ", ".join(sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")))
@@ -431,7 +431,7 @@ def _start_jax() -> None:
     """Float64, and the persistent compilation cache unless `PPJAX_NO_CACHE` turns it off."""
     import jax
 
-    from ._cache import cache_dir_from_env, enable_compilation_cache
+    from ._run.cache import cache_dir_from_env, enable_compilation_cache
 
     jax.config.update("jax_enable_x64", True)
     folder = cache_dir_from_env()

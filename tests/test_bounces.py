@@ -13,7 +13,7 @@ import pytest
 
 import ppjax
 from ppjax import calibration, simulate
-from ppjax._params import params_from_dict
+from ppjax._model.params import params_from_dict
 from ppjax.calibration import _bounces
 
 TRUTH = dict(a1=0.72, a2=0.78, a3=0.004, a4=-0.003, e_z=0.93)

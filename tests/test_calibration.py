@@ -22,7 +22,7 @@ import pytest
 import ppjax
 from ppjax import calibration, simulate
 from ppjax._compat import enable_x64
-from ppjax._params import params_from_dict
+from ppjax._model.params import params_from_dict
 from ppjax.calibration import _coeffs, _data, _sim
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -343,7 +343,7 @@ def test_the_written_file_keeps_every_setting_the_tuning_chooses():
     """The file written with the starting filter settings (`FitResult.coefficients_config`) takes every field
     its choices set: each array leaf of the spin prior (the sidespin's scale too), the fusion and the reported
     covariance, over what the fit measured (here the spin prior mean)."""
-    from ppjax._config import CONFIG_NAMES, _is_leaf
+    from ppjax._model.config import CONFIG_NAMES, _is_leaf
     from ppjax.calibration._spin_prior import SpinPrior
     from ppjax.calibration._tuner import Choice
 
@@ -667,7 +667,7 @@ def test_spin_prior_is_the_median_spin_in_the_travel_frame():
     """Shots in random directions sharing a topspin and a sidespin (and random spin about the travel): the prior
     mean recovers both to within the median's error and sets the axial part to 0; the frame is the inverse of
     the tracker's (`spin_in_travel_frame`); a small prior spread shrinks it; too few trajectories give none."""
-    from ppjax._kalman import spin_in_travel_frame
+    from ppjax._model.kalman import spin_in_travel_frame
     from ppjax.calibration._spin_prior import MIN_TRAJECTORIES, measure_spin_prior, travel_components
 
     rng = np.random.default_rng(4)

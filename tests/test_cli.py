@@ -19,7 +19,10 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import _aot, _cache, _chunks, _cli
+from ppjax import _cli
+from ppjax._data import chunks as _chunks
+from ppjax._run import aot as _aot
+from ppjax._run import cache as _cache
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -57,7 +60,8 @@ def no_work(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("work started before the options were checked")
 
-    from ppjax import _data, _evaluate
+    from ppjax._data import sets as _data
+    from ppjax._eval import evaluate as _evaluate
 
     monkeypatch.setattr(_data, "load_trajectories", forbidden)
     monkeypatch.setattr(_chunks, "open_rows", forbidden)
@@ -110,7 +114,7 @@ def test_import_is_lazy_and_the_public_api_explicit():
         "print(jax.config.jax_enable_x64, jax.config.jax_compilation_cache_dir)\n"
     )
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split("\n")[:3] == ["False", "ppjax._track ok Tracker", "False None"]
+    assert proc.stdout.split("\n")[:3] == ["False", "ppjax._run.batch ok Tracker", "False None"]
     # The names of the type checkers' block are exactly those exported, each from the module that defines it.
     tree = ast.parse((ROOT / "ppjax" / "__init__.py").read_text())
     checked = {
@@ -172,7 +176,9 @@ def test_options_are_checked_before_any_work(capsys, tmp_path, no_work, argv, me
 
 def test_evaluate_json_keeps_the_sets_done_when_a_later_one_fails(capsys, tmp_path, monkeypatch):
     """Two sets; the second fails: the JSON holds the first, marked incomplete, and is never half-written."""
-    from ppjax import _data, _evaluate, _report
+    from ppjax._data import sets as _data
+    from ppjax._eval import evaluate as _evaluate
+    from ppjax._eval import report as _report
 
     calls = []
 
@@ -336,10 +342,10 @@ import sys, time
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 import ppjax
-from ppjax import _track
+from ppjax._run import tracker as _tracker
 ppjax.enable_compilation_cache(sys.argv[1])
 if sys.argv[2] == "warm":  # must come from the disk: compiling would fail
-    _track._compile_tracker_step = None
+    _tracker._compile_tracker_step = None
 tic = time.perf_counter()
 tracker = ppjax.Tracker(ppjax.BallParams(), [1.0, 0.0, 0.0, 1.67])
 for k in range(40):
@@ -371,7 +377,7 @@ import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 import ppjax
 from ppjax import simulate
-from ppjax._track import track_concrete
+from ppjax._run.batch import track_concrete
 ppjax.enable_compilation_cache(sys.argv[1])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # JAX caches it however fast it compiles
 data = simulate(3, seed=5)

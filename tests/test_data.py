@@ -1,4 +1,4 @@
-"""Tests of ppjax._data: the Trajectories container, the NPZ round trip, the loaders, real data, bad files."""
+"""Tests of ppjax._data.sets: the Trajectories container, the NPZ round trip, the loaders, real data, bad files."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ppjax import _data
-from ppjax._data import (
+from ppjax._data import sets as _data
+from ppjax._data.sets import (
     GAP_FACTOR,
     LoadReport,
     Trajectories,

@@ -9,7 +9,7 @@ from scipy import stats
 
 import ppjax
 from ppjax import simulate
-from ppjax._track import validate_plane
+from ppjax._run.boundary import validate_plane
 
 N = 24
 PLANE = np.array([1.0, 0.0, 0.0, 1.67])
@@ -264,7 +264,7 @@ _STATES = np.array(
 @pytest.mark.parametrize("dtype", DTYPE_F32_SLOW, ids=DTYPE_IDS)
 def test_transition_jacobian_equals_full_jacfwd(dtype):
     """The x and y columns set as unit vectors (not traced) equal what `jacfwd` over all 9 components gives."""
-    from ppjax._kalman import transition, transition_jacobian
+    from ppjax._model.kalman import transition, transition_jacobian
 
     params = ppjax.BallParams().astype(dtype)
     h = jnp.asarray(0.05, dtype)
@@ -282,7 +282,7 @@ def test_transition_jacobian_equals_full_jacfwd(dtype):
 def test_bounce_adds_the_rebound_error_along_and_normal_to_the_table():
     """A step across a bounce, from a known state with no flight noise: the velocity's covariance after it is
     the rebound's error alone, `rebound_vel_std` on both horizontal axes and `rebound_normal_std` on z."""
-    from ppjax._kalman import covariance_step
+    from ppjax._model.kalman import covariance_step
 
     cfg = ppjax.FilterConfig(spin_mode="fixed", accel_std=0.0, rebound_vel_std=0.4, rebound_normal_std=0.07)
     x = jnp.asarray(_STATES[1])  # its first impact is 30.5-31.0 ms ahead
@@ -304,7 +304,7 @@ def test_track_starts_from_the_spin_prior_mean_in_the_travel_frame(mode, dtype):
     """Three captures of a ball flying at 5 m/s along 30 deg: given no spin, the initial spin is
     `spin_prior_mean` turned into the travel's frame; a given (world-frame) spin is the prior itself, in every
     mode, and a fixed spin stays the given one."""
-    from ppjax._kalman import initial_state
+    from ppjax._model.kalman import initial_state
 
     heading = np.deg2rad(30.0)
     v = np.array([5.0 * np.cos(heading), 5.0 * np.sin(heading), 1.0])
@@ -348,8 +348,8 @@ def test_spin_prior_mean_reaches_the_tracks_start(shots, results):
 def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
     """Part B's backward sweep (`jac` through the steps) against eq. 13 carried forwards, `C = A C A^T + Q`, with
     the same step noise (`noise_density` through the interpolated flow, see `_hit_covariance`), a bounce included."""
-    from ppjax._hitting import _cov_steps, _hit_covariance
-    from ppjax._kalman import noise_density, rebound_noise, transition_jacobian
+    from ppjax._model.hitting import _cov_steps, _hit_covariance
+    from ppjax._model.kalman import noise_density, rebound_noise, transition_jacobian
 
     cfg = ppjax.FilterConfig(spin_mode=mode).astype(dtype)
     params = ppjax.BallParams().astype(dtype)
@@ -507,7 +507,7 @@ def test_no_prediction_is_all_zeros(results):
 @pytest.mark.parametrize("modes", [False, True], ids=["one prior", "spin modes"])
 def test_new_track_built_on_the_host_is_the_traced_one(modes):
     """The Tracker builds a new track's carry with NumPy: the same tree, dtypes and values as the step's own."""
-    from ppjax._track import _init_carry
+    from ppjax._run.carry import _init_carry
 
     config = ppjax.FilterConfig(spin_prior_mean=MODES, spin_prior_weight=MODE_WEIGHTS) if modes else None
     config = (config or ppjax.FilterConfig()).astype(jnp.float64)
@@ -534,7 +534,7 @@ def test_config_needs_a_covariance_step_on_each_side_of_a_bounce():
 
 
 def test_cov_steps_put_a_short_step_across_the_bounce():
-    from ppjax._hitting import _cov_steps
+    from ppjax._model.hitting import _cov_steps
 
     t_cross, inf = jnp.asarray(0.4), jnp.asarray(jnp.inf)
     np.testing.assert_allclose(_cov_steps(4, t_cross, jnp.asarray(0.101)), [0.05, 0.05, 0.002, 0.149, 0.149])
@@ -559,8 +559,8 @@ def test_hit_covariance_through_a_bounce_against_fine_steps(dtype, x0, t_cross, 
     """Part B's few long covariance steps against eq. 13 carried forwards in 1 ms steps (`covariance_step`, the
     EKF's recursion) through a bounce: 2 steps and the short one across the impact within 3% in std, where as
     many equal steps (one of them spanning the impact) are further off."""
-    from ppjax._hitting import _cov_steps, _hit_covariance
-    from ppjax._kalman import covariance_step
+    from ppjax._model.hitting import _cov_steps, _hit_covariance
+    from ppjax._model.kalman import covariance_step
 
     cfg = ppjax.FilterConfig().astype(dtype)
     params = ppjax.BallParams().astype(dtype)

@@ -10,7 +10,11 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import _baselines, _evaluate, _metrics, _report, _truth
+from ppjax._data import truth as _truth
+from ppjax._eval import baselines as _baselines
+from ppjax._eval import evaluate as _evaluate
+from ppjax._eval import metrics as _metrics
+from ppjax._eval import report as _report
 
 # ------------------------------------------------------------------------------------------------------------
 # Chi-square band and NEES
@@ -238,7 +242,7 @@ def test_spin_errors_bins_and_implausible():
 
 
 def test_run_chunks_pads_to_one_shape(monkeypatch):
-    import ppjax._track as trk
+    import ppjax._run.batch as trk
 
     shapes = []
 
@@ -364,7 +368,7 @@ def test_report_names_its_reference_and_prints_positions_in_cm(evaluated):
 
 
 def test_hit_panels_leave_out_the_axis_the_plane_is_perpendicular_to():
-    from ppjax._plots import hit_panels
+    from ppjax._eval.plots import hit_panels
 
     assert hit_panels([1.0, 0.0, 0.0, 1.67]) == [1, 2, 3]  # x is the plane's offset: flat
     assert hit_panels([0.0, -1.0, 0.0, 0.5]) == [0, 2, 3]

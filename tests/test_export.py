@@ -21,7 +21,7 @@ from conftest import DTYPE_F32_SLOW, DTYPE_IDS
 
 import ppjax
 from ppjax import _cli
-from ppjax._model import model_to_dict
+from ppjax._model.model import model_to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "frozen_predictor.py"
@@ -230,7 +230,7 @@ def test_manifest_describes_the_model_the_step_and_the_files(exports):
     assert [a.shape for a in exported.out_avals] == [state0.shape, (4,), (4, 4), ()]
     mlir = (folder / "tracker.stablehlo.mlir").read_text()
     assert (
-        mlir.startswith("module @jit_step") and "stablehlo." in mlir and "_track.py" not in mlir
+        mlir.startswith("module @jit_step") and "stablehlo." in mlir and "ppjax/_run" not in mlir
     )  # no source lines
 
 

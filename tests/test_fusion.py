@@ -288,7 +288,7 @@ def test_hit_covariance_shape_recovers_the_axes_a_covariance_gets_wrong():
     (1, 0.4, 3): the shape found is that ratio (normalised to a geometric mean of 1) to within two steps of
     its 10^0.1 grid (of the shapes about as good as the best, the one nearest the start is taken), its NEES go back to ~95% inside the band, and errors drawn from their own covariance keep
     the starting shape. `nees_terms` sums to the NEES."""
-    from ppjax._metrics import nees
+    from ppjax._eval.metrics import nees
     from ppjax.calibration._consistency import best_factor, best_shape, nees_terms
 
     band = tuple(ppjax.nees_band(np.ones(1), 3)["band"])

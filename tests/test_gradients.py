@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax._config import NOISE_NAMES
+from ppjax._model.config import NOISE_NAMES
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_200hz.npz"
 NOISE = NOISE_NAMES  # every noise level of FilterConfig, meas_std first

@@ -1,4 +1,4 @@
-"""The filter's small-matrix arithmetic (ppjax/_linalg.py) against NumPy, in float64 and float32, under vmap."""
+"""The filter's small-matrix arithmetic (ppjax/_model/linalg.py) against NumPy, in float64 and float32, under vmap."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ppjax._compat import enable_x64
-from ppjax._linalg import inv3_spd, matmul, spd_solve, symmetrize
+from ppjax._model.linalg import inv3_spd, matmul, spd_solve, symmetrize
 
 DTYPES = [np.float64, np.float32]
 TOL = {np.float64: 1e-12, np.float32: 2e-5}

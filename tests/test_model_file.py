@@ -223,7 +223,7 @@ def test_load_model_reads_a_track_output_record(tmp_path):
 
 
 def _params_dict(model):
-    from ppjax._params import params_to_dict
+    from ppjax._model.params import params_to_dict
 
     return params_to_dict(model.params)
 
@@ -245,8 +245,8 @@ def _outside(rng):
 def test_every_range_is_read_from_its_declaration(tmp_path, cls):
     """For every declared range: a value just outside it is refused by `validate_model` and by the model file,
     both naming the field, and the calibration's bounds of a fittable field are that range."""
-    from ppjax._boundary import validate_model
-    from ppjax._fields import field_range
+    from ppjax._model.fields import field_range
+    from ppjax._run.boundary import validate_model
     from ppjax.calibration._coeffs import BALL_BOUNDS, NOISE_BOUNDS
 
     bounds = BALL_BOUNDS if cls is ppjax.BallParams else NOISE_BOUNDS

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import _chunks, simulate
+from ppjax import simulate
 from ppjax._cli import main as cli_main
+from ppjax._data import chunks as _chunks
 
 BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
 N = 10
@@ -110,9 +111,9 @@ def test_tracker_update_does_not_retrace(shots):
 @pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_blocked_batch_equals_one_block(shots, reference, monkeypatch):
     """A batch larger than `BLOCK_ROWS` runs block after block (10 rows in blocks of 4: the last padded)."""
-    from ppjax import _track
+    from ppjax._run import batch as _batch
 
-    monkeypatch.setattr(_track, "_run_batch", functools.partial(_track._run_batch, block=CHUNK))
+    monkeypatch.setattr(_batch, "_run_batch", functools.partial(_batch._run_batch, block=CHUNK))
     res = ppjax.track(ppjax.BallParams(), shots.t, shots.pos, shots.mask, shots.plane)
     jax.tree.map(assert_close, res, reference)
 
@@ -243,7 +244,7 @@ SHARDED_SCRIPT = textwrap.dedent(
     import jax, numpy as np
     jax.config.update("jax_enable_x64", True)
     import ppjax
-    from ppjax._sharding import batch_mesh, sharded_ekf, sharded_track
+    from ppjax._run.sharding import batch_mesh, sharded_ekf, sharded_track
 
     assert jax.device_count() == 2, jax.devices()
     mesh = batch_mesh()
@@ -304,7 +305,7 @@ def test_sharded_equals_one_device_on_two_host_devices(shots, reference, set_pat
 
 @pytest.mark.slow  # compile-bound: another program of the whole filter
 def test_sharded_on_one_device_matches_track(shots, reference):
-    from ppjax._sharding import batch_mesh, sharded_track
+    from ppjax._run.sharding import batch_mesh, sharded_track
 
     res = sharded_track(ppjax.BallParams(), shots.t, shots.pos, shots.mask, shots.plane, mesh=batch_mesh())
     for key in FIELDS:

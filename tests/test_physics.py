@@ -1,4 +1,4 @@
-"""ppjax._physics against independent references: closed forms, a plain-NumPy RK4 at 0.1 ms with the impact
+"""ppjax._model.physics against independent references: closed forms, a plain-NumPy RK4 at 0.1 ms with the impact
 bisected, hand-written Jacobians, finite differences, and continuity in the sampling phase."""
 
 import math
@@ -11,9 +11,9 @@ import pytest
 from conftest import DTYPE_F32_SLOW, DTYPE_IDS, tree_allclose
 from jax.flatten_util import ravel_pytree
 
-from ppjax import _physics as ph
 from ppjax._compat import enable_x64
-from ppjax._params import BallParams, params_to_dict
+from ppjax._model import physics as ph
+from ppjax._model.params import BallParams, params_to_dict
 
 # One jitted integrate, shared by the tests: calls with the same shapes, dtypes and step options reuse one
 # compilation (parameter values are arguments, not constants).
@@ -547,7 +547,7 @@ def test_integrate_vmap_1000_one_compile(shots):
 
 def test_safe_norm_derivatives():
     """The hand-written derivative of |v|: v/|v| and (I - u u^T)/|v| (forward and reverse), zero at v = 0."""
-    from ppjax._physics import safe_norm
+    from ppjax._model.physics import safe_norm
 
     with enable_x64(True):
         v = jnp.array([3.0, -4.0, 12.0])

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import _physics as ph
 from ppjax import calibration
 from ppjax._compat import enable_x64
-from ppjax._params import BallParams, params_from_dict, params_to_dict
+from ppjax._model import physics as ph
+from ppjax._model.params import BallParams, params_from_dict, params_to_dict
 from ppjax.calibration import _coeffs
 
 R = 0.02

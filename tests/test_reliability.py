@@ -27,10 +27,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import ppjax
-from ppjax import _chunks, _cli
-from ppjax._config import NOISE_NAMES
-from ppjax._params import params_to_dict
-from ppjax._track import STATUS_NAMES, validate_batch, validate_plane
+from ppjax import _cli
+from ppjax._data import chunks as _chunks
+from ppjax._model.config import NOISE_NAMES
+from ppjax._model.params import params_to_dict
+from ppjax._run.boundary import validate_batch, validate_plane
+from ppjax._run.carry import STATUS_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD_FILES = Path(__file__).resolve().parent / "bad_files"
@@ -332,7 +334,7 @@ def test_valid_edge_values_are_accepted_by_validation():
     t2, pos2, mask2 = validate_batch(t, pos, mask)
     assert t2.shape == (2, 10) and pos2.shape == (2, 10, 3) and mask2.dtype == bool
     validate_batch(np.zeros((2, 10), int), pos, mask)
-    ppjax._track.validate_model(
+    ppjax._run.boundary.validate_model(
         PARAMS, ppjax.FilterConfig(gate=np.inf, reset_gap=np.inf, rebound_vel_std=0.0)
     )
     np.testing.assert_allclose(validate_plane([[0.0, 2.0, 0.0, 3.0]] * 2, 2), [[0.0, 1.0, 0.0, 1.5]] * 2)
@@ -1071,7 +1073,7 @@ def test_gradients_finite_with_a_bad_trajectory(pool):
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Bugs found here, fixed in `_track._capture_step` / `_track._result`: regression tests
+# Bugs found here, fixed in `ppjax._run`'s capture step and batch result: regression tests
 # ------------------------------------------------------------------------------------------------------------
 
 

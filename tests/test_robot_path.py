@@ -31,7 +31,7 @@ def test_track_command_and_tracker_agree_on_a_calibrated_model(tmp_path, capsys)
     tracker = ppjax.Tracker(model, plane=PLANE)
     with np.load(out) as z:
         hit, hit_cov, valid = z["hit"], z["hit_cov"], z["hit_valid"]
-        assert z["model"][()] == ppjax._model.model_json(model)
+        assert z["model"][()] == ppjax._model.model.model_json(model)
     assert valid.any(axis=1).all()  # every shot predicts: the comparison is not empty
     for i in range(N_SHOTS):
         tracker.reset()

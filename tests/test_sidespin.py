@@ -14,8 +14,8 @@ import pytest
 
 import ppjax
 from ppjax import calibration, simulate
-from ppjax._config import config_from_dict
-from ppjax._kalman import widen_sidespin_prior
+from ppjax._model.config import config_from_dict
+from ppjax._model.kalman import widen_sidespin_prior
 from ppjax.calibration import _sidespin, _tuner
 
 S = 50.0  # [rad/s] the prior std of the tests' filters

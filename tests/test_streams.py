@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import ppjax
-from ppjax import _track
+from ppjax._run import tracker as _tracker
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANE = np.array([1.0, 0.0, 0.0, 1.67])
@@ -316,8 +316,8 @@ def test_trackers_built_in_threads_compile_once(tracker, monkeypatch):
         time.sleep(0.2)
         return tracker._compiled
 
-    monkeypatch.setattr(_track, "_TRACKER_STEPS", {})
-    monkeypatch.setattr(_track, "_compile_tracker_step", slow_compile)
+    monkeypatch.setattr(_tracker, "_TRACKER_STEPS", {})
+    monkeypatch.setattr(_tracker, "_compile_tracker_step", slow_compile)
     barrier = threading.Barrier(4)
     built = []
 

@@ -6,7 +6,7 @@ import pytest
 from test_physics import np_rk4, reference
 
 from ppjax import simulate
-from ppjax._params import BallParams, params_to_dict
+from ppjax._model.params import BallParams, params_to_dict
 
 N = 24
 FINE = 0.0005  # the re-simulation's sample spacing [s]; every 10th sample is a 200 Hz capture time
@@ -177,7 +177,7 @@ def test_invalid_arguments():
 
 def test_cli_simulate_writes_a_loadable_set(tmp_path, capsys):
     from ppjax._cli import main
-    from ppjax._data import load_trajectories
+    from ppjax._data.sets import load_trajectories
 
     out = tmp_path / "syn.npz"
     assert main(["simulate", "--n", "3", "--out", str(out), "--seed", "0"]) == 0

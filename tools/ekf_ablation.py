@@ -23,7 +23,7 @@ jax = C.setup_jax(True)
 import jax.numpy as jnp  # noqa: E402
 
 import ppjax  # noqa: E402
-import ppjax._track as T  # noqa: E402
+import ppjax._run.batch as T  # noqa: E402
 
 
 def _no_update(config, x, cov, z, use, branch=False):

@@ -53,7 +53,8 @@ jax.config.update("jax_enable_x64", True)
 
 import ppjax  # noqa: E402
 from benchmarks.real_data import data_parser  # noqa: E402
-from ppjax import _metrics, _truth  # noqa: E402
+from ppjax._data import truth as _truth  # noqa: E402
+from ppjax._eval import metrics as _metrics  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.2, 0.3, 0.4)
 SETS = {  # name: (path under --data or in the repository, params file, plane or None for the rule)

@@ -25,8 +25,8 @@ from jax.sharding import NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 
 import ppjax  # noqa: E402
-from ppjax import _track  # noqa: E402
-from ppjax._sharding import batch_mesh, sharded_track  # noqa: E402
+from ppjax._run import batch as _batch  # noqa: E402
+from ppjax._run.sharding import batch_mesh, sharded_track  # noqa: E402
 
 
 def main():
@@ -40,7 +40,7 @@ def main():
     place = lambda x, s: jax.device_put(x, s)
     cfg_p, prm_p = jax.tree.map(lambda x: place(x, whole), (cfg, prm))
     rest = [place(x, rows) for x in args[2:]]
-    f = jax.jit(lambda c, p, *r: _track._run_batch_impl(c, p, *r, True))
+    f = jax.jit(lambda c, p, *r: _batch._run_batch_impl(c, p, *r, True))
 
     def run_jit():
         out = f(cfg_p, prm_p, *rest)

@@ -1,7 +1,7 @@
 """What the Tracker's compiled step is made of, and what loading it costs a new process.
 
 For the default model and the calibrated four-mode MPI model (`data/params_mpi.json`), float64: the step as
-`ppjax.Tracker` compiles it (`_track._compile_tracker_step`), its HLO instructions after XLA's optimisation (as
+`ppjax.Tracker` compiles it (`tracker._compile_tracker_step`), its HLO instructions after XLA's optimisation (as
 the stored program holds them, fused computations included) by the part of the algorithm that made them (from
 the instructions' stack frames; an instruction without a frame, such as a fused computation's parameter,
 counts for the instruction that calls its computation), its computations, its serialized size, and what
@@ -39,7 +39,7 @@ jax = C.setup_jax(x64=True)
 jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 import ppjax  # noqa: E402
-from ppjax import _track  # noqa: E402
+from ppjax._run import tracker as _tracker_mod  # noqa: E402
 
 MODELS = {"default": None, "mpi": ROOT / "data" / "params_mpi.json"}
 PLANE = np.array([1.0, 0.0, 0.0, 2.0])
@@ -139,7 +139,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 from jax.experimental.serialize_executable import deserialize_and_load
 sys.path.insert(0, sys.argv[2])
-import ppjax._track  # the stored trees name its types
+import ppjax._run.tracker  # the stored trees name its types
 jax.devices()
 hwm = lambda: int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0]) / 1024
 cpu = lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2])
@@ -157,8 +157,8 @@ def measure(rounds: int) -> list[dict]:
     for name, path in MODELS.items():
         model = ppjax.load_model(path) if path else ppjax.Model()
         # The model as a Tracker holds it (on the host, in float64), and the step it compiles.
-        host = [_track._on_host(m, np.float64) for m in (model.params, model.config)]
-        fns = _track._flat_tracker_fns((*host, PLANE, np.zeros(3)), np.float64)
+        host = [_tracker_mod._on_host(m, np.float64) for m in (model.params, model.config)]
+        fns = _tracker_mod._flat_tracker_fns((*host, PLANE, np.zeros(3)), np.float64)
         vec = lambda n: jax.ShapeDtypeStruct((n,), np.float64)  # noqa: E731
         compiled = jax.jit(fns.step).lower(vec(fns.model.size), vec(fns.carry.size), vec(5)).compile()
         total, n_comps, parts = instructions_by_part(compiled.as_text())

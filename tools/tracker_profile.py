@@ -5,7 +5,7 @@ under `--data` (plane x = 2.0 m), float64, inline dispatch:
 
 - `variants`: the compiled step alone on the carries of `--shots` recorded shots (device inputs), each capture
   timed `--rounds` times, its best kept (the step's cost, whatever else the shared machine runs); the variants
-  in turns: the step as it is; Part A alone (`_track._raw_hit` replaced by "no prediction"); without Part B's
+  in turns: the step as it is; Part A alone (`filter_step._raw_hit` replaced by "no prediction"); without Part B's
   covariance sweep (`_hitting._hit_covariance` replaced by zeros); one spin mode (the first mode's mean alone),
   with and without Part B; the default model's step on the same captures.
 - `weights`: over every capture of the set, how many of the four modes hold a posterior weight of at least
@@ -51,7 +51,10 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 import jax.numpy as jnp  # noqa: E402
 
 import ppjax  # noqa: E402
-from ppjax import _hitting, _track  # noqa: E402
+from ppjax._model import hitting as _hitting  # noqa: E402
+from ppjax._run import mixture as _mixture  # noqa: E402
+from ppjax._run import step as _step  # noqa: E402
+from ppjax._run import tracker as _tracker_mod  # noqa: E402
 
 MPI_MODEL = ROOT / "data" / "params_mpi.json"
 PLANE = np.array([1.0, 0.0, 0.0, 2.0])
@@ -81,7 +84,7 @@ def _patched(patches):
 
 def _tracker(model, patches=()):
     """A Tracker whose step is compiled afresh with `patches` applied while it is traced."""
-    _track._TRACKER_STEPS.clear()
+    _tracker_mod._TRACKER_STEPS.clear()
     with _patched(patches):
         return ppjax.Tracker(model, PLANE)
 
@@ -105,10 +108,16 @@ def variants(traj, args) -> list[dict]:
     one = ppjax.Model(mpi.params, dataclasses.replace(mpi.config, **one_mode))
     cases = {
         "four modes, the step as it is": (mpi, []),
-        "four modes, Part A alone": (mpi, [(_track, "_raw_hit", _no_prediction)]),
+        "four modes, Part A alone": (
+            mpi,
+            [(_step, "_raw_hit", _no_prediction), (_mixture, "_raw_hit", _no_prediction)],
+        ),
         "four modes, no Part B covariance sweep": (mpi, [(_hitting, "_hit_covariance", _no_covariance)]),
         "one mode, the step as it is": (one, []),
-        "one mode, Part A alone": (one, [(_track, "_raw_hit", _no_prediction)]),
+        "one mode, Part A alone": (
+            one,
+            [(_step, "_raw_hit", _no_prediction), (_mixture, "_raw_hit", _no_prediction)],
+        ),
         "one default spin prior (FilterConfig())": (ppjax.Model(mpi.params), []),
     }
     shots = np.linspace(0, len(traj) - 1, args.shots).astype(int)
@@ -160,7 +169,7 @@ import pickle, sys, time
 import jax
 from jax.experimental.serialize_executable import deserialize_and_load
 sys.path.insert(0, sys.argv[2])
-import ppjax._track  # the stored trees name its types
+import ppjax._run.tracker  # the stored trees name its types
 jax.devices()
 anon = lambda: int(open("/proc/self/status").read().split("RssAnon:")[1].split()[0]) / 1024
 blob = pickle.loads(open(sys.argv[1], "rb").read())
@@ -216,13 +225,13 @@ def program(args) -> list[dict]:
     rows = []
     for name, model in (("default", ppjax.Model()), ("mpi", ppjax.load_model(MPI_MODEL))):
         lowered = {}
-        compile_and_save = _track._aot.compile_and_save
+        compile_and_save = _tracker_mod._aot.compile_and_save
 
         def keep(kind, key, low, extra):
             lowered.update(low)
             return compile_and_save(kind, key, low, extra)
 
-        with _patched([(_track._aot, "compile_and_save", keep)]):
+        with _patched([(_tracker_mod._aot, "compile_and_save", keep)]):
             _tracker(model)
         compiled = lowered["step"].compile()
         total, shares = _instruction_shares(compiled.as_text(), 12)

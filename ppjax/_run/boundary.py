@@ -21,9 +21,9 @@ import numpy as np
 from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float
 
-from ._config import FilterConfig
-from ._fields import field_range, range_error
-from ._params import BallParams
+from .._model.config import FilterConfig
+from .._model.fields import field_range, range_error
+from .._model.params import BallParams
 
 # Part A alone needs a plane that is never crossed.
 NO_PLANE = (1.0, 0.0, 0.0, 1e9)
@@ -214,7 +214,7 @@ _SPIN_PRIOR = ("spin_prior_mean", "spin_prior_weight")
 
 def validate_model(params: BallParams, config: FilterConfig) -> None:
     """Check the concrete leaves of `params` and `config` (traced ones, under `jax.grad`, are skipped): each
-    field's shape, and its values against the range declared with the field (`ppjax._fields`).
+    field's shape, and its values against the range declared with the field (`ppjax._model.fields`).
 
     **Raises:** `ValueError` naming the field: a wrong shape, a value outside its range (a NaN, a negative
     noise level, a `fusion_forget` outside (0, 1], ...; `gate` and `reset_gap` may be `inf`).

@@ -15,11 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._compat import enable_x64
-from ._data import Trajectories
-from ._params import BallParams
-from ._physics import _derivative, flight_step, integrate, solve_event_time
-from ._truth import first_up_crossing
+from .._compat import enable_x64
+from .._model.params import BallParams
+from .._model.physics import _derivative, flight_step, integrate, solve_event_time
+from .sets import Trajectories
+from .truth import first_up_crossing
 
 __all__ = ["default_plane", "simulate"]
 

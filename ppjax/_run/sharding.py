@@ -38,12 +38,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._boundary import prepare, validate_batch, validate_model
-from ._config import FilterConfig
-from ._ekf import EKFResult, _ekf_result
-from ._params import BallParams
-from ._rows import pad_rows
-from ._track import TrackResult, _on_input_clock, _result, _run_batch
+from .._model.config import FilterConfig
+from .._model.params import BallParams
+from .batch import _on_input_clock, _result, _run_batch
+from .boundary import prepare, validate_batch, validate_model
+from .carry import TrackResult
+from .ekf import EKFResult, _ekf_result
+from .rows import pad_rows
 
 __all__ = ["batch_mesh", "sharded_ekf", "sharded_track"]
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._fields import ANY, NONNEGATIVE, POSITIVE, Range, number_field, range_error
+from .fields import ANY, NONNEGATIVE, POSITIVE, Range, number_field, range_error
 
 SPIN_MODES = ("rls", "state", "fixed")
 # A gate or a reset that `inf` turns off.
@@ -287,7 +287,7 @@ def load_config(path: str | os.PathLike) -> FilterConfig:
 
     **Returns:** the `FilterConfig`, defaults for the fields the file does not hold.
     """
-    from ._params import FILTER_KEY, read_model_file
+    from .params import FILTER_KEY, read_model_file
 
     values = read_model_file(path)
     return config_from_dict(values.get(FILTER_KEY, {}), source=str(path))

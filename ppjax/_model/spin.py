@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._kalman import cross_matrix
-from ._linalg import matmul, spd_solve, symmetrize
-from ._params import BallParams
-from ._physics import safe_norm
+from .kalman import cross_matrix
+from .linalg import matmul, spd_solve, symmetrize
+from .params import BallParams
+from .physics import safe_norm
 
 
 def rls_update(params: BallParams, w, w_cov, v0, v1, dv_cov, dt, use):

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import equinox as eqx
 
-from ._atomic import write_text_atomic
-from ._config import FilterConfig, config_from_dict, config_to_dict
-from ._params import FILTER_KEY, BallParams, params_from_dict, params_to_dict, read_model_file
+from .._atomic import write_text_atomic
+from .config import FilterConfig, config_from_dict, config_to_dict
+from .params import FILTER_KEY, BallParams, params_from_dict, params_to_dict, read_model_file
 
 # The key of `ppjax track`'s output NPZ that records the whole model used, as the model file's JSON text.
 NPZ_KEY = "model"

@@ -20,11 +20,11 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
-from ._branch import branch_if
-from ._config import FilterConfig
-from ._linalg import inv3_spd, matmul, symmetrize
-from ._params import BallParams
-from ._physics import acceleration, joint_flight, joint_step, step_lengths
+from .branch import branch_if
+from .config import FilterConfig
+from .linalg import inv3_spd, matmul, symmetrize
+from .params import BallParams
+from .physics import acceleration, joint_flight, joint_step, step_lengths
 
 
 def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:

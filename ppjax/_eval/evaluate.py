@@ -2,8 +2,8 @@
 consistency, spin error, and an account of every trajectory and capture used or left out.
 
 `evaluate_set` runs `track` over a set in fixed-size chunks and puts the pieces together, in named steps: the
-reference crossing and the plane (`_truth`), the captures cut at the crossing, the tracker, the metrics
-(`_metrics`), the baselines (`_baselines`), and the summary; `format_report` (`_report`) prints it and `_plots`
+reference crossing and the plane (`_data.truth`), the captures cut at the crossing, the tracker, the metrics
+(`metrics`), the baselines (`baselines`), and the summary; `format_report` (`report`) prints it and `plots`
 draws it (matplotlib, optional). Units: metres, seconds, rad/s; every number in the JSON form is SI.
 
 Rules (the same for every trajectory, never tuned per trajectory):
@@ -27,8 +27,9 @@ from collections import Counter
 
 import numpy as np
 
-from ._baselines import polynomial_baseline
-from ._metrics import (
+from .._data.truth import FAR, PLANE_DELAY, crossing_from_captures, find_bounce, long_axis, plane_rule
+from .baselines import polynomial_baseline
+from .metrics import (
     AXES,
     fused_smaller,
     hit_axes,
@@ -41,8 +42,7 @@ from ._metrics import (
     spin_errors,
     table_one,
 )
-from ._report import json_ready
-from ._truth import FAR, PLANE_DELAY, crossing_from_captures, find_bounce, long_axis, plane_rule
+from .report import json_ready
 
 __all__ = ["evaluate_set", "run_chunks"]
 
@@ -66,9 +66,9 @@ def run_chunks(params, t, pos, mask, plane, config, spin, reduce, *, chunk=CHUNK
     indices); they are concatenated over the chunks. `track_concrete`: `track`, loaded from disk where the
     persistent compilation cache is on.
     """
-    from ._chunks import chunk_bounds
-    from ._rows import pad_rows
-    from ._track import track_concrete as track
+    from .._data.chunks import chunk_bounds
+    from .._run.batch import track_concrete as track
+    from .._run.rows import pad_rows
 
     n = t.shape[0]
     if n == 0:
@@ -153,7 +153,7 @@ def _scope(traj, name: str) -> _Scope:
 
 def _place_planes(s: _Scope, traj, params, plane) -> None:
     """The plane per trajectory: `plane`, else the set's own, else the plane rule."""
-    from ._boundary import validate_plane
+    from .._run.boundary import validate_plane
 
     if plane is not None:
         planes, s.plane_source = validate_plane(plane, s.n), "given"
@@ -262,7 +262,7 @@ def _tables(s: _Scope, main: dict) -> tuple[dict, dict]:
     """Table I over the used trajectories' captures before the crossing, and over those after the first bounce
     only (the bounce, not the flight, limits a prediction made before it). Leaves out the trajectories the
     tracker failed on or with too few predictions."""
-    from ._track import STATUS_NAMES
+    from .._run.carry import STATUS_NAMES
 
     status_name = np.asarray(STATUS_NAMES, dtype=object)[main["status"]]
     tracked_bad = s.have_truth & (main["status"] != 0)
@@ -431,7 +431,7 @@ def _plane_info(s: _Scope) -> dict:
 
 
 def _trajectory_account(s: _Scope, status: np.ndarray) -> dict:
-    from ._track import STATUS_NAMES
+    from .._run.carry import STATUS_NAMES
 
     left = [i for i in range(s.n) if s.reason[i]]
     return {
@@ -444,7 +444,7 @@ def _trajectory_account(s: _Scope, status: np.ndarray) -> dict:
 
 
 def _figure_arrays(s: _Scope, main: dict, table: dict, methods: dict, use: np.ndarray, n_examples: int):
-    """The arrays `_plots` draws; the examples evenly spread over the used trajectories (first, last,
+    """The arrays `plots` draws; the examples evenly spread over the used trajectories (first, last,
     between)."""
     evaluated = np.flatnonzero(s.reason == "")
     pick = np.unique(np.linspace(0, evaluated.size - 1, n_examples).round().astype(int))
@@ -516,9 +516,9 @@ def evaluate_set(
 
     **Returns:** a dict: `summary` (JSON-ready: every number) and `arrays` (NumPy arrays for the figures).
     """
-    from ._data import measured_spin
-    from ._model import resolve_model
-    from ._params import params_to_dict
+    from .._data.sets import measured_spin
+    from .._model.model import resolve_model
+    from .._model.params import params_to_dict
 
     params, config = resolve_model(model, config)
     say = _progress_printer(progress)

@@ -7,12 +7,12 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
-from ._branch import branch_if
-from ._config import FilterConfig
-from ._kalman import noise_density, rebound_noise, transition_jacobian
-from ._linalg import matmul, spd_solve, symmetrize
-from ._params import BallParams
-from ._physics import _derivative, joint_step
+from .branch import branch_if
+from .config import FilterConfig
+from .kalman import noise_density, rebound_noise, transition_jacobian
+from .linalg import matmul, spd_solve, symmetrize
+from .params import BallParams
+from .physics import _derivative, joint_step
 
 # Newton iterations on stopped values before the last one, which locates Part B's crossing inside its step.
 _NEWTON_ITERS = 2

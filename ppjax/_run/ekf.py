@@ -1,7 +1,7 @@
 """Part A alone over a batch: `ekf`, the filtered states and covariances at every capture.
 
-The same per-capture step as `track` (`_track._run_batch`, without the hitting point); the filter's math is in
-`_kalman`.
+The same per-capture step as `track` (`batch._run_batch`, without the hitting point); the filter's math is in
+`_model.kalman`.
 """
 
 from __future__ import annotations
@@ -12,11 +12,12 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float, Int
 
-from ._boundary import Batch, prepare, validate_model
-from ._config import FilterConfig
-from ._model import Model, resolve_model
-from ._params import BallParams
-from ._track import OK, TOO_SHORT, Step, _core_args, _run_batch
+from .._model.config import FilterConfig
+from .._model.model import Model, resolve_model
+from .._model.params import BallParams
+from .batch import _core_args, _run_batch
+from .boundary import Batch, prepare, validate_model
+from .carry import OK, TOO_SHORT, Step
 
 
 class EKFResult(NamedTuple):

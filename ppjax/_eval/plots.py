@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_path
+from .._atomic import atomic_path
 
 METHOD_STYLE = {
     "fused": ("ppjax fused", "C0"),

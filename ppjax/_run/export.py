@@ -11,7 +11,7 @@
 - `manifest.json`: the whole model, the plane, the dtype, every input's and output's shape, dtype and units,
   the versions the compiled file is valid for, and how to call the step.
 
-The step is `_track._flat_tracker_fns`'s, the one every `Tracker` runs, so both give the same numbers; its
+The step is `tracker._flat_tracker_fns`'s, the one every `Tracker` runs, so both give the same numbers; its
 debug information (source lines, names) is left out of the files: it would make them larger and slower to load.
 """
 
@@ -32,12 +32,12 @@ import jaxlib
 import numpy as np
 from jax.typing import ArrayLike
 
-from . import __version__
-from ._atomic import atomic_path, write_text_atomic
-from ._boundary import _check_spin, validate_model, validate_plane
-from ._model import Model, model_to_dict, resolve_model
-from ._params import BallParams
-from ._track import _flat_tracker_fns
+from .. import __version__
+from .._atomic import atomic_path, write_text_atomic
+from .._model.model import Model, model_to_dict, resolve_model
+from .._model.params import BallParams
+from .boundary import _check_spin, validate_model, validate_plane
+from .tracker import _flat_tracker_fns
 
 __all__ = ["export_predictor"]
 
@@ -122,7 +122,7 @@ def _without_debug_info(exported: jax.export.Exported) -> tuple[jax.export.Expor
 
 # Run in a fresh process, with JAX alone: compiles the portable file as a loader would, and serializes the result.
 # A fresh process because an executable that JAX's persistent compilation cache supplied serializes without some
-# of its compiled functions on the CPU (see `_aot`). It prints what the loader compares (`this_machine` in
+# of its compiled functions on the CPU (see `aot`). It prints what the loader compares (`this_machine` in
 # examples/frozen_predictor.py computes the same).
 _COMPILE = r"""
 import hashlib, json, pickle, platform, sys

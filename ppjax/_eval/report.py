@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from ._metrics import AXES
+from .metrics import AXES
 
 __all__ = ["format_report", "json_ready"]
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _physics
+from .._model import physics as _physics
 
 __all__ = ["crossing_from_captures", "find_bounce", "find_bounce_all", "first_up_crossing", "plane_rule"]
 

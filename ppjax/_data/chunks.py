@@ -35,11 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_path
-from ._config import FilterConfig
-from ._model import Model
-from ._params import BallParams
-from ._rows import pad_rows
+from .._atomic import atomic_path
+from .._model.config import FilterConfig
+from .._model.model import Model
+from .._model.params import BallParams
+from .._run.rows import pad_rows
 
 __all__ = [
     "DEFAULT_CHUNK",
@@ -199,7 +199,7 @@ def _with_default_names(read, missing: bool):
     """`read`, answering `read("names", a, b)` with the default names where the set has none."""
     if not missing:
         return read
-    from ._data import default_names
+    from .sets import default_names
 
     return lambda key, a, b: default_names(a, b) if key == "names" else read(key, a, b)
 
@@ -225,7 +225,7 @@ def open_rows(path: str | os.PathLike, *, load_limit: int = LOAD_LIMIT) -> _Rows
             size = 0  # a damaged file: `load_trajectories` says what is wrong with it
     if size > load_limit:
         return _stream_npz(path)
-    from ._data import load_trajectories
+    from .sets import load_trajectories
 
     traj = load_trajectories(path)
     return _rows_of_arrays(
@@ -241,7 +241,7 @@ def open_rows(path: str | os.PathLike, *, load_limit: int = LOAD_LIMIT) -> _Rows
 
 
 def _stream_npz(path: Path) -> _Rows:
-    from ._data import _NPZ_KEYS, _REQUIRED_KEYS
+    from .sets import _NPZ_KEYS, _REQUIRED_KEYS
 
     src = NpzRows(path)
     try:
@@ -409,9 +409,11 @@ def track_to_npz(
     """
     import jax
 
-    from ._data import measured_spin
-    from ._model import NPZ_KEY, model_json, resolve_model
-    from ._track import STATUS_NAMES, track_concrete, validate_plane
+    from .._model.model import NPZ_KEY, model_json, resolve_model
+    from .._run.batch import track_concrete
+    from .._run.boundary import validate_plane
+    from .._run.carry import STATUS_NAMES
+    from .sets import measured_spin
 
     params, config = resolve_model(model, config)
 

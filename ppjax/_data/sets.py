@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_path
+from .._atomic import atomic_path
 
 __all__ = [
     "GAP_FACTOR",

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._truth import BOUNCE_TOL, contact_height, find_bounce_all, present_first
+from .._data.truth import BOUNCE_TOL, contact_height, find_bounce_all, present_first
 
 __all__ = ["polynomial_baseline"]
 

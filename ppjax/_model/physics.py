@@ -21,8 +21,8 @@ from jax import lax
 from jax.typing import ArrayLike
 from jaxtyping import Array, Bool, Float
 
-from ._branch import branch_if
-from ._params import BallParams
+from .branch import branch_if
+from .params import BallParams
 
 
 @jax.custom_jvp

@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._atomic import write_text_atomic
-from ._fields import ANY, NONNEGATIVE, NONPOSITIVE, POSITIVE, Range, number_field, range_error
+from .._atomic import write_text_atomic
+from .fields import ANY, NONNEGATIVE, NONPOSITIVE, POSITIVE, Range, number_field, range_error
 
 REBOUND_MODELS = ("linear", "friction", "speed")
 
@@ -198,7 +198,7 @@ def save_params(params: BallParams, path: str | os.PathLike, config=None) -> Non
     `FilterConfig`), its fields too, as the `"filter"` object (read back by `load_config`)."""
     values = params_to_dict(params)
     if config is not None:
-        from ._config import config_to_dict
+        from .config import config_to_dict
 
         values[FILTER_KEY] = config_to_dict(config)
     write_text_atomic(Path(path), json.dumps(values, indent=2) + "\n")

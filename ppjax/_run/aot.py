@@ -3,7 +3,7 @@
 JAX's persistent compilation cache (`enable_compilation_cache`) skips XLA's compile, but a new process still
 traces and lowers the Python function first: for the Tracker's step and for `track`'s batch program that is
 most of what remains. Where the cache is on, the Tracker's programs and the batch programs of the command line
-(`_track.track_concrete`) are also written to its folder as serialized executables
+(`batch.track_concrete`) are also written to its folder as serialized executables
 (`jax.experimental.serialize_executable`), with what is needed to call them, under a key of everything they
 depend on: the static structure (dtypes, static options), the JAX and jaxlib versions, the device and CPU, and
 the source of ppjax itself. A file that cannot be read (another version, damaged) is ignored and rewritten.
@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 import jaxlib
 
-from ._atomic import atomic_path
+from .._atomic import atomic_path
 
 __all__ = ["cache_folder", "compile_and_save", "load", "release_free_heap", "save"]
 

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from ._hitting import plane_axes
+from .._model.hitting import plane_axes
 
 __all__ = [
     "LEAD_TIMES",
