@@ -40,9 +40,19 @@ def test_a_layer_imports_only_the_layers_below(layer):
     assert modules, layer
     for path in modules:
         above = _imported_layers(path) - allowed
-        assert not above, f"ppjax/{layer}/{path.name} imports {sorted(above)}, a layer above it or the package"
+        assert not above, (
+            f"ppjax/{layer}/{path.name} imports {sorted(above)}, a layer above it or the package"
+        )
 
 
 def test_every_module_lives_in_a_layer():
     flat = sorted(p.name for p in PKG.glob("*.py"))
     assert flat == ["__init__.py", "__main__.py", "_atomic.py", "_cli.py", "_compat.py"]
+
+
+def test_every_layer_is_installed():
+    import tomllib
+
+    with open(PKG.parent / "pyproject.toml", "rb") as f:
+        packages = tomllib.load(f)["tool"]["setuptools"]["packages"]
+    assert {f"ppjax.{layer}" for layer in LAYERS} <= set(packages)
