@@ -84,7 +84,7 @@ class _TrackerStep(NamedTuple):
 _TRACKER_STEPS: dict = {}  # (dtype, tree structure and leaf shapes of params, config, plane, spin) -> _TrackerStep
 # Trackers built in several threads at once (one per camera or robot) compile a step once and share it.
 _TRACKER_STEPS_LOCK = threading.Lock()
-_status_jit = jax.jit(_status)  # a handful of ops: eagerly, ~10 ms a call
+_status_jit = jax.jit(_status)  # a handful of ops: run eagerly, each would be dispatched on its own
 
 
 def _tracker_step(params, config, plane, spin, dtype) -> _TrackerStep:
