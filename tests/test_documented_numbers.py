@@ -105,6 +105,7 @@ DECLARED = {
     ("docs/reliability.md", "500"): "the float32 soak's capture rate (tests/test_reliability.py)",
     ("docs/reliability.md", "1.69"): "the time of a regression row the random search found (FOUND_ROWS)",
     ("docs/reliability.md", "72"): "the fault table's shot length L (tests/test_reliability.py)",
+    ("docs/reliability.md", "8"): "the fault tests' batch shape, 8 x 96 captures (tests/test_reliability.py)",
     ("docs/performance.md", "24"): "the recording machine's memory (24 GiB) and Part B's 24 search steps",
 }
 # Measured figures that no stored results JSON holds (their runs wrote none): listed so that they stay visible,
@@ -119,6 +120,8 @@ NO_JSON = {
 NO_JSON[("docs/performance.md", "73")] = (
     "a per-kernel XLA trace's share of the steps (section 1): no results JSON"
 )
+NO_JSON[("docs/performance.md", "18")] = "the covariance sweep by jax.vjp, tried and dropped: no results JSON"
+NO_JSON[("docs/export.md", "13")] = "stripping the module's debug information, tried: no results JSON"
 # Computed, not measured: chi-square band edges and medians (3 and 6 dof), sqrt(5) (a random walk's 5-step
 # change over its 1-step change).
 COMPUTED = [0.2158, 9.348, 2.366, 1.237, 14.45, 5**0.5]
