@@ -53,7 +53,7 @@ import json  # noqa: E402
 
 import ppjax  # noqa: E402
 from benchmarks import _common  # noqa: E402
-from benchmarks.real_data import LEADS, SETS, _columns_of, _folds, _pool, _score, data_parser  # noqa: E402
+from benchmarks.real_data import LEADS, SETS, _columns_of, _folds, _pool, _score, fold_parser  # noqa: E402
 from ppjax import calibration  # noqa: E402
 
 VARIANTS = (
@@ -226,12 +226,7 @@ def format_set(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = data_parser(__doc__)
-    parser.add_argument("--sets", default=",".join(SETS), help=f"which of {', '.join(SETS)}")
-    parser.add_argument("--folds", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, default=80, help="Adam steps of each fit")
-    parser.add_argument("--polish", type=int, default=10, help="Levenberg-Marquardt iterations of each fit")
+    parser = fold_parser(__doc__)
     parser.add_argument(
         "--max-n", type=int, default=0, help="at most this many trajectories per set (0: all)"
     )

@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)  # the command line's precision; this 
 import ppjax  # noqa: E402
 from benchmarks import _common  # noqa: E402
 from benchmarks.ablation import _timed, _tune  # noqa: E402
-from benchmarks.real_data import LEADS, SETS, _folds, _score, data_parser  # noqa: E402
+from benchmarks.real_data import LEADS, SETS, _folds, _score, fold_parser  # noqa: E402
 from ppjax import calibration  # noqa: E402
 
 VARIANTS = ("joint", "auto")
@@ -144,12 +144,7 @@ def format_set(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = data_parser(__doc__)
-    parser.add_argument("--sets", default=",".join(SETS), help=f"which of {', '.join(SETS)}")
-    parser.add_argument("--folds", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, default=80, help="Adam steps of each fit")
-    parser.add_argument("--polish", type=int, default=10, help="Levenberg-Marquardt iterations of each fit")
+    parser = fold_parser(__doc__)
     parser.add_argument(
         "--boot", type=int, default=1000, help="bootstrap resamples of the held-out trajectories"
     )

@@ -301,13 +301,19 @@ def data_parser(doc: str) -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv=None) -> int:
-    parser = data_parser(__doc__)
+def fold_parser(doc: str) -> argparse.ArgumentParser:
+    """`data_parser` with the options of a script that calibrates on held-out folds of the recorded sets."""
+    parser = data_parser(doc)
     parser.add_argument("--sets", default=",".join(SETS), help=f"which of {', '.join(SETS)}")
     parser.add_argument("--folds", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=80, help="Adam steps of each fit")
     parser.add_argument("--polish", type=int, default=10, help="Levenberg-Marquardt iterations of each fit")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = fold_parser(__doc__)
     parser.add_argument(
         "--forget",
         type=float,
