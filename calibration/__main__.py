@@ -68,6 +68,7 @@ _PASSED = dict(
     trim="trim",
     noise="noise",
     bounces="bounces",
+    learned="learned",
 )
 
 
@@ -181,6 +182,16 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "coefficients and model error, each bounce on its own (the filter before it, a flight fit after it) "
         "(auto); joint: the velocity coefficients the trajectory fit fitted kept (the physical values), the "
         "rest and the model error measured; or off",
+    )
+    _choice(
+        f,
+        "--learned",
+        ("auto", "off"),
+        "auto",
+        "after the bounces' stages, fit the learned rebound (rebound 'learned': a small network correcting the "
+        "physical rebound's outgoing velocity) to the measured bounces, kept where it predicts them better "
+        "held out (5-fold over the bounces), and set the filter's rebound noise from the kept rebound's "
+        "held-out residual (auto); or keep the physical rebound and its fitted model error (off)",
     )
     _choice(
         f,

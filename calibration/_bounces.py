@@ -40,6 +40,7 @@ import ppjax
 from ppjax._compat import enable_x64
 from ppjax._data.truth import find_bounce, find_bounce_all
 from ppjax._model import physics as ph
+from ppjax._model.residual import travel_frame
 
 from ._coeffs import jacobian_diag, make_coefficients, u_from_values, values_from_u
 from ._priors import prior_arrays
@@ -50,6 +51,7 @@ VELOCITY_NAMES = {
     "friction": ("e_z", "mu"),
     "speed": ("a1", "a2", "a3", "a4", "e_z", "e_zv", "a_angle", "a_side"),
 }
+VELOCITY_NAMES["learned"] = VELOCITY_NAMES["speed"]
 MIN_BOUNCES = 10  # fewer usable bounces: the trajectory fit's rebound stays
 POST_WINDOW = 0.15  # [s] of captures after the bounce fitted by the flight
 POST_MIN = 6  # captures needed after the bounce
@@ -368,31 +370,65 @@ def collect_bounces(
     return Bounces(rows, impact, impact_cov, after, after_cov, int((~good).sum())).select(good)
 
 
-def residual_nll(params: ppjax.BallParams, log_q, bounces_arrays):
-    """Per bounce: the residual's Gaussian negative log-likelihood (M,) and the residual (M, 3) [m/s].
+def _noise_levels(log_q, dtype):
+    """`log_q` (a scalar: one level; 2: along the table, normal to it; 3: along the travel, across it, normal)
+    as the three variances along the travel, across it and normal to the table."""
+    log_q = jnp.atleast_1d(jnp.asarray(log_q))
+    log_q = log_q[jnp.array([0, 0, 0])] if log_q.size == 1 else log_q
+    log_q = log_q[jnp.array([0, 0, 1])] if log_q.size == 2 else log_q
+    return jnp.exp(2 * log_q).astype(dtype)
 
-    `log_q`: `(log q_t, log q_n)`, the model error's log-std along and normal to the table; a scalar is the
-    same level for both (isotropic)."""
-    log_q = jnp.broadcast_to(jnp.asarray(log_q), (2,))
-    q2 = jnp.exp(2 * log_q)[jnp.array([0, 0, 1])]
 
-    def one(vw, p, v2, c):
-        f = lambda y: ph.rebound(params, y[:3], y[3:])[0]  # noqa: E731
-        pred, jac = f(vw), jax.jacfwd(f)(vw)
+def bounce_terms(params: ppjax.BallParams, log_q, bounces_arrays, explained=None):
+    """Per bounce (M,): the residual's Gaussian negative log-likelihood, the residual `v2 - rebound(v, w)` (M, 3)
+    [m/s] in the table frame, and in the frame of the ball's travel (along it, across it, normal to the table)
+    the residual and the diagonal of its covariance without the model error (`J P J^T + C`) [m^2/s^2].
+
+    `log_q`: the model error's log-std, 3 levels (along the travel, across it, normal), 2 (along the table,
+    normal to it) or 1 (every direction): it is added as `F^T diag(q^2) F`, with `F` the travel frame of the
+    impact velocity (`ppjax._model.residual.travel_frame`). `explained`: (M, 3, 3) covariances to use for
+    `J P J^T + C` instead of this rebound's (`explained_covariance` of another one)."""
+    given = explained is not None
+    explained = explained_covariance(params, bounces_arrays) if explained is None else explained
+
+    def one(vw, v2, s0):
+        pred = ph.rebound(params, vw[:3], vw[3:])[0]
+        frame = travel_frame(vw[:3])
+        s = s0 + frame.T @ jnp.diag(_noise_levels(log_q, vw.dtype)) @ frame
         r = v2 - pred
-        s = jac @ p @ jac.T + c + jnp.diag(q2.astype(vw.dtype))
         chol = jnp.linalg.cholesky(s)
         z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
-        return 0.5 * z @ z + jnp.sum(jnp.log(jnp.diag(chol))) + 1.5 * math.log(2 * math.pi), r
+        nll = 0.5 * z @ z + jnp.sum(jnp.log(jnp.diag(chol))) + 1.5 * math.log(2 * math.pi)
+        return nll, r, frame @ r, jnp.diag(frame @ s0 @ frame.T)
 
-    return jax.vmap(one)(*bounces_arrays)
+    s0 = jax.lax.stop_gradient(explained) if given else explained
+    return jax.vmap(one)(bounces_arrays[0], bounces_arrays[2], s0)
+
+
+def explained_covariance(params: ppjax.BallParams, bounces_arrays):
+    """Per bounce (M, 3, 3): the covariance of the residual that the filter's and the flight fit's
+    uncertainties explain, `J P J^T + C`, with `J` the rebound's Jacobian in the impact velocity and spin."""
+
+    def one(vw, p, c):
+        jac = jax.jacfwd(lambda y: ph.rebound(params, y[:3], y[3:])[0])(vw)
+        return jac @ p @ jac.T + c
+
+    return jax.vmap(one)(bounces_arrays[0], bounces_arrays[1], bounces_arrays[3])
+
+
+def residual_nll(params: ppjax.BallParams, log_q, bounces_arrays):
+    """Per bounce: the residual's Gaussian negative log-likelihood (M,) and the residual (M, 3) [m/s], in the
+    table frame (`bounce_terms`: `log_q` the model error's log-std, 3, 2 or 1 levels)."""
+    nll, r, _, _ = bounce_terms(params, log_q, bounces_arrays)
+    return nll, r
 
 
 @dataclasses.dataclass(frozen=True)
 class ReboundFit:
     """The rebound coefficients fitted to the bounces: `values` and their `sigma` (name -> float), the model
-    error `q` along the table and `q_normal` normal to it [m/s], the mean negative log-likelihood per bounce
-    before and after (at the starting coefficients and `Q_START`), the number of bounces used and left out."""
+    error `q` along the ball's travel, `q_lateral` across it and `q_normal` normal to the table [m/s], the mean
+    negative log-likelihood per bounce before and after (at the starting coefficients and `Q_START`), the
+    number of bounces used and left out."""
 
     values: dict
     sigma: dict
@@ -402,40 +438,44 @@ class ReboundFit:
     nll_after: float
     n_bounces: int
     left_out: int
-
-    @property
-    def filter_std(self) -> float:
-        """The filter's `rebound_vel_std` [m/s]: the model error `q`, at least `FILTER_STD_MIN`."""
-        return max(self.q, FILTER_STD_MIN)
-
-    @property
-    def filter_normal_std(self) -> float:
-        """The filter's `rebound_normal_std` [m/s]: the model error `q_normal`, at least `FILTER_STD_MIN`."""
-        return max(self.q_normal, FILTER_STD_MIN)
+    q_lateral: float = math.nan
 
     def filter_levels(self) -> dict:
-        """The filter's rebound noise levels from this fit: `FilterConfig` field -> value."""
-        return {"rebound_vel_std": self.filter_std, "rebound_normal_std": self.filter_normal_std}
+        """The filter's rebound noise levels from this fit (`FilterConfig` field -> value [m/s]): the model
+        error, at least `FILTER_STD_MIN`."""
+        lateral = self.q if math.isnan(self.q_lateral) else self.q_lateral
+        return filter_levels((self.q, lateral, self.q_normal))
 
     def lines(self) -> list[str]:
         coefs = ", ".join(f"{k} {v:.4g} (+- {self.sigma[k]:.2g})" for k, v in self.values.items())
+        levels = self.filter_levels()
         return [
             f"rebound fitted to {self.n_bounces} bounces ({self.left_out} left out): {coefs}; model error "
-            f"{self.q:.3f} m/s along the table, {self.q_normal:.3f} normal to it (the filter's rebound_vel_std "
-            f"{self.filter_std:.3f}, rebound_normal_std {self.filter_normal_std:.3f}); NLL per bounce "
-            f"{self.nll_before:.2f} -> {self.nll_after:.2f}"
+            f"{self.q:.3f} m/s along the travel, {self.q_lateral:.3f} across it, {self.q_normal:.3f} normal to "
+            f"the table (the filter's rebound_vel_std {levels['rebound_vel_std']:.3f}, rebound_lateral_std "
+            f"{levels['rebound_lateral_std']:.3f}, rebound_normal_std {levels['rebound_normal_std']:.3f}); NLL "
+            f"per bounce {self.nll_before:.2f} -> {self.nll_after:.2f}"
         ]
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
 
+LEVEL_NAMES = ("rebound_vel_std", "rebound_lateral_std", "rebound_normal_std")
+
+
+def filter_levels(q) -> dict:
+    """The filter's rebound noise levels (`FilterConfig` field -> value [m/s]) from the model error along the
+    travel, across it and normal to the table, each at least `FILTER_STD_MIN`."""
+    return {name: max(float(v), FILTER_STD_MIN) for name, v in zip(LEVEL_NAMES, q)}
+
+
 def _objective(x, specs, scales, params, arrays, means, stds, prior_weight):
     """The negative log-posterior: the bounces' NLL at the coefficients `x[:-2]` (unconstrained) and the model
-    error `exp(x[-2:])` (along, normal), plus the coefficients' priors."""
-    values = values_from_u(specs, scales, x[:-2])
+    error `exp(x[-3:])` (along the travel, across it, normal to the table), plus the coefficients' priors."""
+    values = values_from_u(specs, scales, x[:-3])
     c = jnp.stack([values[s[0]] for s in specs]) if specs else jnp.zeros(0, x.dtype)
-    nll, _ = residual_nll(dataclasses.replace(params, **values), x[-2:], arrays)
+    nll, _ = residual_nll(dataclasses.replace(params, **values), x[-3:], arrays)
     return jnp.sum(nll) + 0.5 * prior_weight * jnp.sum(((c - means) / stds) ** 2)
 
 
@@ -490,16 +530,16 @@ def fit_rebound(
         means, stds = (jnp.asarray(a, jnp.float64) for a in prior_arrays(names))
         arrays = bounces.arrays()
         args = (scales, params, arrays, means, stds, jnp.asarray(prior_weight, jnp.float64))
-        x0 = jnp.asarray(np.append(u_from_values(coefs, start), [math.log(Q_START)] * 2))
+        x0 = jnp.asarray(np.append(u_from_values(coefs, start), [math.log(Q_START)] * 3))
         x, hessian = _damped_newton(x0, specs, args, iters)
-        values = {k: float(v) for k, v in values_from_u(specs, scales, x[:-2]).items()}
+        values = {k: float(v) for k, v in values_from_u(specs, scales, x[:-3]).items()}
         fitted = dataclasses.replace(params, **{k: jnp.asarray(v) for k, v in values.items()})
-        cov_u = np.linalg.pinv(hessian)[:-2, :-2]
-        dvdu = jacobian_diag(coefs, np.asarray(x[:-2]))
+        cov_u = np.linalg.pinv(hessian)[:-3, :-3]
+        dvdu = jacobian_diag(coefs, np.asarray(x[:-3]))
         sigma = {n: float(abs(dvdu[i]) * math.sqrt(max(cov_u[i, i], 0.0))) for i, n in enumerate(names)}
-        nll0, nll1 = float(_mean_nll(params, x0[-2:], arrays)), float(_mean_nll(fitted, x[-2:], arrays))
-    q, q_normal = (math.exp(float(v)) for v in x[-2:])
-    summary = ReboundFit(values, sigma, q, q_normal, nll0, nll1, len(bounces), bounces.left_out)
+        nll0, nll1 = float(_mean_nll(params, x0[-3:], arrays)), float(_mean_nll(fitted, x[-3:], arrays))
+    q, q_lateral, q_normal = (math.exp(float(v)) for v in x[-3:])
+    summary = ReboundFit(values, sigma, q, q_normal, nll0, nll1, len(bounces), bounces.left_out, q_lateral)
     return fitted, summary
 
 
@@ -508,7 +548,9 @@ __all__ = [
     "Bounces",
     "ContactFit",
     "ReboundFit",
+    "bounce_terms",
     "collect_bounces",
+    "filter_levels",
     "fit_rebound",
     "measure_contact",
     "residual_nll",

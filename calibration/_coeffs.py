@@ -68,6 +68,7 @@ REBOUND_USES = {
     "friction": ("e_z", "mu", "e_w"),
     "speed": _LINEAR + ("e_zv", "a_angle", "a_side"),
 }
+REBOUND_USES["learned"] = REBOUND_USES["speed"]  # and its network, fitted by `_learned` alone
 # Coefficients that act only through the spin before the bounce (no spin: nothing to see).
 SPIN_NAMES = ("k_m", "a3", "a4", "b1", "b2", "e_w", "a_side")
 DEFAULT_FREE = ("k_d", "k_m", "a1", "a2", "b1", "b2", "e_z")
@@ -77,6 +78,7 @@ DEFAULT_FREE_BY_REBOUND = {
     "linear": DEFAULT_FREE + ("a3", "a4"),
     "friction": ("k_d", "k_m", "e_z", "mu"),
     "speed": DEFAULT_FREE,
+    "learned": DEFAULT_FREE,
 }
 _SOFTPLUS_INV_1 = math.log(math.e - 1.0)  # softplus(0.5413) = 1
 

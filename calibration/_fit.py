@@ -64,6 +64,7 @@ from ._coeffs import (
 )
 from ._data import before_first_low, initial_states, prepare, split
 from ._evaluate import planes_for, reference_crossings
+from ._learned import ResidualFit, fit_learned
 from ._losses import ROBUST, EKFLikelihood, HitLoss, TrajectoryFit
 from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
@@ -74,6 +75,7 @@ if TYPE_CHECKING:
 
 LOSSES = ("fit", "nll", "hit")
 BOUNCES = ("auto", "joint", "off")
+LEARNED = ("auto", "off")
 # Adam's learning rate of the nuisances relative to the coefficients' (see `_solve.adam`).
 NUISANCE_LR = 0.1
 
@@ -128,6 +130,7 @@ class FitResult:
     filter_config: ppjax.FilterConfig | None = None
     validation: Choice | None = None  # the held-out check's choice of the file, where the fit was checked
     rebound_fit: ReboundFit | None = None  # where the rebound was fitted to the set's bounces
+    residual_fit: ResidualFit | None = None  # where the learned rebound was tried on them
     contact_fit: ContactFit | None = None  # where the contact height was measured on them
     spin_prior: SpinPrior | None = None  # where the set's typical spin was measured
     # The settings chosen on the fitting data (`_tuner.Choice`, by name) for the fitted file, and those chosen
@@ -148,6 +151,8 @@ class FitResult:
             out["spin_prior_mean"] = jnp.asarray(self.spin_prior.mean, jnp.float64)
         if self.rebound_fit is not None:
             out.update(self.rebound_fit.filter_levels())
+        if self.residual_fit is not None:  # from the held-out residual of the rebound kept
+            out.update(self.residual_fit.levels)
         return out
 
     @property
@@ -356,6 +361,9 @@ class FitOptions:
       `noise`: its levels fitted after the coefficients (`_noise`; `None` or `()`: none).
     - `bounces`: `"auto"`: with the trajectory fit, the contact height and the rebound measured on the bounces
       (`_bounces`); `"joint"`: the coefficients the loss fitted kept, only the rest measured; `"off"`: none.
+    - `learned`: `"auto"`: after the bounce stages, the learned rebound (`rebound="learned"`) fitted to the
+      bounces and kept where it predicts them better held out, and the filter's rebound noise from the kept
+      rebound's held-out residual (`_learned`); `"off"`: the physical rebound, its noise from the bounce fit.
     """
 
     init: ppjax.BallParams | str | os.PathLike | None = None
@@ -384,10 +392,11 @@ class FitOptions:
     min_width: int = 0
     leads: Sequence[float] | str = (0.1, 0.2, 0.3)
     bounces: str = "auto"
+    learned: str = "auto"
 
     def checked(self) -> FitOptions:
         """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""
-        for name, allowed in (("loss", LOSSES), ("bounces", BOUNCES), ("robust", ROBUST)):
+        for name, allowed in (("loss", LOSSES), ("bounces", BOUNCES), ("learned", LEARNED), ("robust", ROBUST)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         w = self.prior_weight
@@ -527,6 +536,8 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
         init = ppjax.load_params(init)
     filter_config = (ppjax.FilterConfig() if filter_config is None else filter_config).astype(jnp.float64)
     params0 = (ppjax.BallParams() if init is None else init).astype(jnp.float64)
+    if params0.rebound == "learned":  # its network is refitted after the physics, from the physics
+        params0 = dataclasses.replace(params0, rebound="speed", residual=None)
     free = parse_free(o.free, params0.rebound)
     check_rebound_names(free, params0.rebound)
     if o.loss == "fit" and any(n in NOISE_BOUNDS for n in free):
@@ -941,7 +952,7 @@ def _assemble(p: _Problem, o: FitOptions, opt: _Optimum, coefficients: dict, cor
 SETTINGS = tuple(
     "free loss steps lr polish robust delta meas_std spin_mode spin_std holdout seed trim".split()
 )
-SETTINGS += ("prior_weight", "bounces")
+SETTINGS += ("prior_weight", "bounces", "learned")
 
 
 def _measure_contact(p: _Problem, say):
@@ -1013,6 +1024,13 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, opt: 
     result.rebound_fit = fit
     for line in fit.lines():
         say(line)
+    if o.learned == "auto" and result.params.rebound in ("speed", "linear"):
+        # The speed model with its impact terms at 0 is eq. 5: the network corrects either.
+        physical = dataclasses.replace(result.params, rebound="speed")
+        learned, result.residual_fit = fit_learned(physical, bounces)
+        result.params = learned if result.residual_fit.kept else result.params
+        for line in result.residual_fit.lines():
+            say(line)
     coefs = make_coefficients(names, {n: float(getattr(p.params0, n)) for n in names})
     edges = {c.name: _edge_note(c, fit.values[c.name]) for c in coefs}
     for n in names:

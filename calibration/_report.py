@@ -60,7 +60,7 @@ def format_report(res) -> str:
         res.loss, "per capture coordinate (-loglik)"
     )
     lines.append(f"loss {unit}: before {res.loss_before:.6g} -> after {res.loss_after:.6g}")
-    for measured in (res.contact_fit, res.spin_prior, res.rebound_fit):
+    for measured in (res.contact_fit, res.spin_prior, res.rebound_fit, res.residual_fit):
         lines.extend(measured.lines() if measured is not None else [])
     for choice in res.choices.values():
         lines.extend(choice.lines())
@@ -86,7 +86,7 @@ def to_json(res) -> dict:
     out["excluded"] = [str(n) for n in res.excluded]
     if res.filter_config is not None:
         out["filter"] = ppjax.config_to_dict(res.filter_config)
-    for key in ("contact_fit", "spin_prior", "rebound_fit", "validation"):
+    for key in ("contact_fit", "spin_prior", "rebound_fit", "residual_fit", "validation"):
         if getattr(res, key) is not None:
             out[key] = getattr(res, key).to_json()
     out["choices"] = {name: c.to_json() for name, c in res.choices.items()}

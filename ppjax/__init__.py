@@ -40,6 +40,7 @@ _EXPORTS = {
     "lead_bins": "._eval.metrics",
     "nees_band": "._eval.metrics",
     "BallParams": "._model.params",
+    "ReboundResidual": "._model.residual",
     "load_params": "._model.params",
     "save_params": "._model.params",
     "acceleration": "._model.physics",
@@ -127,6 +128,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._model.params import BallParams as BallParams
     from ._model.params import load_params as load_params
     from ._model.params import save_params as save_params
+    from ._model.residual import ReboundResidual as ReboundResidual
     from ._model.physics import acceleration as acceleration
     from ._model.physics import euler_step as euler_step
     from ._model.physics import flight_step as flight_step

@@ -61,12 +61,17 @@ def test_residual_likelihood_matches_a_numpy_reference(dtype):
     b = _simulated(12, seed=0)
     params = params_from_dict(TRUTH).astype(dtype)
     arrays = tuple(jnp.asarray(a, dtype) for a in (b.impact, b.impact_cov, b.after, b.after_cov))
-    nll, r = _bounces.residual_nll(params, jnp.log(jnp.asarray([0.05, 0.02], dtype)), arrays)
+    nll, r = _bounces.residual_nll(params, jnp.log(jnp.asarray([0.05, 0.03, 0.02], dtype)), arrays)
     assert nll.dtype == dtype and nll.shape == (12,)
     for k in range(12):
         pred, jac = _linear_numpy(TRUTH, b.impact[k])
         res = b.after[k] - pred
-        s = jac @ b.impact_cov[k] @ jac.T + b.after_cov[k] + np.diag([0.05**2, 0.05**2, 0.02**2])
+        # The model error along the ball's horizontal travel, across it and normal to the table.
+        v = b.impact[k, :3]
+        h = v[:2] / np.sqrt(v[0] ** 2 + v[1] ** 2 + 1e-4)
+        frame = np.array([[h[0], h[1], 0.0], [-h[1], h[0], 0.0], [0.0, 0.0, 1.0]])
+        q = frame.T @ np.diag([0.05**2, 0.03**2, 0.02**2]) @ frame
+        s = jac @ b.impact_cov[k] @ jac.T + b.after_cov[k] + q
         ref = (
             0.5 * res @ np.linalg.solve(s, res) + 0.5 * np.linalg.slogdet(s)[1] + 1.5 * math.log(2 * math.pi)
         )
@@ -84,9 +89,9 @@ def test_residual_likelihood_gradient_matches_central_differences():
         params = dataclasses.replace(params_from_dict(TRUTH).astype(jnp.float64), a1=x[0], a4=x[1], e_z=x[2])
         return jnp.sum(_bounces.residual_nll(params, x[3:], arrays)[0])
 
-    x = jnp.asarray([0.7, -0.004, 0.9, math.log(0.08), math.log(0.03)])
+    x = jnp.asarray([0.7, -0.004, 0.9, math.log(0.08), math.log(0.05), math.log(0.03)])
     grad = np.asarray(jax.jit(jax.grad(total))(x))
-    for i in range(5):
+    for i in range(6):
         h = 1e-6 * max(1.0, abs(float(x[i])))
         fd = (float(total(x.at[i].add(h))) - float(total(x.at[i].add(-h)))) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-6, abs=1e-6), (i, grad[i], fd)

@@ -253,9 +253,12 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     assert "contact height measured on" in text
     assert rep["coefficients"]["a3"]["flag"].startswith("fitted to the bounces")
     assert "rebound fitted to" in text
-    # The rebound's measured model error is the fitted filter section's rebound noise.
-    assert rep["filter"]["rebound_vel_std"] == pytest.approx(max(rep["rebound_fit"]["q"], 0.01))
-    assert rep["filter"]["rebound_normal_std"] == pytest.approx(max(rep["rebound_fit"]["q_normal"], 0.01))
+    # The rebound noise of the fitted filter section: from the held-out residual of the rebound kept, along the
+    # travel, across it and normal to the table.
+    levels = rep["residual_fit"]["levels"]
+    for name in ("rebound_vel_std", "rebound_lateral_std", "rebound_normal_std"):
+        assert rep["filter"][name] == pytest.approx(levels[name]) and levels[name] >= 0.01
+    assert "learned rebound on" in text
 
 
 @pytest.mark.slow  # a full fit, end to end
@@ -458,9 +461,12 @@ def test_fit_on_15_trajectories_is_not_worse_held_out(tmp_path):
     # where there are enough of them.
     noise = res.choices["noise"].fields
     assert set(noise) >= {"meas_std", "accel_std"}
-    if res.rebound_fit is not None:
-        assert float(res.filter_config.rebound_vel_std) == pytest.approx(res.rebound_fit.filter_std)
-        assert float(res.filter_config.rebound_normal_std) == pytest.approx(res.rebound_fit.filter_normal_std)
+    if res.residual_fit is not None:
+        for name, level in res.residual_fit.levels.items():
+            assert float(getattr(res.filter_config, name)) == pytest.approx(level)
+    elif res.rebound_fit is not None:
+        for name, level in res.rebound_fit.filter_levels().items():
+            assert float(getattr(res.filter_config, name)) == pytest.approx(level)
     else:
         assert "rebound_vel_std" in noise
     assert abs(float(res.filter_config.meas_std) - 0.002) < 0.0005  # the camera noise, from the likelihood

@@ -279,18 +279,28 @@ def test_transition_jacobian_equals_full_jacfwd(dtype):
         np.testing.assert_allclose(np.asarray(a), np.asarray(full[..., :n_free]), rtol=tol, atol=tol)
 
 
-def test_bounce_adds_the_rebound_error_along_and_normal_to_the_table():
+def test_bounce_adds_the_rebound_error_along_the_travel_across_it_and_normal_to_the_table():
     """A step across a bounce, from a known state with no flight noise: the velocity's covariance after it is
-    the rebound's error alone, `rebound_vel_std` on both horizontal axes and `rebound_normal_std` on z."""
+    the rebound's error alone, `rebound_vel_std` along the ball's horizontal travel, `rebound_lateral_std`
+    across it and `rebound_normal_std` on z; with the first two equal, the same on both horizontal axes."""
     from ppjax._model.kalman import covariance_step
 
-    cfg = ppjax.FilterConfig(spin_mode="fixed", accel_std=0.0, rebound_vel_std=0.4, rebound_normal_std=0.07)
     x = jnp.asarray(_STATES[1])  # its first impact is 30.5-31.0 ms ahead
-    _, cov, bounced = jax.jit(
-        lambda x: covariance_step(cfg, ppjax.BallParams(), x, jnp.zeros((9, 9)), jnp.asarray(0.04))
-    )(x)
-    assert bool(bounced)
-    np.testing.assert_allclose(np.asarray(cov), np.diag([0.0] * 3 + [0.4**2, 0.4**2, 0.07**2] + [0.0] * 3))
+    h = np.asarray(_STATES[1][3:5]) / np.linalg.norm(_STATES[1][3:5])
+    across = np.array([-h[1], h[0]])
+    for lateral in (0.4, 0.1):
+        cfg = ppjax.FilterConfig(
+            spin_mode="fixed", accel_std=0.0, rebound_vel_std=0.4, rebound_lateral_std=lateral,
+            rebound_normal_std=0.07,
+        )
+        _, cov, bounced = jax.jit(
+            lambda x: covariance_step(cfg, ppjax.BallParams(), x, jnp.zeros((9, 9)), jnp.asarray(0.04))
+        )(x)
+        assert bool(bounced)
+        want = np.zeros((9, 9))
+        want[3:5, 3:5] = 0.4**2 * np.outer(h, h) + lateral**2 * np.outer(across, across)
+        want[5, 5] = 0.07**2
+        np.testing.assert_allclose(np.asarray(cov), want, atol=1e-6)
 
 
 def _travel_frame_spin(v, top, side, axial):

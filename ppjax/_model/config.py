@@ -43,11 +43,13 @@ class FilterConfig(eqx.Module):
       (docs/model.md). K modes cost K filters; `calibration fit` keeps a mixture only where it predicts better
       on the fitting trajectories.
     - `spin_prior_weight`: (K,) prior weights of the modes (positive, normalised by their sum). Default (1,).
-    - `rebound_vel_std`, `rebound_normal_std`, `rebound_spin_std`: model error of the rebound, added at each
-      bounce: of the velocity along the table (each horizontal axis) [m/s], of the velocity normal to it
-      [m/s], of each spin component [rad/s]. Real bounces scatter far more along the table than off it
-      (the values per set: docs/calibration.md, *The shipped models*); `calibration fit` measures both on the
-      bounces.
+    - `rebound_vel_std`, `rebound_lateral_std`, `rebound_normal_std`, `rebound_spin_std`: model error of the
+      rebound, added at each bounce: of the velocity along the ball's horizontal travel [m/s], across it
+      (horizontal) [m/s], normal to the table [m/s], and of each spin component [rad/s]. Real bounces scatter
+      far more along the table than off it, and most along the travel (the values per set: docs/calibration.md,
+      *The shipped models*); `calibration fit` measures the three velocity levels on the held-out bounces. A
+      model file without `rebound_lateral_std` takes `rebound_vel_std` for it (the same error in every
+      direction along the table).
     - `gate`: chi-square gate on the innovation's squared Mahalanobis distance (3 dof); 16.27 keeps 99.9% of good
       captures. `inf` turns gating off.
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion); so does a
@@ -118,6 +120,7 @@ class FilterConfig(eqx.Module):
     spin_prior_mean: Float[Array, "3"] | Float[Array, "K 3"] = number_field((0.0, 0.0, 0.0), ANY)
     spin_prior_weight: Float[Array, " K"] = number_field((1.0,), POSITIVE)
     rebound_vel_std: Float[Array, ""] = number_field(0.05, NONNEGATIVE)
+    rebound_lateral_std: Float[Array, ""] = number_field(0.05, NONNEGATIVE)
     rebound_normal_std: Float[Array, ""] = number_field(0.05, NONNEGATIVE)
     rebound_spin_std: Float[Array, ""] = number_field(30.0, NONNEGATIVE)
     gate: Float[Array, ""] = number_field(16.27, _OR_INF)
@@ -252,6 +255,9 @@ def config_from_dict(values: object, source: str = "") -> FilterConfig:
     # A section with one rebound level and no normal one describes an isotropic rebound error: it stays so.
     if "rebound_vel_std" in checked and "rebound_normal_std" not in checked:
         checked["rebound_normal_std"] = checked["rebound_vel_std"]
+    # One level along the table and none across the travel: the same error in every direction along it.
+    if "rebound_vel_std" in checked and "rebound_lateral_std" not in checked:
+        checked["rebound_lateral_std"] = checked["rebound_vel_std"]
     modes = len(checked["spin_prior_mean"]) if isinstance(checked.get("spin_prior_mean", [0])[0], list) else 1
     weights = len(checked.get("spin_prior_weight", [1.0]))
     if weights != modes:

@@ -233,7 +233,7 @@ def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
     _, (a_rest, b_rest) = lax.scan(forward, xk, steps[before:])
     a_steps = jnp.concatenate([jnp.stack(a_first), a_rest]) if before else a_rest
     bounced = jnp.concatenate([jnp.stack(b_first), b_rest]) if before else b_rest
-    rebound = rebound_noise(config, x.dtype)[:n_free, :n_free]
+    rebound = rebound_noise(config, x[3:6])[:n_free, :n_free]
     density = noise_density(config, x.dtype)[:n_free]
 
     def backward(rows, step):  # rows = L_{k+1} (from the step's end) -> L_k (from its start)

@@ -25,6 +25,7 @@ from .config import FilterConfig
 from .linalg import inv3_spd, matmul, symmetrize
 from .params import BallParams
 from .physics import acceleration, joint_flight, joint_step, step_lengths
+from .residual import travel_frame
 
 
 def cross_matrix(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
@@ -100,16 +101,26 @@ def process_noise(config: FilterConfig, h: Array) -> Array:
     return jax.scipy.linalg.block_diag(jnp.kron(blk, eye3), walk * h * eye3)
 
 
-def rebound_noise(config: FilterConfig, dtype) -> Array:
-    """Covariance added at a bounce: the rebound model's error in velocity and (unless fixed) spin."""
-    along, normal = config.rebound_vel_std**2, config.rebound_normal_std**2
-    vel = jnp.stack([along, along, normal]).astype(dtype)
+def rebound_noise(config: FilterConfig, vel: Float[Array, "3"]) -> Array:
+    """Covariance added at a bounce: the rebound model's error in velocity and (unless fixed) spin. The
+    velocity's is `rebound_vel_std` along the ball's horizontal travel (the direction of `vel`),
+    `rebound_lateral_std` across it and `rebound_normal_std` normal to the table: real bounces scatter most
+    along the travel. Where the first two are equal the error is the same in every direction along the table."""
+    dtype = vel.dtype
+    along, lateral, normal = (
+        jnp.asarray(v, dtype) ** 2
+        for v in (config.rebound_vel_std, config.rebound_lateral_std, config.rebound_normal_std)
+    )
+    h = travel_frame(vel)[0, :2]
+    horizontal = lateral * jnp.eye(2, dtype=dtype) + (along - lateral) * jnp.outer(h, h)
+    vel_cov = jax.scipy.linalg.block_diag(horizontal, normal[None, None])
     spin = (
         jnp.zeros(3, dtype)
         if config.spin_mode == "fixed"
         else config.rebound_spin_std**2 * jnp.ones(3, dtype)
     )
-    return jnp.diag(jnp.concatenate([jnp.zeros(3, dtype), vel, spin]))
+    zero = jnp.zeros((3, 3), dtype)
+    return jax.scipy.linalg.block_diag(zero, vel_cov, jnp.diag(spin))
 
 
 def covariance_step(
@@ -126,7 +137,7 @@ def covariance_step(
     x2, bounced, a = transition_jacobian(params, x, h, n_free, branch=branch)
     a = a[:n_free]
     cov2 = jnp.zeros_like(cov).at[:n_free, :n_free].set(matmul(matmul(a, cov[:n_free, :n_free]), a.T))
-    cov2 = cov2 + process_noise(config, h) + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x.dtype)
+    cov2 = cov2 + process_noise(config, h) + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x[3:6])
     return x2, symmetrize(cov2), bounced
 
 

@@ -14,8 +14,9 @@ from jaxtyping import Array, Float
 
 from .._atomic import write_text_atomic
 from .fields import ANY, NONNEGATIVE, NONPOSITIVE, POSITIVE, Range, number_field, range_error
+from .residual import ReboundResidual, residual_from_dict, residual_to_dict
 
-REBOUND_MODELS = ("linear", "friction", "speed")
+REBOUND_MODELS = ("linear", "friction", "speed", "learned")
 
 
 class BallParams(eqx.Module):
@@ -45,7 +46,8 @@ class BallParams(eqx.Module):
       `a_angle`) and a sidespin kick (`a_side`), all three 0 by default, so that the default is eq. 5-6
       exactly (it predicts best held out on the recorded sets once fitted: docs/evaluation.md); `"linear"`,
       eq. 5-6 alone; `"friction"`, contact-point friction with sliding and rolling (Nakashima et al. 2010,
-      hollow ball I = 2/3 m r^2), from `e_z`, `mu`, `e_w` and `ball_radius` alone.
+      hollow ball I = 2/3 m r^2), from `e_z`, `mu`, `e_w` and `ball_radius` alone; `"learned"`, the speed
+      model plus the correction of `residual` (a small network fitted to a set's bounces by `calibration fit`).
     - `mu`: friction coefficient between ball and table [-] (`rebound="friction"`). Default 0.25, the order
       measured for a table tennis ball on a table (Nakashima et al. 2010).
     - `e_zv`: slope of the normal restitution in the normal impact speed [s/m] (`rebound="speed"`):
@@ -65,6 +67,9 @@ class BallParams(eqx.Module):
       origin. The ball bounces only inside; outside it falls through.
     - `net_height`: height of the net above the table surface [m], 0.1525. The net stands across the middle of the
       table's longer side.
+    - `residual`: the learned correction of `rebound="learned"` (`ReboundResidual`: its weights are leaves); None
+      for the physical models. `BallParams(rebound="learned")` without one gets an unfitted residual, which
+      corrects nothing.
     """
 
     k_d: Float[Array, ""] = number_field(0.13, NONNEGATIVE)
@@ -91,10 +96,17 @@ class BallParams(eqx.Module):
     table_y: Float[Array, "2"] = number_field((-0.7625, 0.7625), ANY)
     net_height: Float[Array, ""] = number_field(0.1525, NONNEGATIVE)
     rebound: str = eqx.field(static=True, default="speed")
+    residual: ReboundResidual | None = None
+
+    def __post_init__(self):
+        if self.rebound == "learned" and self.residual is None:
+            self.residual = ReboundResidual()
 
     def __check_init__(self):
         if self.rebound not in REBOUND_MODELS:
             raise ValueError(f"rebound must be one of {REBOUND_MODELS}, got {self.rebound!r}")
+        if self.residual is not None and self.rebound != "learned":
+            raise ValueError(f"a residual is read only by rebound='learned', not {self.rebound!r}")
 
     def astype(self, dtype) -> BallParams:
         """Return a copy with every leaf cast to `dtype` (the library follows the dtype of its inputs)."""
@@ -102,6 +114,10 @@ class BallParams(eqx.Module):
 
 
 PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in BallParams.__dataclass_fields__.values())
+# The model file's key of the learned residual's arrays (an object, not a number): absent for the physical models.
+RESIDUAL_KEY = "residual"
+# The numbers among the names: each one a coefficient or the table's extent.
+NUMBER_NAMES: tuple[str, ...] = tuple(n for n in PARAM_NAMES if n not in ("rebound", RESIDUAL_KEY))
 _VECTOR_NAMES = ("table_x", "table_y")
 
 
@@ -141,17 +157,27 @@ def params_from_dict(values: dict, source: str = "") -> BallParams:
     if unknown:
         where = f"{source}: " if source else ""
         raise ValueError(f"{where}unknown parameter(s) {unknown}; known: {list(PARAM_NAMES)}")
-    return BallParams(**{k: _check_value(k, v, source) for k, v in values.items()})
+    checked = {k: _check_value(k, v, source) for k, v in values.items() if k != RESIDUAL_KEY}
+    if RESIDUAL_KEY in values:
+        if checked.get("rebound") != "learned":
+            where = f"{source}: " if source else ""
+            raise ValueError(f'{where}a "residual" is read only by "rebound": "learned"')
+        checked[RESIDUAL_KEY] = residual_from_dict(values[RESIDUAL_KEY], source)
+    return BallParams(**checked)
 
 
 def params_to_dict(params: BallParams) -> dict:
     """The flat JSON-ready mapping of every field (floats, [min, max] for the table extent, the rebound model's
-    name)."""
+    name, and the learned residual's arrays where there is one)."""
     out = {}
     for name in PARAM_NAMES:
         value = getattr(params, name)
         if name == "rebound":  # a static string
             out[name] = value
+            continue
+        if name == RESIDUAL_KEY:
+            if value is not None:
+                out[name] = residual_to_dict(value)
             continue
         value = jax.device_get(value)
         out[name] = [float(v) for v in value] if name in _VECTOR_NAMES else float(value)

@@ -114,7 +114,8 @@ def rebound(
 
     - `"linear"`: eq. 5-6 (`linear_rebound`);
     - `"friction"`: contact-point friction with sliding and rolling (`friction_rebound`);
-    - `"speed"`: eq. 5-6 with restitution and tangential retention depending on the impact (`speed_rebound`).
+    - `"speed"`: eq. 5-6 with restitution and tangential retention depending on the impact (`speed_rebound`);
+    - `"learned"`: the speed model plus the learned correction `params.residual` (`learned_rebound`).
     """
     return _REBOUNDS[params.rebound](params, vel, spin)
 
@@ -197,7 +198,23 @@ def friction_rebound(
     return vel2, spin2
 
 
-_REBOUNDS = {"linear": linear_rebound, "friction": friction_rebound, "speed": speed_rebound}
+def learned_rebound(
+    params: BallParams, vel: Float[Array, "3"], spin: Float[Array, "3"]
+) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+    """`speed_rebound` plus the correction of `params.residual` (`ReboundResidual`), a small network of the
+    incoming velocity and spin in the frame of the ball's travel: the physics where it holds, a fitted
+    correction where the recorded bounces leave it off. An unfitted residual corrects nothing."""
+    vel2, spin2 = speed_rebound(params, vel, spin)
+    dvel, dspin = params.residual.correction(vel, spin)
+    return vel2 + dvel, spin2 + dspin
+
+
+_REBOUNDS = {
+    "linear": linear_rebound,
+    "friction": friction_rebound,
+    "speed": speed_rebound,
+    "learned": learned_rebound,
+}
 
 
 def solve_event_time(event, flow, rate, tau0, dt, active, iters=0):

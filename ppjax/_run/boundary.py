@@ -24,6 +24,7 @@ from jaxtyping import Array, Bool, Float
 from .._model.config import FilterConfig
 from .._model.fields import field_range, range_error
 from .._model.params import BallParams
+from .._model.residual import check_residual
 
 # Part A alone needs a plane that is never crossed.
 NO_PLANE = (1.0, 0.0, 0.0, 1e9)
@@ -232,6 +233,10 @@ def validate_model(params: BallParams, config: FilterConfig) -> None:
             problem = range_error(type(module), name, arr)  # NumPy only: nothing traced under a `jit`
             if problem is not None:
                 raise ValueError(f"{owner}.{name} {problem}")
+    if params.residual is not None and _concrete(params.residual.out_weight):
+        problem = check_residual(params.residual)  # its shapes are checked when it is built
+        if problem is not None:
+            raise ValueError(f"params.{problem}")
     _check_spin_prior(config)
 
 

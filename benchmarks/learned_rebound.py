@@ -1,0 +1,163 @@
+"""The learned rebound and the joint coefficients, held out on the recorded sets: what `calibration fit`'s
+bounce options buy at every lead.
+
+Per set (as `ablation.py`: the frame file, plane and free coefficients of its speed-rebound fit), `--folds`
+seeded folds; each fold is calibrated on the others with `ppjax.calibration.fit` and `tune`, and scored on
+itself (`ppjax.track`, the fused point). Variants:
+
+- `refit`: `bounces="auto", learned="off"`: the rebound's coefficients refitted bounce by bounce;
+- `refit + learned`: the same, then the learned rebound (`learned="auto"`: kept where it predicts the
+  bounces better held out, the rebound noise from the kept rebound's held-out residual);
+- `joint`: `bounces="joint"`, the coefficients of the trajectory fit, its learned stage's physical arm (the
+  rebound noise from the physical rebound's held-out residual);
+- `joint + learned`: `bounces="joint", learned="auto"`.
+
+Per lead, pooled over the folds on the captures where every variant predicts: each variant's median fused
+error and its ratio to `refit`, with a 95% interval from a bootstrap over the held-out trajectories.
+
+    python benchmarks/learned_rebound.py --data DIR
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)  # the command line's precision; this script is an application
+
+import ppjax  # noqa: E402
+from benchmarks import _common  # noqa: E402
+from benchmarks.ablation import _timed, _tune  # noqa: E402
+from benchmarks.bounce_coefficients import _errors  # noqa: E402
+from benchmarks.real_data import LEADS, SETS, _folds, fold_parser  # noqa: E402
+from ppjax import calibration  # noqa: E402
+
+VARIANTS = ("refit", "refit + learned", "joint", "joint + learned")
+REFERENCE = "refit"
+
+
+def _physical(res):
+    """The physical arm of a fit whose learned stage ran: its rebound without the network, the rebound noise
+    from the physical rebound's held-out residual."""
+    params = dataclasses.replace(res.params, rebound="speed", residual=None)
+    levels = {} if res.residual_fit is None else res.residual_fit.levels_physical
+    return params, dataclasses.replace(res.filter_config, **levels)
+
+
+def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
+    """Each variant's `(params, config)` tuned on `train`, and per variant its seconds and learned-stage
+    summary."""
+    kw = dict(init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0)
+    fits = {}
+    for name, opts in (("refit", dict(learned="off")), ("refit + learned", {}), ("joint + learned", dict(bounces="joint"))):
+        fits[name] = _timed(calibration.fit, train, **kw, **opts)
+    models, info = {}, {}
+    for name in VARIANTS:
+        res, seconds = fits["joint + learned" if name == "joint" else name]
+        params, config = _physical(res) if name == "joint" else (res.params, res.filter_config)
+        modes = None if res.spin_prior is None else res.spin_prior.modes
+        cfg, _, t = _tune(params, config, train, plane, modes)
+        summary = None if res.residual_fit is None or name == "joint" else res.residual_fit.to_json()
+        models[name] = (params, cfg)
+        info[name] = {"seconds": seconds + t, "rebound": params.rebound, "learned": summary}
+        say(f"    {name}: {seconds + t:.0f} s, rebound {params.rebound}")
+    return models, info
+
+
+def run_set(key, args, say) -> dict | None:
+    folder, frame_file, plane, free_of = SETS[key]
+    path = Path(args.data) / folder
+    if not path.exists():
+        say(f"{key}: {path} is absent, skipped")
+        return None
+    traj = ppjax.load_trajectories(path)
+    frame = ppjax.load_params(ROOT / frame_file)
+    folds = _folds(len(traj), args.folds, args.seed)
+    chunk, length = max(f.size for f in folds), int(traj.t.shape[1])
+    plane = None if plane is None else np.asarray(plane, np.float64)
+    errs = {v: [[] for _ in LEADS] for v in VARIANTS}
+    rows = [[] for _ in LEADS]
+    infos = []
+    for i, test_idx in enumerate(folds):
+        train = traj.select(np.setdiff1d(np.arange(len(traj)), test_idx))
+        test = traj.select(test_idx)
+        say(f"{key} fold {i + 1}/{args.folds}: calibrate on {len(train)}, score {len(test)}")
+        models, info = fold_models(train, frame, free_of["speed"], plane, args, say)
+        infos.append(info)
+        per = {v: _errors(test, *models[v], plane, chunk, length) for v in VARIANTS}
+        every = np.logical_and.reduce([per[v][1] for v in VARIANTS])
+        for b in range(len(LEADS)):
+            r, _ = np.nonzero(every[..., b])
+            rows[b].append(test_idx[r])
+            for v in VARIANTS:
+                errs[v][b].append(per[v][0][every[..., b]])
+        jax.clear_caches()
+    rng = np.random.default_rng(args.seed)
+    out = {"name": key, "n_trajectories": len(traj), "folds": args.folds, "leads": list(LEADS), "fits": infos}
+    out.update(n=[], median={v: [] for v in VARIANTS}, ratio={v: [] for v in VARIANTS}, ci={v: [] for v in VARIANTS})
+    for b in range(len(LEADS)):
+        e = {v: np.concatenate(errs[v][b]) for v in VARIANTS}
+        row = np.concatenate(rows[b])
+        out["n"].append(int(row.size))
+        ids = np.unique(row)
+        groups = [np.flatnonzero(row == t) for t in ids]
+        picks = [np.concatenate([groups[j] for j in rng.integers(0, ids.size, ids.size)]) for _ in range(args.boot)]
+        for v in VARIANTS:
+            if row.size == 0:
+                out["median"][v].append(None), out["ratio"][v].append(None), out["ci"][v].append(None)
+                continue
+            out["median"][v].append(float(np.median(e[v])))
+            out["ratio"][v].append(float(np.median(e[v]) / np.median(e[REFERENCE])))
+            boot = [np.median(e[v][p]) / np.median(e[REFERENCE][p]) for p in picks]
+            out["ci"][v].append([float(x) for x in np.percentile(boot, [2.5, 97.5])])
+    return out
+
+
+def format_set(res: dict) -> str:
+    lines = [f"### {res['name']} ({res['n_trajectories']} trajectories, {res['folds']} folds, held out)", ""]
+    head = " | ".join(f"{v} [cm]" for v in VARIANTS)
+    lines += [f"| lead | n | {head} |", "|---|---|" + "---|" * len(VARIANTS)]
+    for b, lead in enumerate(res["leads"]):
+        if res["median"][REFERENCE][b] is None:
+            continue
+        cells = []
+        for v in VARIANTS:
+            m = 100 * res["median"][v][b]
+            if v == REFERENCE:
+                cells.append(f"{m:.2f}")
+            else:
+                lo, hi = res["ci"][v][b]
+                cells.append(f"{m:.2f} ({res['ratio'][v][b]:.3f}, {lo:.3f}-{hi:.3f})")
+        lines.append(f"| {lead:.2f} s | {res['n'][b]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = fold_parser(__doc__)
+    parser.add_argument("--boot", type=int, default=1000, help="bootstrap resamples of the held-out trajectories")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "learned_rebound.json"))
+    args = parser.parse_args(argv)
+    say = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    ppjax.enable_compilation_cache()
+    tic = time.perf_counter()
+    meta = dict(command=" ".join(["benchmarks/learned_rebound.py"] + sys.argv[1:]))
+    results = [r for k in args.sets.split(",") if k and (r := run_set(k, args, say)) is not None]
+    meta.update(elapsed_s=time.perf_counter() - tic, machine=_common.machine())
+    Path(args.out).write_text(json.dumps(ppjax.json_ready({"meta": meta, "sets": results}), indent=1) + "\n")
+    for res in results:
+        print(format_set(res) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

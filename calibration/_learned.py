@@ -1,0 +1,231 @@
+"""The learned rebound (`rebound="learned"`) fitted to the set's bounces, kept only where it predicts better
+held out; and the filter's rebound noise from the held-out residual of whichever rebound is kept.
+
+The bounces are those the rebound stage measured (`_bounces.collect_bounces`: what the filter knew before
+each bounce and the flight after it). On them:
+
+- the network's weights (`ppjax.ReboundResidual`) and the model error (three levels: along the ball's travel,
+  across it, normal to the table) are fitted by Adam (optax) on the residual's negative log-likelihood
+  (`_bounces.bounce_terms`), plus weight decay, the prior that keeps a correction small unless many bounces
+  show it, around the unfitted network (a zero output layer: the physical rebound);
+- `FOLDS`-fold cross-validation over the bounces picks the decay from `DECAYS` and scores the physical
+  rebound the same way (its model error fitted on each fold, its coefficients as the trajectory and rebound
+  stages left them);
+- the network is kept where its held-out likelihood beats the physical rebound's by more than one standard
+  error of the paired difference, then fitted on every bounce at the chosen decay;
+- the filter's `rebound_vel_std`, `rebound_lateral_std` and `rebound_normal_std` come from the kept model's
+  held-out residuals: per component, the mean squared residual less what the filter's and the flight fit's
+  covariances already explain.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import ppjax
+from ppjax._compat import enable_x64
+from ppjax._model.residual import travel_frame
+
+from ._bounces import FILTER_STD_MIN, Q_START, Bounces, bounce_terms, explained_covariance, filter_levels
+
+FOLDS = 5
+DECAYS = (3.0, 30.0, 300.0, 3000.0)  # weight decay per unit squared weight, in units of a bounce's log-likelihood
+STEPS = 400
+LEARNING_RATE = 0.02
+SEED = 0
+IN_SCALE_MIN = (0.1, 0.1, 0.1, 5.0, 5.0, 5.0)  # [m/s], [rad/s]: the least input scale (a set of one speed)
+# The inputs the network may read: the incoming velocity alone, or with the filter's spin estimate (which,
+# uncertain before a bounce, can make a network that reads it steep where the filter knows least).
+INPUTS = {
+    "velocity": np.array([True, True, True, False, False, False]),
+    "velocity and spin": np.ones(6, bool),
+}
+LEFT_OUT = 1e6  # the scale of an input the network does not read: its normalised value is ~0
+
+
+@dataclasses.dataclass(frozen=True)
+class ResidualFit:
+    """What the learned rebound's fit found: whether it was `kept`, the chosen `decay`, the held-out mean NLL
+    per bounce of the physical rebound and of the network at each decay, the held-out residual rms (along the
+    travel, across it, normal) of both [m/s], the filter levels set from the kept model's held-out residual,
+    and the bounces used."""
+
+    kept: bool
+    inputs: str
+    decay: float
+    nll_physical: float
+    nll_learned: dict
+    nll_difference_se: float
+    rms_physical: tuple
+    rms_learned: tuple
+    levels: dict
+    levels_physical: dict
+    levels_learned: dict
+    n_bounces: int
+    folds: int
+
+    def lines(self) -> list[str]:
+        rms = lambda r: " / ".join(f"{v:.3f}" for v in r)  # noqa: E731
+        verdict = "kept" if self.kept else "not kept (the physical rebound predicts as well held out)"
+        levels = ", ".join(f"{k} {v:.3f}" for k, v in self.levels.items())
+        return [
+            f"learned rebound on {self.n_bounces} bounces, {self.folds}-fold held out: NLL per bounce "
+            f"{self.nll_physical:.3f} physical, {self.nll_learned[self.label]:.3f} learned ({self.label}; "
+            f"+- {self.nll_difference_se:.3f}); residual rms along / across / normal {rms(self.rms_physical)} -> "
+            f"{rms(self.rms_learned)} m/s: {verdict}; the filter's {levels} from the held-out residual"
+        ]
+
+    @property
+    def label(self) -> str:
+        return f"{self.inputs}, decay {self.decay:g}"
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _with_weights(params: ppjax.BallParams, theta: dict, in_scale) -> ppjax.BallParams:
+    arrays = {k: v for k, v in theta.items() if k != "log_q"}
+    residual = dataclasses.replace(params.residual, **arrays, in_scale=in_scale)
+    return dataclasses.replace(params, residual=residual)
+
+
+def _objective(theta, params, start, weights, decay, in_scale, learn, arrays, explained):
+    """Weighted NLL of the bounces plus the weight decay around the unfitted network (`start`). The network
+    moves the predicted velocity only: the residual's explained covariance stays the physical rebound's
+    (`explained`), so that no fit can lower the likelihood by steepening the network to widen it."""
+    trained = theta if learn else {**start, "log_q": theta["log_q"]}
+    nll, *_ = bounce_terms(_with_weights(params, trained, in_scale), trained["log_q"], arrays, explained)
+    loss = jnp.sum(weights * nll) / jnp.sum(weights)
+    if not learn:  # the physical rebound: its model error alone
+        return loss
+    penalty = sum(jnp.sum((theta[k] - start[k]) ** 2) for k in start)
+    return loss + 0.5 * decay * penalty / jnp.sum(weights)
+
+
+@functools.partial(jax.jit, static_argnames=("learn", "steps"))
+def _train(params, start, weights, decay, in_scale, arrays, explained, *, learn: bool, steps: int):
+    """Adam on `_objective` from the unfitted network and `Q_START`, vmapped over rows of `weights`, `decay`
+    and `in_scale`: one compilation for every fold and candidate."""
+    opt = optax.adam(LEARNING_RATE)
+
+    def one(w, d, scale):
+        theta0 = {**start, "log_q": jnp.full(3, math.log(Q_START), w.dtype)}
+
+        def body(carry, _):
+            theta, state = carry
+            grads = jax.grad(_objective)(theta, params, start, w, d, scale, learn, arrays, explained)
+            updates, state = opt.update(grads, state)
+            return (optax.apply_updates(theta, updates), state), None
+
+        (theta, _), _ = jax.lax.scan(body, (theta0, opt.init(theta0)), None, length=steps)
+        return theta
+
+    return jax.vmap(one)(weights, decay, in_scale)
+
+
+@jax.jit
+def _score(params, thetas, in_scale, arrays):
+    """Per fitted row of `thetas`: the bounces' NLL (R, M), travel-frame residuals (R, M, 3) and the diagonals
+    of their explained covariance (R, M, 3), each with the row's own Jacobian: the likelihood the filter, which
+    linearises the rebound it runs, gives the bounce."""
+
+    def one(theta, scale):
+        nll, _, r, s0 = bounce_terms(_with_weights(params, theta, scale), theta["log_q"], arrays)
+        return nll, r, s0
+
+    return jax.vmap(one)(thetas, in_scale)
+
+
+def _in_scale(bounces: Bounces, inputs: str) -> np.ndarray:
+    """The inputs' spread on these bounces, in the travel frame (at least `IN_SCALE_MIN`); an input left out
+    (`INPUTS`) is divided by `LEFT_OUT`, which takes it out of the network's reach."""
+    vw = np.asarray(bounces.impact)
+    frames = np.asarray(jax.vmap(travel_frame)(jnp.asarray(vw[:, :3])))
+    u = np.concatenate([np.einsum("nij,nj->ni", frames, vw[:, :3]), np.einsum("nij,nj->ni", frames, vw[:, 3:])], 1)
+    return np.where(INPUTS[inputs], np.maximum(u.std(axis=0), IN_SCALE_MIN), LEFT_OUT)
+
+
+def _levels(r: np.ndarray, s0: np.ndarray) -> dict:
+    """The filter levels from held-out residuals `r` and their explained variances `s0` (M, 3)."""
+    q2 = np.maximum(np.mean(r**2, axis=0) - np.mean(s0, axis=0), FILTER_STD_MIN**2)
+    return filter_levels(np.sqrt(q2))
+
+
+def fit_learned(
+    params: ppjax.BallParams, bounces: Bounces, *, folds: int = FOLDS, decays=DECAYS, steps: int = STEPS
+) -> tuple[ppjax.BallParams, ResidualFit]:
+    """The learned rebound fitted to `bounces` on top of `params`' physical rebound (see the module docstring).
+
+    **Returns:** the params to keep (`rebound="learned"` with the fitted network, or `params` unchanged where
+    the network does not predict better held out) and the `ResidualFit`."""
+    with enable_x64(True):
+        physical = params.astype(jnp.float64)
+        residual = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), ppjax.ReboundResidual())
+        base = dataclasses.replace(physical, rebound="learned", residual=residual)
+        start = {k: getattr(residual, k) for k in ("hidden_weight", "hidden_bias", "out_weight", "out_bias")}
+        arrays = bounces.arrays()
+        explained = explained_covariance(physical, arrays)
+        m = len(bounces)
+        fold_of = np.random.default_rng(SEED).permutation(m) % folds
+        train = np.stack([fold_of != k for k in range(folds)]).astype(np.float64)  # (K, M)
+        held = ~train.astype(bool)  # row k scores fold k's bounces
+        candidates = [(inputs, float(dc)) for inputs in INPUTS for dc in decays]
+        scales = {inputs: _in_scale(bounces, inputs) for inputs in INPUTS}
+        # Rows: every candidate on every fold, then the physical rebound (its model error alone) on every fold.
+        w = jnp.asarray(np.tile(train, (len(candidates), 1)))
+        d = jnp.asarray(np.repeat([dc for _, dc in candidates], folds))
+        sc = jnp.asarray(np.repeat([scales[i] for i, _ in candidates], folds, axis=0))
+        learned = _train(base, start, w, d, sc, arrays, explained, learn=True, steps=steps)
+        sc0 = jnp.asarray(np.repeat(scales["velocity"][None], folds, axis=0))
+        plain = _train(base, start, jnp.asarray(train), jnp.zeros(folds), sc0, arrays, explained, learn=False, steps=steps)
+        plain = {**{k: jnp.broadcast_to(v, (folds, *v.shape)) for k, v in start.items()}, "log_q": plain["log_q"]}
+        nll_l, r_l, s_l = (np.asarray(a) for a in _score(base, learned, sc, arrays))
+        nll_p, r_p, s_p = (np.asarray(a) for a in _score(base, plain, sc0, arrays))
+
+        def out_of_fold(a, row0=0):  # (rows, M, ...) -> (M, ...): each bounce scored by the fit without it
+            return np.sum(a[row0 : row0 + folds] * held.reshape(folds, m, *([1] * (a.ndim - 2))), axis=0)
+
+        oof_p = out_of_fold(nll_p)
+        by_candidate = {c: out_of_fold(nll_l, i * folds) for i, c in enumerate(candidates)}
+        best = min(candidates, key=lambda c: float(np.mean(by_candidate[c])))
+        i_best = candidates.index(best)
+        diff = by_candidate[best] - oof_p
+        se = float(np.std(diff, ddof=1) / math.sqrt(m)) if m > 1 else math.inf
+        kept = bool(np.mean(diff) < -se)
+        r_best, r_plain = out_of_fold(r_l, i_best * folds), out_of_fold(r_p)
+        s_best, s_plain = out_of_fold(s_l, i_best * folds), out_of_fold(s_p)
+        scale = jnp.asarray(scales[best[0]][None])
+        final = _train(
+            base, start, jnp.ones((1, m)), jnp.asarray([best[1]]), scale, arrays, explained, learn=True, steps=steps
+        )
+        fitted = _with_weights(base, {k: v[0] for k, v in final.items() if k != "log_q"}, scale[0])
+        # The filter adds its rebound noise to the covariance its own Jacobian carries through the bounce.
+        levels_learned, levels_physical = _levels(r_best, s_best), _levels(r_plain, s_plain)
+        out = fitted.astype(params.k_d.dtype) if kept else params
+    rms = lambda r: tuple(float(v) for v in np.sqrt(np.mean(r**2, axis=0)))  # noqa: E731
+    fit = ResidualFit(
+        kept,
+        best[0],
+        best[1],
+        float(np.mean(oof_p)),
+        {f"{i}, decay {dc:g}": float(np.mean(v)) for (i, dc), v in by_candidate.items()},
+        se,
+        rms(r_plain),
+        rms(r_best),
+        levels_learned if kept else levels_physical,
+        levels_physical,
+        levels_learned,
+        m,
+        folds,
+    )
+    return out, fit
+
+
+__all__ = ["ResidualFit", "fit_learned"]
