@@ -2,7 +2,7 @@
 fusion).
 
 The captures are those of bench_ekf.py (`_common.captures`); `FilterConfig()` as shipped, the true spin as the
-spin prior, the hitting plane x = 1.67 m. Rows: `ppjax.track` in one call; the same through the chunked path
+spin prior, the hitting plane x = 1.67 m. Rows: `ppjax.track` in one call; with `--learned`, the same with `rebound="learned"` (a fitted network); the same through the chunked path
 (`ppjax.track_file`, what `ppjax track` runs: the set read from an NPZ, `--chunk` rows at a time, the results
 streamed to a compressed NPZ on disk); and, with `--sharded`, `ppjax.sharded_track` over 2 host devices
 (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, in a subprocess that times one-device `track` beside
@@ -10,6 +10,7 @@ it).
 
     python benchmarks/bench_track.py --n 10000
     python benchmarks/bench_track.py --n 1000 --repeats 2 --sharded
+    python benchmarks/bench_track.py --n 2000 --chunk 0 --learned   (the learned rebound's cost, same run)
 """
 
 from __future__ import annotations
@@ -29,6 +30,16 @@ import numpy as np
 jax = C.setup_jax(x64=C.wants_x64(sys.argv))
 
 import ppjax  # noqa: E402
+
+
+def _some_residual():
+    """A learned rebound's network with a nonzero output layer (the cost does not depend on its values)."""
+    rng = np.random.default_rng(0)
+    return ppjax.ReboundResidual(
+        out_weight=rng.normal(0, 0.05, (6, 16)),
+        out_bias=rng.normal(0, 0.05, 6),
+        linear_weight=rng.normal(0, 0.05, (6, 6)),
+    )
 
 
 def run_part(args) -> list[dict]:
@@ -53,6 +64,11 @@ def run_part(args) -> list[dict]:
                 params, d["t"], d["pos"], d["mask"], d["plane"], spin=d["spin"]
             ),
         }
+        if args.learned:
+            learned = ppjax.BallParams(rebound="learned", residual=_some_residual())
+            fns["ppjax.track, learned rebound"] = lambda: ppjax.track(
+                learned, d["t"], d["pos"], d["mask"], d["plane"], spin=d["spin"]
+            )
         if args.chunk:
             tmp = Path(tempfile.mkdtemp())
             source = tmp / "set.npz"
@@ -108,6 +124,9 @@ def main():
     ap.add_argument("--dtypes", default="float64,float32")
     ap.add_argument("--chunk", type=int, default=1024, help="also time the chunked path (0: skip)")
     ap.add_argument("--sharded", action="store_true", help="also time sharded_track on 2 host devices")
+    ap.add_argument(
+        "--learned", action="store_true", help="also time track with the learned rebound (rebound='learned')"
+    )
     ap.add_argument("--out")
     ap.add_argument("--part", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--sharded-child", action="store_true", help=argparse.SUPPRESS)

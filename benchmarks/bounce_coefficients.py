@@ -1,7 +1,7 @@
-"""Where the rebound's velocity coefficients come from, held out on the recorded sets: `bounces="joint"`
-(the trajectory fit's coefficients; the contact height and the rebound's model error measured on the bounces)
-against `bounces="auto"`, the default (the coefficients refitted bounce by bounce, from the filter's state
-before each).
+"""Where the rebound's velocity coefficients come from, held out on the recorded sets: `bounces="auto"`, the
+default (the trajectory fit's coefficients; the contact height, the rebound's model error and the coefficients
+it left alone measured on the bounces; then the learned rebound) against `bounces="refit"` (the coefficients
+refitted bounce by bounce, from the filter's state before each).
 
 Per set (as `ablation.py`: the frame file, plane and free coefficients of its speed-rebound fit), `--folds`
 seeded folds; each fold is calibrated on the others with `ppjax.calibration.fit` and `tune` and scored on
@@ -38,7 +38,7 @@ from benchmarks.ablation import _timed, _tune  # noqa: E402
 from benchmarks.real_data import LEADS, SETS, _folds, _score, fold_parser  # noqa: E402
 from ppjax import calibration  # noqa: E402
 
-VARIANTS = ("joint", "auto")
+VARIANTS = ("auto", "refit")
 
 
 def _errors(test, params, config, plane, chunk, length):
@@ -101,13 +101,13 @@ def run_set(key, args, say) -> dict | None:
             continue
         for v in VARIANTS:
             out["median"][v].append(float(np.median(e[v])))
-        out["ratio"].append(float(np.median(e["joint"]) / np.median(e["auto"])))
+        out["ratio"].append(float(np.median(e["auto"]) / np.median(e["refit"])))
         ids = np.unique(row)
         groups = [np.flatnonzero(row == t) for t in ids]
         boot = []
         for _ in range(args.boot):
             pick = np.concatenate([groups[j] for j in rng.integers(0, ids.size, ids.size)])
-            boot.append(np.median(e["joint"][pick]) / np.median(e["auto"][pick]))
+            boot.append(np.median(e["auto"][pick]) / np.median(e["refit"][pick]))
         out["ci"].append([float(x) for x in np.percentile(boot, [2.5, 97.5])])
     return out
 
@@ -131,7 +131,7 @@ def synthetic(args, say) -> dict:
 
 def format_set(res: dict) -> str:
     lines = [f"### {res['name']} ({res['n_trajectories']} trajectories, {res['folds']} folds, held-out)", ""]
-    lines += ["| lead | n | joint [cm] | auto [cm] | joint / auto (95%) |", "|---|---|---|---|---|"]
+    lines += ["| lead | n | auto [cm] | refit [cm] | auto / refit (95%) |", "|---|---|---|---|---|"]
     for b, lead in enumerate(res["leads"]):
         if res["ratio"][b] is None:
             continue

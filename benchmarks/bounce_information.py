@@ -12,6 +12,8 @@ of filter settings (one change at a time from "calibrated": the rebound velocity
 floor 0.01 m/s, the other noise levels at their defaults).
 
     python benchmarks/bounce_information.py --n 200 --json benchmarks/results/bounce_information.json
+    python benchmarks/bounce_information.py --n 200 --calibrated default accel=off bounces=refit --only calibrated \
+        --no-scan --plane default --json benchmarks/results/bounce_information_calibrated.json
 
 It also scans the EKF's log-likelihood (what `calibration fit` maximises) over accel_std and the rebound's
 levels on the same captures (`--no-scan` skips it). About 5 minutes on two CPU cores.
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -222,16 +225,17 @@ def run(d, settings, params, log=print):
                 f"{name} lead {lead}: {out['batch'][name][str(lead)] * 1000:.2f} mm ({time.perf_counter() - t0:.0f} s)"
             )
     lateral = hasattr(ppjax.FilterConfig(), "rebound_lateral_std")
-    for name, (kw, spin, ref) in settings.items():
+    for name, (kw, spin, ref, *model) in settings.items():
         t0 = time.perf_counter()
-        if lateral and "rebound_vel_std" in kw and "rebound_lateral_std" not in kw:
-            kw = {
-                **kw,
-                "rebound_lateral_std": kw["rebound_vel_std"],
-            }  # a tree whose rebound error has a lateral level
-        cfg = ppjax.FilterConfig(**kw)
+        if model:  # a calibrated model: its own coefficients and filter settings
+            run_params, cfg = model[0].params, model[0].config
+            kw = ppjax.config_to_dict(cfg)
+        else:
+            if lateral and "rebound_vel_std" in kw and "rebound_lateral_std" not in kw:
+                kw = {**kw, "rebound_lateral_std": kw["rebound_vel_std"]}
+            run_params, cfg = params, ppjax.FilterConfig(**kw)
         res = ppjax.track(
-            params, d["t"], d["pos"], d["mask"], d["planes"], config=cfg, spin=d["spin"] if spin else None
+            run_params, d["t"], d["pos"], d["mask"], d["planes"], config=cfg, spin=d["spin"] if spin else None
         )
         s = res.steps
         entry = {"config": {k: v for k, v in kw.items()}, "reference": ref}
@@ -331,10 +335,34 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", help="run only these settings (names as in SETTINGS)")
     ap.add_argument("--no-scan", action="store_true", help="skip the likelihood scan")
     ap.add_argument("--json", help="write the numbers here")
+    ap.add_argument(
+        "--calibrated",
+        nargs="*",
+        metavar="OPTIONS",
+        help="also score the model files `ppjax calibrate` writes (`calibration.calibrate`, from the true "
+        "coefficients) on another seeded set of the same kind: one per OPTIONS ('default', or options such as "
+        "'bounces=refit,accel=off')",
+    )
     args = ap.parse_args(argv)
     params = ppjax.BallParams().astype(jnp.float64)
     settings = {k: v for k, v in SETTINGS.items() if not args.only or k in args.only}
+    result_fit = {}
+    if args.calibrated is not None:
+        from ppjax import calibration
+
+        train = ppjax.simulate(args.n, seed=args.seed + 1000, rate_hz=RATE_HZ, noise_m=0.002)
+        for options in args.calibrated or ["default"]:
+            kw = dict(o.split("=", 1) for o in options.split(",")) if options != "default" else {}
+            # What `ppjax calibrate` writes: the fit, its tuning and the held-out check's choice of file.
+            res = calibration.calibrate(train, init=ppjax.BallParams(), say=print, **kw)
+            with tempfile.TemporaryDirectory() as tmp:
+                res.save(Path(tmp) / "model.json", force=False)
+                model = ppjax.load_model(Path(tmp) / "model.json").astype(jnp.float64)
+            settings[f"calibrated from the truth ({options})"] = ({}, None, "batch", model)
+            result_fit[options] = ppjax.model_to_dict(model)
     result = {"seed": args.seed, "leads_s": LEADS, "rate_hz": RATE_HZ, "noise_m": 0.002, "planes": {}}
+    if result_fit:
+        result["calibrated"] = result_fit
     for plane in ("bounce", "default") if args.plane == "both" else (args.plane,):
         print(f"--- plane: {plane}", flush=True)
         d = make_set(args.n, args.seed, plane)

@@ -5,12 +5,15 @@ Per set (as `ablation.py`: the frame file, plane and free coefficients of its sp
 seeded folds; each fold is calibrated on the others with `ppjax.calibration.fit` and `tune`, and scored on
 itself (`ppjax.track`, the fused point). Variants:
 
-- `refit`: `bounces="auto", learned="off"`: the rebound's coefficients refitted bounce by bounce;
-- `refit + learned`: the same, then the learned rebound (`learned="auto"`: kept where it predicts the
-  bounces better held out, the rebound noise from the kept rebound's held-out residual);
-- `joint`: `bounces="joint"`, the coefficients of the trajectory fit, its learned stage's physical arm (the
-  rebound noise from the physical rebound's held-out residual);
-- `joint + learned`: `bounces="joint", learned="auto"`.
+- `refit`: `bounces="refit", learned="off"`: every velocity coefficient refitted bounce by bounce;
+- `refit + learned`: the same, then the learned rebound (`learned="auto"`);
+- `physical`: `bounces="auto", learned="off"`: the trajectory fit's coefficients, the rest measured on the
+  bounces;
+- `auto, accel off`: the fit's defaults: the same, then the learned rebound started from what the bounces say
+  of every coefficient, kept where it predicts the bounces better held out and the hitting point better on
+  the fitting trajectories, the rebound noise from the kept rebound's held-out residual; `tune` without the
+  choice of `accel_std` (as the variants above);
+- `auto`: every default (`tune` choosing `accel_std` by the hitting error too).
 
 Per lead, pooled over the folds on the captures where every variant predicts: each variant's median fused
 error and its ratio to `refit`, with a 95% interval from a bootstrap over the held-out trajectories.
@@ -20,7 +23,6 @@ error and its ratio to `refit`, with a 95% interval from a bootstrap over the he
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 import time
@@ -42,35 +44,44 @@ from benchmarks.bounce_coefficients import _errors  # noqa: E402
 from benchmarks.real_data import LEADS, SETS, _folds, fold_parser  # noqa: E402
 from ppjax import calibration  # noqa: E402
 
-VARIANTS = ("refit", "refit + learned", "joint", "joint + learned")
+# Variant -> (the fit's options, the tuning's): each distinct fit runs once per fold.
+VARIANTS = {
+    "refit": (dict(bounces="refit", learned="off"), dict(accel=False)),
+    "refit + learned": (dict(bounces="refit"), dict(accel=False)),
+    "physical": (dict(learned="off"), dict(accel=False)),
+    "auto, accel off": ({}, dict(accel=False)),
+    "auto": ({}, {}),
+}
 REFERENCE = "refit"
 
 
-def _physical(res):
-    """The physical arm of a fit whose learned stage ran: its rebound without the network, the rebound noise
-    from the physical rebound's held-out residual."""
-    params = dataclasses.replace(res.params, rebound="speed", residual=None)
-    levels = {} if res.residual_fit is None else res.residual_fit.levels_physical
-    return params, dataclasses.replace(res.filter_config, **levels)
-
-
 def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
-    """Each variant's `(params, config)` tuned on `train`, and per variant its seconds and learned-stage
-    summary."""
+    """Each variant's `(params, config)` tuned on `train`, and per variant its seconds, rebound and
+    learned-stage summary."""
     kw = dict(init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0)
-    fits = {}
-    for name, opts in (("refit", dict(learned="off")), ("refit + learned", {}), ("joint + learned", dict(bounces="joint"))):
-        fits[name] = _timed(calibration.fit, train, **kw, **opts)
-    models, info = {}, {}
-    for name in VARIANTS:
-        res, seconds = fits["joint + learned" if name == "joint" else name]
-        params, config = _physical(res) if name == "joint" else (res.params, res.filter_config)
+    fits, models, info = {}, {}, {}
+    for name, (opts, tune_kw) in VARIANTS.items():
+        key = tuple(sorted(opts.items()))
+        if key not in fits:
+            fits[key] = _timed(calibration.fit, train, **kw, **opts)
+        res, seconds = fits[key]
         modes = None if res.spin_prior is None else res.spin_prior.modes
-        cfg, _, t = _tune(params, config, train, plane, modes)
-        summary = None if res.residual_fit is None or name == "joint" else res.residual_fit.to_json()
-        models[name] = (params, cfg)
-        info[name] = {"seconds": seconds + t, "rebound": params.rebound, "learned": summary}
-        say(f"    {name}: {seconds + t:.0f} s, rebound {params.rebound}")
+        cfg, choices, t = _tune(res.params, res.filter_config, train, plane, modes, **tune_kw)
+        models[name] = (res.params, cfg)
+        learned = None if res.residual_fit is None else res.residual_fit.to_json()
+        chosen = res.choices.get("learned_rebound")
+        info[name] = {
+            "seconds": seconds + t,
+            "rebound": res.params.rebound,
+            "accel_std": float(cfg.accel_std),
+            "learned": learned,
+            "learned_rebound_choice": None if chosen is None else chosen.to_json(),
+            "accel_choice": None if "accel_std" not in choices else choices["accel_std"].to_json(),
+            "coefficients": {c.name: c.after for c in res.coefficients.values()},
+        }
+        say(
+            f"    {name}: {seconds + t:.0f} s, rebound {res.params.rebound}, accel_std {float(cfg.accel_std):.3g}"
+        )
     return models, info
 
 
@@ -104,14 +115,18 @@ def run_set(key, args, say) -> dict | None:
         jax.clear_caches()
     rng = np.random.default_rng(args.seed)
     out = {"name": key, "n_trajectories": len(traj), "folds": args.folds, "leads": list(LEADS), "fits": infos}
-    out.update(n=[], median={v: [] for v in VARIANTS}, ratio={v: [] for v in VARIANTS}, ci={v: [] for v in VARIANTS})
+    out.update(
+        n=[], median={v: [] for v in VARIANTS}, ratio={v: [] for v in VARIANTS}, ci={v: [] for v in VARIANTS}
+    )
     for b in range(len(LEADS)):
         e = {v: np.concatenate(errs[v][b]) for v in VARIANTS}
         row = np.concatenate(rows[b])
         out["n"].append(int(row.size))
         ids = np.unique(row)
         groups = [np.flatnonzero(row == t) for t in ids]
-        picks = [np.concatenate([groups[j] for j in rng.integers(0, ids.size, ids.size)]) for _ in range(args.boot)]
+        picks = [
+            np.concatenate([groups[j] for j in rng.integers(0, ids.size, ids.size)]) for _ in range(args.boot)
+        ]
         for v in VARIANTS:
             if row.size == 0:
                 out["median"][v].append(None), out["ratio"][v].append(None), out["ci"][v].append(None)
@@ -144,7 +159,9 @@ def format_set(res: dict) -> str:
 
 def main(argv=None) -> int:
     parser = fold_parser(__doc__)
-    parser.add_argument("--boot", type=int, default=1000, help="bootstrap resamples of the held-out trajectories")
+    parser.add_argument(
+        "--boot", type=int, default=1000, help="bootstrap resamples of the held-out trajectories"
+    )
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "learned_rebound.json"))
     args = parser.parse_args(argv)
     say = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731

@@ -15,6 +15,8 @@ import importlib
 from typing import TYPE_CHECKING
 
 _MODULES = {
+    "._bounces": ("Bounces", "bounce_terms", "collect_bounces"),
+    "._learned": ("ResidualFit", "fit_learned"),
     "._coeffs": ("BALL_BOUNDS", "DEFAULT_FREE", "NOISE_BOUNDS"),
     "._data": ("prepare_fit_data",),
     "._evaluate": (
@@ -45,6 +47,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # the names, for type checkers and editors
     from .__main__ import build_parser, run_fit  # noqa: F401
+    from ._bounces import Bounces, bounce_terms, collect_bounces  # noqa: F401
     from ._coeffs import BALL_BOUNDS, DEFAULT_FREE, NOISE_BOUNDS  # noqa: F401
     from ._data import prepare_fit_data  # noqa: F401
     from ._evaluate import (  # noqa: F401
@@ -53,6 +56,7 @@ if TYPE_CHECKING:  # the names, for type checkers and editors
         reference_crossings,
     )
     from ._fit import CoefficientFit, FitResult, fit  # noqa: F401
+    from ._learned import ResidualFit, fit_learned  # noqa: F401
     from ._priors import PRIORS  # noqa: F401
     from ._tuner import Choice  # noqa: F401
     from ._validate import calibrate, summarise, tune  # noqa: F401

@@ -175,13 +175,14 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     _choice(
         f,
         "--bounces",
-        ("auto", "joint", "off"),
+        ("auto", "refit", "off"),
         "auto",
         "measure the set's bounces with the trajectory fit, where there are at least 10: the contact height "
-        "where the flights before and after them meet (contact_offset), then the rebound's velocity "
-        "coefficients and model error, each bounce on its own (the filter before it, a flight fit after it) "
-        "(auto); joint: the velocity coefficients the trajectory fit fitted kept (the physical values), the "
-        "rest and the model error measured; or off",
+        "where the flights before and after them meet (contact_offset), then, each bounce on its own (the "
+        "filter before it, a flight fit after it), the model error and the velocity coefficients the "
+        "trajectory fit left alone, the ones it fitted kept as the physical values (auto); refit: every "
+        "velocity coefficient refitted to the bounces (the best prediction from the filter's state before a "
+        "bounce, not the physical values); or off",
     )
     _choice(
         f,
@@ -192,6 +193,15 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "physical rebound's outgoing velocity) to the measured bounces, kept where it predicts them better "
         "held out (5-fold over the bounces), and set the filter's rebound noise from the kept rebound's "
         "held-out residual (auto); or keep the physical rebound and its fitted model error (off)",
+    )
+    _choice(
+        f,
+        "--accel",
+        ("auto", "off"),
+        "auto",
+        "choose the flight noise accel_std, of the likelihood's level times 1, 1/2, 1/4 or 1/10, by the "
+        "hitting error of the fitting trajectories, kept at the likelihood's unless a lower one predicts "
+        "better with bootstrap support (auto), or keep the likelihood's (off)",
     )
     _choice(
         f,
@@ -219,7 +229,7 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     )
     f.add_argument(
         "--noise",
-        default="meas_std,accel_std,rebound_vel_std",
+        default="meas_std,accel_std,rebound_vel_std,rebound_spin_std",
         help="filter noise levels fitted for the model file's filter section (EKF likelihood; 'none': keep "
         "the starting file's)",
     )
@@ -247,6 +257,7 @@ def run_fit(args, say, progress: bool = True):
         hit_cov=args.hit_cov,
         spin_mixture=args.spin_mixture,
         sidespin=args.sidespin,
+        accel=args.accel,
         say=say,
         prior_weight=_prior_weight(args.prior_weight),
         progress=progress,

@@ -17,9 +17,11 @@ a trajectory are correlated, as on real data), the larger one reported.
 slower to compile: benchmarks/results/hit_loss.md). `loss="nll"`: the EKF's innovation likelihood, Adam then
 damped Newton. All are MAP fits under the sourced priors (`_priors.PRIORS`).
 
-With `bounces="auto"` the contact height is measured first and the rebound refitted to the bounces after it
-(`_bounces`), its model error becoming the filter's rebound noise; the filter's other noise levels are then
-fitted (`_noise`). `_validate.calibrate` wraps
+With `bounces="auto"` the contact height is measured first and, after the trajectory fit, the rebound's model
+error and the coefficients the fit left alone on the bounces (`_bounces`); then the learned rebound (`_learned`),
+kept where it predicts the bounces better held out and the hitting point better on the fitting trajectories,
+with the filter's rebound noise from the kept rebound's held-out residual; the filter's other noise levels are
+then fitted (`_noise`). `_validate.calibrate` wraps
 `fit` with the held-out check and the settings chosen on the fitting trajectories.
 """
 
@@ -69,13 +71,17 @@ from ._losses import ROBUST, EKFLikelihood, HitLoss, TrajectoryFit
 from ._noise import NOISE_FITTED, fit_noise
 from ._priors import PRIORS, prior_arrays
 from ._spin_prior import SpinPrior, measure_spin_prior, spin_prior_note
+from ._tuner import Tuner
 
 if TYPE_CHECKING:
     from ._tuner import Choice
 
 LOSSES = ("fit", "nll", "hit")
-BOUNCES = ("auto", "joint", "off")
+BOUNCES = ("auto", "refit", "off")
 LEARNED = ("auto", "off")
+# The learned rebound's check on the hitting error: its gain was shown on the held-out bounces, so here it needs
+# only to score below the physical rebound in most bootstrap draws (`_tuner.Tuner.confidence`).
+LEARNED_CONFIDENCE = 0.5
 # Adam's learning rate of the nuisances relative to the coefficients' (see `_solve.adam`).
 NUISANCE_LR = 0.1
 
@@ -359,8 +365,12 @@ class FitOptions:
       factor, times the per-trajectory sandwich's inflation at the polish: `_prior_weight_of`).
     - `filter_config`: the tracker's starting settings (default the `"filter"` section of `init`'s file);
       `noise`: its levels fitted after the coefficients (`_noise`; `None` or `()`: none).
-    - `bounces`: `"auto"`: with the trajectory fit, the contact height and the rebound measured on the bounces
-      (`_bounces`); `"joint"`: the coefficients the loss fitted kept, only the rest measured; `"off"`: none.
+    - `bounces`: `"auto"`: with the trajectory fit, the contact height measured on the bounces and the rebound's
+      velocity coefficients the loss fitted kept (the physical values: it sees each bounce with the flight's
+      spin), the rest and the model error measured on them (`_bounces`), what the bounces say of every
+      coefficient passed to the learned rebound as its start; `"refit"`: every velocity coefficient refitted
+      to the bounces one by one (what follows from the filter's state before each, so `a3`, `a4` near 0);
+      `"off"`: none.
     - `learned`: `"auto"`: after the bounce stages, the learned rebound (`rebound="learned"`) fitted to the
       bounces and kept where it predicts them better held out, and the filter's rebound noise from the kept
       rebound's held-out residual (`_learned`); `"off"`: the physical rebound, its noise from the bounce fit.
@@ -396,7 +406,12 @@ class FitOptions:
 
     def checked(self) -> FitOptions:
         """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""
-        for name, allowed in (("loss", LOSSES), ("bounces", BOUNCES), ("learned", LEARNED), ("robust", ROBUST)):
+        for name, allowed in (
+            ("loss", LOSSES),
+            ("bounces", BOUNCES),
+            ("learned", LEARNED),
+            ("robust", ROBUST),
+        ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         w = self.prior_weight
@@ -521,6 +536,8 @@ def _fit(traj, o: FitOptions, say, progress) -> FitResult:
     if bounce_stages:
         _fit_rebound_to_bounces(result, p, o, opt, say)
     _fit_filter_noise(result, p, o, opt.used, say)
+    if result.residual_fit is not None and result.residual_fit.kept:
+        _choose_learned(result, p, o, opt.used, say)
     result.elapsed_s = p.elapsed()
     say(f"fit done in {result.elapsed_s:.1f} s")
     return result
@@ -999,9 +1016,10 @@ def _measure_spin_prior(result: FitResult, p: _Problem, used: np.ndarray, say) -
 
 
 def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, opt: _Optimum, say) -> None:
-    """The rebound's model error and velocity coefficients fitted to the bounces of the trajectories the fit
-    used (`_bounces`: what the tracker's state before a bounce predicts, so a3, a4 near 0), but with
-    `bounces="joint"` those the trajectory fit fitted (the physical values: it sees the flight's spin)."""
+    """The rebound's model error and the velocity coefficients the trajectory fit left alone, fitted to the
+    bounces of the trajectories the fit used (`_bounces`); with `bounces="refit"` (or where no fitted
+    trajectory bounced) every velocity coefficient (what the tracker's state before a bounce predicts, so
+    a3, a4 near 0). Then the learned rebound (`_learned`), started from the refit where the two differ."""
     used_set = p.fit_set.select(np.flatnonzero(opt.used))
     config = dataclasses.replace(p.filter_config, **result.measured_filter())
     bounces = collect_bounces(result.params, config, used_set, min_bounces=MIN_BOUNCES)
@@ -1014,20 +1032,32 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, opt: 
         p.notes.append(note)
         say(note)
         return
-    names = VELOCITY_NAMES[result.params.rebound]
-    if o.bounces == "joint" and opt.n_bounced > 0:
-        names = tuple(n for n in names if n not in p.free)
+    every = VELOCITY_NAMES[result.params.rebound]
+    joint = o.bounces == "auto" and opt.n_bounced > 0  # the trajectory fit saw the rebound
+    names = tuple(n for n in every if n not in p.free) if joint else every
     weight = 0.0 if o.prior_weight == 0 else 1.0  # a proper likelihood: the priors count once
     # From the starting file's rebound (a well-posed problem of its own), with the fitted flight.
-    start = dataclasses.replace(result.params, **{n: getattr(p.params0, n) for n in names})
+    flight = result.params
+    start = dataclasses.replace(flight, **{n: getattr(p.params0, n) for n in names})
     result.params, fit = fit_rebound(start, bounces, names, prior_weight=weight)
     result.rebound_fit = fit
     for line in fit.lines():
         say(line)
     if o.learned == "auto" and result.params.rebound in ("speed", "linear"):
+        # What the bounces measured one by one say of every velocity coefficient (the filter's spin before a
+        # bounce is poor, and they answer what follows from it): the learned rebound starts from it.
+        prior = None
+        if joint and names != every:
+            prior, _ = fit_rebound(
+                dataclasses.replace(flight, **{n: getattr(p.params0, n) for n in every}),
+                bounces,
+                every,
+                prior_weight=weight,
+            )
+            prior = dataclasses.replace(prior, rebound="speed")
         # The speed model with its impact terms at 0 is eq. 5: the network corrects either.
         physical = dataclasses.replace(result.params, rebound="speed")
-        learned, result.residual_fit = fit_learned(physical, bounces)
+        learned, result.residual_fit = fit_learned(physical, bounces, prior=prior)
         result.params = learned if result.residual_fit.kept else result.params
         for line in result.residual_fit.lines():
             say(line)
@@ -1046,6 +1076,33 @@ def _fit_rebound_to_bounces(result: FitResult, p: _Problem, o: FitOptions, opt: 
             PRIORS[n].mean if weight else math.nan,
             PRIORS[n].std if weight else math.nan,
         )
+
+
+def _choose_learned(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
+    """The learned rebound, kept where it predicts the held-out bounces better, kept in the file only where it
+    also predicts the hitting point better on the fitting trajectories (`_tuner`, in most bootstrap draws):
+    the bounces are scored from the filter's state just before each, a prediction from much earlier states
+    too, where a correction fitted to the former may not hold."""
+    fit = result.residual_fit
+    physical = {"rebound": "speed", "residual": None, **fit.levels_physical}
+    learned = {"rebound": "learned", "residual": result.params.residual, **fit.levels_learned}
+    tuner = Tuner(
+        "learned_rebound",
+        "the rebound: physical or learned",
+        (physical, learned),
+        ("physical", "learned"),
+        confidence=LEARNED_CONFIDENCE,
+    )
+    choice = tuner.choose(
+        result.params, result.filter_config, p.fit_set.select(np.flatnonzero(used)), o.plane
+    )
+    result.params, result.filter_config = choice.apply(result.params, result.filter_config)
+    result.choices[choice.name] = choice
+    if not choice.chosen:  # the physical rebound stays, and with it its noise levels
+        why = "the physical rebound predicts the hitting point as well on the fitting trajectories"
+        result.residual_fit = dataclasses.replace(fit, kept=False, levels=fit.levels_physical, reason=why)
+    for line in choice.lines():
+        say(line)
 
 
 def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:

@@ -31,12 +31,18 @@ import optax
 
 import ppjax
 from ppjax._compat import enable_x64
+from ppjax._model import physics as ph
 from ppjax._model.residual import travel_frame
 
 from ._bounces import FILTER_STD_MIN, Q_START, Bounces, bounce_terms, explained_covariance, filter_levels
 
 FOLDS = 5
-DECAYS = (3.0, 30.0, 300.0, 3000.0)  # weight decay per unit squared weight, in units of a bounce's log-likelihood
+DECAYS = (
+    3.0,
+    30.0,
+    300.0,
+    3000.0,
+)  # weight decay per unit squared weight, in units of a bounce's log-likelihood
 STEPS = 400
 LEARNING_RATE = 0.02
 SEED = 0
@@ -47,6 +53,8 @@ INPUTS = {
     "velocity": np.array([True, True, True, False, False, False]),
     "velocity and spin": np.ones(6, bool),
 }
+# The network's arrays the fit moves (its scales are set from the bounces).
+TRAINED = ("hidden_weight", "hidden_bias", "out_weight", "out_bias", "linear_weight")
 LEFT_OUT = 1e6  # the scale of an input the network does not read: its normalised value is ~0
 
 
@@ -70,10 +78,12 @@ class ResidualFit:
     levels_learned: dict
     n_bounces: int
     folds: int
+    reason: str = ""  # why it was not kept, where not for the bounces
 
     def lines(self) -> list[str]:
         rms = lambda r: " / ".join(f"{v:.3f}" for v in r)  # noqa: E731
-        verdict = "kept" if self.kept else "not kept (the physical rebound predicts as well held out)"
+        why = self.reason or "the physical rebound predicts the bounces as well held out"
+        verdict = "kept" if self.kept else f"not kept ({why})"
         levels = ", ".join(f"{k} {v:.3f}" for k, v in self.levels.items())
         return [
             f"learned rebound on {self.n_bounces} bounces, {self.folds}-fold held out: NLL per bounce "
@@ -97,7 +107,7 @@ def _with_weights(params: ppjax.BallParams, theta: dict, in_scale) -> ppjax.Ball
 
 
 def _objective(theta, params, start, weights, decay, in_scale, learn, arrays, explained):
-    """Weighted NLL of the bounces plus the weight decay around the unfitted network (`start`). The network
+    """Weighted NLL of the bounces plus the weight decay around the starting network (`start`). The network
     moves the predicted velocity only: the residual's explained covariance stays the physical rebound's
     (`explained`), so that no fit can lower the likelihood by steepening the network to widen it."""
     trained = theta if learn else {**start, "log_q": theta["log_q"]}
@@ -111,11 +121,12 @@ def _objective(theta, params, start, weights, decay, in_scale, learn, arrays, ex
 
 @functools.partial(jax.jit, static_argnames=("learn", "steps"))
 def _train(params, start, weights, decay, in_scale, arrays, explained, *, learn: bool, steps: int):
-    """Adam on `_objective` from the unfitted network and `Q_START`, vmapped over rows of `weights`, `decay`
-    and `in_scale`: one compilation for every fold and candidate."""
+    """Adam on `_objective` from each row's starting network (`start`, its arrays stacked by row) and
+    `Q_START`, vmapped over rows of `start`, `weights`, `decay` and `in_scale`: one compilation for every fold
+    and candidate."""
     opt = optax.adam(LEARNING_RATE)
 
-    def one(w, d, scale):
+    def one(start, w, d, scale):
         theta0 = {**start, "log_q": jnp.full(3, math.log(Q_START), w.dtype)}
 
         def body(carry, _):
@@ -127,20 +138,33 @@ def _train(params, start, weights, decay, in_scale, arrays, explained, *, learn:
         (theta, _), _ = jax.lax.scan(body, (theta0, opt.init(theta0)), None, length=steps)
         return theta
 
-    return jax.vmap(one)(weights, decay, in_scale)
+    return jax.vmap(one)(start, weights, decay, in_scale)
 
 
 @jax.jit
-def _score(params, thetas, in_scale, arrays):
-    """Per fitted row of `thetas`: the bounces' NLL (R, M), travel-frame residuals (R, M, 3) and the diagonals
-    of their explained covariance (R, M, 3), each with the row's own Jacobian: the likelihood the filter, which
-    linearises the rebound it runs, gives the bounce."""
+def _score(params, thetas, in_scale, arrays, explained):
+    """Per fitted row of `thetas`: the bounces' NLL (R, M) under the explained covariance the fit used
+    (`explained`: every candidate judged by its prediction alone), the travel-frame residuals (R, M, 3) and the
+    diagonals of the residual's covariance under the row's own Jacobian (R, M, 3): what the filter, which
+    linearises the rebound it runs, carries through the bounce before its rebound noise."""
 
     def one(theta, scale):
-        nll, _, r, s0 = bounce_terms(_with_weights(params, theta, scale), theta["log_q"], arrays)
-        return nll, r, s0
+        params_k = _with_weights(params, theta, scale)
+        nll, _, r, _ = bounce_terms(params_k, theta["log_q"], arrays, explained)
+        own = jnp.diagonal(
+            jnp.einsum(
+                "nij,njk,nlk->nil", _frames(arrays), explained_covariance(params_k, arrays), _frames(arrays)
+            ),
+            axis1=1,
+            axis2=2,
+        )
+        return nll, r, own
 
     return jax.vmap(one)(thetas, in_scale)
+
+
+def _frames(arrays):
+    return jax.vmap(travel_frame)(arrays[0][:, :3])
 
 
 def _in_scale(bounces: Bounces, inputs: str) -> np.ndarray:
@@ -148,7 +172,9 @@ def _in_scale(bounces: Bounces, inputs: str) -> np.ndarray:
     (`INPUTS`) is divided by `LEFT_OUT`, which takes it out of the network's reach."""
     vw = np.asarray(bounces.impact)
     frames = np.asarray(jax.vmap(travel_frame)(jnp.asarray(vw[:, :3])))
-    u = np.concatenate([np.einsum("nij,nj->ni", frames, vw[:, :3]), np.einsum("nij,nj->ni", frames, vw[:, 3:])], 1)
+    u = np.concatenate(
+        [np.einsum("nij,nj->ni", frames, vw[:, :3]), np.einsum("nij,nj->ni", frames, vw[:, 3:])], 1
+    )
     return np.where(INPUTS[inputs], np.maximum(u.std(axis=0), IN_SCALE_MIN), LEFT_OUT)
 
 
@@ -158,10 +184,41 @@ def _levels(r: np.ndarray, s0: np.ndarray) -> dict:
     return filter_levels(np.sqrt(q2))
 
 
+def _linear_start(base, physical, prior, bounces, in_scale) -> dict:
+    """The starting network that carries `prior`'s rebound on top of `physical`'s: its linear part and output
+    bias fitted by least squares to their difference in outgoing velocity on the bounces (exact where the
+    difference is linear in the normalised inputs, as a change of eq. 5's coefficients is for shots along one
+    axis of the table)."""
+    arrays = bounces.arrays()
+    vw = arrays[0]
+    frames = _frames(arrays)
+    diff = jax.vmap(lambda x: ph.rebound(prior, x[:3], x[3:])[0] - ph.rebound(physical, x[:3], x[3:])[0])(vw)
+    target = np.asarray(jnp.einsum("nij,nj->ni", frames, diff)) / np.asarray(base.residual.out_scale[:3])
+    u = np.concatenate(
+        [np.einsum("nij,nj->ni", frames, vw[:, :3]), np.einsum("nij,nj->ni", frames, vw[:, 3:])], 1
+    )
+    read = in_scale < LEFT_OUT  # the inputs the network reads
+    x = np.column_stack([u[:, read] / in_scale[read], np.ones(len(u))])
+    coef = np.linalg.lstsq(x, target, rcond=None)[0]  # (inputs + 1, 3)
+    start = {k: np.asarray(getattr(base.residual, k)) for k in TRAINED}
+    linear, bias = start["linear_weight"].copy(), start["out_bias"].copy()
+    linear[:3, read], bias[:3] = coef[:-1].T, coef[-1]
+    return {**start, "linear_weight": linear, "out_bias": bias}
+
+
 def fit_learned(
-    params: ppjax.BallParams, bounces: Bounces, *, folds: int = FOLDS, decays=DECAYS, steps: int = STEPS
+    params: ppjax.BallParams,
+    bounces: Bounces,
+    *,
+    prior: ppjax.BallParams | None = None,
+    folds: int = FOLDS,
+    decays=DECAYS,
+    steps: int = STEPS,
 ) -> tuple[ppjax.BallParams, ResidualFit]:
     """The learned rebound fitted to `bounces` on top of `params`' physical rebound (see the module docstring).
+    `prior`: another rebound the bounces measured (the coefficients refitted to them one by one), whose
+    difference from `params`' the network starts from and decays to (`_linear_start`); default none (an
+    unfitted network, the physical rebound).
 
     **Returns:** the params to keep (`rebound="learned"` with the fitted network, or `params` unchanged where
     the network does not predict better held out) and the `ResidualFit`."""
@@ -169,7 +226,7 @@ def fit_learned(
         physical = params.astype(jnp.float64)
         residual = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), ppjax.ReboundResidual())
         base = dataclasses.replace(physical, rebound="learned", residual=residual)
-        start = {k: getattr(residual, k) for k in ("hidden_weight", "hidden_bias", "out_weight", "out_bias")}
+        unfitted = {k: np.asarray(getattr(residual, k)) for k in TRAINED}
         arrays = bounces.arrays()
         explained = explained_covariance(physical, arrays)
         m = len(bounces)
@@ -178,16 +235,27 @@ def fit_learned(
         held = ~train.astype(bool)  # row k scores fold k's bounces
         candidates = [(inputs, float(dc)) for inputs in INPUTS for dc in decays]
         scales = {inputs: _in_scale(bounces, inputs) for inputs in INPUTS}
+        starts = {
+            i: unfitted
+            if prior is None
+            else _linear_start(base, physical, prior.astype(jnp.float64), bounces, scales[i])
+            for i in INPUTS
+        }
+        stack = lambda rows: {k: jnp.asarray(np.stack([r[k] for r in rows])) for k in TRAINED}  # noqa: E731
         # Rows: every candidate on every fold, then the physical rebound (its model error alone) on every fold.
         w = jnp.asarray(np.tile(train, (len(candidates), 1)))
         d = jnp.asarray(np.repeat([dc for _, dc in candidates], folds))
         sc = jnp.asarray(np.repeat([scales[i] for i, _ in candidates], folds, axis=0))
-        learned = _train(base, start, w, d, sc, arrays, explained, learn=True, steps=steps)
+        st = stack([starts[i] for i, _ in candidates for _ in range(folds)])
+        learned = _train(base, st, w, d, sc, arrays, explained, learn=True, steps=steps)
         sc0 = jnp.asarray(np.repeat(scales["velocity"][None], folds, axis=0))
-        plain = _train(base, start, jnp.asarray(train), jnp.zeros(folds), sc0, arrays, explained, learn=False, steps=steps)
-        plain = {**{k: jnp.broadcast_to(v, (folds, *v.shape)) for k, v in start.items()}, "log_q": plain["log_q"]}
-        nll_l, r_l, s_l = (np.asarray(a) for a in _score(base, learned, sc, arrays))
-        nll_p, r_p, s_p = (np.asarray(a) for a in _score(base, plain, sc0, arrays))
+        st0 = stack([unfitted] * folds)
+        plain = _train(
+            base, st0, jnp.asarray(train), jnp.zeros(folds), sc0, arrays, explained, learn=False, steps=steps
+        )
+        plain = {**st0, "log_q": plain["log_q"]}
+        nll_l, r_l, s_l = (np.asarray(a) for a in _score(base, learned, sc, arrays, explained))
+        nll_p, r_p, s_p = (np.asarray(a) for a in _score(base, plain, sc0, arrays, explained))
 
         def out_of_fold(a, row0=0):  # (rows, M, ...) -> (M, ...): each bounce scored by the fit without it
             return np.sum(a[row0 : row0 + folds] * held.reshape(folds, m, *([1] * (a.ndim - 2))), axis=0)
@@ -203,7 +271,15 @@ def fit_learned(
         s_best, s_plain = out_of_fold(s_l, i_best * folds), out_of_fold(s_p)
         scale = jnp.asarray(scales[best[0]][None])
         final = _train(
-            base, start, jnp.ones((1, m)), jnp.asarray([best[1]]), scale, arrays, explained, learn=True, steps=steps
+            base,
+            stack([starts[best[0]]]),
+            jnp.ones((1, m)),
+            jnp.asarray([best[1]]),
+            scale,
+            arrays,
+            explained,
+            learn=True,
+            steps=steps,
         )
         fitted = _with_weights(base, {k: v[0] for k, v in final.items() if k != "log_q"}, scale[0])
         # The filter adds its rebound noise to the covariance its own Jacobian carries through the bounce.

@@ -3,7 +3,10 @@
 After the coefficients are fitted, the tracker's own filter (`ppjax.ekf` with the settings it will run with,
 gate included) is run over the fitted trajectories, and its innovation log-likelihood plus the noise levels'
 priors (`_priors.PRIORS`) is maximised by a coordinate search on a logarithmic grid: a few rounds, each level
-in turn over factors of `GRID_SPAN` around its current value, the span shrinking each round. Forward runs
+in turn over factors of `GRID_SPAN` around its current value, the span shrinking each round; a level whose best
+value lies at its grid's edge is searched again around it (up to `MAX_SHIFTS` times), so that the search
+reaches a likelihood's optimum however far it lies from the start (the exact model's acceleration noise is
+two decades below a recorded set's). Forward runs
 only (one compile; the levels are array leaves): no reverse mode through the filter, which is slow to compile
 (benchmarks/results/hit_loss.md), and a search is indifferent to the likelihood's kinks where the gate admits
 or rejects a capture.
@@ -21,18 +24,28 @@ import numpy as np
 import ppjax
 
 from ._priors import PRIORS
-from ._tuner import Choice
+from ._tuner import Choice, Tuner
 
 # The levels `calibration fit` estimates by default (the others keep the starting file's values).
-NOISE_FITTED = ("meas_std", "accel_std", "rebound_vel_std")
+NOISE_FITTED = ("meas_std", "accel_std", "rebound_vel_std", "rebound_spin_std")
 GRID_SPAN = 4.0  # first round: factors 1/4 .. 4 around the start
 GRID_POINTS = 9
 ROUNDS = 3
+MAX_SHIFTS = 4  # searches again around a level whose best value is at its grid's edge, per round
 
 
 @eqx.filter_jit
 def _neg_loglik(params, config, t, pos, mask):
     return -jnp.sum(ppjax.ekf(params, t, pos, mask, config=config).loglik)
+
+
+def _levels_of(name: str, value: float, names) -> dict:
+    """The fields a trial value of `name` sets: with no lateral level of its own searched, the rebound's error
+    along the table is the same across the travel as along it."""
+    out = {name: jnp.asarray(value, jnp.float64)}
+    if name == "rebound_vel_std" and "rebound_lateral_std" not in names:
+        out["rebound_lateral_std"] = out[name]
+    return out
 
 
 def fit_noise(
@@ -70,13 +83,19 @@ def fit_noise(
     for r in range(ROUNDS):
         span = GRID_SPAN ** (1.0 / 2**r)
         for n in names:
-            current = float(getattr(config, n))
-            for f in np.exp(np.linspace(-math.log(span), math.log(span), GRID_POINTS)):
-                trial = dataclasses.replace(config, **{n: jnp.asarray(current * f, jnp.float64)})
-                value = objective(trial)
-                if value < best:
-                    best, config = value, trial
+            for _ in range(1 + MAX_SHIFTS):
+                current, edge = float(getattr(config, n)), False
+                factors = np.exp(np.linspace(-math.log(span), math.log(span), GRID_POINTS))
+                for k, f in enumerate(factors):
+                    trial = dataclasses.replace(config, **_levels_of(n, current * f, names))
+                    value = objective(trial)
+                    if value < best:
+                        best, config, edge = value, trial, k in (0, GRID_POINTS - 1)
+                if not edge:
+                    break
         fitted = {n: getattr(config, n) for n in names}
+        if "rebound_vel_std" in names and "rebound_lateral_std" not in names:
+            fitted["rebound_lateral_std"] = config.rebound_lateral_std
         say(f"filter noise, round {r + 1}/{ROUNDS}: {levels(fitted)}  -log posterior {best / n_obs:.6g}")
     return Choice(
         "noise",
@@ -88,4 +107,27 @@ def fit_noise(
         1,
         len(traj),
         "-log posterior per capture coordinate",
+    )
+
+
+# The candidate scalings of `accel_std` chosen by the hitting error (the first: the likelihood's level).
+ACCEL_SCALES = (1.0, 0.5, 0.25, 0.1)
+ACCEL = ("auto", "off")  # `calibrate(accel=...)`: choose the scaling by the hitting error, or keep the level
+
+
+def choose_accel_std(params, config, traj, plane=None) -> Choice:
+    """`accel_std` chosen by the hitting error on the fitting trajectories, of the likelihood's level times
+    `ACCEL_SCALES`, guarded (`_tuner.Tuner`).
+
+    The likelihood sets the flight's noise by how well each capture is predicted from the last, a few
+    milliseconds ahead; the hitting point is predicted tenths of a second ahead, across the bounce, where a
+    filter that discounts the flight it has seen loses what an exact model could keep (on shots simulated with
+    the tracker's own model, most of the gap to a batch fit of every capture:
+    benchmarks/results/bounce_information.md)."""
+    start = float(config.accel_std)
+    values = [start * s for s in ACCEL_SCALES]
+    candidates = tuple({"accel_std": jnp.asarray(v)} for v in values)
+    labels = tuple(f"{v:.3g}" for v in values)
+    return Tuner("accel_std", "flight noise accel_std", candidates, labels).choose(
+        params, config, traj, plane
     )

@@ -69,11 +69,11 @@ def support(runs, i: int, seed: int = 0) -> float:
     return float(np.mean([drawn(i, r) < drawn(0, r) for r in rows]))
 
 
-def guarded_choice(scores, support_of) -> tuple[int, int, tuple[float, ...]]:
+def guarded_choice(scores, support_of, confidence: float = CONFIDENCE) -> tuple[int, int, tuple[float, ...]]:
     """`(best, chosen, supports)` of candidates scored `scores`, the first being the start that the others
     must beat: `best` scores lowest (ties: the earlier); `chosen` is, of the candidates scoring below the start
     whose bootstrap support `support_of(i)` (the fraction of draws in which `i` beats the start) is at least
-    `CONFIDENCE`, the lowest-scoring one (0, the start, where none is); `supports` holds each candidate's
+    `confidence`, the lowest-scoring one (0, the start, where none is); `supports` holds each candidate's
     support where it was computed, in order of score until one passes (NaN elsewhere).
 
     Testing only `best` against the bar would keep the start where the lowest score is a large but noisy
@@ -85,7 +85,7 @@ def guarded_choice(scores, support_of) -> tuple[int, int, tuple[float, ...]]:
         if not scores[i] < scores[0]:
             break
         supports[i] = support_of(i)
-        if supports[i] >= CONFIDENCE:
+        if supports[i] >= confidence:
             return best, i, tuple(supports)
     return best, 0, tuple(supports)
 
@@ -103,6 +103,15 @@ def with_fields(params, config, fields: dict):
 MEASURE = "per lead, median H_k error over the start's"
 
 
+def _json_value(value):
+    """A candidate's field for the report: an array, a name, or a learned rebound's arrays."""
+    from ppjax._model.residual import ReboundResidual, residual_to_dict
+
+    if isinstance(value, ReboundResidual):
+        return residual_to_dict(value)
+    return value if value is None or isinstance(value, str) else np.asarray(value)
+
+
 @dataclasses.dataclass(frozen=True)
 class Tuner:
     """A setting to choose by the hitting error of the fitting trajectories, guarded (the module docstring):
@@ -113,6 +122,9 @@ class Tuner:
     title: str
     candidates: tuple
     labels: tuple
+    # The bar of the guard. A setting whose gain was shown on held-out data before (the learned rebound, on
+    # the held-out bounces) needs only to score lower here than the start in most draws.
+    confidence: float = CONFIDENCE
 
     def choose(self, params, config, traj, plane=None) -> Choice:
         """Track `traj` with each candidate (`plane` as for `ppjax evaluate`) and choose (the module
@@ -124,7 +136,7 @@ class Tuner:
         runs = [(runs[0][0], run[1], runs[0][1]) for run in runs]  # (lead, H_k error, the start's)
         table = tuple(ratios(*run) for run in runs)
         scores = tuple(score(r) for r in table)
-        best, chosen, supports = guarded_choice(scores, lambda i: support(runs, i))
+        best, chosen, supports = guarded_choice(scores, lambda i: support(runs, i), self.confidence)
         head = (self.name, self.title, self.candidates, self.labels, scores, best, chosen, len(runs[0][0]))
         return Choice(*head, MEASURE, lead_times=lead_centres(), ratios=table, supports=supports)
 
@@ -200,7 +212,7 @@ class Choice:
         return out
 
     def to_json(self) -> dict:
-        arrays = lambda fields: {k: np.asarray(v) for k, v in fields.items()}  # noqa: E731
+        arrays = lambda fields: {k: _json_value(v) for k, v in fields.items()}  # noqa: E731
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "candidates"}
         out.update(
             candidates=[arrays(c) for c in self.candidates], support=self.support, **arrays(self.fields)

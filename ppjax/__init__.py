@@ -128,7 +128,6 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._model.params import BallParams as BallParams
     from ._model.params import load_params as load_params
     from ._model.params import save_params as save_params
-    from ._model.residual import ReboundResidual as ReboundResidual
     from ._model.physics import acceleration as acceleration
     from ._model.physics import euler_step as euler_step
     from ._model.physics import flight_step as flight_step
@@ -136,6 +135,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from ._model.physics import propagate as propagate
     from ._model.physics import rebound as rebound
     from ._model.physics import step_with_bounce as step_with_bounce
+    from ._model.residual import ReboundResidual as ReboundResidual
     from ._run.batch import track as track
     from ._run.batch import track_prepared as track_prepared
     from ._run.boundary import Batch as Batch

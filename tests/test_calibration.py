@@ -237,10 +237,11 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     assert abs(float(fitted.k_d) / TRUTH["k_d"] - 1) < TOL["k_d"]
     rep = json.loads((tmp_path / "rep.json").read_text())
     # The free coefficients, and the default rebound's velocity terms (the speed model: eq. 5's and its impact
-    # terms), refitted to the measured bounces (by default).
+    # terms) the trajectory fit left alone, fitted to the measured bounces.
     velocity = {"a1", "a2", "a3", "a4", "e_z", "e_zv", "a_angle", "a_side"}
     assert set(rep["coefficients"]) == set(calibration.DEFAULT_FREE) | velocity | {"contact_offset"}
-    assert rep["rebound_fit"]["n_bounces"] >= 30 and set(rep["rebound_fit"]["values"]) == velocity
+    measured = velocity - set(calibration.DEFAULT_FREE)
+    assert rep["rebound_fit"]["n_bounces"] >= 30 and set(rep["rebound_fit"]["values"]) == measured
     # The sidespin kick: the simulation has none, and the bounces show none (within 2 sigma of 0).
     kick, kick_sigma = rep["rebound_fit"]["values"]["a_side"], rep["rebound_fit"]["sigma"]["a_side"]
     assert abs(kick) < 2 * kick_sigma and "kick" not in rep["choices"], (kick, kick_sigma)
@@ -663,7 +664,7 @@ def test_cli_options_are_the_fit_options():
     opts = FitOptions(**{kw: getattr(args, dest) for kw, dest in _PASSED.items()}).checked()
     assert opts.loss == "hit" and opts.leads == (0.1, 0.25)
     assert (
-        opts.steps == 300 and opts.polish == 20 and opts.noise == ("meas_std", "accel_std", "rebound_vel_std")
+        opts.steps == 300 and opts.polish == 20 and opts.noise == ("meas_std", "accel_std", "rebound_vel_std", "rebound_spin_std")
     )
     with pytest.raises(ValueError, match="loss must be one of"):
         FitOptions(loss="hitting").checked()
@@ -775,17 +776,20 @@ def test_spin_mixture_option_is_checked_before_any_work():
 
 
 @pytest.mark.slow  # 160 trajectories through the trajectory fit and the bounce stages
-def test_joint_bounces_recover_eq5_with_the_bounce_stages():
-    # Eq. 5 truth with measured spin, the default options but `bounces="joint"`: the contact height and the
-    # model error measured on the bounces, the flight and the rebound's velocity coefficients from the
-    # trajectory fit, which sees each bounce with the fitted spin. (The default refits them to the bounces,
-    # reading the filter's spin before each: what predicts better held out on the recorded sets.)
+def test_default_options_recover_eq5_with_the_bounce_stages():
+    # Eq. 5 truth with measured spin, the default options: the contact height and the model error measured on
+    # the bounces, the flight and the rebound's velocity coefficients from the trajectory fit, which sees each
+    # bounce with the fitted spin; what the bounces say from the filter's spin before each goes to the learned
+    # rebound, never into the physical coefficients.
     truth = dict(k_d=0.14, k_m=1.1e-3, e_z=0.92, a1=0.65, a2=0.55, a3=0.0095, a4=-0.007)
     data = simulate(200, params=ppjax.BallParams(rebound="linear", **truth), seed=21, noise_m=0.001)
-    res = calibration.fit(data, init=ppjax.BallParams(rebound="linear"), holdout=0.2, seed=0, bounces="joint")
+    res = calibration.fit(data, init=ppjax.BallParams(rebound="linear"), holdout=0.2, seed=0)
     assert res.rebound_fit is not None and res.contact_fit is not None  # the bounce stages ran
     assert not set(res.rebound_fit.values) & set(truth)  # only the model error measured there
-    assert res.rebound_fit.q < 0.05
+    assert res.rebound_fit.q < 0.05 and res.residual_fit is not None
     for name, value in truth.items():
         fitted = float(getattr(res.params, name))
         assert fitted == pytest.approx(value, rel=0.03), (name, fitted, value)
+    # The refit, asked for, reads the filter's spin before each bounce: the spin couplings come out diluted.
+    refit = calibration.fit(data, init=ppjax.BallParams(rebound="linear"), holdout=0.2, seed=0, bounces="refit")
+    assert abs(float(refit.params.a4) / truth["a4"] - 1) > 0.1

@@ -290,7 +290,10 @@ def test_bounce_adds_the_rebound_error_along_the_travel_across_it_and_normal_to_
     across = np.array([-h[1], h[0]])
     for lateral in (0.4, 0.1):
         cfg = ppjax.FilterConfig(
-            spin_mode="fixed", accel_std=0.0, rebound_vel_std=0.4, rebound_lateral_std=lateral,
+            spin_mode="fixed",
+            accel_std=0.0,
+            rebound_vel_std=0.4,
+            rebound_lateral_std=lateral,
             rebound_normal_std=0.07,
         )
         _, cov, bounced = jax.jit(

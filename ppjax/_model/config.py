@@ -47,9 +47,9 @@ class FilterConfig(eqx.Module):
       rebound, added at each bounce: of the velocity along the ball's horizontal travel [m/s], across it
       (horizontal) [m/s], normal to the table [m/s], and of each spin component [rad/s]. Real bounces scatter
       far more along the table than off it, and most along the travel (the values per set: docs/calibration.md,
-      *The shipped models*); `calibration fit` measures the three velocity levels on the held-out bounces. A
-      model file without `rebound_lateral_std` takes `rebound_vel_std` for it (the same error in every
-      direction along the table).
+      *The shipped models*); `calibration fit` measures the three velocity levels on the held-out bounces.
+      `rebound_lateral_std` not given (None, the default; or a model file without it) is `rebound_vel_std`:
+      the same error in every direction along the table.
     - `gate`: chi-square gate on the innovation's squared Mahalanobis distance (3 dof); 16.27 keeps 99.9% of good
       captures. `inf` turns gating off.
     - `reset_gap`: a gap between captures longer than this [s] restarts the track (and the fusion); so does a
@@ -120,7 +120,7 @@ class FilterConfig(eqx.Module):
     spin_prior_mean: Float[Array, "3"] | Float[Array, "K 3"] = number_field((0.0, 0.0, 0.0), ANY)
     spin_prior_weight: Float[Array, " K"] = number_field((1.0,), POSITIVE)
     rebound_vel_std: Float[Array, ""] = number_field(0.05, NONNEGATIVE)
-    rebound_lateral_std: Float[Array, ""] = number_field(0.05, NONNEGATIVE)
+    rebound_lateral_std: Float[Array, ""] = number_field(None, NONNEGATIVE)
     rebound_normal_std: Float[Array, ""] = number_field(0.05, NONNEGATIVE)
     rebound_spin_std: Float[Array, ""] = number_field(30.0, NONNEGATIVE)
     gate: Float[Array, ""] = number_field(16.27, _OR_INF)
@@ -139,6 +139,10 @@ class FilterConfig(eqx.Module):
     horizon: float = eqx.field(static=True, default=1.2)
     hit_cov_steps: int = eqx.field(static=True, default=2)
     max_rejects: int = eqx.field(static=True, default=5)
+
+    def __post_init__(self):
+        if self.rebound_lateral_std is None:  # not given: the same error across the travel as along it
+            self.rebound_lateral_std = self.rebound_vel_std
 
     def __check_init__(self):
         if self.spin_mode not in SPIN_MODES:
