@@ -40,8 +40,7 @@ jax.config.update("jax_enable_x64", True)  # the command line's precision; this 
 import ppjax  # noqa: E402
 from benchmarks import _common  # noqa: E402
 from benchmarks.ablation import _timed, _tune  # noqa: E402
-from benchmarks.bounce_coefficients import _errors  # noqa: E402
-from benchmarks.real_data import LEADS, SETS, _folds, fold_parser  # noqa: E402
+from benchmarks.real_data import LEADS, SETS, _folds, _score, fold_parser  # noqa: E402
 from ppjax import calibration  # noqa: E402
 
 # Variant -> (the fit's options, the tuning's): each distinct fit runs once per fold.
@@ -53,6 +52,16 @@ VARIANTS = {
     "auto": ({}, {}),
 }
 REFERENCE = "refit"
+
+
+def _errors(test, params, config, plane, chunk, length):
+    """Per capture of the held-out fold: the fused position error [m] and its lead bin."""
+    a = _score(test, params, plane, chunk, length, False, config)
+    hit, valid = a["methods"]["fused"]
+    use = a["use"] & a["used"][:, None] & valid
+    bins = ppjax.lead_bins(np.where(np.isfinite(a["lead"]), a["lead"], -1.0), LEADS) & use[..., None]
+    err = np.linalg.norm(hit[..., :3] - a["truth"][:, None, :3], axis=-1)
+    return err, bins
 
 
 def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:

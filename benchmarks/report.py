@@ -555,8 +555,44 @@ def ablation_summary() -> str:
     )
 
 
+def rebound_comparison() -> str:
+    """docs/calibration.md: the rebound models held out on the recorded bounces and on the synthetic set whose
+    truth is the friction model (tools/rebound_models.py): residual along the travel / across / vertical
+    [m/s] and the fused error [cm] at 0.1 / 0.2 / 0.3 s."""
+    data = _load("rebound_models")
+    groups = [(SET_LABELS[k], v) for k, v in data["results"].items()] + [("synthetic, friction truth", data["synthetic"])]
+    rows = []
+    for label, g in groups:
+        for model in ("linear", "speed", "friction", "learned"):
+            r, h = g["residuals"][f"{model}/filter"], g["hitting"][f"{model}/bounce-fit"]["by_lead"]
+            residual = "/".join(f"{r[k]:.2f}" for k in ("rms_travel", "rms_lateral", "rms_vertical"))
+            errors = "/".join(_cm(h[lead]["median"]) for lead in ("0.10", "0.20", "0.30"))
+            rows.append([label if model == "linear" else "", model, residual, errors])
+    return _md(["set", "rebound", "held-out residual [m/s]", "fused error 0.1 / 0.2 / 0.3 s [cm]"], rows)
+
+
+LEARNED_VARIANTS = {"refit": "refit (the former default)", "physical": "physical", "auto": "default"}
+
+
+def learned_rebound() -> str:
+    """docs/calibration.md: the bounce options held out on both recorded sets (benchmarks/learned_rebound.py):
+    the median fused error per lead [cm] of each variant, and its ratio to the refit."""
+    rows = []
+    for s in _load("learned_rebound")["sets"]:
+        for v, label in LEARNED_VARIANTS.items():
+            cells = []
+            for b in range(len(s["leads"])):
+                m = s["median"][v][b]
+                cells.append(_cm(m) if v == "refit" else f"{_cm(m)} ({s['ratio'][v][b]:.2f})")
+            rows.append([SET_LABELS[s["name"]] if v == "refit" else "", label, *cells])
+    leads = _load("learned_rebound")["sets"][0]["leads"]
+    return _md(["set", "bounces", *[f"{lead:g} s" for lead in leads]], rows)
+
+
 BLOCKS = {
     "ablation": ablation_summary,
+    "rebound_comparison": rebound_comparison,
+    "learned_rebound": learned_rebound,
     "lead": lead_summary,
     "speed": speed_summary,
     "held_out_spindoe": lambda: held_out("spindoe"),

@@ -47,15 +47,15 @@ STEPS = 400
 LEARNING_RATE = 0.02
 SEED = 0
 IN_SCALE_MIN = (0.1, 0.1, 0.1, 5.0, 5.0, 5.0)  # [m/s], [rad/s]: the least input scale (a set of one speed)
-# The inputs the network may read: the incoming velocity alone, or with the filter's spin estimate (which,
-# uncertain before a bounce, can make a network that reads it steep where the filter knows least).
+# The inputs the hidden layer may read (`ReboundResidual.hidden_inputs`): the incoming velocity alone, or with
+# the filter's spin estimate (which, uncertain before a bounce, can make a network that reads it steep where the
+# filter knows least). The linear part reads both.
 INPUTS = {
-    "velocity": np.array([True, True, True, False, False, False]),
-    "velocity and spin": np.ones(6, bool),
+    "velocity": np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]),
+    "velocity and spin": np.ones(6),
 }
 # The network's arrays the fit moves (its scales are set from the bounces).
 TRAINED = ("hidden_weight", "hidden_bias", "out_weight", "out_bias", "linear_weight")
-LEFT_OUT = 1e6  # the scale of an input the network does not read: its normalised value is ~0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,18 +100,18 @@ class ResidualFit:
         return dataclasses.asdict(self)
 
 
-def _with_weights(params: ppjax.BallParams, theta: dict, in_scale) -> ppjax.BallParams:
+def _with_weights(params: ppjax.BallParams, theta: dict, hidden_inputs) -> ppjax.BallParams:
     arrays = {k: v for k, v in theta.items() if k != "log_q"}
-    residual = dataclasses.replace(params.residual, **arrays, in_scale=in_scale)
+    residual = dataclasses.replace(params.residual, **arrays, hidden_inputs=hidden_inputs)
     return dataclasses.replace(params, residual=residual)
 
 
-def _objective(theta, params, start, weights, decay, in_scale, learn, arrays, explained):
+def _objective(theta, params, start, weights, decay, hidden_inputs, learn, arrays, explained):
     """Weighted NLL of the bounces plus the weight decay around the starting network (`start`). The network
     moves the predicted velocity only: the residual's explained covariance stays the physical rebound's
     (`explained`), so that no fit can lower the likelihood by steepening the network to widen it."""
     trained = theta if learn else {**start, "log_q": theta["log_q"]}
-    nll, *_ = bounce_terms(_with_weights(params, trained, in_scale), trained["log_q"], arrays, explained)
+    nll, *_ = bounce_terms(_with_weights(params, trained, hidden_inputs), trained["log_q"], arrays, explained)
     loss = jnp.sum(weights * nll) / jnp.sum(weights)
     if not learn:  # the physical rebound: its model error alone
         return loss
@@ -120,9 +120,9 @@ def _objective(theta, params, start, weights, decay, in_scale, learn, arrays, ex
 
 
 @functools.partial(jax.jit, static_argnames=("learn", "steps"))
-def _train(params, start, weights, decay, in_scale, arrays, explained, *, learn: bool, steps: int):
+def _train(params, start, weights, decay, hidden_inputs, arrays, explained, *, learn: bool, steps: int):
     """Adam on `_objective` from each row's starting network (`start`, its arrays stacked by row) and
-    `Q_START`, vmapped over rows of `start`, `weights`, `decay` and `in_scale`: one compilation for every fold
+    `Q_START`, vmapped over rows of `start`, `weights`, `decay` and `hidden_inputs`: one compilation for every fold
     and candidate."""
     opt = optax.adam(LEARNING_RATE)
 
@@ -138,11 +138,11 @@ def _train(params, start, weights, decay, in_scale, arrays, explained, *, learn:
         (theta, _), _ = jax.lax.scan(body, (theta0, opt.init(theta0)), None, length=steps)
         return theta
 
-    return jax.vmap(one)(start, weights, decay, in_scale)
+    return jax.vmap(one)(start, weights, decay, hidden_inputs)
 
 
 @jax.jit
-def _score(params, thetas, in_scale, arrays, explained):
+def _score(params, thetas, hidden_inputs, arrays, explained):
     """Per fitted row of `thetas`: the bounces' NLL (R, M) under the explained covariance the fit used
     (`explained`: every candidate judged by its prediction alone), the travel-frame residuals (R, M, 3) and the
     diagonals of the residual's covariance under the row's own Jacobian (R, M, 3): what the filter, which
@@ -160,22 +160,21 @@ def _score(params, thetas, in_scale, arrays, explained):
         )
         return nll, r, own
 
-    return jax.vmap(one)(thetas, in_scale)
+    return jax.vmap(one)(thetas, hidden_inputs)
 
 
 def _frames(arrays):
     return jax.vmap(travel_frame)(arrays[0][:, :3])
 
 
-def _in_scale(bounces: Bounces, inputs: str) -> np.ndarray:
-    """The inputs' spread on these bounces, in the travel frame (at least `IN_SCALE_MIN`); an input left out
-    (`INPUTS`) is divided by `LEFT_OUT`, which takes it out of the network's reach."""
+def _in_scale(bounces: Bounces) -> np.ndarray:
+    """The inputs' spread on these bounces, in the travel frame (at least `IN_SCALE_MIN`)."""
     vw = np.asarray(bounces.impact)
     frames = np.asarray(jax.vmap(travel_frame)(jnp.asarray(vw[:, :3])))
     u = np.concatenate(
         [np.einsum("nij,nj->ni", frames, vw[:, :3]), np.einsum("nij,nj->ni", frames, vw[:, 3:])], 1
     )
-    return np.where(INPUTS[inputs], np.maximum(u.std(axis=0), IN_SCALE_MIN), LEFT_OUT)
+    return np.maximum(u.std(axis=0), IN_SCALE_MIN)
 
 
 def _levels(r: np.ndarray, s0: np.ndarray) -> dict:
@@ -184,7 +183,7 @@ def _levels(r: np.ndarray, s0: np.ndarray) -> dict:
     return filter_levels(np.sqrt(q2))
 
 
-def _linear_start(base, physical, prior, bounces, in_scale) -> dict:
+def _linear_start(base, physical, prior, bounces) -> dict:
     """The starting network that carries `prior`'s rebound on top of `physical`'s: its linear part and output
     bias fitted by least squares to their difference in outgoing velocity on the bounces (exact where the
     difference is linear in the normalised inputs, as a change of eq. 5's coefficients is for shots along one
@@ -197,12 +196,11 @@ def _linear_start(base, physical, prior, bounces, in_scale) -> dict:
     u = np.concatenate(
         [np.einsum("nij,nj->ni", frames, vw[:, :3]), np.einsum("nij,nj->ni", frames, vw[:, 3:])], 1
     )
-    read = in_scale < LEFT_OUT  # the inputs the network reads
-    x = np.column_stack([u[:, read] / in_scale[read], np.ones(len(u))])
-    coef = np.linalg.lstsq(x, target, rcond=None)[0]  # (inputs + 1, 3)
+    x = np.column_stack([u / np.asarray(base.residual.in_scale), np.ones(len(u))])
+    coef = np.linalg.lstsq(x, target, rcond=None)[0]  # (7, 3)
     start = {k: np.asarray(getattr(base.residual, k)) for k in TRAINED}
     linear, bias = start["linear_weight"].copy(), start["out_bias"].copy()
-    linear[:3, read], bias[:3] = coef[:-1].T, coef[-1]
+    linear[:3], bias[:3] = coef[:-1].T, coef[-1]
     return {**start, "linear_weight": linear, "out_bias": bias}
 
 
@@ -214,6 +212,7 @@ def fit_learned(
     folds: int = FOLDS,
     decays=DECAYS,
     steps: int = STEPS,
+    force: bool = False,
 ) -> tuple[ppjax.BallParams, ResidualFit]:
     """The learned rebound fitted to `bounces` on top of `params`' physical rebound (see the module docstring).
     `prior`: another rebound the bounces measured (the coefficients refitted to them one by one), whose
@@ -221,12 +220,17 @@ def fit_learned(
     unfitted network, the physical rebound).
 
     **Returns:** the params to keep (`rebound="learned"` with the fitted network, or `params` unchanged where
-    the network does not predict better held out) and the `ResidualFit`."""
+    the network does not predict better held out; with `force`, the fitted network always) and the
+    `ResidualFit`."""
     with enable_x64(True):
         physical = params.astype(jnp.float64)
-        residual = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), ppjax.ReboundResidual())
+        residual = ppjax.ReboundResidual(in_scale=_in_scale(bounces))
+        residual = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), residual)
         base = dataclasses.replace(physical, rebound="learned", residual=residual)
         unfitted = {k: np.asarray(getattr(residual, k)) for k in TRAINED}
+        start = (
+            unfitted if prior is None else _linear_start(base, physical, prior.astype(jnp.float64), bounces)
+        )
         arrays = bounces.arrays()
         explained = explained_covariance(physical, arrays)
         m = len(bounces)
@@ -234,28 +238,29 @@ def fit_learned(
         train = np.stack([fold_of != k for k in range(folds)]).astype(np.float64)  # (K, M)
         held = ~train.astype(bool)  # row k scores fold k's bounces
         candidates = [(inputs, float(dc)) for inputs in INPUTS for dc in decays]
-        scales = {inputs: _in_scale(bounces, inputs) for inputs in INPUTS}
-        starts = {
-            i: unfitted
-            if prior is None
-            else _linear_start(base, physical, prior.astype(jnp.float64), bounces, scales[i])
-            for i in INPUTS
-        }
         stack = lambda rows: {k: jnp.asarray(np.stack([r[k] for r in rows])) for k in TRAINED}  # noqa: E731
+        rows = lambda a, n: jnp.asarray(np.repeat(np.asarray(a)[None], n, axis=0))  # noqa: E731
         # Rows: every candidate on every fold, then the physical rebound (its model error alone) on every fold.
+        n = len(candidates) * folds
         w = jnp.asarray(np.tile(train, (len(candidates), 1)))
         d = jnp.asarray(np.repeat([dc for _, dc in candidates], folds))
-        sc = jnp.asarray(np.repeat([scales[i] for i, _ in candidates], folds, axis=0))
-        st = stack([starts[i] for i, _ in candidates for _ in range(folds)])
-        learned = _train(base, st, w, d, sc, arrays, explained, learn=True, steps=steps)
-        sc0 = jnp.asarray(np.repeat(scales["velocity"][None], folds, axis=0))
-        st0 = stack([unfitted] * folds)
+        mask = jnp.asarray(np.repeat([INPUTS[i] for i, _ in candidates], folds, axis=0))
+        learned = _train(base, stack([start] * n), w, d, mask, arrays, explained, learn=True, steps=steps)
+        mask0, st0 = rows(INPUTS["velocity"], folds), stack([unfitted] * folds)
         plain = _train(
-            base, st0, jnp.asarray(train), jnp.zeros(folds), sc0, arrays, explained, learn=False, steps=steps
+            base,
+            st0,
+            jnp.asarray(train),
+            jnp.zeros(folds),
+            mask0,
+            arrays,
+            explained,
+            learn=False,
+            steps=steps,
         )
         plain = {**st0, "log_q": plain["log_q"]}
-        nll_l, r_l, s_l = (np.asarray(a) for a in _score(base, learned, sc, arrays, explained))
-        nll_p, r_p, s_p = (np.asarray(a) for a in _score(base, plain, sc0, arrays, explained))
+        nll_l, r_l, s_l = (np.asarray(a) for a in _score(base, learned, mask, arrays, explained))
+        nll_p, r_p, s_p = (np.asarray(a) for a in _score(base, plain, mask0, arrays, explained))
 
         def out_of_fold(a, row0=0):  # (rows, M, ...) -> (M, ...): each bounce scored by the fit without it
             return np.sum(a[row0 : row0 + folds] * held.reshape(folds, m, *([1] * (a.ndim - 2))), axis=0)
@@ -269,22 +274,22 @@ def fit_learned(
         kept = bool(np.mean(diff) < -se)
         r_best, r_plain = out_of_fold(r_l, i_best * folds), out_of_fold(r_p)
         s_best, s_plain = out_of_fold(s_l, i_best * folds), out_of_fold(s_p)
-        scale = jnp.asarray(scales[best[0]][None])
+        chosen = rows(INPUTS[best[0]], 1)
         final = _train(
             base,
-            stack([starts[best[0]]]),
+            stack([start]),
             jnp.ones((1, m)),
             jnp.asarray([best[1]]),
-            scale,
+            chosen,
             arrays,
             explained,
             learn=True,
             steps=steps,
         )
-        fitted = _with_weights(base, {k: v[0] for k, v in final.items() if k != "log_q"}, scale[0])
+        fitted = _with_weights(base, {k: v[0] for k, v in final.items() if k != "log_q"}, chosen[0])
         # The filter adds its rebound noise to the covariance its own Jacobian carries through the bounce.
         levels_learned, levels_physical = _levels(r_best, s_best), _levels(r_plain, s_plain)
-        out = fitted.astype(params.k_d.dtype) if kept else params
+        out = fitted.astype(params.k_d.dtype) if kept or force else params
     rms = lambda r: tuple(float(v) for v in np.sqrt(np.mean(r**2, axis=0)))  # noqa: E731
     fit = ResidualFit(
         kept,

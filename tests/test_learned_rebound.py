@@ -34,6 +34,7 @@ def _fitted_residual(seed=0, scale=0.2) -> ReboundResidual:
         out_weight=rng.normal(0, scale, (6, HIDDEN)),
         out_bias=rng.normal(0, scale, 6),
         linear_weight=rng.normal(0, scale, (6, 6)),
+        hidden_inputs=np.array([1.0, 1.0, 1.0, 0.0, 1.0, 1.0]),
     )
 
 
@@ -44,7 +45,7 @@ def _numpy_correction(res: ReboundResidual, vel, spin):
     h = np.array([vel[0], vel[1], 0.0]) / norm
     frame = np.stack([h, np.cross([0.0, 0.0, 1.0], h), [0.0, 0.0, 1.0]])
     u = np.concatenate([frame @ vel, frame @ spin]) / r["in_scale"]
-    hidden = np.tanh(r["hidden_weight"] @ u + r["hidden_bias"])
+    hidden = np.tanh(r["hidden_weight"] @ (r["hidden_inputs"] * u) + r["hidden_bias"])
     out = (r["out_weight"] @ hidden + r["linear_weight"] @ u + r["out_bias"]) * r["out_scale"]
     return frame.T @ out[:3], frame.T @ out[3:]
 
@@ -220,11 +221,30 @@ def test_learned_stage_learns_what_the_physics_misses_and_keeps_the_physics_wher
 
 
 def test_accel_choice_lowers_the_flight_noise_where_the_model_is_exact():
-    """On shots simulated with the tracker's own model the likelihood's flight noise of a recorded set (0.5)
-    discounts the flight it has seen; the hitting error chooses a lower one, with bootstrap support."""
+    """On shots simulated with the tracker's own model the flight noise of a recorded set (0.5) discounts the
+    flight the filter has seen: a lower one predicts the hitting point better (on this small set the bootstrap
+    guard may still keep the start)."""
     from ppjax.calibration import _noise
 
     data = ppjax.simulate(24, seed=13)
     choice = _noise.choose_accel_std(ppjax.BallParams(), ppjax.FilterConfig(), data)
-    assert choice.name == "accel_std" and choice.chosen > 0, choice.lines()
-    assert float(choice.fields["accel_std"]) < 0.5 and choice.supports[choice.chosen] >= 0.9
+    assert choice.name == "accel_std" and choice.best > 0, choice.lines()
+    assert choice.scores[choice.best] < -0.1 and float(choice.candidates[choice.best]["accel_std"]) < 0.5
+    assert choice.chosen in (0, choice.best) and math.isfinite(choice.supports[choice.best])
+
+
+def test_learned_stage_starts_from_what_the_bounces_say_of_every_coefficient():
+    """The start of the learned rebound carries the refit's rebound on top of the physical one: for shots along
+    one axis of the table a change of eq. 5's coefficients is linear in the travel frame, so the start
+    reproduces it."""
+    physical = ppjax.BallParams().astype(jnp.float64)
+    refit = dataclasses.replace(physical, a2=jnp.asarray(0.7), a4=jnp.asarray(-0.001), e_z=jnp.asarray(0.93))
+    b = _bounces_from(physical, 40, seed=2)
+    along_y = b.impact * np.array([0.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    along_y[:, 1] = np.abs(along_y[:, 1]) + 2.0
+    b = dataclasses.replace(b, impact=along_y)
+    learned, _ = _learned.fit_learned(physical, b, prior=refit, steps=0, force=True)
+    f = jax.vmap(lambda p, x: ph.rebound(p, x[:3], x[3:])[0], in_axes=(None, 0))
+    x = jnp.asarray(b.impact)
+    # (to the travel frame's smoothing of the direction at low speed, 1e-5 relative here)
+    np.testing.assert_allclose(np.asarray(f(learned, x)), np.asarray(f(refit, x)), atol=1e-4)

@@ -22,11 +22,10 @@ else `../shared/data` beside the checkout) and each rebound model of
    the same as linear and e_zv, a_angle, a_side) and `q_t`, `q_n` are fitted by the Gaussian negative
    log-likelihood of the residuals on the training folds (`calibration._bounces.fit_rebound` without the priors: damped Newton on the
    coefficients' unconstrained variables), and the held-out bounces are scored: rms residual per axis and mean NLL per bounce.
-   The learned rebound: on the same training bounces, `calibration._learned.fit_learned` on top of the fold's
-   fitted speed model (its own 5-fold cross-validation inside them choosing the inputs and the weight decay).
-   It returns the network only where it predicts better there (`kept`); elsewhere the network is refitted here
-   at the candidate that cross-validation chose (`fit_learned`'s own final fit, which the script checks against
-   the returned network where it is kept), so that the row is always the network's. Its model error is then
+   The learned rebound: on the same training bounces, `calibration.fit_learned(force=True)` on top of the
+   fold's fitted speed model (its own 5-fold cross-validation inside them choosing the inputs and the weight
+   decay), the network also where the calibration would not keep it (`kept`), so that the row is always the
+   network's. Its model error is then
    fitted by maximum likelihood on the training bounces like the physical models' (the network fixed), but its
    held-out NLL is scored with the levels `fit_learned` measured from its cross-validation's held-out residuals
    (on the bounces it was fitted to, the network's residual, and the model error fitted with it, are smaller
@@ -76,7 +75,7 @@ sys.path.insert(0, str(ROOT))
 
 import ppjax  # noqa: E402
 from ppjax import calibration  # noqa: E402
-from ppjax.calibration import _bounces, _learned  # noqa: E402
+from ppjax.calibration import _bounces  # noqa: E402
 from ppjax.calibration._evaluate import planes_for, reference_crossings  # noqa: E402
 
 DATA = Path(os.environ.get("PPJAX_DATA", ROOT.parent / "shared" / "data"))
@@ -167,44 +166,12 @@ def _cv_log_q(levels):
 
 def fit_learned_forced(speed, b):
     """The learned rebound on top of the fitted speed model `speed`, on the bounces `b`: `(params, log_q,
-    fit, check)`, the network always (`fit_learned` returns it only where it wins held out, `fit.kept`: where it does
-    not, it is refitted here at the candidate its cross-validation chose, as `fit_learned`'s final fit does),
-    and its model error by maximum likelihood on `b` like the physical models' (the network fixed); `check`,
-    where it is kept, the largest difference of a weight between the refit and the network returned."""
-    kept_params, fit = _learned.fit_learned(speed, b)
-    forced = _learned_at(speed, b, fit.inputs, fit.decay)
-    # Where the network is kept, the refit here must be the one returned: a check that it is `fit_learned`'s.
-    check = None
-    if fit.kept:
-        pairs = zip(jax.tree.leaves(kept_params.residual), jax.tree.leaves(forced.residual))
-        check = max(float(np.max(np.abs(np.asarray(a) - np.asarray(c)))) for a, c in pairs)
-    params = kept_params if fit.kept else forced
+    fit, check)`, the network always (`fit_learned(force=True)`: also where it is not kept, `fit.kept`), and
+    its model error by maximum likelihood on `b` like the physical models' (the network fixed); `check` is
+    None (kept for the JSON's layout)."""
+    params, fit = calibration.fit_learned(speed, b, force=True)
     _, qfit = _bounces.fit_rebound(params, b, (), prior_weight=0.0)
-    return params, _log_q(qfit), fit, check
-
-
-def _learned_at(speed, b, inputs, decay):
-    """The network fitted to every bounce of `b` at one candidate (inputs, decay): `fit_learned`'s final
-    fit, which it returns only where the network is kept."""
-    physical = speed.astype(jnp.float64)
-    residual = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), ppjax.ReboundResidual())
-    base = dataclasses.replace(physical, rebound=LEARNED, residual=residual)
-    start = {k: jnp.asarray(getattr(residual, k))[None] for k in _learned.TRAINED}  # one row: the unfitted
-    arrays = b.arrays()
-    explained = _bounces.explained_covariance(physical, arrays)
-    scale = jnp.asarray(_learned._in_scale(b, inputs)[None])
-    final = _learned._train(
-        base,
-        start,
-        jnp.ones((1, len(b))),
-        jnp.asarray([decay]),
-        scale,
-        arrays,
-        explained,
-        learn=True,
-        steps=_learned.STEPS,
-    )
-    return _learned._with_weights(base, {k: v[0] for k, v in final.items() if k != "log_q"}, scale[0])
+    return params, _log_q(qfit), fit, None
 
 
 def _residual_summary(nll, r, axes):

@@ -29,13 +29,23 @@ IN_SCALE = (5.0, 1.0, 4.0, 100.0, 100.0, 100.0)
 OUT_SCALE = (0.5, 0.5, 0.5, 50.0, 50.0, 50.0)
 # [m/s]: below this horizontal speed the direction of travel fades out rather than divide by nearly zero.
 TRAVEL_FLOOR = 1e-2
-_ARRAYS = ("hidden_weight", "hidden_bias", "out_weight", "out_bias", "linear_weight", "in_scale", "out_scale")
+_ARRAYS = (
+    "hidden_weight",
+    "hidden_bias",
+    "out_weight",
+    "out_bias",
+    "linear_weight",
+    "hidden_inputs",
+    "in_scale",
+    "out_scale",
+)
 _SHAPES = {
     "hidden_weight": (HIDDEN, 6),
     "hidden_bias": (HIDDEN,),
     "out_weight": (6, HIDDEN),
     "out_bias": (6,),
     "linear_weight": (6, 6),
+    "hidden_inputs": (6,),
     "in_scale": (6,),
     "out_scale": (6,),
 }
@@ -49,10 +59,11 @@ def _initial_hidden(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 class ReboundResidual(eqx.Module):
-    """The learned correction of `rebound="learned"`: `out_scale * (W2 tanh(W1 x + b1) + L x + b2)` with `x = u
-    / in_scale`, `u` the incoming velocity [m/s] and spin [rad/s] in the travel frame (`travel_frame`), added
+    """The learned correction of `rebound="learned"`: `out_scale * (W2 tanh(W1 (m * x) + b1) + L x + b2)` with
+    `x = u / in_scale`, `u` the incoming velocity [m/s] and spin [rad/s] in the travel frame (`travel_frame`), added
     to the speed model's outgoing velocity and spin in that frame. The linear part `L` carries what a change of
-    eq. 5's coefficients would (a retention, a spin coupling), the hidden layer what no coefficient does.
+    eq. 5's coefficients would (a retention, a spin coupling), the hidden layer what no coefficient does, from
+    the inputs `m` (0 or 1 each) lets it read.
 
     **Arguments** (each an array leaf; defaults: a fixed random hidden layer and a zero output layer, i.e. no
     correction):
@@ -60,6 +71,7 @@ class ReboundResidual(eqx.Module):
     - `hidden_weight` (16, 6), `hidden_bias` (16,): the hidden layer [-].
     - `out_weight` (6, 16), `out_bias` (6,), `linear_weight` (6, 6): the output layer and the linear part
       [-]; all zero: the physical rebound.
+    - `hidden_inputs` (6,): which inputs the hidden layer reads (1) or not (0) [-]; default all.
     - `in_scale` (6,): what the inputs are divided by: velocity along, across the travel and up [m/s], spin
       about the travel axis, the topspin axis (`z x travel`) and up [rad/s].
     - `out_scale` (6,): what the outputs are multiplied by: the velocity correction [m/s] and the spin
@@ -71,6 +83,7 @@ class ReboundResidual(eqx.Module):
     out_weight: Float[Array, "6 16"]
     out_bias: Float[Array, "6"]
     linear_weight: Float[Array, "6 6"]
+    hidden_inputs: Float[Array, "6"]
     in_scale: Float[Array, "6"]
     out_scale: Float[Array, "6"]
 
@@ -81,6 +94,7 @@ class ReboundResidual(eqx.Module):
         out_weight=None,
         out_bias=None,
         linear_weight=None,
+        hidden_inputs=None,
         in_scale=None,
         out_scale=None,
     ):
@@ -90,6 +104,7 @@ class ReboundResidual(eqx.Module):
         self.out_weight = as_leaf(np.zeros((6, HIDDEN)) if out_weight is None else out_weight)
         self.out_bias = as_leaf(np.zeros(6) if out_bias is None else out_bias)
         self.linear_weight = as_leaf(np.zeros((6, 6)) if linear_weight is None else linear_weight)
+        self.hidden_inputs = as_leaf(np.ones(6) if hidden_inputs is None else hidden_inputs)
         self.in_scale = as_leaf(np.asarray(IN_SCALE) if in_scale is None else in_scale)
         self.out_scale = as_leaf(np.asarray(OUT_SCALE) if out_scale is None else out_scale)
 
@@ -107,7 +122,8 @@ class ReboundResidual(eqx.Module):
         frame = travel_frame(vel)
         dtype = vel.dtype
         u = jnp.concatenate([frame @ vel, frame @ spin]) / self.in_scale.astype(dtype)
-        hidden = jnp.tanh(self.hidden_weight.astype(dtype) @ u + self.hidden_bias.astype(dtype))
+        read = self.hidden_inputs.astype(dtype) * u
+        hidden = jnp.tanh(self.hidden_weight.astype(dtype) @ read + self.hidden_bias.astype(dtype))
         out = self.out_weight.astype(dtype) @ hidden + self.linear_weight.astype(dtype) @ u
         out = (out + self.out_bias.astype(dtype)) * self.out_scale.astype(dtype)
         return frame.T @ out[:3], frame.T @ out[3:]
