@@ -12,8 +12,8 @@ of filter settings (one change at a time from "calibrated": the rebound velocity
 floor 0.01 m/s, the other noise levels at their defaults).
 
     python benchmarks/bounce_information.py --n 200 --json benchmarks/results/bounce_information.json
-    python benchmarks/bounce_information.py --n 200 --calibrated default accel=off bounces=refit --only calibrated \
-        --no-scan --plane default --json benchmarks/results/bounce_information_calibrated.json
+    python benchmarks/bounce_information.py --n 200 --calibrated default bounces=refit learned=off --only \
+        calibrated --no-scan --plane default --json benchmarks/results/bounce_information_calibrated.json
 
 It also scans the EKF's log-likelihood (what `calibration fit` maximises) over accel_std and the rebound's
 levels on the same captures (`--no-scan` skips it). About 5 minutes on two CPU cores.
@@ -341,7 +341,7 @@ def main(argv=None):
         metavar="OPTIONS",
         help="also score the model files `ppjax calibrate` writes (`calibration.calibrate`, from the true "
         "coefficients) on another seeded set of the same kind: one per OPTIONS ('default', or options such as "
-        "'bounces=refit,accel=off')",
+        "'bounces=refit,learned=off')",
     )
     args = ap.parse_args(argv)
     params = ppjax.BallParams().astype(jnp.float64)

@@ -9,11 +9,9 @@ itself (`ppjax.track`, the fused point). Variants:
 - `refit + learned`: the same, then the learned rebound (`learned="auto"`);
 - `physical`: `bounces="auto", learned="off"`: the trajectory fit's coefficients, the rest measured on the
   bounces;
-- `auto, accel off`: the fit's defaults: the same, then the learned rebound started from what the bounces say
-  of every coefficient, kept where it predicts the bounces better held out and the hitting point better on
-  the fitting trajectories, the rebound noise from the kept rebound's held-out residual; `tune` without the
-  choice of `accel_std` (as the variants above);
-- `auto`: every default (`tune` choosing `accel_std` by the hitting error too).
+- `auto`: the defaults: the same, then the learned rebound started from what the bounces say of every
+  coefficient, kept where it predicts the bounces better held out and the hitting point better on the
+  fitting trajectories, the rebound noise from the kept rebound's held-out residual.
 
 Per lead, pooled over the folds on the captures where every variant predicts: each variant's median fused
 error and its ratio to `refit`, with a 95% interval from a bootstrap over the held-out trajectories.
@@ -40,42 +38,42 @@ jax.config.update("jax_enable_x64", True)  # the command line's precision; this 
 import ppjax  # noqa: E402
 from benchmarks import _common  # noqa: E402
 from benchmarks.ablation import _timed, _tune  # noqa: E402
-from benchmarks.real_data import LEADS, SETS, _folds, _score, fold_parser  # noqa: E402
+from benchmarks.real_data import LEADS, SETS, _folds, fold_parser  # noqa: E402
 from ppjax import calibration  # noqa: E402
 
-# Variant -> (the fit's options, the tuning's): each distinct fit runs once per fold.
+# Variant -> the fit's options.
 VARIANTS = {
-    "refit": (dict(bounces="refit", learned="off"), dict(accel=False)),
-    "refit + learned": (dict(bounces="refit"), dict(accel=False)),
-    "physical": (dict(learned="off"), dict(accel=False)),
-    "auto, accel off": ({}, dict(accel=False)),
-    "auto": ({}, {}),
+    "refit": dict(bounces="refit", learned="off"),
+    "refit + learned": dict(bounces="refit"),
+    "physical": dict(learned="off"),
+    "auto": {},
 }
 REFERENCE = "refit"
 
 
 def _errors(test, params, config, plane, chunk, length):
-    """Per capture of the held-out fold: the fused position error [m] and its lead bin."""
-    a = _score(test, params, plane, chunk, length, False, config)
+    """Per capture of the held-out fold: the fused position error [m], its lead bins and the fused hit NEES
+    (the plane's two axes and time)."""
+    res = ppjax.evaluate_set(
+        test, params, plane=plane, config=config, chunk=chunk, min_length=length, baselines=()
+    )
+    a = res["arrays"]
     hit, valid = a["methods"]["fused"]
     use = a["use"] & a["used"][:, None] & valid
     bins = ppjax.lead_bins(np.where(np.isfinite(a["lead"]), a["lead"], -1.0), LEADS) & use[..., None]
     err = np.linalg.norm(hit[..., :3] - a["truth"][:, None, :3], axis=-1)
-    return err, bins
+    return err, bins, np.asarray(a["nees"]["fused"])
 
 
 def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
     """Each variant's `(params, config)` tuned on `train`, and per variant its seconds, rebound and
     learned-stage summary."""
     kw = dict(init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0)
-    fits, models, info = {}, {}, {}
-    for name, (opts, tune_kw) in VARIANTS.items():
-        key = tuple(sorted(opts.items()))
-        if key not in fits:
-            fits[key] = _timed(calibration.fit, train, **kw, **opts)
-        res, seconds = fits[key]
+    models, info = {}, {}
+    for name, opts in VARIANTS.items():
+        res, seconds = _timed(calibration.fit, train, **kw, **opts)
         modes = None if res.spin_prior is None else res.spin_prior.modes
-        cfg, choices, t = _tune(res.params, res.filter_config, train, plane, modes, **tune_kw)
+        cfg, _, t = _tune(res.params, res.filter_config, train, plane, modes)
         models[name] = (res.params, cfg)
         learned = None if res.residual_fit is None else res.residual_fit.to_json()
         chosen = res.choices.get("learned_rebound")
@@ -85,7 +83,6 @@ def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
             "accel_std": float(cfg.accel_std),
             "learned": learned,
             "learned_rebound_choice": None if chosen is None else chosen.to_json(),
-            "accel_choice": None if "accel_std" not in choices else choices["accel_std"].to_json(),
             "coefficients": {c.name: c.after for c in res.coefficients.values()},
         }
         say(
@@ -106,6 +103,7 @@ def run_set(key, args, say) -> dict | None:
     chunk, length = max(f.size for f in folds), int(traj.t.shape[1])
     plane = None if plane is None else np.asarray(plane, np.float64)
     errs = {v: [[] for _ in LEADS] for v in VARIANTS}
+    nees = {v: [[] for _ in LEADS] for v in VARIANTS}
     rows = [[] for _ in LEADS]
     infos = []
     for i, test_idx in enumerate(folds):
@@ -121,12 +119,18 @@ def run_set(key, args, say) -> dict | None:
             rows[b].append(test_idx[r])
             for v in VARIANTS:
                 errs[v][b].append(per[v][0][every[..., b]])
+                nees[v][b].append(per[v][2][every[..., b]])
         jax.clear_caches()
     rng = np.random.default_rng(args.seed)
     out = {"name": key, "n_trajectories": len(traj), "folds": args.folds, "leads": list(LEADS), "fits": infos}
     out.update(
         n=[], median={v: [] for v in VARIANTS}, ratio={v: [] for v in VARIANTS}, ci={v: [] for v in VARIANTS}
     )
+    # Per lead, the fraction of the fused hit NEES inside its two-sided 95% band (3 dof: the plane's axes, time).
+    out["nees_inside"] = {
+        v: [ppjax.nees_band(np.concatenate(nees[v][b]), 3)["inside"] for b in range(len(LEADS))]
+        for v in VARIANTS
+    }
     for b in range(len(LEADS)):
         e = {v: np.concatenate(errs[v][b]) for v in VARIANTS}
         row = np.concatenate(rows[b])

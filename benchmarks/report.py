@@ -560,7 +560,9 @@ def rebound_comparison() -> str:
     truth is the friction model (tools/rebound_models.py): residual along the travel / across / vertical
     [m/s] and the fused error [cm] at 0.1 / 0.2 / 0.3 s."""
     data = _load("rebound_models")
-    groups = [(SET_LABELS[k], v) for k, v in data["results"].items()] + [("synthetic, friction truth", data["synthetic"])]
+    groups = [(SET_LABELS[k], v) for k, v in data["results"].items()] + [
+        ("synthetic, friction truth", data["synthetic"])
+    ]
     rows = []
     for label, g in groups:
         for model in ("linear", "speed", "friction", "learned"):

@@ -196,15 +196,6 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     )
     _choice(
         f,
-        "--accel",
-        ("auto", "off"),
-        "auto",
-        "choose the flight noise accel_std, of the likelihood's level times 1, 1/2, 1/4 or 1/10, by the "
-        "hitting error of the fitting trajectories, kept at the likelihood's unless a lower one predicts "
-        "better with bootstrap support (auto), or keep the likelihood's (off)",
-    )
-    _choice(
-        f,
         "--sidespin",
         ("auto", "off"),
         "auto",
@@ -257,7 +248,6 @@ def run_fit(args, say, progress: bool = True):
         hit_cov=args.hit_cov,
         spin_mixture=args.spin_mixture,
         sidespin=args.sidespin,
-        accel=args.accel,
         say=say,
         prior_weight=_prior_weight(args.prior_weight),
         progress=progress,

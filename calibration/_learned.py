@@ -6,16 +6,18 @@ each bounce and the flight after it). On them:
 
 - the network's weights (`ppjax.ReboundResidual`) and the model error (three levels: along the ball's travel,
   across it, normal to the table) are fitted by Adam (optax) on the residual's negative log-likelihood
-  (`_bounces.bounce_terms`), plus weight decay, the prior that keeps a correction small unless many bounces
-  show it, around the unfitted network (a zero output layer: the physical rebound);
-- `FOLDS`-fold cross-validation over the bounces picks the decay from `DECAYS` and scores the physical
-  rebound the same way (its model error fitted on each fold, its coefficients as the trajectory and rebound
-  stages left them);
+  (`_bounces.bounce_terms`) under the physical rebound's explained covariance (the network moves the prediction,
+  never its spread), plus weight decay, the prior that keeps a correction small unless many bounces show it,
+  around its start: the unfitted network (a zero output: the physical rebound), or, given the refit's
+  coefficients (`prior`), the linear part that carries the refit's rebound (`_linear_start`);
+- `FOLDS`-fold cross-validation over the bounces picks the decay from `DECAYS` and the hidden layer's inputs
+  from `INPUTS`, and scores the physical rebound the same way (its model error fitted on each fold, its
+  coefficients as the trajectory and rebound stages left them);
 - the network is kept where its held-out likelihood beats the physical rebound's by more than one standard
-  error of the paired difference, then fitted on every bounce at the chosen decay;
+  error of the paired difference, then fitted on every bounce at the chosen candidate;
 - the filter's `rebound_vel_std`, `rebound_lateral_std` and `rebound_normal_std` come from the kept model's
   held-out residuals: per component, the mean squared residual less what the filter's and the flight fit's
-  covariances already explain.
+  covariances already carry through the model's own Jacobian (at least `FILTER_STD_MIN`).
 """
 
 from __future__ import annotations
@@ -37,12 +39,8 @@ from ppjax._model.residual import travel_frame
 from ._bounces import FILTER_STD_MIN, Q_START, Bounces, bounce_terms, explained_covariance, filter_levels
 
 FOLDS = 5
-DECAYS = (
-    3.0,
-    30.0,
-    300.0,
-    3000.0,
-)  # weight decay per unit squared weight, in units of a bounce's log-likelihood
+# Weight decay per unit squared weight, in units of a bounce's log-likelihood.
+DECAYS = (3.0, 30.0, 300.0, 3000.0)
 STEPS = 400
 LEARNING_RATE = 0.02
 SEED = 0

@@ -24,7 +24,7 @@ import numpy as np
 import ppjax
 
 from ._priors import PRIORS
-from ._tuner import Choice, Tuner
+from ._tuner import Choice
 
 # The levels `calibration fit` estimates by default (the others keep the starting file's values).
 NOISE_FITTED = ("meas_std", "accel_std", "rebound_vel_std", "rebound_spin_std")
@@ -107,27 +107,4 @@ def fit_noise(
         1,
         len(traj),
         "-log posterior per capture coordinate",
-    )
-
-
-# The candidate scalings of `accel_std` chosen by the hitting error (the first: the likelihood's level).
-ACCEL_SCALES = (1.0, 0.5, 0.25, 0.1)
-ACCEL = ("auto", "off")  # `calibrate(accel=...)`: choose the scaling by the hitting error, or keep the level
-
-
-def choose_accel_std(params, config, traj, plane=None) -> Choice:
-    """`accel_std` chosen by the hitting error on the fitting trajectories, of the likelihood's level times
-    `ACCEL_SCALES`, guarded (`_tuner.Tuner`).
-
-    The likelihood sets the flight's noise by how well each capture is predicted from the last, a few
-    milliseconds ahead; the hitting point is predicted tenths of a second ahead, across the bounce, where a
-    filter that discounts the flight it has seen loses what an exact model could keep (on shots simulated with
-    the tracker's own model, most of the gap to a batch fit of every capture:
-    benchmarks/results/bounce_information.md)."""
-    start = float(config.accel_std)
-    values = [start * s for s in ACCEL_SCALES]
-    candidates = tuple({"accel_std": jnp.asarray(v)} for v in values)
-    labels = tuple(f"{v:.3g}" for v in values)
-    return Tuner("accel_std", "flight noise accel_std", candidates, labels).choose(
-        params, config, traj, plane
     )

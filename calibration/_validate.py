@@ -32,7 +32,6 @@ import ppjax
 
 from ._coeffs import parse_free
 from ._evaluate import capture_errors
-from ._noise import ACCEL, choose_accel_std
 from ._sidespin import SIDESPIN, choose_sidespin_scale
 from ._tuner import Choice, lead_centres
 
@@ -105,7 +104,6 @@ def tune(
     *,
     modes=None,
     widen: bool = True,
-    accel: bool = True,
     hit_cov: bool = True,
     say=None,
     what: str = "the model",
@@ -120,7 +118,6 @@ def tune(
 
     steps = [functools.partial(choose_spin_prior, modes=modes)] if modes is not None else []
     steps += [choose_sidespin_scale] if widen else []
-    steps += [choose_accel_std] if accel else []
     steps += [choose_hit_scale] if hit_cov else []
     say = say or (lambda line: None)
     say(f"spin prior, sidespin prior scale and covariance scale for {what}:")
@@ -136,14 +133,7 @@ def tune(
 
 
 def _tune_result(
-    res,
-    traj,
-    plane,
-    say,
-    spin_mixture: str = "auto",
-    sidespin: str = "auto",
-    hit_cov: str = "auto",
-    accel: str = "auto",
+    res, traj, plane, say, spin_mixture: str = "auto", sidespin: str = "auto", hit_cov: str = "auto"
 ):
     """`res` with the settings of `tune` chosen on its fitting trajectories `traj`: for the fitted file and, on
     their own, for the fitted coefficients with the starting filter settings (`FitResult.coefficients_config`;
@@ -155,9 +145,7 @@ def _tune_result(
     modes = None if res.spin_prior is None or spin_mixture == "off" else res.spin_prior.modes
     start = res.coefficients_config
     same = bool(eqx.tree_equal(start, res.filter_config))  # then the same choices: tuned once
-    kw = dict(
-        modes=modes, widen=sidespin == "auto", accel=accel == "auto", hit_cov=hit_cov == "auto", say=say
-    )
+    kw = dict(modes=modes, widen=sidespin == "auto", hit_cov=hit_cov == "auto", say=say)
     res.filter_config, fitted = tune(res.params, res.filter_config, traj, plane, what="the fitted file", **kw)
     res.choices.update(fitted)
     what = "the fitted coefficients, starting filter"
@@ -173,7 +161,6 @@ def calibrate(
     spin_mixture: str = "auto",
     sidespin: str = "auto",
     hit_cov: str = "auto",
-    accel: str = "auto",
     say=None,
     **fit_kwargs,
 ):
@@ -183,8 +170,7 @@ def calibrate(
     After each fit, on the fitting trajectories (so that the held-out check scores the fitted file as it will
     be used): where the fitted spins form modes, the spin mixture is tried (`spin_mixture="auto"`, see
     `_spin_prior`; `"off"`: the one spin mean, one filter per track), the sidespin prior's scale is chosen by
-    the hitting error (`sidespin="auto"`, see `_sidespin`; `"off"`: the starting file's), so is the flight's
-    noise `accel_std` (`accel="auto"`, see `_noise.choose_accel_std`; `"off"`: the likelihood's), and the hitting
+    the hitting error (`sidespin="auto"`, see `_sidespin`; `"off"`: the starting file's), and the hitting
     point's covariance is fitted to its NEES (`hit_cov="auto"`, see `_consistency`; `"off"`: the starting
     file's).
 
@@ -204,8 +190,6 @@ def calibrate(
         raise ValueError(f"spin_mixture must be one of {SPIN_MIXTURE}, got {spin_mixture!r}")
     if sidespin not in SIDESPIN:
         raise ValueError(f"sidespin must be one of {SIDESPIN}, got {sidespin!r}")
-    if accel not in ACCEL:
-        raise ValueError(f"accel must be one of {ACCEL}, got {accel!r}")
     if fit_kwargs.get("free") is not None:
         parse_free(fit_kwargs["free"])  # a bad name is an error before the data is looked at
     say = say or (lambda line: None)
@@ -219,7 +203,7 @@ def calibrate(
         fitting, fitting_plane = (
             (traj, plane) if rows is None else (traj.select(rows), _held_plane(plane, rows))
         )
-        return _tune_result(res, fitting, fitting_plane, say, spin_mixture, sidespin, hit_cov, accel)
+        return _tune_result(res, fitting, fitting_plane, say, spin_mixture, sidespin, hit_cov)
 
     def scored(res, rows, width=0):  # the held-out errors of the starting, fitted and coefficients' files
         held, p = traj.select(rows), _held_plane(plane, rows)

@@ -220,19 +220,6 @@ def test_learned_stage_learns_what_the_physics_misses_and_keeps_the_physics_wher
     assert max(fit.levels.values()) < 0.05, fit.lines()
 
 
-def test_accel_choice_lowers_the_flight_noise_where_the_model_is_exact():
-    """On shots simulated with the tracker's own model the flight noise of a recorded set (0.5) discounts the
-    flight the filter has seen: a lower one predicts the hitting point better (on this small set the bootstrap
-    guard may still keep the start)."""
-    from ppjax.calibration import _noise
-
-    data = ppjax.simulate(24, seed=13)
-    choice = _noise.choose_accel_std(ppjax.BallParams(), ppjax.FilterConfig(), data)
-    assert choice.name == "accel_std" and choice.best > 0, choice.lines()
-    assert choice.scores[choice.best] < -0.1 and float(choice.candidates[choice.best]["accel_std"]) < 0.5
-    assert choice.chosen in (0, choice.best) and math.isfinite(choice.supports[choice.best])
-
-
 def test_learned_stage_starts_from_what_the_bounces_say_of_every_coefficient():
     """The start of the learned rebound carries the refit's rebound on top of the physical one: for shots along
     one axis of the table a change of eq. 5's coefficients is linear in the travel frame, so the start
@@ -248,3 +235,18 @@ def test_learned_stage_starts_from_what_the_bounces_say_of_every_coefficient():
     x = jnp.asarray(b.impact)
     # (to the travel frame's smoothing of the direction at low speed, 1e-5 relative here)
     np.testing.assert_allclose(np.asarray(f(learned, x)), np.asarray(f(refit, x)), atol=1e-4)
+
+
+def test_a_learned_model_file_reaches_the_tracker_whole(tmp_path, small_set):
+    """Saved, loaded and streamed one capture at a time, a learned model predicts what `track` does with it."""
+    model = ppjax.Model(ppjax.BallParams(rebound="learned", residual=_fitted_residual(6, scale=0.05)))
+    ppjax.save_model(model, tmp_path / "m.json")
+    loaded = ppjax.load_model(tmp_path / "m.json")
+    traj, plane = small_set.select(np.arange(1)), np.asarray(small_set.plane)
+    tracker = ppjax.Tracker(loaded, plane=plane)
+    captured = np.flatnonzero(traj.mask[0])
+    for k in captured:
+        pred = tracker.update(t=float(traj.t[0, k]), pos=traj.pos[0, k])
+    res = ppjax.track(model, traj.t, traj.pos, traj.mask, plane)
+    assert bool(pred.valid) and bool(res.steps.hit_valid[0, captured[-1]])
+    np.testing.assert_allclose(np.asarray(pred.hit), np.asarray(res.steps.hit[0, captured[-1]]), atol=1e-5)

@@ -116,8 +116,6 @@ class BallParams(eqx.Module):
 PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in BallParams.__dataclass_fields__.values())
 # The model file's key of the learned residual's arrays (an object, not a number): absent for the physical models.
 RESIDUAL_KEY = "residual"
-# The numbers among the names: each one a coefficient or the table's extent.
-NUMBER_NAMES: tuple[str, ...] = tuple(n for n in PARAM_NAMES if n not in ("rebound", RESIDUAL_KEY))
 _VECTOR_NAMES = ("table_x", "table_y")
 
 
