@@ -59,7 +59,11 @@ def travel_frames(vel: np.ndarray) -> np.ndarray:
     """Per impact (M, 3, 3), rows: the horizontal direction of travel `h`, `z x h`, `z`."""
     h = vel[:, :2] / np.linalg.norm(vel[:, :2], axis=1, keepdims=True)
     zero, one = np.zeros(len(h)), np.ones(len(h))
-    rows = [np.stack([h[:, 0], h[:, 1], zero], 1), np.stack([-h[:, 1], h[:, 0], zero], 1), np.stack([zero, zero, one], 1)]
+    rows = [
+        np.stack([h[:, 0], h[:, 1], zero], 1),
+        np.stack([-h[:, 1], h[:, 0], zero], 1),
+        np.stack([zero, zero, one], 1),
+    ]
     return np.stack(rows, 1)
 
 
