@@ -1084,7 +1084,9 @@ def _choose_learned(result: FitResult, p: _Problem, o: FitOptions, used: np.ndar
     the bounces are scored from the filter's state just before each, a prediction from much earlier states
     too, where a correction fitted to the former may not hold."""
     fit = result.residual_fit
-    physical = {"rebound": "speed", "residual": None, **fit.levels_physical}
+    # The physical rebound as the fit left it (eq. 5 stays eq. 5; the network rides on the speed model, which is
+    # eq. 5 where its impact terms are 0).
+    physical = {"rebound": p.params0.rebound, "residual": None, **fit.levels_physical}
     learned = {"rebound": "learned", "residual": result.params.residual, **fit.levels_learned}
     tuner = Tuner(
         "learned_rebound",

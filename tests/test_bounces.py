@@ -239,7 +239,10 @@ def test_every_rebound_model_is_refitted_to_the_bounces(rebound, truth):
     # which its prior shrinks, and eq. 5's a3 trades with a1); the sidespin kick is the speed model's alone.
     data = simulate(40, params=ppjax.BallParams(rebound=rebound, **truth), seed=11, noise_m=0.002)
     start = ppjax.BallParams(rebound=rebound)
-    res = calibration.fit(data, init=start, free="k_d", steps=15, polish=3, holdout=0.0, seed=0)
+    # The physical stages alone (the learned rebound would ride on the speed model: its own test).
+    res = calibration.fit(
+        data, init=start, free="k_d", steps=15, polish=3, holdout=0.0, seed=0, learned="off"
+    )
     assert res.params.rebound == rebound and "kick" not in res.choices
     assert res.rebound_fit is not None
     assert set(res.rebound_fit.values) == set(_bounces.VELOCITY_NAMES[rebound])

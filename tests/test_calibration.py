@@ -664,7 +664,9 @@ def test_cli_options_are_the_fit_options():
     opts = FitOptions(**{kw: getattr(args, dest) for kw, dest in _PASSED.items()}).checked()
     assert opts.loss == "hit" and opts.leads == (0.1, 0.25)
     assert (
-        opts.steps == 300 and opts.polish == 20 and opts.noise == ("meas_std", "accel_std", "rebound_vel_std", "rebound_spin_std")
+        opts.steps == 300
+        and opts.polish == 20
+        and opts.noise == ("meas_std", "accel_std", "rebound_vel_std", "rebound_spin_std")
     )
     with pytest.raises(ValueError, match="loss must be one of"):
         FitOptions(loss="hitting").checked()
@@ -791,5 +793,7 @@ def test_default_options_recover_eq5_with_the_bounce_stages():
         fitted = float(getattr(res.params, name))
         assert fitted == pytest.approx(value, rel=0.03), (name, fitted, value)
     # The refit, asked for, reads the filter's spin before each bounce: the spin couplings come out diluted.
-    refit = calibration.fit(data, init=ppjax.BallParams(rebound="linear"), holdout=0.2, seed=0, bounces="refit")
+    refit = calibration.fit(
+        data, init=ppjax.BallParams(rebound="linear"), holdout=0.2, seed=0, bounces="refit"
+    )
     assert abs(float(refit.params.a4) / truth["a4"] - 1) > 0.1

@@ -79,7 +79,7 @@ DECLARED = {
     ("*", "60"): "ppjax calibrate's held-out rule: k-fold under 60 trajectories",
     ("*", "1024"): "ppjax track/evaluate --chunk's default",
     ("*", "1,024"): "the trajectories per block of track (BLOCK_ROWS), a benchmark's shape",
-    ("README.md", "556"): "the default test count (pytest --collect-only)",
+    ("README.md", "572"): "the default test count (pytest --collect-only)",
     ("docs/data.md", "1.5"): "an example plane",
     ("docs/data.md", "4"): "an array shape: (4,) planes, four statuses",
     ("docs/data.md", "100"): "the loader's range of a camera's capture interval, 1 to 100 ms",

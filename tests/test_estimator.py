@@ -377,10 +377,12 @@ def test_hit_covariance_equals_the_forward_recursion(mode, dtype):
     steps = _cov_steps(4, jnp.asarray(0.4, dtype), jnp.asarray(0.0308, dtype))
     m = 6 if mode == "fixed" else 9  # a known spin stays known (see covariance_step)
     w = jnp.diag(noise_density(cfg, dtype))[:m, :m]
-    rebound = rebound_noise(cfg, dtype)[:m, :m]
 
     @jax.jit
     def forward(x):
+        rebound = rebound_noise(cfg, x[3:6])[
+            :m, :m
+        ]  # along the travel of the sweep's start, as Part B adds it
         xk, ck, bounced = x, cov[:m, :m], False
         for h in steps:
             xk, b, a = transition_jacobian(params, xk, h, m)

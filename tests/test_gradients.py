@@ -107,7 +107,7 @@ def test_grad_of_fused_hit_matches_finite_differences(problem):
 
     # Every BallParams coefficient (the table's extents too: they decide only where the ball bounces, so their
     # derivative is zero both ways), one at a time.
-    names = [k for k in vars(params) if k != "rebound"]  # the rebound model is a static name
+    names = [k for k in vars(params) if k not in ("rebound", "residual")]  # a static name; no learned rebound
     ad, fd = {}, {}
     for k in names:
         v = jnp.asarray(getattr(params, k))
@@ -241,7 +241,7 @@ def test_grad_of_predict_hit_and_fuse_matches_finite_differences(part_b):
     reverse mode through them against central differences."""
     value, grad, params, config, x = part_b
     g_params, g_config, g_x = grad(params, config, x)
-    names = [k for k in vars(params) if k not in ("table_x", "table_y", "rebound")]
+    names = [k for k in vars(params) if k not in ("table_x", "table_y", "rebound", "residual")]
     ad = {k: np.asarray(getattr(g_params, k)) for k in names}
     fd = {}
     for k in names:

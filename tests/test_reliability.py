@@ -1058,8 +1058,10 @@ def test_gradients_finite_with_a_bad_trajectory(pool):
         config = ppjax.FilterConfig(gate=gate).astype(jnp.float64)
         lls[gate], (g_params, g_config) = loglik_and_grad(params, config, t, pos, mask)
         bad_leaves = [
-            k for k, v in vars(g_params).items() if k != "rebound" and not np.all(np.isfinite(np.asarray(v)))
-        ]  # rebound: the static model name, no gradient
+            k
+            for k, v in vars(g_params).items()
+            if k not in ("rebound", "residual") and not np.all(np.isfinite(np.asarray(v)))
+        ]  # rebound: the static model name, no gradient; residual: None, no learned rebound
         bad_leaves += [k for k in NOISE_LEAVES if not np.isfinite(float(getattr(g_config, k)))]
         assert not bad_leaves, f"non-finite gradient for {bad_leaves} (gate {gate})"
     # The bad row changes nothing in the others' log-likelihood (the same batch shape: the same program).
