@@ -124,12 +124,12 @@ def _train(params, start, weights, decay, hidden_inputs, arrays, explained, *, l
     and candidate."""
     opt = optax.adam(LEARNING_RATE)
 
-    def one(start, w, d, scale):
+    def one(start, w, d, mask):
         theta0 = {**start, "log_q": jnp.full(3, math.log(Q_START), w.dtype)}
 
         def body(carry, _):
             theta, state = carry
-            grads = jax.grad(_objective)(theta, params, start, w, d, scale, learn, arrays, explained)
+            grads = jax.grad(_objective)(theta, params, start, w, d, mask, learn, arrays, explained)
             updates, state = opt.update(grads, state)
             return (optax.apply_updates(theta, updates), state), None
 
@@ -146,8 +146,8 @@ def _score(params, thetas, hidden_inputs, arrays, explained):
     diagonals of the residual's covariance under the row's own Jacobian (R, M, 3): what the filter, which
     linearises the rebound it runs, carries through the bounce before its rebound noise."""
 
-    def one(theta, scale):
-        params_k = _with_weights(params, theta, scale)
+    def one(theta, mask):
+        params_k = _with_weights(params, theta, mask)
         nll, _, r, _ = bounce_terms(params_k, theta["log_q"], arrays, explained)
         own = jnp.diagonal(
             jnp.einsum(
