@@ -33,6 +33,8 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
+from yardstick import batch_fit_hits  # noqa: E402  (the batch reference, run as a script from benchmarks/)
+
 import ppjax  # noqa: E402
 
 LEADS = (0.05, 0.1, 0.15, 0.2, 0.3)
@@ -114,49 +116,6 @@ SETTINGS = {
         "batch_true_spin",
     ),
 }
-
-
-def batch_fit_hits(params, config, t, pos, mask, planes, cutoffs, spin0=None, iters=8):
-    """Crossing predicted from a Gauss-Newton MAP fit of (state0, spin0) to the captures at or before each cutoff
-    (`benchmarks/yardstick.py`'s, with a plane per row); `spin0` (N, 3): the spin known (fixed), else fitted
-    under the filter's prior (mean 0, `spin_prior_std`)."""
-    sigma, prior = float(config.meas_std), float(config.spin_prior_std)
-    fixed = spin0 is not None
-    spin0 = jnp.zeros((t.shape[0], 3)) if spin0 is None else jnp.asarray(spin0)
-
-    def one(t, z, m, plane, cutoff, w):
-        use = m & (t <= cutoff)
-        first = jnp.argmax(use)
-        t_rel = jnp.maximum(t - t[first], 0.0)
-        k = jnp.cumsum(use)
-        w3 = use & (k <= 3)
-        tt = jnp.where(w3, t_rel, 0.0)
-        n3 = w3.sum()
-        tm = tt.sum() / n3
-        zm = (z * w3[:, None]).sum(0) / n3
-        v0 = ((tt - tm)[:, None] * (z - zm) * w3[:, None]).sum(0) / ((tt - tm) ** 2 * w3).sum()
-        theta = jnp.concatenate([zm - v0 * tm, v0, w])
-        free = 6 if fixed else 9
-
-        def resid(th):
-            full = jnp.concatenate([th, theta[free:]])
-            states, _ = ppjax.integrate(params, full[:6], full[6:], t_rel)
-            r = jnp.where(use[:, None], (states[:, :3] - z) / sigma, 0.0)
-            return r.ravel() if fixed else jnp.concatenate([r.ravel(), th[6:] / prior])
-
-        def gn(th, _):
-            r = resid(th)
-            jac = jax.jacfwd(resid)(th)
-            lhs = jac.T @ jac + 1e-9 * jnp.eye(free)
-            return th - jnp.linalg.solve(lhs, jac.T @ r), None
-
-        th, _ = jax.lax.scan(gn, theta[:free], None, length=iters)
-        full = jnp.concatenate([th, theta[free:]])
-        hit, _, valid = ppjax.predict_hit(config, params, plane, full, jnp.eye(9) * 1e-6, t[first])
-        return hit, valid
-
-    f = jax.jit(jax.vmap(one))
-    return f(*map(jnp.asarray, (t, pos, mask, planes, cutoffs)), spin0)
 
 
 def make_set(n, seed, plane_kind):

@@ -28,42 +28,47 @@ import ppjax  # noqa: E402
 LEADS = (0.1, 0.2, 0.3)
 
 
-def batch_fit_hits(params, config, traj, cutoffs, iters=8):
-    """Crossing predicted from a Gauss-Newton fit of (state0, spin0) to the captures at or before each cutoff."""
+def batch_fit_hits(params, config, t, pos, mask, planes, cutoffs, spin0=None, iters=8):
+    """Crossing of the plane of each row (`planes` (N, 4)) predicted from a Gauss-Newton MAP fit of (state0,
+    spin0) to the captures at or before each cutoff; `spin0` (N, 3): the spin known (fixed), else fitted under
+    the filter's prior (mean 0, `spin_prior_std`). The start: a line through the first three captures used."""
     sigma, prior = float(config.meas_std), float(config.spin_prior_std)
-    plane = jnp.asarray(traj.plane, jnp.float64)
+    fixed = spin0 is not None
+    spin0 = jnp.zeros((t.shape[0], 3)) if spin0 is None else jnp.asarray(spin0)
 
-    def one(t, z, m, cutoff):
+    def one(t, z, m, plane, cutoff, w):
         use = m & (t <= cutoff)
         first = jnp.argmax(use)
-        t_rel = jnp.maximum(t - t[first], 0.0)  # samples before `first` are unused anyway
+        t_rel = jnp.maximum(t - t[first], 0.0)
         k = jnp.cumsum(use)
-        # initial guess: least squares line through the first three used captures
         w3 = use & (k <= 3)
         tt = jnp.where(w3, t_rel, 0.0)
         n3 = w3.sum()
         tm = tt.sum() / n3
         zm = (z * w3[:, None]).sum(0) / n3
         v0 = ((tt - tm)[:, None] * (z - zm) * w3[:, None]).sum(0) / ((tt - tm) ** 2 * w3).sum()
-        theta = jnp.concatenate([zm - v0 * tm, v0, jnp.zeros(3)])
+        theta = jnp.concatenate([zm - v0 * tm, v0, w])
+        free = 6 if fixed else 9
 
-        def resid(theta):
-            states, _ = ppjax.integrate(params, theta[:6], theta[6:], t_rel)
+        def resid(th):
+            full = jnp.concatenate([th, theta[free:]])
+            states, _ = ppjax.integrate(params, full[:6], full[6:], t_rel)
             r = jnp.where(use[:, None], (states[:, :3] - z) / sigma, 0.0)
-            return jnp.concatenate([r.ravel(), theta[6:] / prior])
+            return r.ravel() if fixed else jnp.concatenate([r.ravel(), th[6:] / prior])
 
-        def gn(theta, _):
-            r = resid(theta)
-            jac = jax.jacfwd(resid)(theta)
-            lhs = jac.T @ jac + 1e-9 * jnp.eye(9)
-            return theta - jnp.linalg.solve(lhs, jac.T @ r), None
+        def gn(th, _):
+            r = resid(th)
+            jac = jax.jacfwd(resid)(th)
+            lhs = jac.T @ jac + 1e-9 * jnp.eye(free)
+            return th - jnp.linalg.solve(lhs, jac.T @ r), None
 
-        theta, _ = jax.lax.scan(gn, theta, None, length=iters)
-        hit, _, valid = ppjax.predict_hit(config, params, plane, theta, jnp.eye(9) * 1e-6, t[first])
+        th, _ = jax.lax.scan(gn, theta[:free], None, length=iters)
+        full = jnp.concatenate([th, theta[free:]])
+        hit, _, valid = ppjax.predict_hit(config, params, plane, full, jnp.eye(9) * 1e-6, t[first])
         return hit, valid
 
     f = jax.jit(jax.vmap(one))
-    return f(jnp.asarray(traj.t), jnp.asarray(traj.pos), jnp.asarray(traj.mask), jnp.asarray(cutoffs))
+    return f(*map(jnp.asarray, (t, pos, mask, planes, cutoffs)), spin0)
 
 
 def main(argv=None):
@@ -121,7 +126,8 @@ def main(argv=None):
         rows_i = np.arange(len(traj))
         cutoff = traj.t[rows_i, np.maximum(idx, 0)]
         t0 = time.perf_counter()
-        fit_hit, fit_valid = batch_fit_hits(params, cfg, traj, cutoff)
+        planes = np.tile(np.asarray(traj.plane, np.float64), (len(traj), 1))
+        fit_hit, fit_valid = batch_fit_hits(params, cfg, traj.t, traj.pos, traj.mask, planes, cutoff)
         fit_hit, fit_valid = np.asarray(fit_hit), np.asarray(fit_valid) & have
         print(f"batch fit at lead {lead}: {time.perf_counter() - t0:.1f} s", flush=True)
         entry = {}

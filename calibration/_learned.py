@@ -165,14 +165,17 @@ def _frames(arrays):
     return jax.vmap(travel_frame)(arrays[0][:, :3])
 
 
-def _in_scale(bounces: Bounces) -> np.ndarray:
-    """The inputs' spread on these bounces, in the travel frame (at least `IN_SCALE_MIN`)."""
-    vw = np.asarray(bounces.impact)
-    frames = np.asarray(jax.vmap(travel_frame)(jnp.asarray(vw[:, :3])))
-    u = np.concatenate(
+def _travel_inputs(arrays) -> np.ndarray:
+    """The network's inputs on these bounces (M, 6): the impact velocity and spin in each one's travel frame."""
+    frames, vw = np.asarray(_frames(arrays)), np.asarray(arrays[0])
+    return np.concatenate(
         [np.einsum("nij,nj->ni", frames, vw[:, :3]), np.einsum("nij,nj->ni", frames, vw[:, 3:])], 1
     )
-    return np.maximum(u.std(axis=0), IN_SCALE_MIN)
+
+
+def _in_scale(bounces: Bounces) -> np.ndarray:
+    """The inputs' spread on these bounces, in the travel frame (at least `IN_SCALE_MIN`)."""
+    return np.maximum(_travel_inputs(bounces.arrays()).std(axis=0), IN_SCALE_MIN)
 
 
 def _levels(r: np.ndarray, s0: np.ndarray) -> dict:
@@ -191,9 +194,7 @@ def _linear_start(base, physical, prior, bounces) -> dict:
     frames = _frames(arrays)
     diff = jax.vmap(lambda x: ph.rebound(prior, x[:3], x[3:])[0] - ph.rebound(physical, x[:3], x[3:])[0])(vw)
     target = np.asarray(jnp.einsum("nij,nj->ni", frames, diff)) / np.asarray(base.residual.out_scale[:3])
-    u = np.concatenate(
-        [np.einsum("nij,nj->ni", frames, vw[:, :3]), np.einsum("nij,nj->ni", frames, vw[:, 3:])], 1
-    )
+    u = _travel_inputs(arrays)
     x = np.column_stack([u / np.asarray(base.residual.in_scale), np.ones(len(u))])
     coef = np.linalg.lstsq(x, target, rcond=None)[0]  # (7, 3)
     start = {k: np.asarray(getattr(base.residual, k)) for k in TRAINED}
