@@ -11,7 +11,9 @@ itself (`ppjax.track`, the fused point). Variants:
   bounces;
 - `auto`: the defaults: the same, then the learned rebound started from what the bounces say of every
   coefficient, kept where it predicts the bounces better held out and the hitting point better on the
-  fitting trajectories, the rebound noise from the kept rebound's held-out residual.
+  fitting trajectories, the rebound noise from the kept rebound's held-out residual;
+- `auto, starting spread`: the same file with `spin_prior_std` put back to the starting file's (where the file
+  has one spin mean; spin modes carry their own spread): what the spin prior's measured spread buys.
 
 Per lead, pooled over the folds on the captures where every variant predicts: each variant's median fused
 error and its ratio to `refit`, with a 95% interval from a bootstrap over the held-out trajectories.
@@ -21,6 +23,7 @@ error and its ratio to `refit`, with a 95% interval from a bootstrap over the he
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -48,6 +51,8 @@ VARIANTS = {
     "physical": dict(learned="off"),
     "auto": {},
 }
+STARTING_SPREAD = "auto, starting spread"  # the defaults' file, its spin prior's spread the starting file's
+SCORED = (*VARIANTS, STARTING_SPREAD)
 REFERENCE = "refit"
 
 
@@ -88,6 +93,12 @@ def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
         say(
             f"    {name}: {seconds + t:.0f} s, rebound {res.params.rebound}, accel_std {float(cfg.accel_std):.3g}"
         )
+        if name == "auto":
+            params, cfg = models[name]
+            one_mean = np.ndim(cfg.spin_prior_mean) == 1
+            start = res.filter_config0.spin_prior_std if one_mean else cfg.spin_prior_std
+            models[STARTING_SPREAD] = (params, dataclasses.replace(cfg, spin_prior_std=start))
+            info[name]["spin_prior_std"] = float(cfg.spin_prior_std)
     return models, info
 
 
@@ -102,8 +113,8 @@ def run_set(key, args, say) -> dict | None:
     folds = _folds(len(traj), args.folds, args.seed)
     chunk, length = max(f.size for f in folds), int(traj.t.shape[1])
     plane = None if plane is None else np.asarray(plane, np.float64)
-    errs = {v: [[] for _ in LEADS] for v in VARIANTS}
-    nees = {v: [[] for _ in LEADS] for v in VARIANTS}
+    errs = {v: [[] for _ in LEADS] for v in SCORED}
+    nees = {v: [[] for _ in LEADS] for v in SCORED}
     rows = [[] for _ in LEADS]
     infos = []
     for i, test_idx in enumerate(folds):
@@ -112,27 +123,27 @@ def run_set(key, args, say) -> dict | None:
         say(f"{key} fold {i + 1}/{args.folds}: calibrate on {len(train)}, score {len(test)}")
         models, info = fold_models(train, frame, free_of["speed"], plane, args, say)
         infos.append(info)
-        per = {v: _errors(test, *models[v], plane, chunk, length) for v in VARIANTS}
-        every = np.logical_and.reduce([per[v][1] for v in VARIANTS])
+        per = {v: _errors(test, *models[v], plane, chunk, length) for v in SCORED}
+        every = np.logical_and.reduce([per[v][1] for v in SCORED])
         for b in range(len(LEADS)):
             r, _ = np.nonzero(every[..., b])
             rows[b].append(test_idx[r])
-            for v in VARIANTS:
+            for v in SCORED:
                 errs[v][b].append(per[v][0][every[..., b]])
                 nees[v][b].append(per[v][2][every[..., b]])
         jax.clear_caches()
     rng = np.random.default_rng(args.seed)
     out = {"name": key, "n_trajectories": len(traj), "folds": args.folds, "leads": list(LEADS), "fits": infos}
     out.update(
-        n=[], median={v: [] for v in VARIANTS}, ratio={v: [] for v in VARIANTS}, ci={v: [] for v in VARIANTS}
+        n=[], median={v: [] for v in SCORED}, ratio={v: [] for v in SCORED}, ci={v: [] for v in SCORED}
     )
     # Per lead, the fraction of the fused hit NEES inside its two-sided 95% band (3 dof: the plane's axes, time).
     out["nees_inside"] = {
         v: [ppjax.nees_band(np.concatenate(nees[v][b]), 3)["inside"] for b in range(len(LEADS))]
-        for v in VARIANTS
+        for v in SCORED
     }
     for b in range(len(LEADS)):
-        e = {v: np.concatenate(errs[v][b]) for v in VARIANTS}
+        e = {v: np.concatenate(errs[v][b]) for v in SCORED}
         row = np.concatenate(rows[b])
         out["n"].append(int(row.size))
         ids = np.unique(row)
@@ -140,7 +151,7 @@ def run_set(key, args, say) -> dict | None:
         picks = [
             np.concatenate([groups[j] for j in rng.integers(0, ids.size, ids.size)]) for _ in range(args.boot)
         ]
-        for v in VARIANTS:
+        for v in SCORED:
             if row.size == 0:
                 out["median"][v].append(None), out["ratio"][v].append(None), out["ci"][v].append(None)
                 continue
@@ -148,18 +159,24 @@ def run_set(key, args, say) -> dict | None:
             out["ratio"][v].append(float(np.median(e[v]) / np.median(e[REFERENCE])))
             boot = [np.median(e[v][p]) / np.median(e[REFERENCE][p]) for p in picks]
             out["ci"][v].append([float(x) for x in np.percentile(boot, [2.5, 97.5])])
+        # What the measured spread buys: the defaults over the same file with the starting spread.
+        spread = out.setdefault("spread_ratio", {"ratio": [], "ci": []})
+        a, w = e["auto"], e[STARTING_SPREAD]
+        boot = [np.median(a[p]) / np.median(w[p]) for p in picks] if row.size else [np.nan]
+        spread["ratio"].append(float(np.median(a) / np.median(w)) if row.size else None)
+        spread["ci"].append([float(x) for x in np.percentile(boot, [2.5, 97.5])] if row.size else None)
     return out
 
 
 def format_set(res: dict) -> str:
     lines = [f"### {res['name']} ({res['n_trajectories']} trajectories, {res['folds']} folds, held out)", ""]
-    head = " | ".join(f"{v} [cm]" for v in VARIANTS)
-    lines += [f"| lead | n | {head} |", "|---|---|" + "---|" * len(VARIANTS)]
+    head = " | ".join(f"{v} [cm]" for v in SCORED)
+    lines += [f"| lead | n | {head} |", "|---|---|" + "---|" * len(SCORED)]
     for b, lead in enumerate(res["leads"]):
         if res["median"][REFERENCE][b] is None:
             continue
         cells = []
-        for v in VARIANTS:
+        for v in SCORED:
             m = 100 * res["median"][v][b]
             if v == REFERENCE:
                 cells.append(f"{m:.2f}")

@@ -573,7 +573,12 @@ def rebound_comparison() -> str:
     return _md(["set", "rebound", "held-out residual [m/s]", "fused error 0.1 / 0.2 / 0.3 s [cm]"], rows)
 
 
-LEARNED_VARIANTS = {"refit": "refit (the former default)", "physical": "physical", "auto": "default"}
+LEARNED_VARIANTS = {
+    "refit": "refit (the former default)",
+    "physical": "physical",
+    "auto": "default",
+    "auto, starting spread": "default, the starting spin prior spread",
+}
 
 
 def learned_rebound() -> str:

@@ -1109,10 +1109,16 @@ def _choose_learned(result: FitResult, p: _Problem, o: FitOptions, used: np.ndar
 
 def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:
     """The tracker's settings written with the fit: levels the EKF-likelihood loss fitted, what the fit measured
-    (`FitResult.measured_filter`: the spin prior mean, the rebound's model error from the bounce fit), then the
-    other levels (`_noise.fit_noise` on the trajectories the fit used)."""
+    (`FitResult.measured_filter`: the spin prior mean, the rebound's model error from the bounce fit), the spin
+    prior's spread, then the other levels (`_noise.fit_noise` on the trajectories the fit used)."""
     measured = result.measured_filter()
     fitted_filter = dataclasses.replace(p.filter_config, **measured)
+    if result.spin_prior is not None:
+        # The tracker's prior spread is the set's; the bounce stages measured under the starting file's, as
+        # the filter they read ran (and as the rebound's noise levels were measured).
+        fitted_filter = dataclasses.replace(
+            fitted_filter, spin_prior_std=jnp.asarray(result.spin_prior.std, jnp.float64)
+        )
     if result.config is not None:
         fitted = {n: getattr(result.config, n) for n in p.free if n in NOISE_BOUNDS}
         fitted_filter = dataclasses.replace(fitted_filter, **fitted)

@@ -9,7 +9,12 @@ median, in that frame, is the set's typical spin:
 - topspin (about `z x h`, `h` the horizontal direction of the fitted initial velocity) and sidespin (about `z`):
   the median over the trajectories the fit used, shrunk towards 0 with the median's standard error against
   the tracker's `spin_prior_std` as the prior's spread (a set's mean spin is as uncertain as one shot's);
-- the spin about the travel: 0, whatever the fit says (it exerts no Magnus force, so positions do not show it).
+- the spin about the travel: 0, whatever the fit says (it exerts no Magnus force, so positions do not show it);
+- the prior's spread (`spin_prior_std` of the written filter): the fitted topspins' and sidespins' root mean
+  square deviation from their medians (a variance, not a robust spread: a Gaussian prior shrinks by the
+  variance), at least `MIN_MODE_STD` and at most the starting file's. A prior wider than the set's spins lets
+  a track's early spin estimates, and every far prediction made from them, stray further than the set's
+  spins do.
 
 A set of several spin settings (a launcher's backspin, no-spin and topspin folders, say) has no typical spin: a
 median between its settings is a poor prior for each. So the fitted spins are also clustered (k-means on
@@ -81,6 +86,7 @@ class SpinPrior:
     median: tuple[float, float]
     spread: tuple[float, float]
     n_trajectories: int
+    std: float  # [rad/s]: the tracker's spin_prior_std
     modes: SpinModes | None = None  # where the fitted spins form clusters
 
     def lines(self) -> list[str]:
@@ -88,7 +94,7 @@ class SpinPrior:
         out = [
             f"spin prior mean from {self.n_trajectories} fitted trajectories: topspin median {top:+.0f} rad/s "
             f"(spread {self.spread[0]:.0f}), sidespin {side:+.0f} (spread {self.spread[1]:.0f}); "
-            f"spin_prior_mean [{self.mean[0]:+.1f}, {self.mean[1]:+.1f}, 0] rad/s"
+            f"spin_prior_mean [{self.mean[0]:+.1f}, {self.mean[1]:+.1f}, 0] rad/s, spin_prior_std {self.std:.0f}"
         ]
         return out + (self.modes.lines() if self.modes is not None else [])
 
@@ -115,11 +121,13 @@ def measure_spin_prior(states0: np.ndarray, spins0: np.ndarray, prior_std: float
         return None
     comps = travel_components(np.asarray(states0)[:, 3:6], np.asarray(spins0))[:, :2]
     median, spread, mean = _shrunk_median(comps, prior_std)
+    std = float(np.clip(np.sqrt(np.mean((comps - median) ** 2)), MIN_MODE_STD, prior_std))
     return SpinPrior(
         (float(mean[0]), float(mean[1]), 0.0),
         (float(median[0]), float(median[1])),
         (float(spread[0]), float(spread[1])),
         int(n),
+        std,
         spin_modes(comps, prior_std),
     )
 

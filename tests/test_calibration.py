@@ -364,7 +364,7 @@ def test_the_written_file_keeps_every_setting_the_tuning_chooses():
         ppjax.BallParams(), ppjax.BallParams(), None, "fit", {}, 0.0, 0.0, np.zeros((0, 0)), [], *[empty] * 4,
         0, "none", {}, 0.0, filter_config0=start,
     )  # fmt: skip
-    res.spin_prior = SpinPrior((9.0, 9.0, 0.0), (0.0, 0.0), (0.0, 0.0), 10)
+    res.spin_prior = SpinPrior((9.0, 9.0, 0.0), (0.0, 0.0), (0.0, 0.0), 10, 300.0)
     res.coefficients_choices = choices
     written = res.coefficients_config
     for n, v in values.items():
@@ -675,7 +675,8 @@ def test_cli_options_are_the_fit_options():
 def test_spin_prior_is_the_median_spin_in_the_travel_frame():
     """Shots in random directions sharing a topspin and a sidespin (and random spin about the travel): the prior
     mean recovers both to within the median's error and sets the axial part to 0; the frame is the inverse of
-    the tracker's (`spin_in_travel_frame`); a small prior spread shrinks it; too few trajectories give none."""
+    the tracker's (`spin_in_travel_frame`); a small prior spread shrinks it; the prior's spread is the spins'
+    root mean square deviation, never wider than the start's; too few trajectories give none."""
     from ppjax._model.kalman import spin_in_travel_frame
     from ppjax.calibration._spin_prior import MIN_TRAJECTORIES, measure_spin_prior, travel_components
 
@@ -698,6 +699,9 @@ def test_spin_prior_is_the_median_spin_in_the_travel_frame():
     se = 1.2533 * np.array([80.0, 30.0]) / np.sqrt(n)
     assert abs(prior.mean[0] - 150.0) < 3 * se[0] and abs(prior.mean[1] + 40.0) < 3 * se[1]
     assert abs(prior.spread[0] - 80.0) < 25.0
+    # the prior's spread: the root mean square deviation of both from their medians (80 and 30 rad/s: 60)
+    assert abs(prior.std - 60.4) < 12.0
+    assert measure_spin_prior(states, spins, prior_std=40.0).std == 40.0  # never wider than the start's
     tight = measure_spin_prior(states, spins, prior_std=5.0)  # a prior spread below the median's error
     assert 0 < tight.mean[0] < 0.5 * prior.mean[0]
     assert measure_spin_prior(states[: MIN_TRAJECTORIES - 1], spins[: MIN_TRAJECTORIES - 1], 300.0) is None
