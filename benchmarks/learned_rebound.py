@@ -161,10 +161,13 @@ def run_set(key, args, say) -> dict | None:
             out["ci"][v].append([float(x) for x in np.percentile(boot, [2.5, 97.5])])
         # What the measured spread buys: the defaults over the same file with the starting spread.
         spread = out.setdefault("spread_ratio", {"ratio": [], "ci": []})
+        if row.size == 0:
+            spread["ratio"].append(None), spread["ci"].append(None)
+            continue
         a, w = e["auto"], e[STARTING_SPREAD]
-        boot = [np.median(a[p]) / np.median(w[p]) for p in picks] if row.size else [np.nan]
-        spread["ratio"].append(float(np.median(a) / np.median(w)) if row.size else None)
-        spread["ci"].append([float(x) for x in np.percentile(boot, [2.5, 97.5])] if row.size else None)
+        boot = [np.median(a[p]) / np.median(w[p]) for p in picks]
+        spread["ratio"].append(float(np.median(a) / np.median(w)))
+        spread["ci"].append([float(x) for x in np.percentile(boot, [2.5, 97.5])])
     return out
 
 
