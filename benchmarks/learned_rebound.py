@@ -1,9 +1,10 @@
 """The learned rebound and the joint coefficients, held out on the recorded sets: what `calibration fit`'s
 bounce options buy at every lead.
 
-Per set (as `ablation.py`: the frame file, plane and free coefficients of its speed-rebound fit), `--folds`
-seeded folds; each fold is calibrated on the others with `ppjax.calibration.fit` and `tune`, and scored on
-itself (`ppjax.track`, the fused point). Variants:
+Per set (as `ablation.py`: the frame file and plane), `--folds` seeded folds; each fold is calibrated on the
+others with `ppjax.calibration.fit` (the default free coefficients; `--free set`: those of the set's
+speed-rebound fit in `ablation.py`) and `tune`, and scored on itself (`ppjax.track`, the fused point).
+Variants:
 
 - `refit`: `bounces="refit", learned="off"`: every velocity coefficient refitted bounce by bounce;
 - `refit + learned`: the same, then the learned rebound (`learned="auto"`);
@@ -89,6 +90,7 @@ def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
             "learned": learned,
             "learned_rebound_choice": None if chosen is None else chosen.to_json(),
             "coefficients": {c.name: c.after for c in res.coefficients.values()},
+            "free": list(res.free),
         }
         say(
             f"    {name}: {seconds + t:.0f} s, rebound {res.params.rebound}, accel_std {float(cfg.accel_std):.3g}"
@@ -121,7 +123,8 @@ def run_set(key, args, say) -> dict | None:
         train = traj.select(np.setdiff1d(np.arange(len(traj)), test_idx))
         test = traj.select(test_idx)
         say(f"{key} fold {i + 1}/{args.folds}: calibrate on {len(train)}, score {len(test)}")
-        models, info = fold_models(train, frame, free_of["speed"], plane, args, say)
+        free = free_of["speed"] if args.free == "set" else None
+        models, info = fold_models(train, frame, free, plane, args, say)
         infos.append(info)
         per = {v: _errors(test, *models[v], plane, chunk, length) for v in SCORED}
         every = np.logical_and.reduce([per[v][1] for v in SCORED])
@@ -194,6 +197,13 @@ def main(argv=None) -> int:
     parser = fold_parser(__doc__)
     parser.add_argument(
         "--boot", type=int, default=1000, help="bootstrap resamples of the held-out trajectories"
+    )
+    parser.add_argument(
+        "--free",
+        choices=("default", "set"),
+        default="default",
+        help="the trajectory fit's free coefficients: the defaults of `ppjax calibrate`, or the set's (its "
+        "shipped model's command)",
     )
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "learned_rebound.json"))
     args = parser.parse_args(argv)

@@ -54,6 +54,7 @@ from ._bounces import (
     measure_contact,
 )
 from ._coeffs import (
+    DEFAULT_FREE_SPIN_FITTED,
     NOISE_BOUNDS,
     REBOUND_NAMES,
     SPIN_NAMES,
@@ -283,6 +284,8 @@ def _uncertainty(info: np.ndarray, scores: np.ndarray, scale: float, dvdu: np.nd
     coefficient's derivative with respect to its unconstrained variable.
     """
     k = info.shape[0]
+    if k == 0:  # nothing free: the coefficients are given, only the tracker's settings are fitted
+        return np.zeros(0), np.zeros(0), np.zeros((0, 0)), np.zeros(0)
     evals, evecs = np.linalg.eigh(0.5 * (info + info.T))
     top = max(evals.max(), 1e-300)
     good = evals > 1e-10 * top
@@ -317,7 +320,12 @@ def _flags(names, values, sigmas, loading, corr, coefs, *, n_bounced, spin_known
         if edge:
             notes.append(edge)
         if name in SPIN_NAMES and not spin_known_any and spin_mode != "fixed":
-            notes.append("spin unknown: confounded with the fitted spins")
+            scaled = name in ("a3", "a4") and "k_m" not in names
+            notes.append(
+                "spin unknown: a coupling to the fitted spins (their scale set by k_m)"
+                if scaled
+                else "spin unknown: confounded with the fitted spins"
+            )
         strong = [names[j] for j in range(len(names)) if j != i and abs(corr[i, j]) > 0.95]
         if strong:
             notes.append("correlated (|r| > 0.95) with " + ", ".join(strong))
@@ -339,9 +347,10 @@ class FitOptions:
     docs/calibration.md).
 
     - `init`: the starting `BallParams` (or a model file's path); it also carries the frame (the table).
-    - `free`: names to fit (tuple or "k_d,k_m,..."); default `_coeffs.DEFAULT_FREE` for `init`'s rebound model,
-      without the spin-only coefficients (`k_m, b1, b2`) where no spin is known and the spins are fitted
-      freely. The noise levels may be free with `loss="nll"` or `"hit"`.
+    - `free`: names to fit (tuple or "k_d,k_m,..."); default `_coeffs.DEFAULT_FREE_BY_REBOUND` for `init`'s
+      rebound model, or where no spin is known and the spins are fitted freely
+      `_coeffs.DEFAULT_FREE_SPIN_FITTED` (without `k_m, b1, b2`, with `a3, a4`); `""`: none (the coefficients
+      given, the tracker's settings fitted). The noise levels may be free with `loss="nll"` or `"hit"`.
     - `loss`: `"fit"` (trajectory fit, robust), `"nll"` (EKF innovation likelihood) or `"hit"` (the fused
       hitting point's error at `leads` [s] before each reference crossing, through the tracker with the model
       file's filter settings; Gauss-Newton only, `robust`/`delta` in units of 1 cm).
@@ -572,11 +581,12 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
         raise ValueError(f"spin_mode must be 'prior', 'fixed' or 'free', got {spin_mode!r}")
     notes = []
     if o.free is None and spin_mode == "free":
-        # With no spin known, each trajectory's fitted spin scales with 1 / k_m: only the bounce's spin terms,
-        # themselves free, separate them, and a misfit there runs k_m off (on small launcher sets:
-        # benchmarks/results/small_sets.md). The default leaves the spin-only coefficients alone.
-        kept = [n for n in free if n in SPIN_NAMES]
-        free = tuple(n for n in free if n not in SPIN_NAMES)
+        # With no spin known, each trajectory's fitted spin scales with 1 / k_m: only the bounce's spin terms
+        # separate them, and a misfit there runs k_m off (on small launcher sets:
+        # benchmarks/results/small_sets.md). The default leaves what acts through that scale alone.
+        default = DEFAULT_FREE_SPIN_FITTED[params0.rebound]
+        kept = [n for n in free if n not in default]
+        free = default
         if kept:
             notes.append(
                 f"no spin is known: {', '.join(kept)} not fitted, kept as in the starting file (confounded "

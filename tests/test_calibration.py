@@ -116,7 +116,7 @@ def test_default_free_leaves_the_spin_terms_alone_where_no_spin_is_known(synthet
     sub = synthetic.select(np.arange(4))
     blind = _prepare_problem(sub, FitOptions(spin_source="none"))
     assert blind.spin_mode == "free"
-    assert blind.free == ("k_d", "a1", "a2", "e_z")
+    assert blind.free == ("k_d", "a1", "a2", "e_z", "a3", "a4")
     assert any("k_m, b1, b2 not fitted" in n for n in blind.notes)
     seen = _prepare_problem(sub, FitOptions())
     assert seen.free == calibration.DEFAULT_FREE and not seen.notes
@@ -260,6 +260,21 @@ def test_cli_fit_writes_params_and_prints_report(synthetic, tmp_path, capsys):
     for name in ("rebound_vel_std", "rebound_lateral_std", "rebound_normal_std"):
         assert rep["filter"][name] == pytest.approx(levels[name]) and levels[name] >= 0.01
     assert "learned rebound on" in text
+
+
+@pytest.mark.slow  # a trajectory fit and a noise search
+def test_nothing_free_keeps_the_given_coefficients_and_fits_the_filter(synthetic):
+    # Coefficients known (here the truth): the fit only measures the trajectories and fits the tracker's
+    # settings. With the exact model the likelihood wants far less acceleration noise than the default 0.5.
+    truth = params_from_dict(TRUTH)
+    res = calibration.fit(
+        synthetic, init=truth, free="", steps=5, polish=2, bounces="off", learned="off", noise=("accel_std",)
+    )
+    assert res.coefficients == {} and res.free == ()
+    for name in TRUTH:
+        assert float(getattr(res.params, name)) == float(getattr(truth.astype(jnp.float64), name))
+    assert float(res.filter_config.accel_std) < 0.05
+    assert "spin prior" in res.report()
 
 
 @pytest.mark.slow  # a full fit, end to end
@@ -801,3 +816,19 @@ def test_default_options_recover_eq5_with_the_bounce_stages():
         data, init=ppjax.BallParams(rebound="linear"), holdout=0.2, seed=0, bounces="refit"
     )
     assert abs(float(refit.params.a4) / truth["a4"] - 1) > 0.1
+
+
+@pytest.mark.slow  # a full fit, end to end
+def test_without_a_known_spin_the_trajectory_fit_measures_the_spin_couplings():
+    # No spin known: each trajectory's spin is fitted, its scale set by k_m (given). The default fits a3, a4
+    # with the flight, against the spin the flight shows; the bounce stage measures only the impact terms.
+    truth = dict(k_d=0.14, e_z=0.92, a1=0.65, a2=0.55, a3=0.0095, a4=-0.007)
+    data = simulate(160, params=ppjax.BallParams(k_m=1.1e-3, **truth), seed=21, noise_m=0.001)
+    init = ppjax.BallParams(k_m=1.1e-3)
+    res = calibration.fit(data, init=init, spin_source="none", learned="off", noise=())
+    assert res.settings["free"] == ("k_d", "a1", "a2", "e_z", "a3", "a4") and res.spin_source == "none"
+    assert res.rebound_fit is not None and not set(res.rebound_fit.values) & set(truth)
+    for name, value in truth.items():
+        fitted = float(getattr(res.params, name))
+        assert fitted == pytest.approx(value, rel=0.03), (name, fitted, value)
+    assert "a coupling to the fitted spins" in res.coefficients["a3"].flag
