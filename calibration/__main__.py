@@ -100,7 +100,7 @@ def add_fit_arguments(f: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--free",
         default=None,
         help="comma-separated coefficients to fit (default: k_d,k_m,a1,a2,b1,b2,e_z; where no spin is known "
-        "k_d,a1,a2,e_z,a3,a4)",
+        "k_d,a1,a2,e_z)",
     )
     _choice(
         f,

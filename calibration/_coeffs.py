@@ -73,24 +73,14 @@ REBOUND_USES["learned"] = REBOUND_USES["speed"]  # and its network, fitted by `_
 SPIN_NAMES = ("k_m", "a3", "a4", "b1", "b2", "e_w", "a_side")
 DEFAULT_FREE = ("k_d", "k_m", "a1", "a2", "b1", "b2", "e_z")
 # The trajectory fit's default: the speed model's impact terms come from the bounces (`_bounces`), which see
-# them directly; where there are too few, they stay at 0 (eq. 5). So do its a3, a4 where a measured spin holds
-# the fit: against the measured spin they are the physical couplings, while the tracker predicts the bounce
-# from its own estimate of the spin, and the bounces measure them from that one.
+# them directly; where there are too few, they stay at 0 (eq. 5). So do its a3, a4: fitted with the flight they
+# are the physical couplings, while the tracker predicts the bounce from its own estimate of the spin, and the
+# bounces measure them from that one (benchmarks/results/learned_rebound.md).
 DEFAULT_FREE_BY_REBOUND = {
     "linear": DEFAULT_FREE + ("a3", "a4"),
     "friction": ("k_d", "k_m", "e_z", "mu"),
     "speed": DEFAULT_FREE,
     "learned": DEFAULT_FREE,
-}
-# Where no spin is known, each trajectory's spin is fitted and its scale goes with 1 / k_m: the default leaves
-# out what acts only through that scale (k_m in flight, b1, b2 on the spin after the bounce). It fits a3, a4:
-# they couple the bounce to the spin the flight itself shows, the kind of estimate the tracker has.
-SPIN_SCALE_NAMES = ("k_m", "b1", "b2")
-_SPIN_FITTED_IMPACT = ("a3", "a4")
-DEFAULT_FREE_SPIN_FITTED = {
-    rebound: tuple(n for n in free if n not in SPIN_SCALE_NAMES + _SPIN_FITTED_IMPACT)
-    + (_SPIN_FITTED_IMPACT if rebound != "friction" else ())
-    for rebound, free in DEFAULT_FREE_BY_REBOUND.items()
 }
 _SOFTPLUS_INV_1 = math.log(math.e - 1.0)  # softplus(0.5413) = 1
 
@@ -229,7 +219,6 @@ def apply_values(params, config, values: dict):
 __all__ = [
     "BALL_BOUNDS",
     "DEFAULT_FREE",
-    "DEFAULT_FREE_SPIN_FITTED",
     "NOISE_BOUNDS",
     "REBOUND_NAMES",
     "SPIN_NAMES",

@@ -54,7 +54,6 @@ from ._bounces import (
     measure_contact,
 )
 from ._coeffs import (
-    DEFAULT_FREE_SPIN_FITTED,
     NOISE_BOUNDS,
     REBOUND_NAMES,
     SPIN_NAMES,
@@ -348,9 +347,9 @@ class FitOptions:
 
     - `init`: the starting `BallParams` (or a model file's path); it also carries the frame (the table).
     - `free`: names to fit (tuple or "k_d,k_m,..."); default `_coeffs.DEFAULT_FREE_BY_REBOUND` for `init`'s
-      rebound model, or where no spin is known and the spins are fitted freely
-      `_coeffs.DEFAULT_FREE_SPIN_FITTED` (without `k_m, b1, b2`, with `a3, a4`); `""`: none (the coefficients
-      given, the tracker's settings fitted). The noise levels may be free with `loss="nll"` or `"hit"`.
+      rebound model, without the spin-only coefficients (`k_m, b1, b2`) where no spin is known and the spins
+      are fitted freely; `""`: none (the coefficients given, the tracker's settings fitted). The noise levels
+      may be free with `loss="nll"` or `"hit"`.
     - `loss`: `"fit"` (trajectory fit, robust), `"nll"` (EKF innovation likelihood) or `"hit"` (the fused
       hitting point's error at `leads` [s] before each reference crossing, through the tracker with the model
       file's filter settings; Gauss-Newton only, `robust`/`delta` in units of 1 cm).
@@ -581,12 +580,11 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
         raise ValueError(f"spin_mode must be 'prior', 'fixed' or 'free', got {spin_mode!r}")
     notes = []
     if o.free is None and spin_mode == "free":
-        # With no spin known, each trajectory's fitted spin scales with 1 / k_m: only the bounce's spin terms
-        # separate them, and a misfit there runs k_m off (on small launcher sets:
-        # benchmarks/results/small_sets.md). The default leaves what acts through that scale alone.
-        default = DEFAULT_FREE_SPIN_FITTED[params0.rebound]
-        kept = [n for n in free if n not in default]
-        free = default
+        # With no spin known, each trajectory's fitted spin scales with 1 / k_m: only the bounce's spin terms,
+        # themselves free, separate them, and a misfit there runs k_m off (on small launcher sets:
+        # benchmarks/results/small_sets.md). The default leaves the spin-only coefficients alone.
+        kept = [n for n in free if n in SPIN_NAMES]
+        free = tuple(n for n in free if n not in SPIN_NAMES)
         if kept:
             notes.append(
                 f"no spin is known: {', '.join(kept)} not fitted, kept as in the starting file (confounded "

@@ -116,7 +116,7 @@ def test_default_free_leaves_the_spin_terms_alone_where_no_spin_is_known(synthet
     sub = synthetic.select(np.arange(4))
     blind = _prepare_problem(sub, FitOptions(spin_source="none"))
     assert blind.spin_mode == "free"
-    assert blind.free == ("k_d", "a1", "a2", "e_z", "a3", "a4")
+    assert blind.free == ("k_d", "a1", "a2", "e_z")
     assert any("k_m, b1, b2 not fitted" in n for n in blind.notes)
     seen = _prepare_problem(sub, FitOptions())
     assert seen.free == calibration.DEFAULT_FREE and not seen.notes
@@ -819,14 +819,15 @@ def test_default_options_recover_eq5_with_the_bounce_stages():
 
 
 @pytest.mark.slow  # a full fit, end to end
-def test_without_a_known_spin_the_trajectory_fit_measures_the_spin_couplings():
-    # No spin known: each trajectory's spin is fitted, its scale set by k_m (given). The default fits a3, a4
+def test_without_a_known_spin_the_trajectory_fit_measures_the_spin_couplings_asked_for():
+    # No spin known: each trajectory's spin is fitted, its scale set by k_m (given). Asked for, a3, a4 are fitted
     # with the flight, against the spin the flight shows; the bounce stage measures only the impact terms.
     truth = dict(k_d=0.14, e_z=0.92, a1=0.65, a2=0.55, a3=0.0095, a4=-0.007)
     data = simulate(160, params=ppjax.BallParams(k_m=1.1e-3, **truth), seed=21, noise_m=0.001)
     init = ppjax.BallParams(k_m=1.1e-3)
-    res = calibration.fit(data, init=init, spin_source="none", learned="off", noise=())
-    assert res.settings["free"] == ("k_d", "a1", "a2", "e_z", "a3", "a4") and res.spin_source == "none"
+    free = ("k_d", "a1", "a2", "e_z", "a3", "a4")
+    res = calibration.fit(data, init=init, free=free, spin_source="none", learned="off", noise=())
+    assert res.settings["free"] == free and res.spin_source == "none"
     assert res.rebound_fit is not None and not set(res.rebound_fit.values) & set(truth)
     for name, value in truth.items():
         fitted = float(getattr(res.params, name))
