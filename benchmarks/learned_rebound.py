@@ -159,19 +159,19 @@ def run_set(key, args, say) -> dict | None:
                 out["median"][v].append(None), out["ratio"][v].append(None), out["ci"][v].append(None)
                 continue
             out["median"][v].append(float(np.median(e[v])))
-            out["ratio"][v].append(float(np.median(e[v]) / np.median(e[REFERENCE])))
-            boot = [np.median(e[v][p]) / np.median(e[REFERENCE][p]) for p in picks]
-            out["ci"][v].append([float(x) for x in np.percentile(boot, [2.5, 97.5])])
+            ratio, ci = _median_ratio(e[v], e[REFERENCE], picks)
+            out["ratio"][v].append(ratio), out["ci"][v].append(ci)
         # What the measured spread buys: the defaults over the same file with the starting spread.
         spread = out.setdefault("spread_ratio", {"ratio": [], "ci": []})
-        if row.size == 0:
-            spread["ratio"].append(None), spread["ci"].append(None)
-            continue
-        a, w = e["auto"], e[STARTING_SPREAD]
-        boot = [np.median(a[p]) / np.median(w[p]) for p in picks]
-        spread["ratio"].append(float(np.median(a) / np.median(w)))
-        spread["ci"].append([float(x) for x in np.percentile(boot, [2.5, 97.5])])
+        ratio, ci = _median_ratio(e["auto"], e[STARTING_SPREAD], picks) if row.size else (None, None)
+        spread["ratio"].append(ratio), spread["ci"].append(ci)
     return out
+
+
+def _median_ratio(num: np.ndarray, den: np.ndarray, picks: list) -> tuple[float, list]:
+    """The ratio of the two errors' medians and its 95% interval over the bootstrap resamples `picks`."""
+    boot = [np.median(num[p]) / np.median(den[p]) for p in picks]
+    return float(np.median(num) / np.median(den)), [float(x) for x in np.percentile(boot, [2.5, 97.5])]
 
 
 def format_set(res: dict) -> str:
