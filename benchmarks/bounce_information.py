@@ -12,8 +12,9 @@ of filter settings (one change at a time from "calibrated": the rebound velocity
 floor 0.01 m/s, the other noise levels at their defaults).
 
     python benchmarks/bounce_information.py --n 200 --json benchmarks/results/bounce_information.json
-    python benchmarks/bounce_information.py --n 200 --calibrated default bounces=refit learned=off --only \
-        calibrated --no-scan --plane default --json benchmarks/results/bounce_information_calibrated.json
+    python benchmarks/bounce_information.py --n 200 --calibrated default bounces=refit learned=off \
+        free=,bounces=off,learned=off --only calibrated --no-scan --plane default \
+        --json benchmarks/results/bounce_information_calibrated.json
 
 It also scans the EKF's log-likelihood (what `calibration fit` maximises) over accel_std and the rebound's
 levels on the same captures (`--no-scan` skips it). About 5 minutes on two CPU cores.

@@ -13,6 +13,9 @@ Variants:
 - `auto`: the defaults: the same, then the learned rebound started from what the bounces say of every
   coefficient, kept where it predicts the bounces better held out and the hitting point better on the
   fitting trajectories, the rebound noise from the kept rebound's held-out residual;
+- `auto, bounce couplings`: the defaults with `couplings="bounces"`: the spin couplings `a3, a4` always
+  measured on the bounces (the defaults choose between that file and one with them fitted with the flight,
+  `couplings="auto"`): what the choice buys;
 - `auto, starting spread`: the same file with `spin_prior_std` put back to the starting file's (where the file
   has one spin mean; spin modes carry their own spread): what the spin prior's measured spread buys.
 
@@ -51,8 +54,10 @@ VARIANTS = {
     "refit + learned": dict(bounces="refit"),
     "physical": dict(learned="off"),
     "auto": {},
+    "auto, bounce couplings": dict(couplings="bounces"),
 }
 STARTING_SPREAD = "auto, starting spread"  # the defaults' file, its spin prior's spread the starting file's
+BOUNCE_COUPLINGS = "auto, bounce couplings"
 SCORED = (*VARIANTS, STARTING_SPREAD)
 REFERENCE = "refit"
 
@@ -83,6 +88,8 @@ def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
         models[name] = (res.params, cfg)
         learned = None if res.residual_fit is None else res.residual_fit.to_json()
         chosen = res.choices.get("learned_rebound")
+        couplings = res.choices.get("spin_couplings")
+        noise_choice = res.choices.get("noise_under_physical")
         info[name] = {
             "seconds": seconds + t,
             "rebound": res.params.rebound,
@@ -91,6 +98,9 @@ def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
             "learned_rebound_choice": None if chosen is None else chosen.to_json(),
             "coefficients": {c.name: c.after for c in res.coefficients.values()},
             "free": list(res.free),
+            "couplings": res.settings["couplings"],
+            "couplings_choice": None if couplings is None else couplings.to_json(),
+            "noise_under_physical_choice": None if noise_choice is None else noise_choice.to_json(),
         }
         say(
             f"    {name}: {seconds + t:.0f} s, rebound {res.params.rebound}, accel_std {float(cfg.accel_std):.3g}"
@@ -165,6 +175,10 @@ def run_set(key, args, say) -> dict | None:
         spread = out.setdefault("spread_ratio", {"ratio": [], "ci": []})
         ratio, ci = _median_ratio(e["auto"], e[STARTING_SPREAD], picks) if row.size else (None, None)
         spread["ratio"].append(ratio), spread["ci"].append(ci)
+        # What the choice of the spin couplings buys: the defaults over the same with the bounces' couplings.
+        chosen = out.setdefault("couplings_ratio", {"ratio": [], "ci": []})
+        ratio, ci = _median_ratio(e["auto"], e[BOUNCE_COUPLINGS], picks) if row.size else (None, None)
+        chosen["ratio"].append(ratio), chosen["ci"].append(ci)
     return out
 
 

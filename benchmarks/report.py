@@ -577,6 +577,7 @@ LEARNED_VARIANTS = {
     "refit": "refit (the former default)",
     "physical": "physical",
     "auto": "default",
+    "auto, bounce couplings": "default, `--couplings bounces`",
     "auto, starting spread": "default, the starting spin prior spread",
 }
 

@@ -69,6 +69,7 @@ _PASSED = dict(
     noise="noise",
     bounces="bounces",
     learned="learned",
+    couplings="couplings",
 )
 
 
@@ -183,6 +184,17 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
         "trajectory fit left alone, the ones it fitted kept as the physical values (auto); refit: every "
         "velocity coefficient refitted to the bounces (the best prediction from the filter's state before a "
         "bounce, not the physical values); or off",
+    )
+    _choice(
+        f,
+        "--couplings",
+        ("auto", "bounces", "flight"),
+        "auto",
+        "where the default free set leaves out the rebound's spin couplings a3, a4: measure them on the "
+        "bounces from the filter's spin before each (bounces: what the tracker's own spin estimate answers), "
+        "fit them with the flight (flight: the physical couplings), or make both files and keep the one that "
+        "predicts the hitting point of the fitting trajectories better, guarded by a bootstrap (auto; the fit "
+        "runs twice). An explicit --free decides alone",
     )
     _choice(
         f,

@@ -21,7 +21,9 @@ With `bounces="auto"` the contact height is measured first and, after the trajec
 error and the coefficients the fit left alone on the bounces (`_bounces`); then the learned rebound (`_learned`),
 kept where it predicts the bounces better held out and the hitting point better on the fitting trajectories,
 with the filter's rebound noise from the kept rebound's held-out residual; the filter's other noise levels are
-then fitted (`_noise`). `_validate.calibrate` wraps
+then fitted (`_noise`). Where the default free set leaves the spin couplings `a3, a4` to the bounces,
+`couplings="auto"` also makes the file with them fitted with the flight and keeps the one that predicts the
+fitting trajectories' hitting point better (`_choose_couplings`). `_validate.calibrate` wraps
 `fit` with the held-out check and the settings chosen on the fitting trajectories.
 """
 
@@ -56,6 +58,7 @@ from ._bounces import (
 from ._coeffs import (
     NOISE_BOUNDS,
     REBOUND_NAMES,
+    REBOUND_USES,
     SPIN_NAMES,
     check_rebound_names,
     jacobian_diag,
@@ -79,6 +82,8 @@ if TYPE_CHECKING:
 LOSSES = ("fit", "nll", "hit")
 BOUNCES = ("auto", "refit", "off")
 LEARNED = ("auto", "off")
+COUPLINGS = ("auto", "bounces", "flight")
+SPIN_COUPLINGS = ("a3", "a4")  # the rebound's coupling of the outgoing velocity to the incoming spin
 # The learned rebound's check on the hitting error: its gain was shown on the held-out bounces, so here it needs
 # only to score below the physical rebound in most bootstrap draws (`_tuner.Tuner.confidence`).
 LEARNED_CONFIDENCE = 0.5
@@ -379,6 +384,12 @@ class FitOptions:
       coefficient passed to the learned rebound as its start; `"refit"`: every velocity coefficient refitted
       to the bounces one by one (what follows from the filter's state before each, so `a3`, `a4` near 0);
       `"off"`: none.
+    - `couplings`: where the default free set leaves out the spin couplings `a3, a4` (the speed model's), who
+      fits them: `"bounces"`: the bounce stage, from the filter's spin before each bounce (what the tracker's
+      own spin estimate answers); `"flight"`: the trajectory fit, with the flight's spin (the physical
+      couplings); `"auto"`: both files are made, and the one that predicts the hitting point of the fitting
+      trajectories better is kept (a guarded `_tuner.Tuner`, the bounces' file the start). An explicit `free`
+      decides alone.
     - `learned`: `"auto"`: after the bounce stages, the learned rebound (`rebound="learned"`) fitted to the
       bounces and kept where it predicts them better held out, and the filter's rebound noise from the kept
       rebound's held-out residual (`_learned`); `"off"`: the physical rebound, its noise from the bounce fit.
@@ -411,6 +422,7 @@ class FitOptions:
     leads: Sequence[float] | str = (0.1, 0.2, 0.3)
     bounces: str = "auto"
     learned: str = "auto"
+    couplings: str = "auto"
 
     def checked(self) -> FitOptions:
         """The options with numbers as numbers and names parsed; a `ValueError` for a bad choice."""
@@ -418,6 +430,7 @@ class FitOptions:
             ("loss", LOSSES),
             ("bounces", BOUNCES),
             ("learned", LEARNED),
+            ("couplings", COUPLINGS),
             ("robust", ROBUST),
         ):
             if getattr(self, name) not in allowed:
@@ -458,7 +471,14 @@ def fit(
         progress = lambda line: print(line, flush=True)  # noqa: E731
     say = progress or (lambda line: None)
     with enable_x64(True):
-        return _fit(_as_trajectories(data), opts, say, progress)
+        traj = _as_trajectories(data)
+        if opts.couplings != "auto" or opts.bounces != "auto" or opts.free is not None:
+            return _fit(traj, opts, say, progress)
+        bounces = _fit(traj, dataclasses.replace(opts, couplings="bounces"), say, progress)
+        measured = () if bounces.rebound_fit is None else bounces.rebound_fit.values
+        if not set(SPIN_COUPLINGS) <= set(measured):  # the bounces did not measure them: nothing to choose
+            return bounces
+        return _choose_couplings(traj, opts, bounces, say, progress)
 
 
 @dataclasses.dataclass(eq=False)
@@ -579,17 +599,20 @@ def _prepare_problem(traj, o: FitOptions) -> _Problem:
     if spin_mode not in ("prior", "fixed", "free"):
         raise ValueError(f"spin_mode must be 'prior', 'fixed' or 'free', got {spin_mode!r}")
     notes = []
+    flight = SPIN_COUPLINGS if o.free is None and o.couplings == "flight" else ()
+    flight = tuple(n for n in flight if n in REBOUND_USES[params0.rebound])  # the spin couplings fitted here
     if o.free is None and spin_mode == "free":
         # With no spin known, each trajectory's fitted spin scales with 1 / k_m: only the bounce's spin terms,
         # themselves free, separate them, and a misfit there runs k_m off (on small launcher sets:
         # benchmarks/results/small_sets.md). The default leaves the spin-only coefficients alone.
-        kept = [n for n in free if n in SPIN_NAMES]
+        kept = [n for n in free if n in SPIN_NAMES and n not in flight]
         free = tuple(n for n in free if n not in SPIN_NAMES)
         if kept:
             notes.append(
                 f"no spin is known: {', '.join(kept)} not fitted, kept as in the starting file (confounded "
                 "with the fitted spins; --free fits them anyway)"
             )
+    free += tuple(n for n in flight if n not in free)
     base_config = o.config
     if base_config is None:
         base_config = ppjax.FilterConfig(gate=math.inf, spin_mode="fixed" if any_known else "rls")
@@ -977,7 +1000,7 @@ def _assemble(p: _Problem, o: FitOptions, opt: _Optimum, coefficients: dict, cor
 SETTINGS = tuple(
     "free loss steps lr polish robust delta meas_std spin_mode spin_std holdout seed trim".split()
 )
-SETTINGS += ("prior_weight", "bounces", "learned")
+SETTINGS += ("prior_weight", "bounces", "learned", "couplings")
 
 
 def _measure_contact(p: _Problem, say):
@@ -1090,7 +1113,8 @@ def _choose_learned(result: FitResult, p: _Problem, o: FitOptions, used: np.ndar
     """The learned rebound, kept where it predicts the held-out bounces better, kept in the file only where it
     also predicts the hitting point better on the fitting trajectories (`_tuner`, in most bootstrap draws):
     the bounces are scored from the filter's state just before each, a prediction from much earlier states
-    too, where a correction fitted to the former may not hold."""
+    too, where a correction fitted to the former may not hold. Where the physical rebound stays, the filter's
+    noise levels are fitted again under it (`_choose_noise_under_physical`)."""
     fit = result.residual_fit
     # The physical rebound as the fit left it (eq. 5 stays eq. 5; the network rides on the speed model, which is
     # eq. 5 where its impact terms are 0).
@@ -1108,11 +1132,75 @@ def _choose_learned(result: FitResult, p: _Problem, o: FitOptions, used: np.ndar
     )
     result.params, result.filter_config = choice.apply(result.params, result.filter_config)
     result.choices[choice.name] = choice
+    for line in choice.lines():
+        say(line)
     if not choice.chosen:  # the physical rebound stays, and with it its noise levels
         why = "the physical rebound predicts the hitting point as well on the fitting trajectories"
         result.residual_fit = dataclasses.replace(fit, kept=False, levels=fit.levels_physical, reason=why)
+        _choose_noise_under_physical(result, p, o, used, say)
+
+
+def _choose_noise_under_physical(
+    result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say
+) -> None:
+    """Where the learned rebound is dropped, the filter's other noise levels were fitted under it: fitted again
+    under the physical rebound, and of the two the ones that predict the hitting point of the fitting
+    trajectories better kept (guarded: those fitted under the learned rebound stay unless the others win in
+    most bootstrap draws). Under the exact model (synthetic shots) the refit's smaller levels keep the
+    information the flight carries; on recorded shots the larger ones may stand for a model error that the
+    physical rebound has as well."""
+    under_learned, noise = result.filter_config, result.choices.get("noise")
+    _fit_filter_noise(result, p, o, used, say)
+    start = _file_fields(result.params, under_learned)
+    other = _file_fields(result.params, result.filter_config)
+    differ = [k for k in start if not bool(eqx.tree_equal(start[k], other[k]))]
+    if not differ:  # nothing searched, or the same levels
+        return
+    tuner = Tuner(
+        "noise_under_physical",
+        "the filter's noise levels: fitted under the learned rebound or under the physical one kept",
+        ({k: start[k] for k in differ}, {k: other[k] for k in differ}),
+        ("under the learned rebound", "under the physical rebound"),
+    )
+    fitting = p.fit_set.select(np.flatnonzero(used))
+    choice = tuner.choose(result.params, under_learned, fitting, o.plane)
+    result.filter_config = choice.apply(result.params, under_learned)[1]
+    result.choices[choice.name] = choice
+    if not choice.chosen and noise is not None:
+        result.choices["noise"] = noise
     for line in choice.lines():
         say(line)
+
+
+def _file_fields(params: ppjax.BallParams, config: ppjax.FilterConfig) -> dict:
+    return {f.name: getattr(x, f.name) for x in (params, config) for f in dataclasses.fields(x)}
+
+
+def _choose_couplings(traj, o: FitOptions, bounces: FitResult, say, progress) -> FitResult:
+    """`couplings="auto"`: the fit again with the spin couplings `a3, a4` free in the trajectory fit, and of
+    the two files the one that predicts the hitting point of the fitting trajectories better (guarded: the
+    bounces' file stays unless the other wins in most bootstrap draws). The couplings the bounces measure
+    answer the tracker's spin before each bounce; those fitted with the flight are the physical ones, which
+    predict better where the tracker's spin estimate is good (a launcher's few spin settings, say) and worse
+    where it is not."""
+    say("the spin couplings a3, a4 fitted with the flight instead:")
+    flight = _fit(traj, dataclasses.replace(o, couplings="flight"), say, progress)
+    start = _file_fields(bounces.params, bounces.filter_config)
+    other = _file_fields(flight.params, flight.filter_config)
+    differ = [k for k in start if not bool(eqx.tree_equal(start[k], other[k]))]
+    tuner = Tuner(
+        "spin_couplings",
+        "the spin couplings a3, a4: measured on the bounces or fitted with the flight",
+        ({k: start[k] for k in differ}, {k: other[k] for k in differ}),
+        ("bounces", "flight"),
+    )
+    choice = tuner.choose(bounces.params, bounces.filter_config, traj.select(bounces.train), o.plane)
+    result = flight if choice.chosen else bounces
+    result.choices[choice.name] = choice
+    result.elapsed_s = bounces.elapsed_s + flight.elapsed_s
+    for line in choice.lines():
+        say(line)
+    return result
 
 
 def _fit_filter_noise(result: FitResult, p: _Problem, o: FitOptions, used: np.ndarray, say) -> None:

@@ -122,6 +122,14 @@ def test_default_free_leaves_the_spin_terms_alone_where_no_spin_is_known(synthet
     assert seen.free == calibration.DEFAULT_FREE and not seen.notes
     chosen = _prepare_problem(sub, FitOptions(spin_source="none", free="k_d,k_m"))
     assert chosen.free == ("k_d", "k_m") and not chosen.notes
+    # The spin couplings fitted with the flight join either default, and only a default.
+    flight = _prepare_problem(sub, FitOptions(couplings="flight"))
+    assert flight.free == calibration.DEFAULT_FREE + ("a3", "a4") and not flight.notes
+    flight_blind = _prepare_problem(sub, FitOptions(spin_source="none", couplings="flight"))
+    assert flight_blind.free == ("k_d", "a1", "a2", "e_z", "a3", "a4")
+    assert any("k_m, b1, b2 not fitted" in n for n in flight_blind.notes)
+    given = _prepare_problem(sub, FitOptions(couplings="flight", free="k_d"))
+    assert given.free == ("k_d",)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -685,6 +693,8 @@ def test_cli_options_are_the_fit_options():
     )
     with pytest.raises(ValueError, match="loss must be one of"):
         FitOptions(loss="hitting").checked()
+    with pytest.raises(ValueError, match="couplings must be one of"):
+        FitOptions(couplings="both").checked()
 
 
 def test_spin_prior_is_the_median_spin_in_the_travel_frame():
@@ -816,6 +826,32 @@ def test_default_options_recover_eq5_with_the_bounce_stages():
         data, init=ppjax.BallParams(rebound="linear"), holdout=0.2, seed=0, bounces="refit"
     )
     assert abs(float(refit.params.a4) / truth["a4"] - 1) > 0.1
+
+
+@pytest.mark.slow  # two fits of 120 trajectories through the bounce stages
+def test_default_options_choose_the_spin_couplings_that_predict_better():
+    # The speed model's default leaves a3, a4 out of the trajectory fit. With the spin known exactly (a synthetic
+    # truth) the tracker's spin estimate before the bounce is good: the couplings fitted with the flight are the
+    # truth, those measured on the bounces from the filter's spin come out diluted, and the fitting
+    # trajectories' hitting error chooses the former.
+    truth = dict(k_d=0.14, k_m=1.1e-3, e_z=0.92, a1=0.65, a2=0.55, a3=0.0095, a4=-0.007)
+    data = simulate(120, params=ppjax.BallParams(**truth), seed=22, noise_m=0.001)
+    res = calibration.fit(data, steps=150, polish=10)
+    choice = res.choices["spin_couplings"]
+    assert choice.labels == ("bounces", "flight") and choice.chosen == 1 and choice.supports[1] >= 0.9
+    assert res.settings["couplings"] == "flight" and {"a3", "a4"} <= set(res.settings["free"])
+    for name, value in truth.items():
+        fitted = float(getattr(res.params, name))
+        assert fitted == pytest.approx(value, rel=0.03), (name, fitted, value)
+    diluted = choice.candidates[0]["a4"]
+    assert abs(float(diluted) / truth["a4"] - 1) > 0.05, float(diluted)
+    # The exact model: the likelihood takes the acceleration noise near 0 (fitted under the rebound kept).
+    assert float(res.filter_config.accel_std) < 0.01, float(res.filter_config.accel_std)
+    # Asked for, the bounces' file alone.
+    alone = calibration.fit(data, steps=150, polish=10, couplings="bounces", learned="off")
+    assert "spin_couplings" not in alone.choices and not {"a3", "a4"} & set(alone.settings["free"])
+    assert {"a3", "a4"} <= set(alone.rebound_fit.values)  # measured on the bounces
+    assert alone.settings["couplings"] == "bounces"
 
 
 @pytest.mark.slow  # a full fit, end to end
