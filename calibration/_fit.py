@@ -1151,19 +1151,17 @@ def _choose_noise_under_physical(
     physical rebound has as well."""
     under_learned, noise = result.filter_config, result.choices.get("noise")
     _fit_filter_noise(result, p, o, used, say)
-    start = _file_fields(result.params, under_learned)
-    other = _file_fields(result.params, result.filter_config)
-    differ = [k for k in start if not bool(eqx.tree_equal(start[k], other[k]))]
-    if not differ:  # nothing searched, or the same levels
-        return
-    tuner = Tuner(
+    choice = _choose_file(
         "noise_under_physical",
         "the filter's noise levels: fitted under the learned rebound or under the physical one kept",
-        ({k: start[k] for k in differ}, {k: other[k] for k in differ}),
         ("under the learned rebound", "under the physical rebound"),
+        (result.params, under_learned),
+        (result.params, result.filter_config),
+        p.fit_set.select(np.flatnonzero(used)),
+        o.plane,
     )
-    fitting = p.fit_set.select(np.flatnonzero(used))
-    choice = tuner.choose(result.params, under_learned, fitting, o.plane)
+    if choice is None:  # nothing searched, or the same levels
+        return
     result.filter_config = choice.apply(result.params, under_learned)[1]
     result.choices[choice.name] = choice
     if not choice.chosen and noise is not None:
@@ -1172,8 +1170,20 @@ def _choose_noise_under_physical(
         say(line)
 
 
-def _file_fields(params: ppjax.BallParams, config: ppjax.FilterConfig) -> dict:
-    return {f.name: getattr(x, f.name) for x in (params, config) for f in dataclasses.fields(x)}
+def _choose_file(
+    name: str, title: str, labels: tuple, start: tuple, other: tuple, traj, plane
+) -> Choice | None:
+    """Of two model files `(params, config)`, the one that predicts the hitting point of `traj` better: a
+    guarded `Tuner` over the fields in which they differ, `start` the one to beat (None where they are the
+    same file)."""
+    fields = [
+        {f.name: getattr(x, f.name) for x in file for f in dataclasses.fields(x)} for file in (start, other)
+    ]
+    differ = [k for k in fields[0] if not bool(eqx.tree_equal(fields[0][k], fields[1][k]))]
+    if not differ:
+        return None
+    tuner = Tuner(name, title, tuple({k: f[k] for k in differ} for f in fields), labels)
+    return tuner.choose(*start, traj, plane)
 
 
 def _choose_couplings(traj, o: FitOptions, bounces: FitResult, say, progress) -> FitResult:
@@ -1185,16 +1195,17 @@ def _choose_couplings(traj, o: FitOptions, bounces: FitResult, say, progress) ->
     where it is not."""
     say("the spin couplings a3, a4 fitted with the flight instead:")
     flight = _fit(traj, dataclasses.replace(o, couplings="flight"), say, progress)
-    start = _file_fields(bounces.params, bounces.filter_config)
-    other = _file_fields(flight.params, flight.filter_config)
-    differ = [k for k in start if not bool(eqx.tree_equal(start[k], other[k]))]
-    tuner = Tuner(
+    choice = _choose_file(
         "spin_couplings",
         "the spin couplings a3, a4: measured on the bounces or fitted with the flight",
-        ({k: start[k] for k in differ}, {k: other[k] for k in differ}),
         ("bounces", "flight"),
+        (bounces.params, bounces.filter_config),
+        (flight.params, flight.filter_config),
+        traj.select(bounces.train),
+        o.plane,
     )
-    choice = tuner.choose(bounces.params, bounces.filter_config, traj.select(bounces.train), o.plane)
+    if choice is None:  # the same file either way
+        return bounces
     result = flight if choice.chosen else bounces
     result.choices[choice.name] = choice
     result.elapsed_s = bounces.elapsed_s + flight.elapsed_s
