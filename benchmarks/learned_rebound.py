@@ -48,16 +48,16 @@ from benchmarks.ablation import _timed, _tune  # noqa: E402
 from benchmarks.real_data import LEADS, SETS, _folds, fold_parser  # noqa: E402
 from ppjax import calibration  # noqa: E402
 
+BOUNCE_COUPLINGS = "auto, bounce couplings"  # the defaults with a3, a4 always measured on the bounces
 # Variant -> the fit's options.
 VARIANTS = {
     "refit": dict(bounces="refit", learned="off"),
     "refit + learned": dict(bounces="refit"),
     "physical": dict(learned="off"),
     "auto": {},
-    "auto, bounce couplings": dict(couplings="bounces"),
+    BOUNCE_COUPLINGS: dict(couplings="bounces"),
 }
 STARTING_SPREAD = "auto, starting spread"  # the defaults' file, its spin prior's spread the starting file's
-BOUNCE_COUPLINGS = "auto, bounce couplings"
 SCORED = (*VARIANTS, STARTING_SPREAD)
 REFERENCE = "refit"
 
@@ -176,9 +176,9 @@ def run_set(key, args, say) -> dict | None:
         ratio, ci = _median_ratio(e["auto"], e[STARTING_SPREAD], picks) if row.size else (None, None)
         spread["ratio"].append(ratio), spread["ci"].append(ci)
         # What the choice of the spin couplings buys: the defaults over the same with the bounces' couplings.
-        chosen = out.setdefault("couplings_ratio", {"ratio": [], "ci": []})
+        couplings = out.setdefault("couplings_ratio", {"ratio": [], "ci": []})
         ratio, ci = _median_ratio(e["auto"], e[BOUNCE_COUPLINGS], picks) if row.size else (None, None)
-        chosen["ratio"].append(ratio), chosen["ci"].append(ci)
+        couplings["ratio"].append(ratio), couplings["ci"].append(ci)
     return out
 
 

@@ -75,7 +75,7 @@ DEFAULT_FREE = ("k_d", "k_m", "a1", "a2", "b1", "b2", "e_z")
 # The trajectory fit's default: the speed model's impact terms come from the bounces (`_bounces`), which see
 # them directly; where there are too few, they stay at 0 (eq. 5). So do its a3, a4: fitted with the flight they
 # are the physical couplings, while the tracker predicts the bounce from its own estimate of the spin, and the
-# bounces measure them from that one (benchmarks/results/learned_rebound.md).
+# bounces measure them from that one; `FitOptions.couplings` chooses between the two files.
 DEFAULT_FREE_BY_REBOUND = {
     "linear": DEFAULT_FREE + ("a3", "a4"),
     "friction": ("k_d", "k_m", "e_z", "mu"),
