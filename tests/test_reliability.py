@@ -1136,3 +1136,56 @@ def test_float32_hit_time_on_an_absolute_clock(clean_batch):
     np.testing.assert_array_equal(b.steps.hit_valid, v)
     err = np.abs(np.asarray(b.steps.hit[..., 3], np.float64) - unix - a.steps.hit[..., 3])[v]
     assert err.max() < F32_TOL["hit_t"]
+
+
+def test_start_with_a_timestamp_a_frame_off_is_refused(pool):
+    clean = clean_row(pool[BASE])
+    t, p, m = (a.copy() for a in clean)
+    t[0] -= 1.0 / RATE_HZ  # the first interval reads two frames while the ball moved one
+    res = run(*pad_rows([(t, p, m), clean]))
+    s, ref = row_of(res, 0).steps, row_of(res, 1).steps
+    # The start over captures 0-2 is refused (capture 0 counted as rejected); 1-3 start the track.
+    assert not s.filtered[N_INIT - 1] and s.filtered[N_INIT]
+    assert res.n_rejected[0] == 1 and res.n_restarts[0] == 0 and res.n_rejected[1] == 0
+    # From there it is the clean track's: one capture fewer behind it, the same velocity within its uncertainty.
+    k = N_INIT + 5
+    dv = s.state[k, 3:] - ref.state[k, 3:]
+    assert np.all(np.abs(dv) < 3 * np.sqrt(np.diag(ref.state_cov[k])[3:])), dv
+    last = np.flatnonzero(s.hit_valid)[-1]
+    np.testing.assert_allclose(s.hit[last], ref.hit[last], atol=2e-3)
+
+
+def test_start_across_the_bounce_is_refused(pool):
+    """A track (re)started at the bounce starts from captures after it, not from a line through the table."""
+    shot = pool[BASE]
+    t, p, m = clean_row(shot)
+    low = int(np.argmin(p[:, 2]))
+    row = (t[low - 1 :], p[low - 1 :], m[low - 1 :])  # the first captures straddle the bounce
+    res = run(*pad_rows([row]))
+    s = row_of(res, 0).steps
+    first = int(np.flatnonzero(s.filtered)[0])
+    assert first >= N_INIT, "the start through the bounce was not refused"
+    assert res.n_rejected[0] == first - (N_INIT - 1)  # only the refused starts' captures
+    assert s.state[first, 5] > 0, "the track starts coming down: it started across the bounce"
+    last = np.flatnonzero(s.hit_valid)[-1]
+    np.testing.assert_allclose(s.hit[last, :3], shot["hit"][:3], atol=5e-3)
+
+
+def test_run_of_gated_captures_restarts_from_them(pool):
+    """A clock a frame off from capture 30 on: the track gates what follows, then restarts from those gated
+    captures at once (no capture lost to a new start), and ends on the ball."""
+    clean = clean_row(pool[BASE])
+    t, p, m = (a.copy() for a in clean)
+    t[30:] += 1.0 / RATE_HZ
+    res = run(*pad_rows([(t, p, m), clean]))
+    s, ref = row_of(res, 0).steps, row_of(res, 1).steps
+    max_rejects = ppjax.FilterConfig().max_rejects
+    gated = np.flatnonzero(np.asarray(s.nis) > ppjax.FilterConfig().gate)
+    assert res.n_restarts[0] == 1 and gated[0] == 30, gated
+    restart = 30 + max_rejects - 1
+    # The restart capture starts the new track from the run of gated captures: it is filtered and used.
+    assert np.all(s.filtered[N_INIT - 1 : len(t)]) and s.accepted[restart] and not s.accepted[restart - 1]
+    assert res.n_rejected[0] == max_rejects - 1
+    last = np.flatnonzero(s.hit_valid)[-1]
+    np.testing.assert_allclose(s.hit[last, :3], ref.hit[last, :3], atol=2e-3)
+    np.testing.assert_allclose(s.hit[last, 3] - 1.0 / RATE_HZ, ref.hit[last, 3], atol=2e-3)
