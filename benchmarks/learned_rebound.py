@@ -3,7 +3,8 @@ bounce options buy at every lead.
 
 Per set (as `ablation.py`: the frame file and plane), `--folds` seeded folds; each fold is calibrated on the
 others with `ppjax.calibration.fit` (the default free coefficients; `--free set`: those of the set's
-speed-rebound fit in `ablation.py`) and `tune`, and scored on itself (`ppjax.track`, the fused point).
+speed-rebound fit in `ablation.py`) and `tune`, both given the set's plane (as `ppjax calibrate --plane`: the
+fit's choices are scored where the held-out fold is), and scored on itself (`ppjax.track`, the fused point).
 Variants:
 
 - `refit`: `bounces="refit", learned="off"`: every velocity coefficient refitted bounce by bounce;
@@ -79,7 +80,7 @@ def _errors(test, params, config, plane, chunk, length):
 def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
     """Each variant's `(params, config)` tuned on `train`, and per variant its seconds, rebound and
     learned-stage summary."""
-    kw = dict(init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0)
+    kw = dict(init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0, plane=plane)
     models, info = {}, {}
     for name, opts in VARIANTS.items():
         res, seconds = _timed(calibration.fit, train, **kw, **opts)

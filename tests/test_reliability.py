@@ -1189,3 +1189,16 @@ def test_run_of_gated_captures_restarts_from_them(pool):
     last = np.flatnonzero(s.hit_valid)[-1]
     np.testing.assert_allclose(s.hit[last, :3], ref.hit[last, :3], atol=2e-3)
     np.testing.assert_allclose(s.hit[last, 3] - 1.0 / RATE_HZ, ref.hit[last, 3], atol=2e-3)
+
+
+def test_restart_with_fewer_gated_captures_than_a_start_needs(pool):
+    """`max_rejects` below `n_init`: the restart keeps the gated captures it has and buffers the rest."""
+    t, p, m = clean_row(pool[BASE])
+    t[30:] += 1.0 / RATE_HZ
+    config = ppjax.FilterConfig(max_rejects=2)
+    res = jax.device_get(ppjax.track(PARAMS, *pad_rows([(t, p, m)]), PLANE, config=config))
+    s = row_of(res, 0).steps
+    assert res.n_restarts[0] == 1 and res.n_rejected[0] == 2
+    # Gated at 30 and 31 (the restart, which keeps both), buffered at 32, started there.
+    assert not s.filtered[31] and s.accepted[32] and s.filtered[32]
+    assert np.all(s.filtered[32 : len(t)])

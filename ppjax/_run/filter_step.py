@@ -201,13 +201,17 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
     ring_t = jnp.where(pushed, jnp.roll(carry.buf_t, -1).at[-1].set(t), carry.buf_t)
     ring_p = jnp.where(pushed, jnp.roll(carry.buf_p, -1, axis=0).at[-1].set(z), carry.buf_p)
     reuse = gated_out & ~gap & ~broken
-    kept = jnp.where(reuse, jnp.minimum(rejects, n_init), 0)  # the newest gated captures, moved to the front
-    ring_t, ring_p = jnp.roll(ring_t, kept), jnp.roll(ring_p, kept, axis=0)
+    # A restart comes at exactly `max_rejects` gated captures: the newest `kept` of them, moved to the front
+    # (a full buffer stays as it is).
+    kept = min(config.max_rejects, n_init)
+    if kept < n_init:
+        ring_t = jnp.where(reuse, jnp.roll(ring_t, kept), ring_t)
+        ring_p = jnp.where(reuse, jnp.roll(ring_p, kept, axis=0), ring_p)
 
     fresh = restart | (carry.count == 0)
     x = jnp.where(fresh, blank.x, a.x)  # nothing of an ended track is carried while the next one starts
     cov = jnp.where(fresh, blank.cov, a.cov)
-    count = jnp.where(fresh, kept, carry.count)
+    count = jnp.where(fresh, jnp.where(reuse, kept, 0), carry.count)
     last_t = jnp.where(count > 0, ring_t[jnp.maximum(count - 1, 0)], -jnp.inf)
     buffer = a.measured & ~reuse & (fresh | (~a.tracking & (t > last_t)))
     slot = jnp.minimum(count, n_init - 1)
