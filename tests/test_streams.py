@@ -239,22 +239,22 @@ def test_missing_captures(tracker, shots):
 
 def test_new_ball_before_the_old_one_is_out(tracker, shots):
     """Ball B starts 5 ms after ball A's 40th capture, without `reset`: the gate rejects B's first captures
-    (A's hit stays valid meanwhile: nothing yet says the ball is another), the track restarts on B from the
-    newest of them, and from that capture on the predictions are a fresh Tracker's on B from the first of those;
-    at the end, within 1 mm / 0.5 ms of a fresh Tracker's on all of B. With `reset()` between them, B's
-    predictions are a fresh Tracker's, bit for bit."""
+    (A's hit stays valid meanwhile: nothing yet says the ball is another), the track restarts on B, and from
+    that capture on the predictions are a fresh Tracker's on the same captures; at the end, within 1 mm / 0.5 ms
+    of a fresh Tracker's on all of B. With `reset()` between them, B's predictions are a fresh Tracker's, bit
+    for bit."""
     ta, pa = shots[0][0][:40], shots[0][1][:40]
     tb, pb, truth_b = shots[5]
     tb = tb + ta[-1] + 0.005 - tb[0]
     fresh = _stream(tracker, tb, pb)
     _stream(tracker, ta, pa)
     run = _stream(tracker, tb, pb, reset=False)
-    r = MAX_REJECTS - 1  # the restart: B's captures up to it are gated against ball A, and start B's track
-    assert not run.accepted[:r].any() and run.accepted[r] and run.filtered.all()
-    first = r - (N_INIT - 1)
-    restarted = _stream(tracker, tb[first:], pb[first:])
-    np.testing.assert_array_equal(run.valid[r:], restarted.valid[N_INIT - 1 :])
-    np.testing.assert_allclose(run.hit[r:], restarted.hit[N_INIT - 1 :], rtol=0, atol=CLOSE[tracker.dtype])
+    assert not run.accepted[: MAX_REJECTS - 1].any()  # gated against ball A
+    r = int(np.argmin(run.filtered))  # the restart
+    assert 0 < r <= MAX_REJECTS and not run.valid[r : r + N_INIT - 1].any()
+    restarted = _stream(tracker, tb[r:], pb[r:])
+    np.testing.assert_array_equal(run.valid[r:], restarted.valid)
+    np.testing.assert_allclose(run.hit[r:], restarted.hit, rtol=0, atol=CLOSE[tracker.dtype])
     assert run.valid[-1] and np.all(np.abs(run.hit[-1] - fresh.hit[-1])[1:] < [0.001, 0.001, 0.0005])
     _stream(tracker, ta, pa)
     tracker.reset()

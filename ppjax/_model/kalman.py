@@ -246,40 +246,6 @@ def spin_in_travel_frame(velocity: Float[Array, "3"], components: Float[Array, "
     return jnp.stack([-top * hy + axial * hx, top * hx + axial * hy, side])
 
 
-def _line_fit(times, points):
-    """The least-squares fit of captures by `p + v tau + a tau^2 / 2` for a given `a` (tau relative to the last
-    capture): `(tau, (D^T D)^-1, fit)`, with `fit(a)` the (2, 3) rows `p`, `v`."""
-    tau = times - times[-1]
-    design = jnp.stack([jnp.ones_like(tau), tau], axis=1)  # (n, 2)
-    info = matmul(design.T, design)
-    det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
-    # A half-filled buffer (its result unused) must not put NaN in the gradient.
-    det = jnp.where(det > 0, det, 1.0)
-    info_inv = jnp.stack([jnp.stack([info[1, 1], -info[0, 1]]), jnp.stack([-info[0, 1], info[0, 0]])]) / det
-
-    def fit(accel):
-        target = points - 0.5 * tau[:, None] ** 2 * accel[None, :]
-        return matmul(matmul(info_inv, design.T), target)
-
-    return tau, info_inv, fit
-
-
-def start_misfit(config: FilterConfig, params: BallParams, times, points) -> Float[Array, ""]:
-    """How far a start's captures lie from one flight: the squared residual of `initial_state`'s least-squares
-    fit over `meas_std^2`, chi-square with `3 (n - 2)` dof where they are one flight's.
-
-    The acceleration is gravity and drag at the first-pass velocity, without Magnus: the misfit is then the
-    same for every filter of a spin mixture, so they start (or wait) together; over a start's few captures
-    Magnus moves a ball by well under a millimetre."""
-    dtype = points.dtype
-    tau, _, fit = _line_fit(times, points)
-    no_spin = jnp.zeros(3, dtype)
-    accel = acceleration(params, fit(acceleration(params, no_spin, no_spin))[1], no_spin)
-    coef = fit(accel)
-    model = coef[0][None, :] + tau[:, None] * coef[1][None, :] + 0.5 * tau[:, None] ** 2 * accel[None, :]
-    return jnp.sum((points - model) ** 2) / config.meas_std**2
-
-
 def initial_state(config: FilterConfig, params: BallParams, times, points, spin, spin_cov):
     """Joint state and covariance at the last of `n_init` captures, by least squares on them (spin: the prior).
 
@@ -291,7 +257,18 @@ def initial_state(config: FilterConfig, params: BallParams, times, points, spin,
     the frame of the first-pass velocity.
     """
     dtype = points.dtype
-    tau, info_inv, fit = _line_fit(times, points)
+    tau = times - times[-1]
+    design = jnp.stack([jnp.ones_like(tau), tau], axis=1)  # (n, 2)
+    info = matmul(design.T, design)
+    det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
+    # A half-filled buffer (its result unused) must not put NaN in the gradient.
+    det = jnp.where(det > 0, det, 1.0)
+    info_inv = jnp.stack([jnp.stack([info[1, 1], -info[0, 1]]), jnp.stack([-info[0, 1], info[0, 0]])]) / det
+
+    def fit(accel):
+        target = points - 0.5 * tau[:, None] ** 2 * accel[None, :]
+        return matmul(matmul(info_inv, design.T), target)  # (2, 3): rows p, v
+
     first = fit(acceleration(params, jnp.zeros(3, dtype), spin))
     if config.spin_mode != "fixed":  # a static option: a fixed spin is the given one
         # A track given no spin (zero) starts from the set's typical one; a given spin is that shot's prior.

@@ -22,9 +22,7 @@ class _Carry(NamedTuple):
     z_seen: Array  # (3,) its position (an exact repeat of both, a frame delivered twice, is dropped)
     x: Array  # (9,) joint state: position, velocity, spin
     cov: Array  # (9, 9)
-    # (n_init,) captures waiting for the initialisation; while the track runs, the last ones it gated (the
-    # newest last: the `rejects` newest are this run of gated captures)
-    buf_t: Array
+    buf_t: Array  # (n_init,) captures waiting for the initialisation
     buf_p: Array  # (n_init, 3)
     count: Array  # captures in the current track, saturating at n_init
     rejects: Array  # gated captures in a row

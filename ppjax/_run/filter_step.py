@@ -11,7 +11,7 @@ from jaxtyping import Array, Bool
 from .._model.branch import branch_if
 from .._model.config import FilterConfig
 from .._model.hitting import fuse, predict_hit, shape_cov
-from .._model.kalman import initial_state, predict, start_misfit, update, widen_sidespin_prior
+from .._model.kalman import initial_state, predict, update, widen_sidespin_prior
 from .._model.spin import rls_update
 from .carry import Step, _Carry, _spin_prior_cov
 
@@ -173,7 +173,6 @@ class _Started(NamedTuple):
     buf_p: Array
     count: Array
     start: Array  # the filter starts at this capture
-    refused: Array  # a start was refused: its oldest capture left the buffer
     rejects: Array
     tracking: Array  # the filter runs after this capture
     t_new: Array
@@ -191,50 +190,26 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
     gap = a.measured & (carry.count > 0) & a.since_seen
     rejects = jnp.where(a.accepted, 0, carry.rejects + a.rejected.astype(jnp.int32))
     broken = a.runaway | (a.tracking & ~_sane(a.x, a.cov))
-    gated_out = a.measured & a.tracking & (rejects >= config.max_rejects)
-    restart = gap | a.runaway | gated_out | (a.measured & a.tracking & broken)
-    # While the track runs, the buffer keeps the captures it gates. A run of them that restarts the track agrees
-    # with itself where the track did not (a bounce the model placed late, a timestamp a frame off, a model that
-    # lost the ball): the next track starts from the newest of them at once, rather than from the captures that
-    # follow, which near the table would straddle the bounce. A track that broke, or a gap, starts afresh.
-    pushed = a.tracking & a.rejected
-    ring_t = jnp.where(pushed, jnp.roll(carry.buf_t, -1).at[-1].set(t), carry.buf_t)
-    ring_p = jnp.where(pushed, jnp.roll(carry.buf_p, -1, axis=0).at[-1].set(z), carry.buf_p)
-    reuse = gated_out & ~gap & ~broken
-    # A restart comes at exactly `max_rejects` gated captures: the newest `kept` of them, moved to the front
-    # (a full buffer stays as it is).
-    kept = min(config.max_rejects, n_init)
-    if kept < n_init:
-        ring_t = jnp.where(reuse, jnp.roll(ring_t, kept), ring_t)
-        ring_p = jnp.where(reuse, jnp.roll(ring_p, kept, axis=0), ring_p)
+    restart = gap | a.runaway | (a.measured & a.tracking & ((rejects >= config.max_rejects) | broken))
 
     fresh = restart | (carry.count == 0)
     x = jnp.where(fresh, blank.x, a.x)  # nothing of an ended track is carried while the next one starts
     cov = jnp.where(fresh, blank.cov, a.cov)
-    count = jnp.where(fresh, jnp.where(reuse, kept, 0), carry.count)
-    last_t = jnp.where(count > 0, ring_t[jnp.maximum(count - 1, 0)], -jnp.inf)
-    buffer = a.measured & ~reuse & (fresh | (~a.tracking & (t > last_t)))
+    count = jnp.where(fresh, 0, carry.count)
+    last_t = jnp.where(count > 0, carry.buf_t[jnp.maximum(count - 1, 0)], -jnp.inf)
+    buffer = a.measured & (fresh | (~a.tracking & (t > last_t)))
     slot = jnp.minimum(count, n_init - 1)
-    buf_t = jnp.where(buffer, ring_t.at[slot].set(t), ring_t)
-    buf_p = jnp.where(buffer, ring_p.at[slot].set(z), ring_p)
+    buf_t = jnp.where(buffer, carry.buf_t.at[slot].set(t), carry.buf_t)
+    buf_p = jnp.where(buffer, carry.buf_p.at[slot].set(z), carry.buf_p)
     count = count + buffer.astype(jnp.int32)
-    start = (buffer | reuse) & (count == n_init)
-
-    def started():
-        x0, cov0 = initial_state(config, params, buf_t, buf_p, w0, _spin_prior_cov(config, z.dtype))
-        return x0, cov0, start_misfit(config, params, buf_t, buf_p)
-
+    start = buffer & (count == n_init)
     # Used at a track's start only: a branch skips it on the other captures (a batch: where no ball starts).
-    x0, cov0, misfit = branch_if(branch, start, started, lambda: (x, cov, jnp.zeros((), z.dtype)))
-    # A start is gated as an update is: captures that no one flight explains (a bounce among them, a timestamp
-    # a frame off) would set the track off at a wrong velocity. The oldest leaves the buffer (counted as
-    # rejected) and the next capture tries again. The threshold is the update's gate per 3 of the misfit's
-    # `3 (n_init - 2)` degrees of freedom (looser than their chi-square quantile).
-    refused = start & (misfit > config.gate * (n_init - 2)) if n_init > 2 else jnp.zeros((), bool)
-    buf_t = jnp.where(refused, jnp.roll(buf_t, -1), buf_t)
-    buf_p = jnp.where(refused, jnp.roll(buf_p, -1, axis=0), buf_p)
-    count = jnp.where(refused, n_init - 1, count)
-    start = start & ~refused
+    x0, cov0 = branch_if(
+        branch,
+        start,
+        lambda: initial_state(config, params, buf_t, buf_p, w0, _spin_prior_cov(config, z.dtype)),
+        lambda: (x, cov),
+    )
     x = jnp.where(start, x0, x)  # a new track starts from the prior (or fixed) spin
     cov = jnp.where(start, cov0, cov)
     rejects = jnp.where(fresh, 0, rejects)
@@ -252,7 +227,6 @@ def _restart_and_start(config, params, carry: _Carry, blank: _Carry, a: _Filtere
         buf_p,
         count,
         start,
-        refused,
         rejects,
         count >= n_init,
         t_new,
@@ -269,10 +243,9 @@ def _outputs(carry: _Carry, a: _Filtered, s: _Started, t, present, raw, fused_hi
     dtype = s.x.dtype
     # A measured capture is used (or rejected) by the update, buffered for a start, or dropped: older than the
     # last one, an exact repeat of the last measured one, or a repeated timestamp while the filter initialises.
-    # A gated capture that restarts the track from its run of gated captures is used, by the new track.
     dropped = a.measured & ~a.use & ~s.buffer
     counts = carry.counts + jnp.stack(
-        [a.accepted | s.start, (a.rejected & ~s.start) | s.refused, present & ~a.measured, dropped, s.restart]
+        [a.accepted | s.start, a.rejected, present & ~a.measured, dropped, s.restart]
     ).astype(jnp.int32)
     new = _Carry(
         t=s.t_new,
