@@ -1204,11 +1204,11 @@ def _choose_couplings(traj, o: FitOptions, bounces: FitResult, say, progress) ->
         traj.select(bounces.train),
         o.plane,
     )
+    result = flight if choice is not None and choice.chosen else bounces
+    result.elapsed_s = bounces.elapsed_s + flight.elapsed_s  # both fits ran, whichever file is written
     if choice is None:  # the same file either way
-        return bounces
-    result = flight if choice.chosen else bounces
+        return result
     result.choices[choice.name] = choice
-    result.elapsed_s = bounces.elapsed_s + flight.elapsed_s
     for line in choice.lines():
         say(line)
     return result
