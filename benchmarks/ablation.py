@@ -3,7 +3,8 @@
 For each recorded set under `--data` (SpinDOE and MPI, as `real_data.py`: the set's frame file, plane and the
 free coefficients of its speed-rebound fit), the trajectories are split into `--folds` seeded folds; each
 fold is calibrated on the others with `ppjax.calibration.fit` and `ppjax.calibration.tune` (what `ppjax
-calibrate` runs before its held-out check) and scored on itself with `ppjax.evaluate_set`. The variants:
+calibrate` runs before its held-out check; both given the set's plane, as `ppjax calibrate --plane`, so that
+the fit's choices are scored where the held-out fold is) and scored on itself with `ppjax.evaluate_set`. The variants:
 
 - `full`: every step (`fit`, then `tune` with the spin modes where found and the sidespin prior's scale);
 - `bounces off` (`--bounces off`): the trajectory fit alone, no contact height, no rebound fit to the
@@ -86,7 +87,7 @@ def _summary(choices: dict) -> dict:
 
 def fold_variants(train, frame, free, plane, args, say) -> tuple[dict, dict]:
     """Each variant's `(params, config)` fitted on `train`, and per variant its seconds and choices."""
-    fit_kw = dict(init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0)
+    fit_kw = dict(init=frame, free=free, steps=args.steps, polish=args.polish, holdout=0.0, plane=plane)
     fa, t_a = _timed(calibration.fit, train, **fit_kw)
     fb, t_b = _timed(calibration.fit, train, bounces="off", **fit_kw)
     say(f"    fits: bounces auto {t_a:.0f} s, bounces off {t_b:.0f} s")
