@@ -4,7 +4,8 @@ For each recorded set under `--data` (SpinDOE and MPI, as `real_data.py`: the se
 free coefficients of its speed-rebound fit), the trajectories are split into `--folds` seeded folds; each
 fold is calibrated on the others with `ppjax.calibration.fit` and `ppjax.calibration.tune` (what `ppjax
 calibrate` runs before its held-out check; both given the set's plane, as `ppjax calibrate --plane`, so that
-the fit's choices are scored where the held-out fold is) and scored on itself with `ppjax.evaluate_set`. The variants:
+the fit's choices are scored where the held-out fold is) and scored on itself with `ppjax.evaluate_set`. The
+variants:
 
 - `full`: every step (`fit`, then `tune` with the spin modes where found and the sidespin prior's scale);
 - `bounces off` (`--bounces off`): the trajectory fit alone, no contact height, no rebound fit to the
