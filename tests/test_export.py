@@ -121,12 +121,28 @@ class _Exports:
         return self.done[key]
 
     def _make(self, case, dtype) -> dict:
-        model = ppjax.load_model(ROOT / "data" / "params_mpi.json") if case == "mpi" else ppjax.Model()
+        model = {
+            "mpi": lambda: ppjax.load_model(ROOT / "data" / "params_mpi.json"),
+            "learned": _learned_model,
+        }
+        model = model.get(case, ppjax.Model)()
         plane = PLANE + np.r_[0, 0, 0, MPI_SHIFT[0]] if case == "mpi" else PLANE
         data = balls(MPI_SHIFT if case == "mpi" else np.zeros(3))
         folder = self.tmp / f"{case}_{dtype.name}"
         ppjax.export_predictor(model, plane, folder, dtype=dtype.name)
         return {"folder": folder, "model": model, "plane": plane, "data": data, "dtype": dtype}
+
+
+def _learned_model() -> ppjax.Model:
+    """A learned rebound whose correction is large enough to move the hits (a seeded network, not a fitted one):
+    the residual's weights travel in the exported step as constants."""
+    rng = np.random.default_rng(6)
+    residual = ppjax.ReboundResidual(
+        out_weight=rng.normal(0, 0.05, np.shape(ppjax.ReboundResidual().out_weight)),
+        out_bias=rng.normal(0, 0.05, 6),
+        linear_weight=rng.normal(0, 0.05, (6, 6)),
+    )
+    return ppjax.Model(ppjax.BallParams(rebound="learned", residual=residual))
 
 
 @pytest.fixture(scope="module")
@@ -194,6 +210,19 @@ def test_frozen_predictor_of_a_calibrated_spin_mixture(exports, tmp_path):
     forms, frozen = run_frozen(tmp_path, e["data"], {"compiled": (e["folder"], True)})
     assert forms == {"compiled": "tracker.compiled"}
     assert_agree(frozen, "compiled", tracker_run(e["model"], e["plane"], e["data"], np.float64), np.float64)
+
+
+@pytest.mark.slow  # a third export: the step with the learned rebound's network inside
+def test_frozen_predictor_of_a_learned_rebound(exports, tmp_path):
+    e = exports.get("learned", np.float64)
+    forms, frozen = run_frozen(tmp_path, e["data"], {"compiled": (e["folder"], True)})
+    assert forms == {"compiled": "tracker.compiled"}
+    ref = tracker_run(e["model"], e["plane"], e["data"], np.float64)
+    assert_agree(frozen, "compiled", ref, np.float64)
+    physical = tracker_run(ppjax.Model(), e["plane"], e["data"], np.float64)  # the speed model, no network
+    both = ref["valid"] & physical["valid"]
+    moved = np.abs(ref["hit"][both, :3] - physical["hit"][both, :3]).max()
+    assert moved > 1e-3  # the network is inside the frozen step: it moves the hits by millimetres or more
 
 
 # ------------------------------------------------------------------------------------------------------------
