@@ -232,7 +232,7 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     )
     f.add_argument(
         "--noise",
-        default="meas_std,accel_std,rebound_vel_std,rebound_spin_std",
+        default="meas_std,accel_std,accel_scale_after_bounce,rebound_vel_std,rebound_spin_std",
         help="filter noise levels fitted for the model file's filter section (EKF likelihood; 'none': keep "
         "the starting file's)",
     )

@@ -56,7 +56,14 @@ _FITTABLE_BALL = ("k_d", "k_m", "g", "a1", "a2", "a3", "a4", "b1", "b2", "b3", "
 _FITTABLE_BALL += ("mu", "e_zv", "a_angle", "a_side", "contact_offset")
 BALL_BOUNDS: dict[str, tuple[str, float, float]] = {n: _bounds(ppjax.BallParams, n) for n in _FITTABLE_BALL}
 # Noise levels of the filter (FilterConfig leaves); only the EKF likelihood loss can fit them.
-_FITTABLE_NOISE = ("meas_std", "accel_std", "rebound_vel_std", "rebound_normal_std", "rebound_spin_std")
+_FITTABLE_NOISE = (
+    "meas_std",
+    "accel_std",
+    "accel_scale_after_bounce",
+    "rebound_vel_std",
+    "rebound_normal_std",
+)
+_FITTABLE_NOISE += ("rebound_spin_std",)
 NOISE_BOUNDS: dict[str, tuple[str, float, float]] = {
     n: _bounds(ppjax.FilterConfig, n) for n in (*_FITTABLE_NOISE, "spin_std")
 }

@@ -27,7 +27,7 @@ from ._priors import PRIORS
 from ._tuner import Choice
 
 # The levels `calibration fit` estimates by default (the others keep the starting file's values).
-NOISE_FITTED = ("meas_std", "accel_std", "rebound_vel_std", "rebound_spin_std")
+NOISE_FITTED = ("meas_std", "accel_std", "accel_scale_after_bounce", "rebound_vel_std", "rebound_spin_std")
 GRID_SPAN = 4.0  # first round: factors 1/4 .. 4 around the start
 GRID_POINTS = 9
 ROUNDS = 3

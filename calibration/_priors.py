@@ -54,6 +54,9 @@ PRIORS: dict[str, Prior] = {
     ),
     "meas_std": Prior(0.002, 0.0015, "stereo cameras at 100-200 Hz: 1-5 mm per axis [m]"),
     "accel_std": Prior(0.5, 0.5, "model error as white acceleration [m/s^2/sqrt(Hz)]: no source, wide"),
+    "accel_scale_after_bounce": Prior(
+        1.0, 1.0, "the acceleration noise after a bounce over accel_std [-]: 1 is one level, no source, wide"
+    ),
     "spin_std": Prior(5.0, 5.0, "spin random walk [rad/s/sqrt(s)]: constant in flight, wide"),
     "rebound_vel_std": Prior(
         0.05, 0.3, "rebound model error along the table [m/s]: real bounces leave up to ~0.4 m/s"

@@ -306,6 +306,64 @@ def test_bounce_adds_the_rebound_error_along_the_travel_across_it_and_normal_to_
         np.testing.assert_allclose(np.asarray(cov), want, atol=1e-6)
 
 
+def test_flight_after_a_bounce_gets_its_own_acceleration_noise():
+    """`accel_scale_after_bounce` s: a step after a bounce gets the free particle's noise of `accel_std` times s
+    (analytic), a propagation that stays before the impact is untouched, one that crosses it lies between the
+    one level and the other (the noise is added after the impact only), and a flight already past a bounce is
+    that of `accel_std` times s."""
+    from ppjax._model.kalman import covariance_step, predict
+
+    jax.config.update("jax_enable_x64", True)
+    x = jnp.asarray(_STATES[1])  # its first impact is 30.5-31.0 ms ahead
+    zero = jnp.zeros((9, 9))
+    # Steps of 5 ms (`n_substeps` of them at most): the impact falls inside one of them.
+    quiet = dict(
+        spin_mode="fixed", rebound_vel_std=0.0, rebound_normal_std=0.0, rebound_spin_std=0.0, n_substeps=12
+    )
+    one, scaled = (ppjax.FilterConfig(accel_std=0.5, accel_scale_after_bounce=s, **quiet) for s in (1.0, 3.0))
+    level = ppjax.FilterConfig(accel_std=1.5, **quiet)  # the scaled level for the whole flight
+    params = ppjax.BallParams()
+    h = 0.005
+    _, cov, bounced = covariance_step(scaled, params, x, zero, jnp.asarray(h), after_bounce=True)
+    q = 1.5**2 * np.kron(np.array([[h**3 / 3, h**2 / 2], [h**2 / 2, h]]), np.eye(3))
+    assert not bool(bounced)
+    np.testing.assert_allclose(np.asarray(cov[:6, :6]), q, rtol=1e-12, atol=1e-18)
+
+    run = jax.jit(lambda cfg, dt, after: predict(cfg, params, x, zero, dt, after_bounce=after))
+    before = [run(c, jnp.asarray(0.025), False) for c in (one, scaled)]
+    np.testing.assert_array_equal(np.asarray(before[0][1]), np.asarray(before[1][1]))
+    crossing = [np.asarray(run(c, jnp.asarray(0.06), False)[1][:6, :6]) for c in (one, scaled, level)]
+    assert bool(run(one, jnp.asarray(0.06), False)[2])
+    for low, high in (crossing[:2], crossing[1:]):
+        assert np.linalg.eigvalsh(high - low).min() > -1e-15 and np.abs(high - low).max() > 1e-8
+    after = [np.asarray(run(c, jnp.asarray(0.025), a)[1]) for c, a in ((scaled, True), (level, False))]
+    np.testing.assert_allclose(after[0], after[1], rtol=1e-12, atol=1e-18)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32], ids=DTYPE_IDS)
+def test_the_tracker_changes_its_noise_only_after_the_bounce(shots, results, dtype):
+    """On simulated shots with one bounce each (the program of `results`: the level is a traced leaf), a larger
+    `accel_scale_after_bounce` leaves every step before the bounce as it was, to the bit, and changes the
+    filter's state after it; the hitting point's covariance from before the bounce grows (the flight after the
+    bounce in Part B's sweep)."""
+    base = results[("state", np.dtype(dtype).name)]
+    res = _run(shots, "state", dtype, accel_scale_after_bounce=3.0)
+    z = shots.true_state[..., 2]
+    t_bounce = np.array([shots.t[i][np.argmin(np.where(shots.mask[i], z[i], np.inf))] for i in range(N)])
+    early = shots.mask & (shots.t < t_bounce[:, None] - 0.005)
+    late = shots.mask & (shots.t > t_bounce[:, None] + 0.02)
+    for name in ("state", "state_cov", "hit_raw"):
+        a, b = np.asarray(getattr(base.steps, name)), np.asarray(getattr(res.steps, name))
+        np.testing.assert_array_equal(a[early], b[early])
+    assert np.abs(np.asarray(res.steps.state)[late] - np.asarray(base.steps.state)[late]).max() > 1e-6
+    growth = np.asarray(res.steps.state_cov)[late][:, 3, 3] / np.asarray(base.steps.state_cov)[late][:, 3, 3]
+    assert np.median(growth) > 1.5
+    valid = early & np.asarray(base.steps.hit_raw_valid) & np.asarray(res.steps.hit_raw_valid)
+    c0, c1 = (np.asarray(r.steps.hit_raw_cov)[valid] for r in (base, res))
+    ratio = np.trace(c1[:, :3, :3], axis1=1, axis2=2) / np.trace(c0[:, :3, :3], axis1=1, axis2=2)
+    assert ratio.min() > 1 - (1e-9 if dtype == np.float64 else 1e-5) and np.median(ratio) > 1.01
+
+
 def _travel_frame_spin(v, top, side, axial):
     """NumPy reference of the spin prior's frame: topspin about z x h, sidespin about z, axial about h."""
     h = np.array([v[0], v[1], 0.0]) / np.hypot(v[0], v[1])

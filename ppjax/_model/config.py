@@ -27,6 +27,10 @@ class FilterConfig(eqx.Module):
     - `accel_std`: model error as white acceleration noise, spectral density sqrt [m/s^2/sqrt(Hz)]; the per-step
       noise `c_c` of eq. 13 is the discretisation of it over the step length, so irregular steps get the
       noise they should.
+    - `accel_scale_after_bounce`: the white acceleration noise of the flight after the track's first bounce is
+      `accel_std` times this [-]. Default 1. After a bounce the filter knows the spin and the rebound less
+      well than before it, and the flight it must follow for the few captures before the plane deviates more
+      from the model; `calibration fit` fits it with the other levels by the EKF likelihood.
     - `spin_std`: random-walk density of the spin in the 9-D state [rad/s/sqrt(s)].
     - `spin_prior_std`: prior std of each spin component [rad/s]; it regularises the RLS (rank-deficient early
       solves stay bounded) and is the spin's initial std in the 9-D state.
@@ -115,6 +119,7 @@ class FilterConfig(eqx.Module):
 
     meas_std: Float[Array, ""] = number_field(0.002, POSITIVE)
     accel_std: Float[Array, ""] = number_field(0.5, NONNEGATIVE)
+    accel_scale_after_bounce: Float[Array, ""] = number_field(1.0, NONNEGATIVE)
     spin_std: Float[Array, ""] = number_field(5.0, NONNEGATIVE)
     spin_prior_std: Float[Array, ""] = number_field(300.0, NONNEGATIVE)
     spin_prior_mean: Float[Array, "3"] | Float[Array, "K 3"] = number_field((0.0, 0.0, 0.0), ANY)
@@ -172,7 +177,8 @@ class FilterConfig(eqx.Module):
 
 CONFIG_NAMES: tuple[str, ...] = tuple(FilterConfig.__dataclass_fields__)
 # The noise levels (the first group of `FilterConfig`'s fields): every leaf named as a standard deviation.
-NOISE_NAMES: tuple[str, ...] = tuple(n for n in CONFIG_NAMES if n.endswith("_std"))
+# The noise levels (meas_std first) and the flight's noise after a bounce relative to the one before it.
+NOISE_NAMES: tuple[str, ...] = (*(n for n in CONFIG_NAMES if n.endswith("_std")), "accel_scale_after_bounce")
 _DEFAULTS = FilterConfig()
 # Leaves that are arrays, written as JSON lists (of lists) of finite numbers: the spin prior's mean (3 numbers,
 # or K lists of 3 for a mixture), its weights (K positive numbers, 1 for a single mean) and the reported

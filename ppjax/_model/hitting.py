@@ -45,6 +45,7 @@ def predict_hit(
     t: Float[Array, ""],
     *,
     branch: bool | str | tuple[str, ...] = False,
+    after_bounce: Bool[Array, ""] | bool = False,
 ):
     """Predict where and when the ball crosses the plane `n.p = d` along +n, from state `x` (covariance `cov`).
 
@@ -55,7 +56,9 @@ def predict_hit(
     the covariance needs far less integration accuracy than the point. With `v` the velocity at the crossing, a
     state error moves the crossing by `dt = -n.dp / n.v` and `dp_hit = dp + v dt`, which gives the (4, 4)
     covariance `c_h` of `(x, y, z, t)` (rank 3: the point stays on the plane), times `config.hit_cov_scale`.
-    `branch`: see `step_with_bounce`.
+    `branch`: see `step_with_bounce`. `after_bounce`: the track has crossed a bounce already (the process noise
+    of the flight after a bounce, `FilterConfig.accel_scale_after_bounce`, from the start; otherwise from the
+    first bounce on the way).
 
     **Returns:** `(hit, c_h, valid)`: `hit` = x, y, z [m], t [s] (`t` plus the time to the plane); invalid (and
     zeroed) when the ball does not reach the plane within the horizon, hits the net, or drops below the table
@@ -65,12 +68,15 @@ def predict_hit(
     ahead = jnp.vdot(x[:3], plane[:3]) - plane[3] < 0
     none = (jnp.zeros(4, x.dtype), jnp.zeros((4, 4), x.dtype), jnp.zeros((), bool))
     hit, c_h, ok = branch_if(
-        branch, ahead, lambda: _hit_ahead(config, params, plane, x, cov, t, branch), lambda: none
+        branch,
+        ahead,
+        lambda: _hit_ahead(config, params, plane, x, cov, t, branch, after_bounce),
+        lambda: none,
     )
     return jnp.where(ahead, hit, 0.0), jnp.where(ahead, c_h, 0.0), ok & ahead
 
 
-def _hit_ahead(config, params, plane, x, cov, t, branch):
+def _hit_ahead(config, params, plane, x, cov, t, branch, after_bounce):
     """`predict_hit` for a ball that has not passed the plane yet."""
     n, d = plane[:3], plane[3]
     h = jnp.asarray(config.hit_step, x.dtype)
@@ -167,7 +173,7 @@ def _hit_ahead(config, params, plane, x, cov, t, branch):
     c_h = config.hit_cov_scale * branch_if(
         branch,
         ok,
-        lambda: _hit_covariance(config, params, x, cov, steps, jac, branch=branch),
+        lambda: _hit_covariance(config, params, x, cov, steps, jac, branch=branch, after_bounce=after_bounce),
         lambda: jnp.zeros((4, 4), x.dtype),
     )
     # Onto the plane exactly (the Newton residual), so that fusing keeps the point there.
@@ -203,11 +209,12 @@ def _cov_steps(n_steps: int, t_cross: Array, t_impact: Array) -> Array:
     )
 
 
-def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
+def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False, after_bounce=False):
     """`jac C jac^T`, with `C` the covariance propagated by eq. 13 from `(x, cov)` over the step lengths `steps`
     (the step Jacobians `A_k` by `jax.jacfwd`; each step's noise `Q_k` integrated along its Jacobian, see below,
     and the rebound noise at the step with a bounce). `steps` are laid out by `_cov_steps` from the ball's first
-    impact: the steps before the short one must hold no impact.
+    impact: the steps before the short one must hold no impact. The steps after a bounce (all of them where
+    `after_bounce`: the track has crossed one) get the flight's noise after a bounce (`process_noise`).
 
     `jac` (4 x 9) reads only the position, so rather than carry the 9 x 9 covariance forwards, this carries `jac`
     backwards through the steps, `L_k = L_{k+1} A_k`, and sums `L_0 cov L_0^T + sum_k L_{k+1} Q_k L_{k+1}^T`:
@@ -234,10 +241,13 @@ def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
     a_steps = jnp.concatenate([jnp.stack(a_first), a_rest]) if before else a_rest
     bounced = jnp.concatenate([jnp.stack(b_first), b_rest]) if before else b_rest
     rebound = rebound_noise(config, x[3:6])[:n_free, :n_free]
-    density = noise_density(config, x.dtype)[:n_free]
+    densities = jnp.stack([noise_density(config, x.dtype, after)[:n_free] for after in (False, True)])
+    # A step's noise is the flight's after a bounce where a bounce came before the step (or before the start).
+    bounced_before = after_bounce | (jnp.cumsum(bounced) - bounced > 0)
 
     def backward(rows, step):  # rows = L_{k+1} (from the step's end) -> L_k (from its start)
-        a, b, h = step
+        a, b, after, h = step
+        density = jnp.where(after, densities[1], densities[0])
         rows_start = matmul(rows, a)
         # The step's noise, int_0^h Phi(s) W Phi(s)^T ds with the flow's Jacobian from time s to the step's end
         # interpolated linearly between A (s = 0) and I (s = h): exact for a free particle (it is then
@@ -250,7 +260,9 @@ def _hit_covariance(config, params, x, cov, steps, jac, *, branch=False):
         noise = noise + jnp.where(b, 1.0, 0.0) * matmul(matmul(rows, rebound), rows.T)
         return rows_start, noise
 
-    rows0, noises = lax.scan(backward, jac[:, :n_free], (a_steps, bounced, steps), reverse=True)
+    rows0, noises = lax.scan(
+        backward, jac[:, :n_free], (a_steps, bounced, bounced_before, steps), reverse=True
+    )
     return symmetrize(matmul(matmul(rows0, cov[:n_free, :n_free]), rows0.T) + noises.sum(axis=0))
 
 

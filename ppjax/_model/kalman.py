@@ -83,18 +83,20 @@ def transition_jacobian(
     return x2, bounced, jnp.concatenate([jnp.eye(9, 2, dtype=a.dtype), a], axis=1)
 
 
-def noise_density(config: FilterConfig, dtype) -> Float[Array, "9"]:
+def noise_density(config: FilterConfig, dtype, after_bounce=False) -> Float[Array, "9"]:
     """The diagonal of the continuous-time noise density: `accel_std^2` on the velocity (white acceleration
-    noise), `spin_std^2` on the spin in `"state"` mode (a random walk), zero on the position."""
+    noise; times `accel_scale_after_bounce^2` where `after_bounce`, a flight that has crossed a bounce),
+    `spin_std^2` on the spin in `"state"` mode (a random walk), zero on the position."""
     walk = config.spin_std**2 if config.spin_mode == "state" else jnp.zeros((), dtype)
     zero, one = jnp.zeros(3, dtype), jnp.ones(3, dtype)
-    return jnp.concatenate([zero, config.accel_std**2 * one, walk * one])
+    accel = config.accel_std * jnp.where(after_bounce, config.accel_scale_after_bounce, 1.0)
+    return jnp.concatenate([zero, accel**2 * one, walk * one]).astype(dtype)
 
 
-def process_noise(config: FilterConfig, h: Array) -> Array:
+def process_noise(config: FilterConfig, h: Array, after_bounce=False) -> Array:
     """The per-step noise `c_c` of eq. 13: `noise_density` integrated over a free flight of length `h`, so that
     steps of any length get the noise they should."""
-    density = noise_density(config, h.dtype)
+    density = noise_density(config, h.dtype, after_bounce)
     q, walk = density[3], density[6]
     blk = jnp.stack([jnp.stack([h**3 / 3, h**2 / 2]), jnp.stack([h**2 / 2, h])]) * q
     eye3 = jnp.eye(3, dtype=h.dtype)
@@ -124,9 +126,17 @@ def rebound_noise(config: FilterConfig, vel: Float[Array, "3"]) -> Array:
 
 
 def covariance_step(
-    config: FilterConfig, params: BallParams, x, cov, h, *, branch: bool | str | tuple[str, ...] = False
+    config: FilterConfig,
+    params: BallParams,
+    x,
+    cov,
+    h,
+    *,
+    branch: bool | str | tuple[str, ...] = False,
+    after_bounce=False,
 ):
-    """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise).
+    """One step of the state and of the covariance recurrence eq. 13, `C = A C A^T + c_c` (+ rebound noise);
+    `after_bounce`: the flight has crossed a bounce before this step (`process_noise`).
 
     With `spin_mode="fixed"` the spin is known (zero covariance, kept so across bounces): only the 6 position
     and velocity columns of A are computed, 2/3 of the tangents and a 6x6 product.
@@ -137,22 +147,36 @@ def covariance_step(
     x2, bounced, a = transition_jacobian(params, x, h, n_free, branch=branch)
     a = a[:n_free]
     cov2 = jnp.zeros_like(cov).at[:n_free, :n_free].set(matmul(matmul(a, cov[:n_free, :n_free]), a.T))
-    cov2 = cov2 + process_noise(config, h) + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x[3:6])
+    cov2 = (
+        cov2
+        + process_noise(config, h, after_bounce)
+        + jnp.where(bounced, 1.0, 0.0) * rebound_noise(config, x[3:6])
+    )
     return x2, symmetrize(cov2), bounced
 
 
 def predict(
-    config: FilterConfig, params: BallParams, x, cov, dt, *, branch: bool | str | tuple[str, ...] = False
+    config: FilterConfig,
+    params: BallParams,
+    x,
+    cov,
+    dt,
+    *,
+    branch: bool | str | tuple[str, ...] = False,
+    after_bounce=False,
 ):
     """Propagate state and covariance over `dt`: whole steps of `max_step`, then a partial step (`branch`: see
-    `step_with_bounce`).
+    `step_with_bounce`). `after_bounce`: the track has crossed a bounce already; the steps after it, and those
+    after a bounce on the way, get the flight's noise after a bounce (`process_noise`).
 
     **Returns:** `(x, cov, bounced)`: whether the ball bounced on the way.
     """
 
     def body(carry, h):
         x, cov, bounced = carry
-        x, cov, b = covariance_step(config, params, x, cov, h, branch=branch)
+        x, cov, b = covariance_step(
+            config, params, x, cov, h, branch=branch, after_bounce=after_bounce | bounced
+        )
         return (x, cov, bounced | b), None
 
     def propagate():

@@ -44,7 +44,7 @@ def _raw_hit(config, params, plane, w0, a: "_Filtered", s: "_Started", with_hit,
             mean_z = jnp.where(jnp.all(w0 == 0), config.spin_prior_mean[1], w0[2]).astype(dtype)
             wide_x, wide_cov = widen_sidespin_prior(config, x, cov, mean_z)
             x, cov = jnp.where(s.bounced, x, wide_x), jnp.where(s.bounced, cov, wide_cov)
-        return predict_hit(config, params, plane, x, cov, s.t_new, branch=branch)
+        return predict_hit(config, params, plane, x, cov, s.t_new, branch=branch, after_bounce=s.bounced)
 
     # Only a capture the filter used (or started from) gives a prediction; for any other, none (zeros), and
     # Part B is skipped where the step branches (one ball, or a block of balls none of which needs it).
@@ -130,7 +130,9 @@ def _filter(config, params, carry: _Carry, sane, t, z, present, branch) -> _Filt
     repeat = (carry.count > 0) & (t == carry.t_seen) & jnp.all(z == carry.z_seen)
     advance = tracking & in_order & jnp.isfinite(t) & present & ~since_seen & ~runaway & ~repeat
     dt_go = jnp.where(advance, dt, 0.0)
-    x, cov, bounced = predict(config, params, carry.x, carry.cov, dt_go, branch=branch)
+    x, cov, bounced = predict(
+        config, params, carry.x, carry.cov, dt_go, branch=branch, after_bounce=carry.bounced
+    )
     use = advance & measured
     x, cov, accepted, nis, loglik, dv_cov, evidence = update(config, x, cov, z, use, branch=branch)
     # Spin by RLS on the filtered velocities; across a bounce the prediction has already mapped the spin and its
