@@ -95,6 +95,7 @@ def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
             "seconds": seconds + t,
             "rebound": res.params.rebound,
             "accel_std": float(cfg.accel_std),
+            "accel_scale_after_bounce": float(cfg.accel_scale_after_bounce),
             "learned": learned,
             "learned_rebound_choice": None if chosen is None else chosen.to_json(),
             "coefficients": {c.name: c.after for c in res.coefficients.values()},
@@ -105,6 +106,7 @@ def fold_models(train, frame, free, plane, args, say) -> tuple[dict, dict]:
         }
         say(
             f"    {name}: {seconds + t:.0f} s, rebound {res.params.rebound}, accel_std {float(cfg.accel_std):.3g}"
+            f" (x {float(cfg.accel_scale_after_bounce):g} after the bounce)"
         )
         if name == "auto":
             params, cfg = models[name]

@@ -208,6 +208,15 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     )
     _choice(
         f,
+        "--after-bounce",
+        ("auto", "off"),
+        "auto",
+        "choose the acceleration noise after the bounce (accel_scale_after_bounce: the starting file's times 1, "
+        "1.5, 2 or 3) by the hitting error of the fitting trajectories, kept at the starting file's unless a "
+        "larger one predicts better with bootstrap support (auto), or keep the starting file's (off)",
+    )
+    _choice(
+        f,
         "--sidespin",
         ("auto", "off"),
         "auto",
@@ -232,7 +241,7 @@ def _add_check_arguments(f: argparse.ArgumentParser) -> None:
     )
     f.add_argument(
         "--noise",
-        default="meas_std,accel_std,accel_scale_after_bounce,rebound_vel_std,rebound_spin_std",
+        default="meas_std,accel_std,rebound_vel_std,rebound_spin_std",
         help="filter noise levels fitted for the model file's filter section (EKF likelihood; 'none': keep "
         "the starting file's)",
     )
@@ -260,6 +269,7 @@ def run_fit(args, say, progress: bool = True):
         hit_cov=args.hit_cov,
         spin_mixture=args.spin_mixture,
         sidespin=args.sidespin,
+        after_bounce=args.after_bounce,
         say=say,
         prior_weight=_prior_weight(args.prior_weight),
         progress=progress,

@@ -24,14 +24,17 @@ import numpy as np
 import ppjax
 
 from ._priors import PRIORS
-from ._tuner import Choice
+from ._tuner import Choice, Tuner
 
 # The levels `calibration fit` estimates by default (the others keep the starting file's values).
-NOISE_FITTED = ("meas_std", "accel_std", "accel_scale_after_bounce", "rebound_vel_std", "rebound_spin_std")
+NOISE_FITTED = ("meas_std", "accel_std", "rebound_vel_std", "rebound_spin_std")
 GRID_SPAN = 4.0  # first round: factors 1/4 .. 4 around the start
 GRID_POINTS = 9
 ROUNDS = 3
 MAX_SHIFTS = 4  # searches again around a level whose best value is at its grid's edge, per round
+# The candidate factors on the starting file's `accel_scale_after_bounce` (the first: none).
+AFTER_BOUNCE_SCALES = (1.0, 1.5, 2.0, 3.0)
+AFTER_BOUNCE = ("auto", "off")  # `calibrate(after_bounce=...)`: choose it by the hitting error, or keep it
 
 
 @eqx.filter_jit
@@ -108,3 +111,20 @@ def fit_noise(
         len(traj),
         "-log posterior per capture coordinate",
     )
+
+
+def choose_after_bounce_scale(params, config, traj, plane=None, scales=AFTER_BOUNCE_SCALES) -> Choice:
+    """`accel_scale_after_bounce` chosen by the hitting error of the fitting trajectories `traj` (`plane` as for
+    `ppjax evaluate`): of `config`'s own factor times `scales`, a guarded `_tuner.Tuner`. The likelihood scores
+    the next capture, a few milliseconds ahead, and after a bounce it asks for less noise (the bounce's error
+    is in the rebound's levels); a prediction made after the bounce reaches a tenth of a second ahead, where
+    what the rebound and the spin left in the flight grows, and more noise, following the newest captures
+    more closely, may predict it better. Only the predictions made after a bounce change, and those from
+    before it through Part B's covariance."""
+    start = float(config.accel_scale_after_bounce)
+    values = [start * s for s in scales]
+    dtype = jnp.asarray(config.accel_scale_after_bounce).dtype
+    candidates = tuple({"accel_scale_after_bounce": jnp.asarray(v, dtype)} for v in values)
+    labels = tuple(f"{v:g}" for v in values)
+    tuner = Tuner("accel_scale_after_bounce", "acceleration noise after the bounce", candidates, labels)
+    return tuner.choose(params, config, traj, plane)

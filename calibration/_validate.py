@@ -32,6 +32,7 @@ import ppjax
 
 from ._coeffs import parse_free
 from ._evaluate import capture_errors
+from ._noise import AFTER_BOUNCE, choose_after_bounce_scale
 from ._sidespin import SIDESPIN, choose_sidespin_scale
 from ._tuner import Choice, lead_centres
 
@@ -103,12 +104,14 @@ def tune(
     plane=None,
     *,
     modes=None,
+    after_bounce: bool = True,
     widen: bool = True,
     hit_cov: bool = True,
     say=None,
     what: str = "the model",
 ):
-    """`config` with its spin prior (the spin `modes` where they predict better, `_spin_prior`), the sidespin
+    """`config` with its spin prior (the spin `modes` where they predict better, `_spin_prior`), the
+    acceleration noise after the bounce (`_noise.choose_after_bounce_scale`, where `after_bounce`), the sidespin
     prior's scale (`_sidespin`, where `widen`), then its hitting point's covariance (`_consistency`, where
     `hit_cov`), each chosen on the fitting trajectories `traj` (`plane` as for `ppjax evaluate`) after the ones
     before it; and the choices (`Choice`) by name. `say` gets the report's lines. The fusion's memory is the
@@ -117,10 +120,11 @@ def tune(
     from ._spin_prior import choose_spin_prior
 
     steps = [functools.partial(choose_spin_prior, modes=modes)] if modes is not None else []
+    steps += [choose_after_bounce_scale] if after_bounce else []
     steps += [choose_sidespin_scale] if widen else []
     steps += [choose_hit_scale] if hit_cov else []
     say = say or (lambda line: None)
-    say(f"spin prior, sidespin prior scale and covariance scale for {what}:")
+    say(f"spin prior, noise after the bounce, sidespin prior scale and covariance scale for {what}:")
     choices = {}
     for step in steps:
         choice = step(params, config, traj, plane)
@@ -133,19 +137,28 @@ def tune(
 
 
 def _tune_result(
-    res, traj, plane, say, spin_mixture: str = "auto", sidespin: str = "auto", hit_cov: str = "auto"
+    res,
+    traj,
+    plane,
+    say,
+    spin_mixture: str = "auto",
+    sidespin: str = "auto",
+    hit_cov: str = "auto",
+    after_bounce: str = "auto",
 ):
     """`res` with the settings of `tune` chosen on its fitting trajectories `traj`: for the fitted file and, on
     their own, for the fitted coefficients with the starting filter settings (`FitResult.coefficients_config`;
     where those are the fitted file's, its choices), so the held-out check scores each as it would be written.
     `spin_mixture="off"`: the spin modes are not tried (one mean); `sidespin="off"`: the sidespin prior's scale
-    is kept; `hit_cov="off"`: the hitting point's covariance is kept."""
+    is kept; `hit_cov="off"`: the hitting point's covariance is kept; `after_bounce="off"`: the acceleration
+    noise after the bounce is kept."""
     if res.filter_config is None:
         return res
     modes = None if res.spin_prior is None or spin_mixture == "off" else res.spin_prior.modes
     start = res.coefficients_config
     same = bool(eqx.tree_equal(start, res.filter_config))  # then the same choices: tuned once
     kw = dict(modes=modes, widen=sidespin == "auto", hit_cov=hit_cov == "auto", say=say)
+    kw.update(after_bounce=after_bounce == "auto")
     res.filter_config, fitted = tune(res.params, res.filter_config, traj, plane, what="the fitted file", **kw)
     res.choices.update(fitted)
     what = "the fitted coefficients, starting filter"
@@ -161,6 +174,7 @@ def calibrate(
     spin_mixture: str = "auto",
     sidespin: str = "auto",
     hit_cov: str = "auto",
+    after_bounce: str = "auto",
     say=None,
     **fit_kwargs,
 ):
@@ -169,7 +183,9 @@ def calibrate(
 
     After each fit, on the fitting trajectories (so that the held-out check scores the fitted file as it will
     be used): where the fitted spins form modes, the spin mixture is tried (`spin_mixture="auto"`, see
-    `_spin_prior`; `"off"`: the one spin mean, one filter per track), the sidespin prior's scale is chosen by
+    `_spin_prior`; `"off"`: the one spin mean, one filter per track), the acceleration noise after the bounce
+    is chosen by the hitting error (`after_bounce="auto"`, see `_noise.choose_after_bounce_scale`; `"off"`:
+    the starting file's), the sidespin prior's scale is chosen by
     the hitting error (`sidespin="auto"`, see `_sidespin`; `"off"`: the starting file's), and the hitting
     point's covariance is fitted to its NEES (`hit_cov="auto"`, see `_consistency`; `"off"`: the starting
     file's).
@@ -190,6 +206,8 @@ def calibrate(
         raise ValueError(f"spin_mixture must be one of {SPIN_MIXTURE}, got {spin_mixture!r}")
     if sidespin not in SIDESPIN:
         raise ValueError(f"sidespin must be one of {SIDESPIN}, got {sidespin!r}")
+    if after_bounce not in AFTER_BOUNCE:
+        raise ValueError(f"after_bounce must be one of {AFTER_BOUNCE}, got {after_bounce!r}")
     if fit_kwargs.get("free") is not None:
         parse_free(fit_kwargs["free"])  # a bad name is an error before the data is looked at
     say = say or (lambda line: None)
@@ -203,7 +221,7 @@ def calibrate(
         fitting, fitting_plane = (
             (traj, plane) if rows is None else (traj.select(rows), _held_plane(plane, rows))
         )
-        return _tune_result(res, fitting, fitting_plane, say, spin_mixture, sidespin, hit_cov)
+        return _tune_result(res, fitting, fitting_plane, say, spin_mixture, sidespin, hit_cov, after_bounce)
 
     def scored(res, rows, width=0):  # the held-out errors of the starting, fitted and coefficients' files
         held, p = traj.select(rows), _held_plane(plane, rows)

@@ -16,7 +16,7 @@ import ppjax
 from ppjax import calibration, simulate
 from ppjax._model.config import config_from_dict
 from ppjax._model.kalman import widen_sidespin_prior
-from ppjax.calibration import _sidespin, _tuner
+from ppjax.calibration import _noise, _sidespin, _tuner
 
 S = 50.0  # [rad/s] the prior std of the tests' filters
 KICK = 0.004  # [m], the simulation's sidespin kick
@@ -143,8 +143,9 @@ def test_tracker_streams_the_widened_predictions_as_track(shots):
             np.testing.assert_allclose(np.asarray(pred.hit), np.asarray(res.hit[i, j]), rtol=1e-9, atol=1e-9)
 
 
-# The setting chosen (`_sidespin`): (choose, candidate factors on the start, the field, the factors the tests
-# below favour: a clear gain, one within the noise, a noisy and a steady gain; the label's unit).
+# The settings chosen by the hitting error (`_sidespin`, and `_noise`'s acceleration noise after the bounce, the
+# same `Tuner`): (choose, candidate factors on the start, the field, the factors the tests below favour: a clear
+# gain, one within the noise, a noisy and a steady gain; the label's unit).
 STEPS = {
     "scale": (
         _sidespin.choose_sidespin_scale,
@@ -153,17 +154,24 @@ STEPS = {
         (10.0, 30.0, 30.0, 3.0),
         "",
     ),
+    "after_bounce": (
+        _noise.choose_after_bounce_scale,
+        _noise.AFTER_BOUNCE_SCALES,
+        "accel_scale_after_bounce",
+        (2.0, 3.0, 3.0, 1.5),
+        "",
+    ),
 }
 
 
 def _start(step):
-    """The model each step starts from: a sidespin prior scale of 1."""
+    """The model each step starts from: its field at 1 (a sidespin prior scale, a noise after the bounce)."""
     return ppjax.BallParams(rebound="speed"), ppjax.FilterConfig()
 
 
 def _factor(step, params, config) -> float:
     """A candidate's factor on the start."""
-    return round(float(config.sidespin_prior_scale), 6)
+    return round(float(getattr(config, STEPS[step][2])), 6)
 
 
 def _made_up_errors(monkeypatch, step, factor_of, n=60, seed=0):
@@ -262,6 +270,8 @@ def test_tracker_keeps_the_start_that_fits_the_shots(shots, step):
 def test_options_checked():
     with pytest.raises(ValueError, match="sidespin must be one of"):
         calibration.calibrate(None, sidespin="sometimes")  # checked before the data is looked at
+    with pytest.raises(ValueError, match="after_bounce must be one of"):
+        calibration.calibrate(None, after_bounce="sometimes")
 
 
 def test_scale_checked_at_the_boundary_and_kept_by_the_model_file(tmp_path):

@@ -30,7 +30,7 @@ class FilterConfig(eqx.Module):
     - `accel_scale_after_bounce`: the white acceleration noise of the flight after the track's first bounce is
       `accel_std` times this [-]. Default 1. After a bounce the filter knows the spin and the rebound less
       well than before it, and the flight it must follow for the few captures before the plane deviates more
-      from the model; `calibration fit` fits it with the other levels by the EKF likelihood.
+      from the model; `calibration fit` chooses it by the hitting error (`--after-bounce`).
     - `spin_std`: random-walk density of the spin in the 9-D state [rad/s/sqrt(s)].
     - `spin_prior_std`: prior std of each spin component [rad/s]; it regularises the RLS (rank-deficient early
       solves stay bounded) and is the spin's initial std in the 9-D state.
