@@ -7,12 +7,14 @@ calibrate` runs before its held-out check; both given the set's plane, as `ppjax
 the fit's choices are scored where the held-out fold is) and scored on itself with `ppjax.evaluate_set`. The
 variants:
 
-- `full`: every step (`fit`, then `tune` with the spin modes where found and the sidespin prior's scale);
+- `full`: every step (`fit`, then `tune` with the spin modes where found, the acceleration noise after the
+  bounce and the sidespin prior's scale);
 - `bounces off` (`--bounces off`): the trajectory fit alone, no contact height, no rebound fit to the
   bounces;
 - `noise off` (`--noise none`): the fitted coefficients with the starting filter settings and what the fit
   measured (`FitResult.coefficients_config`);
-- `sidespin off` (`--sidespin off`), `spin mixture off` (`--spin-mixture off`): `tune` without that step;
+- `sidespin off` (`--sidespin off`), `after-bounce off` (`--after-bounce off`), `spin mixture off`
+  (`--spin-mixture off`): `tune` without that step;
 - `hit cov off` (`--hit-cov off`): the full file with the hit covariance back at the starting file's (the
   start of its `Choice`; it is chosen last, so this is the file `tune` gives without it). The recorded run's
   `fusion off` also took back the fusion's memory, which `tune` then chose too (it chose the starting file's
@@ -63,6 +65,7 @@ VARIANTS = (
     "bounces off",
     "noise off",
     "sidespin off",
+    "after-bounce off",
     "spin mixture off",
     "hit cov off",
     "all off",
@@ -109,6 +112,8 @@ def fold_variants(train, frame, free, plane, args, say) -> tuple[dict, dict]:
     add("noise off", fa.params, cfg, t_a + t, ch)
     cfg, ch, t = _tune(fa.params, fa.filter_config, train, plane, modes_a, widen=False)
     add("sidespin off", fa.params, cfg, t_a + t, ch)
+    cfg, ch, t = _tune(fa.params, fa.filter_config, train, plane, modes_a, after_bounce=False)
+    add("after-bounce off", fa.params, cfg, t_a + t, ch)
     if modes_a is not None:
         cfg, ch, t = _tune(fa.params, fa.filter_config, train, plane, None)
         add("spin mixture off", fa.params, cfg, t_a + t, ch)
