@@ -62,8 +62,8 @@ _FITTABLE_NOISE = (
     "accel_scale_after_bounce",
     "rebound_vel_std",
     "rebound_normal_std",
+    "rebound_spin_std",
 )
-_FITTABLE_NOISE += ("rebound_spin_std",)
 NOISE_BOUNDS: dict[str, tuple[str, float, float]] = {
     n: _bounds(ppjax.FilterConfig, n) for n in (*_FITTABLE_NOISE, "spin_std")
 }

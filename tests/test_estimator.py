@@ -313,7 +313,6 @@ def test_flight_after_a_bounce_gets_its_own_acceleration_noise():
     that of `accel_std` times s."""
     from ppjax._model.kalman import covariance_step, predict
 
-    jax.config.update("jax_enable_x64", True)
     x = jnp.asarray(_STATES[1])  # its first impact is 30.5-31.0 ms ahead
     zero = jnp.zeros((9, 9))
     # Steps of 5 ms (`n_substeps` of them at most): the impact falls inside one of them.

@@ -176,8 +176,8 @@ class FilterConfig(eqx.Module):
 # The filter section of the model file (see `ppjax.save_params`): every field by name, an infinite level as "inf".
 
 CONFIG_NAMES: tuple[str, ...] = tuple(FilterConfig.__dataclass_fields__)
-# The noise levels (the first group of `FilterConfig`'s fields): every leaf named as a standard deviation.
-# The noise levels (meas_std first) and the flight's noise after a bounce relative to the one before it.
+# The noise levels (the first group of `FilterConfig`'s fields, meas_std first): every leaf named as a standard
+# deviation, and the flight's noise after a bounce relative to the one before it.
 NOISE_NAMES: tuple[str, ...] = (*(n for n in CONFIG_NAMES if n.endswith("_std")), "accel_scale_after_bounce")
 _DEFAULTS = FilterConfig()
 # Leaves that are arrays, written as JSON lists (of lists) of finite numbers: the spin prior's mean (3 numbers,
