@@ -689,8 +689,7 @@ def test_cli_options_are_the_fit_options():
     assert (
         opts.steps == 300
         and opts.polish == 20
-        and opts.noise
-        == ("meas_std", "accel_std", "accel_scale_after_bounce", "rebound_vel_std", "rebound_spin_std")
+        and opts.noise == ("meas_std", "accel_std", "rebound_vel_std", "rebound_spin_std")
     )
     with pytest.raises(ValueError, match="loss must be one of"):
         FitOptions(loss="hitting").checked()
