@@ -317,7 +317,7 @@ def test_flight_after_a_bounce_gets_its_own_acceleration_noise():
     zero = jnp.zeros((9, 9))
     # Steps of 5 ms (`n_substeps` of them at most): the impact falls inside one of them.
     quiet = dict(
-        spin_mode="fixed", rebound_vel_std=0.0, rebound_normal_std=0.0, rebound_spin_std=0.0, n_substeps=12
+        spin_mode="fixed", rebound_vel_std=0.0, rebound_normal_std=0.0, rebound_spin_std=0.0, n_substeps=8
     )
     one, scaled = (ppjax.FilterConfig(accel_std=0.5, accel_scale_after_bounce=s, **quiet) for s in (1.0, 3.0))
     level = ppjax.FilterConfig(accel_std=1.5, **quiet)  # the scaled level for the whole flight
@@ -331,8 +331,8 @@ def test_flight_after_a_bounce_gets_its_own_acceleration_noise():
     run = jax.jit(lambda cfg, dt, after: predict(cfg, params, x, zero, dt, after_bounce=after))
     before = [run(c, jnp.asarray(0.025), False) for c in (one, scaled)]
     np.testing.assert_array_equal(np.asarray(before[0][1]), np.asarray(before[1][1]))
-    crossing = [np.asarray(run(c, jnp.asarray(0.06), False)[1][:6, :6]) for c in (one, scaled, level)]
-    assert bool(run(one, jnp.asarray(0.06), False)[2])
+    crossing = [np.asarray(run(c, jnp.asarray(0.04), False)[1][:6, :6]) for c in (one, scaled, level)]
+    assert bool(run(one, jnp.asarray(0.04), False)[2])
     for low, high in (crossing[:2], crossing[1:]):
         assert np.linalg.eigvalsh(high - low).min() > -1e-15 and np.abs(high - low).max() > 1e-8
     after = [np.asarray(run(c, jnp.asarray(0.025), a)[1]) for c, a in ((scaled, True), (level, False))]
