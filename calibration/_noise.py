@@ -121,10 +121,5 @@ def choose_after_bounce_scale(params, config, traj, plane=None, scales=AFTER_BOU
     what the rebound and the spin left in the flight grows, and more noise, following the newest captures
     more closely, may predict it better. Only the predictions made after a bounce change, and those from
     before it through Part B's covariance."""
-    start = float(config.accel_scale_after_bounce)
-    values = [start * s for s in scales]
-    dtype = jnp.asarray(config.accel_scale_after_bounce).dtype
-    candidates = tuple({"accel_scale_after_bounce": jnp.asarray(v, dtype)} for v in values)
-    labels = tuple(f"{v:g}" for v in values)
-    tuner = Tuner("accel_scale_after_bounce", "acceleration noise after the bounce", candidates, labels)
+    tuner = Tuner.scaled("accel_scale_after_bounce", "acceleration noise after the bounce", config, scales)
     return tuner.choose(params, config, traj, plane)

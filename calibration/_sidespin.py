@@ -13,8 +13,6 @@ against the start's.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
 from ._tuner import Choice, Tuner
 
 SCALES = (1.0, 3.0, 10.0, 30.0)  # the candidate widenings of the sidespin prior's variance (the first: none)
@@ -26,9 +24,5 @@ def choose_sidespin_scale(params, config, traj, plane=None, scales=SCALES) -> Ch
     docstring), of `config`'s own scale times `scales`; None for a fixed spin."""
     if config.spin_mode == "fixed":
         return None
-    start = float(config.sidespin_prior_scale)
-    values = [start * s for s in scales]
-    candidates = tuple({"sidespin_prior_scale": jnp.asarray(c)} for c in values)
-    labels = tuple(f"{c:g}" for c in values)
-    tuner = Tuner("sidespin_prior_scale", "sidespin prior scale", candidates, labels)
+    tuner = Tuner.scaled("sidespin_prior_scale", "sidespin prior scale", config, scales)
     return tuner.choose(params, config, traj, plane)

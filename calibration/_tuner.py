@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax.numpy as jnp
 import numpy as np
 
 import ppjax
@@ -139,6 +140,15 @@ class Tuner:
         best, chosen, supports = guarded_choice(scores, lambda i: support(runs, i), self.confidence)
         head = (self.name, self.title, self.candidates, self.labels, scores, best, chosen, len(runs[0][0]))
         return Choice(*head, MEASURE, lead_times=lead_centres(), ratios=table, supports=supports)
+
+    @classmethod
+    def scaled(cls, field: str, title: str, config, scales) -> Tuner:
+        """The `FilterConfig` leaf `field` at `config`'s own value times `scales` (the first, 1: the start),
+        labelled by value."""
+        start = jnp.asarray(getattr(config, field))
+        values = [float(start) * s for s in scales]
+        candidates = tuple({field: jnp.asarray(v, start.dtype)} for v in values)
+        return cls(field, title, candidates, tuple(f"{v:g}" for v in values))
 
 
 @dataclasses.dataclass(frozen=True)
